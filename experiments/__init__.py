@@ -1,0 +1,1 @@
+"""Experiments of torch_argmin: the paper's reproduction, benchmarks, examples."""

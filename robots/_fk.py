@@ -1,0 +1,90 @@
+"""A fast, generic, batched forward-kinematics kernel for serial chains.
+
+Every movable joint j contributes ``offset_j @ Rot(axis_j, q_j)`` (revolute) or
+``offset_j @ Trans(axis_j * q_j)`` (prismatic). Writing ``Rot(a, q) = P Rz(q) P^T`` with a constant
+rotation ``P`` that maps z onto ``a``, the ``P`` factors of consecutive joints fold into constants,
+so each joint costs one batched product with a constant 3x3 matrix and a two-column mix by
+``cos q``, ``sin q``. Only smooth torch operations are used: autograd gives exact derivatives of any
+order (no custom backward that drops curvature).
+"""
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from ._chain import SerialChainData
+
+
+def _z_to(a: np.ndarray) -> np.ndarray:
+    """A rotation whose third column is the unit vector ``a``."""
+    helper = np.array([1.0, 0.0, 0.0]) if abs(a[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
+    x = np.cross(helper, a)
+    x /= np.linalg.norm(x)
+    y = np.cross(a, x)
+    return np.stack([x, y, a], axis=1)
+
+
+class FastKinematics:
+    """Folded constants of a serial chain; ``forward`` evaluates it on ``q (N, dof)``."""
+
+    def __init__(self, data: SerialChainData, dtype=torch.float64, device="cpu"):
+        ks, us, ws, revolute = [], [], [], []
+        p_prev = np.eye(3)
+        for j in data.joints:
+            p_j = _z_to(j.axis) if j.kind == "revolute" else np.eye(3)
+            k = p_prev.T @ j.offset[:3, :3] @ p_j
+            ks.append(k)
+            us.append(p_prev.T @ j.offset[:3, 3])
+            ws.append(k @ j.axis if j.kind == "prismatic" else np.zeros(3))
+            revolute.append(j.kind == "revolute")
+            p_prev = p_j
+        self._np = dict(k=np.stack(ks), u=np.stack(us), w=np.stack(ws),
+                        kf=p_prev.T @ data.tail[:3, :3], uf=p_prev.T @ data.tail[:3, 3])
+        self.revolute = tuple(revolute)
+        self.dof = len(revolute)
+        self.to(dtype, device)
+
+    def to(self, dtype, device):
+        self.dtype, self.device = dtype, torch.device(device)
+        for name, value in self._np.items():
+            setattr(self, name, torch.as_tensor(value, dtype=dtype, device=device))
+        return self
+
+    def forward(self, q: torch.Tensor, frames: bool = False):
+        """``q (N, dof)`` -> position ``(N, 3)``, rotation ``(N, 3, 3)`` of the end link.
+
+        With ``frames=True`` also returns the world joint axes ``(N, dof, 3)`` and joint origins
+        ``(N, dof, 3)`` that the geometric Jacobian needs.
+        """
+        cos, sin = torch.cos(q), torch.sin(q)
+        n = q.shape[0]
+        v = None  # world rotation in the current joint's P-frame, (N, 3, 3)
+        p = None  # (N, 3)
+        axes, origins = [], []
+        for j in range(self.dof):
+            k, u = self.k[j], self.u[j]
+            if v is None:
+                m = k.expand(n, 3, 3)
+                p = u.expand(n, 3)
+            else:
+                p = p + torch.matmul(v, u)
+                m = torch.matmul(v, k)
+            if self.revolute[j]:
+                c, s = cos[:, j:j + 1], sin[:, j:j + 1]
+                m0, m1 = m[..., 0], m[..., 1]
+                v = torch.stack((c * m0 + s * m1, c * m1 - s * m0, m[..., 2]), dim=-1)
+                if frames:
+                    axes.append(v[..., 2])
+                    origins.append(p)
+            else:
+                axis_world = self.w[j].expand(n, 3) if v is None else torch.matmul(v, self.w[j])
+                p = p + axis_world * q[:, j:j + 1]
+                v = m
+                if frames:
+                    axes.append(axis_world)
+                    origins.append(p)
+        pos = p + torch.matmul(v, self.uf)
+        rot = torch.matmul(v, self.kf)
+        if frames:
+            return pos, rot, torch.stack(axes, dim=1), torch.stack(origins, dim=1)
+        return pos, rot

@@ -1,0 +1,147 @@
+"""The Robot interface: joint limits, batched forward kinematics and Jacobians."""
+from __future__ import annotations
+
+import contextlib
+import io
+from dataclasses import dataclass
+from pathlib import Path
+
+import torch
+
+from . import _registry
+from ._chain import SerialChainData, load_urdf, serial_chain
+from ._fk import FastKinematics
+
+
+@dataclass(frozen=True)
+class Pose:
+    """End-link pose in the root link's frame.
+
+    position: (..., 3) metres; rotation: (..., 3, 3), columns are the end link's axes.
+    """
+
+    position: torch.Tensor
+    rotation: torch.Tensor
+
+
+class Robot:
+    """A serial arm: ``fk(q)``, ``jacobian(q)``, limits, names.
+
+    ``q`` always has shape ``(..., dof)`` with any number of leading dimensions, and the robot's
+    dtype and device (see :meth:`to`).
+    """
+
+    def __init__(self, name: str, urdf_path: Path, chain: SerialChainData,
+                 dtype=torch.float64, device="cpu"):
+        self.name = name
+        self.urdf_path = Path(urdf_path)
+        self._chain = chain
+        self.root_link = chain.root_link
+        self.ee_link = chain.ee_link
+        self.joint_names = [j.name for j in chain.joints]
+        self.dof = len(chain.joints)
+        self._lower64 = torch.tensor([j.lower for j in chain.joints], dtype=torch.float64)
+        self._upper64 = torch.tensor([j.upper for j in chain.joints], dtype=torch.float64)
+        self._fast = FastKinematics(chain, dtype, device)
+        self._pk = None
+        self.dtype = dtype
+        self.device = torch.device(device)
+        self.lower = self._lower64.to(dtype=dtype, device=device)
+        self.upper = self._upper64.to(dtype=dtype, device=device)
+
+    def __repr__(self) -> str:
+        return (f"Robot({self.name!r}, dof={self.dof}, ee_link={self.ee_link!r}, "
+                f"dtype={self.dtype}, device={self.device})")
+
+    # -- conversion -------------------------------------------------------------------------
+    def to(self, dtype=None, device=None) -> "Robot":
+        """A copy of this robot with another dtype and/or device."""
+        dtype = self.dtype if dtype is None else dtype
+        device = self.device if device is None else device
+        if not (isinstance(dtype, torch.dtype) and dtype.is_floating_point):
+            raise ValueError(f"dtype: expected a floating torch dtype, got {dtype!r}")
+        return Robot(self.name, self.urdf_path, self._chain, dtype, device)
+
+    # -- validation -------------------------------------------------------------------------
+    def _check_q(self, q) -> torch.Tensor:
+        if not isinstance(q, torch.Tensor):
+            raise ValueError(f"q: expected a torch.Tensor of shape (..., {self.dof}), got {type(q).__name__}")
+        if q.ndim == 0 or q.shape[-1] != self.dof:
+            raise ValueError(f"q: expected shape (..., {self.dof}) for {self.name}, got {tuple(q.shape)}")
+        if q.dtype != self.dtype:
+            raise ValueError(f"q: expected dtype {self.dtype} (the robot's; use robot.to(dtype=...)), "
+                             f"got {q.dtype}")
+        if q.device != self.device:
+            raise ValueError(f"q: expected device {self.device} (the robot's), got {q.device}")
+        if not bool(torch.isfinite(q).all()):
+            raise ValueError("q: expected finite joint values, got NaN or inf")
+        return q
+
+    # -- kinematics -------------------------------------------------------------------------
+    def fk(self, q: torch.Tensor, backend: str = "fast") -> Pose:
+        """Pose of ``ee_link``: ``q (..., dof)`` -> ``Pose(position (..., 3), rotation (..., 3, 3))``.
+
+        Differentiable to any order. ``backend="fast"`` (default) is the folded kernel built from
+        the URDF's float64 origins; ``backend="pk"`` is pytorch-kinematics with exact autograd.
+        """
+        q = self._check_q(q)
+        lead = q.shape[:-1]
+        flat = q.reshape(-1, self.dof)
+        if backend == "fast":
+            pos, rot = self._fast.forward(flat)
+        elif backend == "pk":
+            m = self.pk_chain.forward_kinematics_tensor(flat, analytical_grad=False)[self._pk_ee]
+            pos, rot = m[:, :3, 3], m[:, :3, :3]
+        else:
+            raise ValueError(f"backend: expected 'fast' or 'pk', got {backend!r}")
+        return Pose(pos.reshape(*lead, 3), rot.reshape(*lead, 3, 3))
+
+    def jacobian(self, q: torch.Tensor) -> torch.Tensor:
+        """Geometric Jacobian of ``ee_link`` in the root frame: ``q (..., dof)`` -> ``(..., 6, dof)``.
+
+        Rows 0-2: linear velocity, rows 3-5: angular velocity. Differentiable.
+        """
+        q = self._check_q(q)
+        lead = q.shape[:-1]
+        pos, _, axes, origins = self._fast.forward(q.reshape(-1, self.dof), frames=True)
+        revolute = torch.tensor(self._fast.revolute, device=q.device)
+        lin = torch.where(revolute[:, None], torch.cross(axes, pos[:, None, :] - origins, dim=-1), axes)
+        ang = torch.where(revolute[:, None], axes, torch.zeros_like(axes))
+        jac = torch.cat((lin, ang), dim=-1).transpose(-1, -2)
+        return jac.reshape(*lead, 6, self.dof)
+
+    # -- pytorch-kinematics reference chain ---------------------------------------------------
+    @property
+    def pk_chain(self):
+        """The pytorch-kinematics serial chain of this robot (built on first use)."""
+        if self._pk is None:
+            with contextlib.redirect_stdout(io.StringIO()), contextlib.redirect_stderr(io.StringIO()):
+                import pytorch_kinematics as pk
+
+                chain = pk.build_serial_chain_from_urdf(
+                    self.urdf_path.read_bytes(), end_link_name=self.ee_link,
+                    root_link_name=self.root_link)
+            chain = chain.to(dtype=self.dtype, device=self.device)
+            names = chain.get_joint_parameter_names()
+            if list(names) != self.joint_names:
+                raise RuntimeError(f"pytorch-kinematics orders the joints {names}, "
+                                   f"yourdfpy {self.joint_names}")
+            self._pk = chain
+            self._pk_ee = chain.frame_to_idx[self.ee_link]
+        return self._pk
+
+
+def load(name: str = "panda", ee_link: str | None = None, dtype=torch.float64,
+         device="cpu") -> Robot:
+    """Load a robot of example-robot-data by name (see :func:`available`).
+
+    ``ee_link`` defaults to the robot's flange (``panda_link8`` for the Panda); any link below the
+    root may be chosen. Joint names and limits are read with yourdfpy in float64.
+    """
+    spec = _registry.spec(name)
+    if not (isinstance(dtype, torch.dtype) and dtype.is_floating_point):
+        raise ValueError(f"dtype: expected a floating torch dtype, got {dtype!r}")
+    path = _registry.urdf_path(name)
+    urdf = load_urdf(path)
+    chain = serial_chain(urdf, spec.root_link, spec.ee_link if ee_link is None else ee_link)
+    return Robot(name, path, chain, dtype, device)

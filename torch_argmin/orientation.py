@@ -1,0 +1,32 @@
+"""Euler angles of rotation matrices in the paper's convention."""
+from __future__ import annotations
+
+import torch
+
+_TINY = 1e-30
+
+
+def roll_pitch_yaw(rotation: torch.Tensor) -> torch.Tensor:
+    """``rotation (..., 3, 3)`` -> ``(..., 3)`` angles (roll, pitch, yaw) in radians.
+
+    roll = atan2(R32, R33), pitch = -asin(R31), yaw = atan2(R21, R11) (1-based indices), the
+    convention of the paper. Pitch is computed as ``-atan2(R31, sqrt(R32^2 + R33^2))`` (the same
+    value for a rotation matrix), so neither the value nor the gradient is NaN near |R31| = 1; at
+    the exact singularity roll and yaw are set to 0 with a zero gradient.
+    """
+    if not isinstance(rotation, torch.Tensor) or rotation.ndim < 2 or rotation.shape[-2:] != (3, 3):
+        shape = tuple(rotation.shape) if isinstance(rotation, torch.Tensor) else type(rotation).__name__
+        raise ValueError(f"rotation: expected a tensor of shape (..., 3, 3), got {shape}")
+    r11, r21, r31 = rotation[..., 0, 0], rotation[..., 1, 0], rotation[..., 2, 0]
+    r32, r33 = rotation[..., 2, 1], rotation[..., 2, 2]
+    c2 = r32 * r32 + r33 * r33
+    ok = c2 > _TINY
+    cos_pitch = torch.where(ok, torch.sqrt(torch.where(ok, c2, torch.ones_like(c2))), torch.zeros_like(c2))
+    pitch = -torch.atan2(r31, cos_pitch)
+    roll = torch.where(ok, torch.atan2(torch.where(ok, r32, torch.zeros_like(r32)),
+                                       torch.where(ok, r33, torch.ones_like(r33))), torch.zeros_like(r32))
+    y2 = r11 * r11 + r21 * r21
+    oky = y2 > _TINY
+    yaw = torch.where(oky, torch.atan2(torch.where(oky, r21, torch.zeros_like(r21)),
+                                       torch.where(oky, r11, torch.ones_like(r11))), torch.zeros_like(r21))
+    return torch.stack((roll, pitch, yaw), dim=-1)
