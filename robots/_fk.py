@@ -88,3 +88,39 @@ class FastKinematics:
         if frames:
             return pos, rot, torch.stack(axes, dim=1), torch.stack(origins, dim=1)
         return pos, rot
+
+
+def _skew_apply(z: torch.Tensor, m: torch.Tensor) -> torch.Tensor:
+    """``[z]x @ m`` for ``z (..., 3)`` and ``m (..., 3, k)``: the cross product column by column."""
+    return torch.cross(z.unsqueeze(-1).expand_as(m), m, dim=-2)
+
+
+def derivatives(kin: FastKinematics, q: torch.Tensor):
+    """Analytic first and second derivatives of the end-link pose, ``q (N, dof)``.
+
+    Returns ``pos (N, 3)``, ``rot (N, 3, 3)``, ``dpos (N, 3, dof)``, ``drot (N, 3, 3, dof)``,
+    ``d2pos (N, 3, dof, dof)``, ``d2rot (N, 3, 3, dof, dof)``. For revolute joints with world axes
+    ``z_i`` through origins ``o_i`` (i <= j): ``d2x/dq_i dq_j = z_i x (z_j x (x - o_j))`` and
+    ``d2R/dq_i dq_j = [z_i]x [z_j]x R``; prismatic joints translate along their world axis.
+    """
+    pos, rot, axes, origins = kin.forward(q, frames=True)
+    n, dof = q.shape
+    rev = torch.tensor(kin.revolute, device=q.device)
+    lever = pos[:, None, :] - origins  # (N, dof, 3)
+    zx = torch.cross(axes, lever, dim=-1)  # z_j x (x - o_j)
+    dpos_j = torch.where(rev[:, None], zx, axes)  # (N, dof, 3)
+    rot_e = rot[:, None].expand(n, dof, 3, 3)
+    drot_j = _skew_apply(axes, rot_e) * rev[:, None, None]  # (N, dof, 3, 3)
+    # second derivatives, i <= j: d/dq_i of the j-th first derivative
+    zi = axes[:, :, None, :].expand(n, dof, dof, 3)
+    d2pos = torch.cross(zi, dpos_j[:, None].expand(n, dof, dof, 3), dim=-1)  # [i, j]
+    d2rot = _skew_apply(zi, drot_j[:, None].expand(n, dof, dof, 3, 3))
+    ii = torch.arange(dof, device=q.device)
+    upper = (ii[:, None] <= ii[None, :]) & rev[:, None]  # i revolute and i <= j
+    d2pos = d2pos * upper[..., None]
+    d2rot = d2rot * upper[..., None, None]
+    # symmetrise: entries with i > j are those with (j, i)
+    d2pos = d2pos + d2pos.transpose(1, 2) * (ii[:, None] != ii[None, :])[..., None]
+    d2rot = d2rot + d2rot.transpose(1, 2) * (ii[:, None] != ii[None, :])[..., None, None]
+    return (pos, rot, dpos_j.permute(0, 2, 1), drot_j.permute(0, 2, 3, 1),
+            d2pos.permute(0, 3, 1, 2), d2rot.permute(0, 3, 4, 1, 2))

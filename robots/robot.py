@@ -11,6 +11,7 @@ import torch
 from . import _registry
 from ._chain import SerialChainData, load_urdf, serial_chain
 from ._fk import FastKinematics
+from ._fk import derivatives as _derivatives
 
 
 @dataclass(frozen=True)
@@ -22,6 +23,19 @@ class Pose:
 
     position: torch.Tensor
     rotation: torch.Tensor
+
+
+@dataclass(frozen=True)
+class PoseDerivatives:
+    """Pose of the end link with its first and second derivatives in ``q`` (see
+    :meth:`Robot.fk_derivatives` for shapes)."""
+
+    position: torch.Tensor
+    rotation: torch.Tensor
+    dposition: torch.Tensor
+    drotation: torch.Tensor
+    d2position: torch.Tensor
+    d2rotation: torch.Tensor
 
 
 class Robot:
@@ -109,6 +123,20 @@ class Robot:
         ang = torch.where(revolute[:, None], axes, torch.zeros_like(axes))
         jac = torch.cat((lin, ang), dim=-1).transpose(-1, -2)
         return jac.reshape(*lead, 6, self.dof)
+
+    def fk_derivatives(self, q: torch.Tensor) -> "PoseDerivatives":
+        """Pose and its analytic first and second derivatives, ``q (..., dof)``.
+
+        Shapes: ``position (..., 3)``, ``rotation (..., 3, 3)``, ``dposition (..., 3, dof)``,
+        ``drotation (..., 3, 3, dof)``, ``d2position (..., 3, dof, dof)``,
+        ``d2rotation (..., 3, 3, dof, dof)``. Not differentiable further (values only); they agree
+        with autograd through :meth:`fk`.
+        """
+        q = self._check_q(q)
+        lead = q.shape[:-1]
+        with torch.no_grad():
+            out = _derivatives(self._fast, q.reshape(-1, self.dof).detach())
+        return PoseDerivatives(*(t.reshape(*lead, *t.shape[1:]) for t in out))
 
     # -- pytorch-kinematics reference chain ---------------------------------------------------
     @property

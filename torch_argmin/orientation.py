@@ -3,7 +3,6 @@ from __future__ import annotations
 
 import torch
 
-_TINY = 1e-30
 
 
 def roll_pitch_yaw(rotation: torch.Tensor) -> torch.Tensor:
@@ -20,13 +19,13 @@ def roll_pitch_yaw(rotation: torch.Tensor) -> torch.Tensor:
     r11, r21, r31 = rotation[..., 0, 0], rotation[..., 1, 0], rotation[..., 2, 0]
     r32, r33 = rotation[..., 2, 1], rotation[..., 2, 2]
     c2 = r32 * r32 + r33 * r33
-    ok = c2 > _TINY
+    ok = c2 > 0
     cos_pitch = torch.where(ok, torch.sqrt(torch.where(ok, c2, torch.ones_like(c2))), torch.zeros_like(c2))
     pitch = -torch.atan2(r31, cos_pitch)
     roll = torch.where(ok, torch.atan2(torch.where(ok, r32, torch.zeros_like(r32)),
                                        torch.where(ok, r33, torch.ones_like(r33))), torch.zeros_like(r32))
     y2 = r11 * r11 + r21 * r21
-    oky = y2 > _TINY
+    oky = y2 > 0
     yaw = torch.where(oky, torch.atan2(torch.where(oky, r21, torch.zeros_like(r21)),
                                        torch.where(oky, r11, torch.ones_like(r11))), torch.zeros_like(r21))
     return torch.stack((roll, pitch, yaw), dim=-1)
