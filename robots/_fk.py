@@ -90,37 +90,35 @@ class FastKinematics:
         return pos, rot
 
 
-def _skew_apply(z: torch.Tensor, m: torch.Tensor) -> torch.Tensor:
-    """``[z]x @ m`` for ``z (..., 3)`` and ``m (..., 3, k)``: the cross product column by column."""
-    return torch.cross(z.unsqueeze(-1).expand_as(m), m, dim=-2)
+def first_order(kin: FastKinematics, q: torch.Tensor):
+    """Pose and its first derivatives, ``q (N, dof)``, plus what :func:`contract_second` needs.
 
-
-def derivatives(kin: FastKinematics, q: torch.Tensor):
-    """Analytic first and second derivatives of the end-link pose, ``q (N, dof)``.
-
-    Returns ``pos (N, 3)``, ``rot (N, 3, 3)``, ``dpos (N, 3, dof)``, ``drot (N, 3, 3, dof)``,
-    ``d2pos (N, 3, dof, dof)``, ``d2rot (N, 3, 3, dof, dof)``. For revolute joints with world axes
-    ``z_i`` through origins ``o_i`` (i <= j): ``d2x/dq_i dq_j = z_i x (z_j x (x - o_j))`` and
-    ``d2R/dq_i dq_j = [z_i]x [z_j]x R``; prismatic joints translate along their world axis.
+    Returns ``pos (N, 3)``, ``rot (N, 3, 3)``, ``dpos (N, dof, 3)``, ``drot (N, dof, 3, 3)``
+    (derivative with respect to joint j in slot j) and ``axes (N, dof, 3)`` (world joint axes).
     """
     pos, rot, axes, origins = kin.forward(q, frames=True)
-    n, dof = q.shape
     rev = torch.tensor(kin.revolute, device=q.device)
-    lever = pos[:, None, :] - origins  # (N, dof, 3)
-    zx = torch.cross(axes, lever, dim=-1)  # z_j x (x - o_j)
-    dpos_j = torch.where(rev[:, None], zx, axes)  # (N, dof, 3)
-    rot_e = rot[:, None].expand(n, dof, 3, 3)
-    drot_j = _skew_apply(axes, rot_e) * rev[:, None, None]  # (N, dof, 3, 3)
-    # second derivatives, i <= j: d/dq_i of the j-th first derivative
-    zi = axes[:, :, None, :].expand(n, dof, dof, 3)
-    d2pos = torch.cross(zi, dpos_j[:, None].expand(n, dof, dof, 3), dim=-1)  # [i, j]
-    d2rot = _skew_apply(zi, drot_j[:, None].expand(n, dof, dof, 3, 3))
-    ii = torch.arange(dof, device=q.device)
-    upper = (ii[:, None] <= ii[None, :]) & rev[:, None]  # i revolute and i <= j
-    d2pos = d2pos * upper[..., None]
-    d2rot = d2rot * upper[..., None, None]
-    # symmetrise: entries with i > j are those with (j, i)
-    d2pos = d2pos + d2pos.transpose(1, 2) * (ii[:, None] != ii[None, :])[..., None]
-    d2rot = d2rot + d2rot.transpose(1, 2) * (ii[:, None] != ii[None, :])[..., None, None]
-    return (pos, rot, dpos_j.permute(0, 2, 1), drot_j.permute(0, 2, 3, 1),
-            d2pos.permute(0, 3, 1, 2), d2rot.permute(0, 3, 4, 1, 2))
+    dpos = torch.where(rev[:, None], torch.cross(axes, pos[:, None, :] - origins, dim=-1), axes)
+    # d R / d q_j = [z_j]x R: the cross product of z_j with each column of R
+    n, dof = q.shape
+    drot = torch.cross(axes[:, :, :, None].expand(n, dof, 3, 3), rot[:, None].expand(n, dof, 3, 3), dim=2)
+    drot = drot * rev[:, None, None]
+    return pos, rot, dpos, drot, axes
+
+
+def contract_second(kin: FastKinematics, dpos, drot, axes, w_pos, w_rot) -> torch.Tensor:
+    """``sum_k w_k d2 pose_k / dq_i dq_j`` for weights ``w_pos (N, 3)`` and ``w_rot (N, 3, 3)``.
+
+    For revolute joint i <= j: ``d2x/dq_i dq_j = z_i x dx/dq_j`` and ``d2R/dq_i dq_j = [z_i]x dR/dq_j``
+    (this also holds for a prismatic j). With ``(z x m) . w = z . (m x w)`` the contraction is
+    ``z_i . w_j``, ``w_j = dx/dq_j x w_pos + sum_b (dR/dq_j)[:, b] x w_rot[:, b]``: ``(N, dof, dof)``.
+    """
+    n, dof, _ = dpos.shape
+    wj = torch.cross(dpos, w_pos[:, None, :].expand_as(dpos), dim=-1)
+    wj = wj + torch.cross(drot, w_rot[:, None].expand_as(drot), dim=2).sum(-1)
+    h = torch.einsum("nia,nja->nij", axes, wj)
+    ii = torch.arange(dof, device=dpos.device)
+    rev = torch.tensor(kin.revolute, device=dpos.device)
+    upper = (ii[:, None] <= ii[None, :]) & rev[:, None]
+    h = h * upper
+    return h + h.transpose(1, 2) * (ii[:, None] != ii[None, :])

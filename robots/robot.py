@@ -10,8 +10,8 @@ import torch
 
 from . import _registry
 from ._chain import SerialChainData, load_urdf, serial_chain
+from . import _fk
 from ._fk import FastKinematics
-from ._fk import derivatives as _derivatives
 
 
 @dataclass(frozen=True)
@@ -25,17 +25,31 @@ class Pose:
     rotation: torch.Tensor
 
 
-@dataclass(frozen=True)
-class PoseDerivatives:
-    """Pose of the end link with its first and second derivatives in ``q`` (see
-    :meth:`Robot.fk_derivatives` for shapes)."""
+class PoseExpansion:
+    """Second-order expansion of the end-link pose at ``q (..., dof)``.
 
-    position: torch.Tensor
-    rotation: torch.Tensor
-    dposition: torch.Tensor
-    drotation: torch.Tensor
-    d2position: torch.Tensor
-    d2rotation: torch.Tensor
+    ``position (..., 3)``, ``rotation (..., 3, 3)``, ``dposition (..., 3, dof)``,
+    ``drotation (..., 3, 3, dof)``; :meth:`contract` gives ``sum_k w_k d2 pose_k / dq dq``.
+    """
+
+    def __init__(self, kin, lead, pos, rot, dpos, drot, axes):
+        self._kin, self._lead = kin, tuple(lead)
+        self._dpos, self._drot, self._axes = dpos, drot, axes
+        dof = dpos.shape[1]
+        self.position = pos.reshape(*lead, 3)
+        self.rotation = rot.reshape(*lead, 3, 3)
+        self.dposition = dpos.permute(0, 2, 1).reshape(*lead, 3, dof)
+        self.drotation = drot.permute(0, 2, 3, 1).reshape(*lead, 3, 3, dof)
+
+    def contract(self, weight_position: torch.Tensor, weight_rotation: torch.Tensor) -> torch.Tensor:
+        """Hessian of ``<weight_position, x(q)> + <weight_rotation, R(q)>`` in ``q``.
+
+        ``weight_position (..., 3)``, ``weight_rotation (..., 3, 3)`` -> ``(..., dof, dof)``.
+        """
+        n = self._dpos.shape[0]
+        h = _fk.contract_second(self._kin, self._dpos, self._drot, self._axes,
+                                weight_position.reshape(n, 3), weight_rotation.reshape(n, 3, 3))
+        return h.reshape(*self._lead, h.shape[-2], h.shape[-1])
 
 
 class Robot:
@@ -124,19 +138,17 @@ class Robot:
         jac = torch.cat((lin, ang), dim=-1).transpose(-1, -2)
         return jac.reshape(*lead, 6, self.dof)
 
-    def fk_derivatives(self, q: torch.Tensor) -> "PoseDerivatives":
-        """Pose and its analytic first and second derivatives, ``q (..., dof)``.
+    def fk_second_order(self, q: torch.Tensor) -> "PoseExpansion":
+        """Pose, its analytic Jacobians, and contracted second derivatives, ``q (..., dof)``.
 
-        Shapes: ``position (..., 3)``, ``rotation (..., 3, 3)``, ``dposition (..., 3, dof)``,
-        ``drotation (..., 3, 3, dof)``, ``d2position (..., 3, dof, dof)``,
-        ``d2rotation (..., 3, 3, dof, dof)``. Not differentiable further (values only); they agree
-        with autograd through :meth:`fk`.
+        What a Newton or sensitivity Hessian needs from kinematics: see :class:`PoseExpansion`.
+        Values only (no autograd graph); they agree with autograd through :meth:`fk`.
         """
         q = self._check_q(q)
-        lead = q.shape[:-1]
         with torch.no_grad():
-            out = _derivatives(self._fast, q.reshape(-1, self.dof).detach())
-        return PoseDerivatives(*(t.reshape(*lead, *t.shape[1:]) for t in out))
+            flat = q.reshape(-1, self.dof).detach()
+            pos, rot, dpos, drot, axes = _fk.first_order(self._fast, flat)
+        return PoseExpansion(self._fast, q.shape[:-1], pos, rot, dpos, drot, axes)
 
     # -- pytorch-kinematics reference chain ---------------------------------------------------
     @property

@@ -1,0 +1,45 @@
+"""Small helpers to build the paper's problems around random feasible configurations.
+
+Used by benchmarks and tests that need realistic Panda problems quickly; the reproduction's
+data sets (with IK onto the target orientation and saved files) live in ``experiments.datasets``.
+"""
+from __future__ import annotations
+
+import torch
+
+from torch_argmin.trajectory import FinalConfiguration, FinalPosition, ViaPoint
+
+BENCHMARKS = ("final-configuration", "via-point", "final-position")
+
+
+def random_configurations(robot, n: int, generator: torch.Generator | None = None, spread: float = 0.35):
+    """``(n, dof)`` configurations around the middle of the joint range (``spread`` of its width)."""
+    mid = 0.5 * (robot.lower + robot.upper)
+    u = torch.rand(n, robot.dof, generator=generator, dtype=robot.dtype).to(robot.device)
+    return mid + spread * (robot.upper - robot.lower) * (u - 0.5)
+
+
+def make_problem(name: str, robot, batch: int, seed: int = 0, T: int = 50, **kwargs):
+    """A batch of problems of benchmark ``name`` with their parameters and a solver start.
+
+    Returns ``(problem, p (B, m), xi0 (B, T, d))``.
+    """
+    g = torch.Generator().manual_seed(seed)
+    q0 = random_configurations(robot, batch, g)
+    q1 = random_configurations(robot, batch, g)
+    if name == "final-configuration":
+        prob = FinalConfiguration(robot, T=T, **kwargs)
+        p = torch.cat((q0, q1), -1)
+        return prob, p, prob.initial_guess(p)
+    x0, x1 = robot.fk(q0).position, robot.fk(q1).position
+    s = torch.linspace(0, 1, T, dtype=robot.dtype, device=robot.device)[None, :, None]
+    line = q0[:, None] + s * (q1 - q0)[:, None]
+    if name == "via-point":
+        mid = kwargs.pop("mid", T // 2)
+        prob = ViaPoint(robot, q_start=q0, x_goal=x1, mid=mid, T=T, **kwargs)
+        p = robot.fk(line[:, mid]).position
+        return prob, p, line
+    if name == "final-position":
+        prob = FinalPosition(robot, x_start=x0, T=T, **kwargs)
+        return prob, x1, line
+    raise ValueError(f"benchmark: expected one of {list(BENCHMARKS)}, got {name!r}")

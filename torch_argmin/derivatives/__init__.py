@@ -1,0 +1,87 @@
+"""Derivatives of ``f(xi, p)``: gradient, Hessian, cross-Hessian, active sets, safe solves.
+
+``method="auto"`` uses the structured path for trajectory problems (block-banded Hessian,
+block-sparse cross-Hessian) and the dense torch.func/autograd path for any other problem.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+
+from . import dense as _dense
+from . import structured as _structured
+from .linalg import BlockBanded, DenseSymmetric, Factor
+from .structured import BlockSparseCross
+
+_METHODS = ("auto", "structured", "dense")
+
+
+@dataclass
+class DenseCross:
+    """A dense cross-Hessian ``(B, n, m)`` with the same interface as :class:`BlockSparseCross`."""
+
+    matrix: torch.Tensor
+
+    def matmul(self, dp):
+        return (self.matrix @ dp.unsqueeze(-1)).squeeze(-1)
+
+    def rmatmul(self, u):
+        return (self.matrix.transpose(1, 2) @ u.unsqueeze(-1)).squeeze(-1)
+
+    def to_dense(self):
+        return self.matrix
+
+
+def _use_structured(problem, method: str) -> bool:
+    if method not in _METHODS:
+        raise ValueError(f"method: expected one of {list(_METHODS)}, got {method!r}")
+    if method == "structured" and not _structured.supports(problem):
+        raise ValueError("method: 'structured' needs a trajectory problem (band, waypoint_cost)")
+    return method == "structured" or (method == "auto" and _structured.supports(problem))
+
+
+def gradient(problem, xi: torch.Tensor, p: torch.Tensor) -> torch.Tensor:
+    """``grad_xi f``, same shape as ``xi``."""
+    return _dense.gradient(problem, xi, p)
+
+
+def hessian(problem, xi: torch.Tensor, p: torch.Tensor, method: str = "auto"):
+    """``d2f/dxi2`` at ``xi (B, T, d)``: a :class:`BlockBanded` (structured) or
+    :class:`DenseSymmetric` ``(B, n, n)``; both have ``matvec``, ``factor``, ``to_dense``."""
+    if _use_structured(problem, method):
+        return _structured.hessian(problem, xi, p)
+    return DenseSymmetric(_dense.hessian(problem, xi, p))
+
+
+def cross_hessian(problem, xi: torch.Tensor, p: torch.Tensor, method: str = "auto"):
+    """``C = d2f/(dxi dp)``: a :class:`BlockSparseCross` or :class:`DenseCross` ``(B, n, m)``."""
+    if _use_structured(problem, method):
+        return _structured.cross_hessian(problem, xi, p)
+    return DenseCross(_dense.cross_hessian(problem, xi, p))
+
+
+def cross_jvp(problem, xi: torch.Tensor, p: torch.Tensor, dp: torch.Tensor) -> torch.Tensor:
+    """``C dp`` (flat ``(B, n)``) without forming ``C``."""
+    return _dense.cross_jvp(problem, xi, p, dp).reshape(xi.shape[0], -1)
+
+
+def active_set(xi: torch.Tensor, grad: torch.Tensor, lower: torch.Tensor, upper: torch.Tensor,
+               tol: float = 1e-9) -> torch.Tensor:
+    """Variables at a bound with the gradient pushing outward: bool, same shape as ``xi``.
+
+    A variable within ``tol`` of its lower bound with ``grad > 0`` (descent would leave the box), or
+    within ``tol`` of its upper bound with ``grad < 0``, is active.
+    """
+    at_lower = (xi <= lower + tol) & (grad > 0)
+    at_upper = (xi >= upper - tol) & (grad < 0)
+    return at_lower | at_upper
+
+
+def projected_gradient(xi, grad, lower, upper) -> torch.Tensor:
+    """``xi - clip(xi - grad)``: zero exactly at a first-order point of the box problem."""
+    return xi - torch.maximum(torch.minimum(xi - grad, upper), lower)
+
+
+__all__ = ["gradient", "hessian", "cross_hessian", "cross_jvp", "active_set", "projected_gradient",
+           "BlockBanded", "DenseSymmetric", "BlockSparseCross", "DenseCross", "Factor"]

@@ -1,0 +1,75 @@
+"""Generic derivatives of any problem ``f(xi, p)`` by autograd: what a user-defined problem gets.
+
+A problem here is anything with ``cost(xi (B, *S), p (B, m)) -> (B,)``; problems in a batch are
+independent. Hessians are assembled row by row from vectorised Hessian-vector products.
+"""
+from __future__ import annotations
+
+import torch
+
+_CHUNK = 64  # Hessian rows per vectorised backward
+
+
+def _flat(problem, xi, p):
+    shape = xi.shape
+    x = xi.detach().reshape(shape[0], -1).requires_grad_(True)
+    pp = p.detach().requires_grad_(True)
+    return x, pp, (lambda x_: problem.cost(x_.reshape(shape), pp))
+
+
+def gradient(problem, xi: torch.Tensor, p: torch.Tensor) -> torch.Tensor:
+    """``grad_xi f``: ``(B, *S)``."""
+    with torch.enable_grad():
+        x = xi.detach().requires_grad_(True)
+        (g,) = torch.autograd.grad(problem.cost(x, p.detach()).sum(), x)
+    return g
+
+
+def _rows(out: torch.Tensor, wrt: torch.Tensor, count: int) -> torch.Tensor:
+    """Jacobian rows of ``out (B, count)`` with respect to ``wrt (B, k)``: ``(B, count, k)``."""
+    b = out.shape[0]
+    eye = torch.eye(count, dtype=out.dtype, device=out.device)
+    pieces = []
+    for start in range(0, count, _CHUNK):
+        e = eye[start:start + _CHUNK]
+        v = e[:, None, :].expand(e.shape[0], b, count)
+        try:
+            (rows,) = torch.autograd.grad(out, wrt, grad_outputs=v, retain_graph=True,
+                                          is_grads_batched=True, allow_unused=True)
+        except RuntimeError:  # an op without a batching rule: one row at a time
+            rows = torch.stack([torch.autograd.grad(out, wrt, grad_outputs=vi, retain_graph=True,
+                                                    allow_unused=True)[0] for vi in v])
+        if rows is None:
+            rows = torch.zeros(e.shape[0], *wrt.shape, dtype=out.dtype, device=out.device)
+        pieces.append(rows.transpose(0, 1))
+    return torch.cat(pieces, dim=1)
+
+
+def hessian(problem, xi: torch.Tensor, p: torch.Tensor) -> torch.Tensor:
+    """Dense ``d2f/dxi2`` of each problem: ``(B, n, n)``, ``n = prod(S)``."""
+    with torch.enable_grad():
+        x, _, f = _flat(problem, xi, p)
+        (g,) = torch.autograd.grad(f(x).sum(), x, create_graph=True)
+        return _rows(g, x, x.shape[1]).detach()
+
+
+def cross_hessian(problem, xi: torch.Tensor, p: torch.Tensor) -> torch.Tensor:
+    """Dense ``C = d2f/(dxi dp)``: ``(B, n, m)``."""
+    with torch.enable_grad():
+        x, pp, f = _flat(problem, xi, p)
+        (gp,) = torch.autograd.grad(f(x).sum(), pp, create_graph=True)
+        if not gp.requires_grad:
+            return torch.zeros(x.shape[0], x.shape[1], pp.shape[1], dtype=x.dtype, device=x.device)
+        return _rows(gp, x, pp.shape[1]).transpose(1, 2).detach()
+
+
+def cross_jvp(problem, xi: torch.Tensor, p: torch.Tensor, dp: torch.Tensor) -> torch.Tensor:
+    """``C dp`` without forming C: ``grad_xi <grad_p f, dp>``; ``dp (B, m)`` -> ``(B, *S)``."""
+    with torch.enable_grad():
+        x = xi.detach().requires_grad_(True)
+        pp = p.detach().requires_grad_(True)
+        (gp,) = torch.autograd.grad(problem.cost(x, pp).sum(), pp, create_graph=True)
+        if not gp.requires_grad:
+            return torch.zeros_like(xi)
+        (out,) = torch.autograd.grad((gp * dp.detach()).sum(), x, allow_unused=True)
+    return torch.zeros_like(xi) if out is None else out

@@ -1,0 +1,137 @@
+"""Structured derivatives of trajectory problems.
+
+The Hessian is ``kron(Q, I_d)`` (the joint terms' constant band, ``problem.band()``) plus one
+``d x d`` block per way-point from the way-point terms, computed with ``d`` vectorised
+Hessian-vector products over all way-points of all problems at once. The cross-Hessian is
+block-sparse: only the way-points whose terms see ``p`` have non-zero rows.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+
+from .linalg import BlockBanded
+
+
+def supports(problem) -> bool:
+    """Whether ``problem`` exposes the trajectory structure (``band``, ``waypoint_cost``)."""
+    return all(hasattr(problem, a) for a in ("band", "waypoint_cost", "joint_cost", "T", "dof"))
+
+
+def _pose_blocks(problem, xi, p):
+    """Blocks by the chain rule through the pose: ``J^T H_pose J + sum_k g_k d2 pose_k``.
+
+    The kinematics come from ``robot.fk_second_order`` (analytic); only the small pose-space
+    derivatives of the cost terms (12 numbers per way-point) go through autograd."""
+    b, T, d = xi.shape
+    exp = problem.robot.fk_second_order(xi.detach())
+    with torch.enable_grad():
+        pos = exp.position.detach().requires_grad_(True)
+        rot = exp.rotation.detach().requires_grad_(True)
+        phi = problem.pose_cost(pos, rot, p.detach()).sum()
+        gpos, grot = torch.autograd.grad(phi, (pos, rot), create_graph=True, allow_unused=True,
+                                         materialize_grads=True)
+        g = torch.cat((gpos, grot.reshape(b, T, 9)), dim=-1)  # (B, T, 12)
+        h_pose = None
+        if g.requires_grad:
+            e = torch.eye(12, dtype=xi.dtype, device=xi.device)[:, None, None, :].expand(12, b, T, 12)
+            try:
+                hp, hr = torch.autograd.grad(g, (pos, rot), grad_outputs=e, is_grads_batched=True,
+                                             allow_unused=True, materialize_grads=True)
+            except RuntimeError:  # an op without a batching rule
+                pieces = [torch.autograd.grad(g, (pos, rot), grad_outputs=ek, retain_graph=True,
+                                              allow_unused=True, materialize_grads=True) for ek in e]
+                hp = torch.stack([x[0] for x in pieces])
+                hr = torch.stack([x[1] for x in pieces])
+            hp = hp if hp.dim() == 4 else hp.expand(12, *pos.shape)  # unused input: zeros
+            hr = hr if hr.dim() == 5 else hr.expand(12, *rot.shape)
+            h_pose = torch.cat((hp, hr.reshape(12, b, T, 9)), dim=-1).permute(1, 2, 0, 3)  # (B,T,12,12)
+    blocks = exp.contract(gpos.detach(), grot.detach())
+    if h_pose is not None:
+        jac = torch.cat((exp.dposition, exp.drotation.reshape(b, T, 9, d)), dim=-2)  # (B, T, 12, d)
+        blocks = blocks + torch.einsum("btki,btkl,btlj->btij", jac, h_pose.detach(), jac)
+    return blocks
+
+
+def waypoint_blocks(problem, xi: torch.Tensor, p: torch.Tensor, kinematics: str = "auto") -> torch.Tensor:
+    """Per-way-point Hessian blocks of the way-point terms: ``xi (B, T, d)`` -> ``(B, T, d, d)``.
+
+    ``kinematics="analytic"`` (the default where the robot has ``fk_second_order`` and the problem
+    ``pose_cost``) uses analytic FK derivatives; ``"autograd"`` differentiates through FK twice.
+    """
+    if kinematics not in ("auto", "analytic", "autograd"):
+        raise ValueError(f"kinematics: expected 'auto', 'analytic' or 'autograd', got {kinematics!r}")
+    analytic_ok = hasattr(problem.robot, "fk_second_order") and hasattr(problem, "pose_cost")
+    if kinematics == "analytic" or (kinematics == "auto" and analytic_ok):
+        blocks = _pose_blocks(problem, xi, p)
+        return 0.5 * (blocks + blocks.transpose(-1, -2))
+    b, T, d = xi.shape
+    with torch.enable_grad():
+        x = xi.detach().requires_grad_(True)
+        (g,) = torch.autograd.grad(problem.waypoint_cost(x, p.detach()).sum(), x, create_graph=True)
+        if not g.requires_grad:
+            return torch.zeros(b, T, d, d, dtype=xi.dtype, device=xi.device)
+        # Because each term depends on one way-point, the product with "e_j at every way-point"
+        # returns column j of every block at once.
+        e = torch.eye(d, dtype=xi.dtype, device=xi.device)[:, None, None, :].expand(d, b, T, d)
+        try:
+            (cols,) = torch.autograd.grad(g, x, grad_outputs=e, is_grads_batched=True)
+        except RuntimeError:
+            cols = torch.stack([torch.autograd.grad(g, x, grad_outputs=ej, retain_graph=True)[0] for ej in e])
+    blocks = cols.permute(1, 2, 3, 0)  # (B, T, d_row, d_col)
+    return 0.5 * (blocks + blocks.transpose(-1, -2))
+
+
+def hessian(problem, xi: torch.Tensor, p: torch.Tensor, kinematics: str = "auto") -> BlockBanded:
+    """Structured Hessian of a trajectory problem at ``xi (B, T, d)``, ``p (B, m)``."""
+    return BlockBanded(problem.band(), waypoint_blocks(problem, xi, p, kinematics))
+
+
+@dataclass
+class BlockSparseCross:
+    """``C = d2f/(dxi dp)`` with non-zero rows only at way-points ``rows``.
+
+    ``blocks (B, R, d, m)``: ``C[b, t*d + i, j] = blocks[b, r, i, j]`` for ``t = rows[r]``.
+    """
+
+    rows: torch.Tensor  # (R,) long
+    blocks: torch.Tensor
+    T: int
+
+    def matmul(self, dp: torch.Tensor) -> torch.Tensor:
+        """``C dp``: ``dp (B, m)`` -> ``(B, T * d)``."""
+        b, _, d, _ = self.blocks.shape
+        out = torch.zeros(b, self.T, d, dtype=self.blocks.dtype, device=self.blocks.device)
+        out[:, self.rows] = torch.einsum("brim,bm->bri", self.blocks, dp)
+        return out.reshape(b, self.T * d)
+
+    def rmatmul(self, u: torch.Tensor) -> torch.Tensor:
+        """``C^T u``: ``u (B, T * d)`` -> ``(B, m)``."""
+        b, _, d, _ = self.blocks.shape
+        return torch.einsum("brim,bri->bm", self.blocks, u.reshape(b, self.T, d)[:, self.rows])
+
+    def to_dense(self) -> torch.Tensor:
+        b, _, d, m = self.blocks.shape
+        out = torch.zeros(b, self.T, d, m, dtype=self.blocks.dtype, device=self.blocks.device)
+        out[:, self.rows] = self.blocks
+        return out.reshape(b, self.T * d, m)
+
+
+def cross_hessian(problem, xi: torch.Tensor, p: torch.Tensor) -> BlockSparseCross:
+    """Block-sparse cross-Hessian of a trajectory problem."""
+    b, T, d = xi.shape
+    m = p.shape[1]
+    with torch.enable_grad():
+        x = xi.detach().requires_grad_(True)
+        pp = p.detach().requires_grad_(True)
+        (gp,) = torch.autograd.grad(problem.cost(x, pp).sum(), pp, create_graph=True)
+        e = torch.eye(m, dtype=xi.dtype, device=xi.device)[:, None, :].expand(m, b, m)
+        try:
+            (cols,) = torch.autograd.grad(gp, x, grad_outputs=e, is_grads_batched=True, allow_unused=True)
+        except RuntimeError:
+            cols = torch.stack([torch.autograd.grad(gp, x, grad_outputs=ej, retain_graph=True,
+                                                    allow_unused=True)[0] for ej in e])
+    full = cols.permute(1, 2, 3, 0)  # (B, T, d, m)
+    rows = torch.nonzero(full.abs().amax(dim=(0, 2, 3)) > 0).flatten()
+    return BlockSparseCross(rows, full[:, rows].contiguous(), T)

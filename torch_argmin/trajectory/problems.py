@@ -1,0 +1,327 @@
+"""The paper's three trajectory problems (DESIGN section 4) on any robot with the Robot interface.
+
+A problem is ``f(xi, p)`` over trajectories ``xi (B, T, d)`` and parameters ``p (B, m)``, with
+bounds ``lower <= xi <= upper`` (``(T, d)`` each). Its cost splits into *joint* terms (quadratic,
+constant banded Hessian: :meth:`TrajectoryProblem.band`) and *way-point* terms (block-diagonal
+Hessian: :meth:`TrajectoryProblem.waypoint_cost`), which the structured derivatives exploit.
+"""
+from __future__ import annotations
+
+import copy
+import math
+
+import torch
+
+from .. import _checks
+from .terms import BANDS, JointAnchor, Orientation, Position, Smoothness, degrees
+
+# The authors' published settings (DESIGN section 4).
+PAPER_T = 50
+PAPER_SMOOTHNESS = dict(rho_v=100.0, rho_a=1000.0, rho_j=10000.0)
+PAPER_ROLL = degrees(-87.2)
+PAPER_PITCH = degrees(-41.0)
+# The authors' joint bounds for the Franka Panda, degrees (the URDF's limits differ a little).
+PAPER_PANDA_LOWER_DEG = (-165.0, -100.0, -165.0, -165.0, -165.0, -1.0, -165.0)
+PAPER_PANDA_UPPER_DEG = (165.0, 101.0, 165.0, 1.0, 165.0, 214.0, 165.0)
+
+
+class TrajectoryProblem:
+    """Base of the trajectory problems. Subclasses define the terms and the forward roll.
+
+    Attributes: ``robot``, ``T``, ``dof`` (= d), ``param_dim`` (= m), ``lower``/``upper (T, d)``,
+    ``weights`` (name -> 0-dim tensor), ``roll``/``pitch`` targets (0-dim tensors, radians).
+    """
+
+    param_dim: int = 0
+    _context_names: tuple[str, ...] = ()
+
+    def __init__(self, robot, T: int, weights: dict, bounds, roll, pitch, context: dict):
+        self.robot = robot
+        self.dof = int(robot.dof)
+        self.dtype, self.device = robot.dtype, robot.device
+        if not isinstance(T, int) or T < 4:
+            raise ValueError(f"T: expected an int >= 4 (third differences need four way-points), got {T!r}")
+        self.T = T
+        self.weights = {k: self._scalar(k, v) for k, v in weights.items()}
+        self.roll = self._scalar("roll", roll)
+        self.pitch = self._scalar("pitch", pitch)
+        self.lower, self.upper = self._bounds(bounds)
+        self.context = {}
+        for name, value in context.items():
+            want = 3 if name.startswith("x_") else self.dof
+            v = _checks.tensor(name, value, last=(want,), dtype=self.dtype, device=self.device)
+            self.context[name] = v.reshape(1, want) if v.ndim == 1 else _checks.tensor(name, v, ndim=2)
+        sizes = {v.shape[0] for v in self.context.values()} - {1}
+        if len(sizes) > 1:
+            raise ValueError(f"context: expected batch sizes 1 or one common B, got "
+                             f"{ {k: v.shape[0] for k, v in self.context.items()} }")
+        self._build_terms()
+
+    # -- construction helpers -------------------------------------------------------------------
+    def _scalar(self, name, value) -> torch.Tensor:
+        if isinstance(value, torch.Tensor):
+            if value.numel() != 1:
+                raise ValueError(f"{name}: expected a scalar, got shape {tuple(value.shape)}")
+            _checks.tensor(name, value, dtype=self.dtype, device=self.device)
+            return value.reshape(())
+        if not isinstance(value, (int, float)) or not math.isfinite(value):
+            raise ValueError(f"{name}: expected a finite number or a scalar tensor, got {value!r}")
+        return torch.tensor(float(value), dtype=self.dtype, device=self.device)
+
+    def _bounds(self, bounds):
+        T, d = self.T, self.dof
+        if isinstance(bounds, str):
+            if bounds == "urdf":
+                lo, hi = self.robot.lower, self.robot.upper
+            elif bounds == "paper":
+                if getattr(self.robot, "name", None) != "panda" or d != 7:
+                    raise ValueError("bounds: 'paper' is the authors' Franka Panda preset, got a robot "
+                                     f"{getattr(self.robot, 'name', type(self.robot).__name__)!r}")
+                lo = torch.tensor(PAPER_PANDA_LOWER_DEG, dtype=torch.float64) * math.pi / 180
+                hi = torch.tensor(PAPER_PANDA_UPPER_DEG, dtype=torch.float64) * math.pi / 180
+            else:
+                raise ValueError(f"bounds: expected 'urdf', 'paper' or a (lower, upper) pair, got {bounds!r}")
+        else:
+            try:
+                lo, hi = bounds
+            except (TypeError, ValueError):
+                raise ValueError(f"bounds: expected 'urdf', 'paper' or a (lower, upper) pair, got {bounds!r}")
+            for name, b in (("lower", lo), ("upper", hi)):
+                _checks.tensor(f"bounds {name}", b, last=(d,), finite=False)
+                if b.ndim not in (1, 2) or (b.ndim == 2 and b.shape[0] != T):
+                    raise ValueError(f"bounds {name}: expected shape ({d},) or ({T}, {d}), got {tuple(b.shape)}")
+                if torch.isnan(b).any():
+                    raise ValueError(f"bounds {name}: expected no NaN")
+        lo = lo.to(self.dtype).to(self.device).expand(T, d).clone()
+        hi = hi.to(self.dtype).to(self.device).expand(T, d).clone()
+        if bool((lo > hi).any()):
+            raise ValueError("bounds: expected lower <= upper everywhere, got lower > upper at "
+                             f"{(lo > hi).nonzero()[:3].tolist()} (way-point, joint)")
+        return lo, hi
+
+    def _build_terms(self):  # subclasses
+        raise NotImplementedError
+
+    # -- batching ---------------------------------------------------------------------------
+    @property
+    def batch_size(self) -> int:
+        """Batch size of the context tensors (1 when they broadcast)."""
+        return max([v.shape[0] for v in self.context.values()] + [1])
+
+    def take(self, index: torch.Tensor) -> "TrajectoryProblem":
+        """A shallow copy whose context rows are ``context[index]`` (broadcast context is kept)."""
+        new = copy.copy(self)
+        new.context = {k: (v if v.shape[0] == 1 else v[index]) for k, v in self.context.items()}
+        new._build_terms()
+        return new
+
+    def tensors(self) -> dict[str, torch.Tensor]:
+        """Every tensor the cost depends on besides ``xi`` and ``p``: weights, targets, context."""
+        out = {f"weight:{k}": v for k, v in self.weights.items()}
+        out.update(roll=self.roll, pitch=self.pitch)
+        out.update(self.context)
+        return out
+
+    # -- checks -----------------------------------------------------------------------------
+    def check(self, xi: torch.Tensor | None = None, p: torch.Tensor | None = None) -> int:
+        """Validate ``xi (B, T, d)`` and ``p (B, m)``; returns B."""
+        b = None
+        if xi is not None:
+            _checks.tensor("xi", xi, ndim=3, last=(self.T, self.dof), dtype=self.dtype, device=self.device)
+            b = xi.shape[0]
+        if p is not None:
+            _checks.tensor("p", p, ndim=2, last=(self.param_dim,), dtype=self.dtype, device=self.device)
+            if b is not None and p.shape[0] != b:
+                raise ValueError(f"p: expected batch size {b} (that of xi), got {p.shape[0]}")
+            b = p.shape[0]
+        if b is not None:
+            for k, v in self.context.items():
+                _checks.batch(k, v, b)
+        return b
+
+    # -- the cost ---------------------------------------------------------------------------
+    def joint_terms(self, xi, p) -> dict[str, torch.Tensor]:
+        """Quadratic terms, name -> ``(B,)``."""
+        raise NotImplementedError
+
+    def pose_terms(self, position, rotation, p) -> dict[str, torch.Tensor]:
+        """Way-point terms as functions of every way-point's end-effector pose, name -> ``(B,)``.
+
+        ``position (B, T, 3)``, ``rotation (B, T, 3, 3)``; each term is a sum over way-points of a
+        function of one way-point's pose (so the Hessian in ``xi`` is block diagonal).
+        """
+        raise NotImplementedError
+
+    def waypoint_terms(self, xi, p) -> dict[str, torch.Tensor]:
+        """Way-point terms, name -> ``(B,)``: :meth:`pose_terms` at the FK of ``xi``."""
+        pose = self.robot.fk(xi)
+        return self.pose_terms(pose.position, pose.rotation, p)
+
+    def pose_cost(self, position, rotation, p) -> torch.Tensor:
+        return sum(self.pose_terms(position, rotation, p).values())
+
+    def terms(self, xi: torch.Tensor, p: torch.Tensor) -> dict[str, torch.Tensor]:
+        """Every term's value, name -> ``(B,)``; they add up to :meth:`cost`."""
+        return {**self.joint_terms(xi, p), **self.waypoint_terms(xi, p)}
+
+    def cost(self, xi: torch.Tensor, p: torch.Tensor) -> torch.Tensor:
+        """``xi (B, T, d)``, ``p (B, m)`` -> ``(B,)``."""
+        return self.joint_cost(xi, p) + self.waypoint_cost(xi, p)
+
+    def joint_cost(self, xi, p) -> torch.Tensor:
+        return sum(self.joint_terms(xi, p).values())
+
+    def waypoint_cost(self, xi, p) -> torch.Tensor:
+        return sum(self.waypoint_terms(xi, p).values())
+
+    def band(self) -> torch.Tensor:
+        """Lower band ``(T, 4)`` of ``Q``, where the joint terms' Hessian is ``kron(Q, I_d)``."""
+        raise NotImplementedError
+
+    def achieved(self, xi: torch.Tensor) -> torch.Tensor:
+        """The parameter the trajectory achieves (Algorithm 1's forward roll): ``(B, T, d) -> (B, m)``."""
+        raise NotImplementedError
+
+    def initial_guess(self, p: torch.Tensor) -> torch.Tensor:
+        """A start for the solver: ``p (B, m)`` -> ``xi0 (B, T, d)`` inside the bounds."""
+        mid = 0.5 * (self.lower + self.upper)
+        return mid.expand(p.shape[0], self.T, self.dof).clone()
+
+    def clip(self, xi: torch.Tensor) -> torch.Tensor:
+        return torch.maximum(torch.minimum(xi, self.upper), self.lower)
+
+
+def _preset_weights(preset, defaults: dict, overrides: dict) -> dict:
+    if preset != "paper":
+        raise ValueError(f"preset: expected 'paper', got {preset!r}")
+    w = dict(PAPER_SMOOTHNESS, **defaults)
+    for k, v in overrides.items():
+        if v is not None:
+            if k not in w:
+                raise ValueError(f"{k}: not a weight of this problem (weights: {sorted(w)})")
+            w[k] = v
+    return w
+
+
+class FinalConfiguration(TrajectoryProblem):
+    """(A) Orientation-constrained interpolation between joint configurations.
+
+    ``f = f_s + rho_b (|q_1 - q_0|^2 + |q_T - q_m|^2) + rho_o * orient``, ``p = (q_0, q_m)``,
+    ``m = 2 d``. Paper: rho_b = 1000, rho_o = 10.
+    """
+
+    def __init__(self, robot, T: int = PAPER_T, preset: str = "paper", bounds="urdf",
+                 roll=PAPER_ROLL, pitch=PAPER_PITCH, **weights):
+        self.param_dim = 2 * int(robot.dof)
+        w = _preset_weights(preset, dict(rho_b=1000.0, rho_o=10.0), weights)
+        super().__init__(robot, T, w, bounds, roll, pitch, {})
+
+    def _build_terms(self):
+        w = self.weights
+        self._smooth = Smoothness(w["rho_v"], w["rho_a"], w["rho_j"])
+        self._start = JointAnchor("start", 0, w["rho_b"])
+        self._goal = JointAnchor("goal", -1, w["rho_b"])
+        self._orient = Orientation(w["rho_o"], self.roll, self.pitch)
+
+    def joint_terms(self, xi, p):
+        d = self.dof
+        return {"smoothness": self._smooth.value(xi), "start": self._start.value(xi, p[:, :d]),
+                "goal": self._goal.value(xi, p[:, d:])}
+
+    def pose_terms(self, pos, rot, p):
+        return {"orientation": self._orient.per_waypoint(rot).sum(-1)}
+
+    def band(self):
+        return self._smooth.band(self.T) + self._start.band(self.T) + self._goal.band(self.T)
+
+    def achieved(self, xi):
+        return torch.cat((xi[:, 0], xi[:, -1]), dim=-1)
+
+    def initial_guess(self, p):
+        s = torch.linspace(0.0, 1.0, self.T, dtype=p.dtype, device=p.device)[None, :, None]
+        d = self.dof
+        return self.clip(p[:, None, :d] + s * (p[:, None, d:] - p[:, None, :d]))
+
+
+class ViaPoint(TrajectoryProblem):
+    """(B) Orientation-constrained trajectory through a via point.
+
+    ``f = f_s + rho_b |q_1 - q_start|^2 + rho_o * orient + rho_x (|x(q_T) - x_goal|^2 +
+    |x(q_mid) - x_via|^2)``, ``p = x_via (B, 3)``; ``q_start (B|1, d)``, ``x_goal (B|1, 3)`` fixed.
+    Paper: rho_b = 1000, rho_o = 1000, rho_x = 1000, mid = 25.
+    """
+
+    param_dim = 3
+
+    def __init__(self, robot, q_start: torch.Tensor, x_goal: torch.Tensor, mid: int = 25,
+                 T: int = PAPER_T, preset: str = "paper", bounds="urdf", roll=PAPER_ROLL,
+                 pitch=PAPER_PITCH, **weights):
+        if not isinstance(mid, int) or not 0 <= mid < T:
+            raise ValueError(f"mid: expected a way-point index in [0, {T}), got {mid!r}")
+        self.mid = mid
+        w = _preset_weights(preset, dict(rho_b=1000.0, rho_o=1000.0, rho_x=1000.0), weights)
+        super().__init__(robot, T, w, bounds, roll, pitch, {"q_start": q_start, "x_goal": x_goal})
+
+    def _build_terms(self):
+        w = self.weights
+        self._smooth = Smoothness(w["rho_v"], w["rho_a"], w["rho_j"])
+        self._start = JointAnchor("start", 0, w["rho_b"])
+        self._orient = Orientation(w["rho_o"], self.roll, self.pitch)
+        self._goal = Position("goal", -1, w["rho_x"])
+        self._via = Position("via", self.mid, w["rho_x"])
+
+    def joint_terms(self, xi, p):
+        return {"smoothness": self._smooth.value(xi), "start": self._start.value(xi, self.context["q_start"])}
+
+    def pose_terms(self, pos, rot, p):
+        return {"orientation": self._orient.per_waypoint(rot).sum(-1),
+                "goal": self._goal.value(pos, self.context["x_goal"]), "via": self._via.value(pos, p)}
+
+    def band(self):
+        return self._smooth.band(self.T) + self._start.band(self.T)
+
+    def achieved(self, xi):
+        return self.robot.fk(xi[:, self.mid]).position
+
+    def initial_guess(self, p):
+        q = self.context["q_start"].expand(p.shape[0], self.dof)
+        return self.clip(q[:, None, :].expand(p.shape[0], self.T, self.dof).clone())
+
+
+class FinalPosition(TrajectoryProblem):
+    """(C) Orientation-constrained trajectory to a final end-effector position.
+
+    ``f = f_s + rho_o * orient + rho_x (|x(q_T) - x_goal|^2 + |x(q_1) - x_start|^2)``,
+    ``p = x_goal (B, 3)``; ``x_start (B|1, 3)`` fixed. No joint boundary term.
+    Paper: rho_o = 10, rho_x = 100.
+    """
+
+    param_dim = 3
+
+    def __init__(self, robot, x_start: torch.Tensor, T: int = PAPER_T, preset: str = "paper",
+                 bounds="urdf", roll=PAPER_ROLL, pitch=PAPER_PITCH, **weights):
+        w = _preset_weights(preset, dict(rho_o=10.0, rho_x=100.0), weights)
+        super().__init__(robot, T, w, bounds, roll, pitch, {"x_start": x_start})
+
+    def _build_terms(self):
+        w = self.weights
+        self._smooth = Smoothness(w["rho_v"], w["rho_a"], w["rho_j"])
+        self._orient = Orientation(w["rho_o"], self.roll, self.pitch)
+        self._goal = Position("goal", -1, w["rho_x"])
+        self._first = Position("start", 0, w["rho_x"])
+
+    def joint_terms(self, xi, p):
+        return {"smoothness": self._smooth.value(xi)}
+
+    def pose_terms(self, pos, rot, p):
+        return {"orientation": self._orient.per_waypoint(rot).sum(-1),
+                "goal": self._goal.value(pos, p), "start": self._first.value(pos, self.context["x_start"])}
+
+    def band(self):
+        return self._smooth.band(self.T)
+
+    def achieved(self, xi):
+        return self.robot.fk(xi[:, -1]).position
+
+
+__all__ = ["TrajectoryProblem", "FinalConfiguration", "ViaPoint", "FinalPosition", "BANDS"]
