@@ -19,14 +19,22 @@ def random_configurations(robot, n: int, generator: torch.Generator | None = Non
     return mid + spread * (robot.upper - robot.lower) * (u - 0.5)
 
 
-def make_problem(name: str, robot, batch: int, seed: int = 0, T: int = 50, **kwargs):
+def make_problem(name: str, robot, batch: int, seed: int = 0, T: int = 50, orient: bool = True,
+                 **kwargs):
     """A batch of problems of benchmark ``name`` with their parameters and a solver start.
 
+    Start and goal configurations are random, moved onto the paper's target roll/pitch by a small
+    IK solve (``orient=True``) so that the orientation term is far from its +-pi wrap.
     Returns ``(problem, p (B, m), xi0 (B, T, d))``.
     """
     g = torch.Generator().manual_seed(seed)
     q0 = random_configurations(robot, batch, g)
     q1 = random_configurations(robot, batch, g)
+    if orient:
+        from .ik import orient as _orient
+
+        q01, _ = _orient(robot, torch.cat((q0, q1)), tol=1e-6, max_iters=60)
+        q0, q1 = q01[:batch], q01[batch:]
     if name == "final-configuration":
         prob = FinalConfiguration(robot, T=T, **kwargs)
         p = torch.cat((q0, q1), -1)

@@ -39,9 +39,7 @@ class TrajectoryProblem:
         self.robot = robot
         self.dof = int(robot.dof)
         self.dtype, self.device = robot.dtype, robot.device
-        if not isinstance(T, int) or T < 4:
-            raise ValueError(f"T: expected an int >= 4 (third differences need four way-points), got {T!r}")
-        self.T = T
+        self.T = _check_T(T)
         self.weights = {k: self._scalar(k, v) for k, v in weights.items()}
         self.roll = self._scalar("roll", roll)
         self.pitch = self._scalar("pitch", pitch)
@@ -191,6 +189,12 @@ class TrajectoryProblem:
         return torch.maximum(torch.minimum(xi, self.upper), self.lower)
 
 
+def _check_T(T) -> int:
+    if not isinstance(T, int) or isinstance(T, bool) or T < 4:
+        raise ValueError(f"T: expected an int >= 4 (third differences need four way-points), got {T!r}")
+    return T
+
+
 def _preset_weights(preset, defaults: dict, overrides: dict) -> dict:
     if preset != "paper":
         raise ValueError(f"preset: expected 'paper', got {preset!r}")
@@ -256,7 +260,7 @@ class ViaPoint(TrajectoryProblem):
     def __init__(self, robot, q_start: torch.Tensor, x_goal: torch.Tensor, mid: int = 25,
                  T: int = PAPER_T, preset: str = "paper", bounds="urdf", roll=PAPER_ROLL,
                  pitch=PAPER_PITCH, **weights):
-        if not isinstance(mid, int) or not 0 <= mid < T:
+        if not isinstance(mid, int) or not 0 <= mid < _check_T(T):
             raise ValueError(f"mid: expected a way-point index in [0, {T}), got {mid!r}")
         self.mid = mid
         w = _preset_weights(preset, dict(rho_b=1000.0, rho_o=1000.0, rho_x=1000.0), weights)

@@ -1,0 +1,71 @@
+"""Implicit differentiation of ``xi*(p) = argmin f(xi, p)`` within bounds (DESIGN section 2).
+
+At a solution, the active variables A (at a bound, gradient pushing outward) do not move:
+``d xi_A / dp = 0``, and the free ones follow ``H_FF d xi_F / dp = -C_F``. Everything here is
+generic in the problem: it only needs ``cost`` and the derivatives of :mod:`torch_argmin.derivatives`.
+"""
+from __future__ import annotations
+
+import warnings
+
+import torch
+
+from . import _checks
+from . import derivatives as D
+
+BOUNDS = ("active", "ignore")
+
+
+def free_mask(problem, xi: torch.Tensor, p: torch.Tensor, bounds: str = "active",
+              tol: float = 1e-9) -> torch.Tensor | None:
+    """``(B, n)`` bool of free variables, or None (all free) for ``bounds="ignore"``."""
+    _checks.choice("bounds", bounds, BOUNDS)
+    if bounds == "ignore":
+        return None
+    g = D.gradient(problem, xi, p)
+    lo = torch.as_tensor(problem.lower, dtype=xi.dtype, device=xi.device)
+    hi = torch.as_tensor(problem.upper, dtype=xi.dtype, device=xi.device)
+    return ~D.active_set(xi, g, lo, hi, tol).reshape(xi.shape[0], -1)
+
+
+def factor(problem, xi, p, bounds="active", hessian="auto", warn: bool = True):
+    """Factor ``H_FF`` at ``(xi, p)``; returns ``(factor, free)``. Warns about damped problems."""
+    free = free_mask(problem, xi, p, bounds)
+    fac = D.hessian(problem, xi, p, method=hessian).factor(free)
+    if warn and bool(fac.damped.any()):
+        idx = torch.nonzero(fac.damped).flatten().tolist()
+        warnings.warn(f"the Hessian is not positive definite for problems {idx[:10]}"
+                      f"{'...' if len(idx) > 10 else ''}: a damped solve was used (damping "
+                      f"{fac.damping[fac.damped].max().item():.3g}); is xi a local minimum?",
+                      RuntimeWarning, stacklevel=3)
+    return fac, free
+
+
+def sensitivity(problem, xi: torch.Tensor, p: torch.Tensor, bounds: str = "active",
+                hessian: str = "auto") -> torch.Tensor:
+    """``d xi* / d p`` at a solution: ``xi (B, T, d)``, ``p (B, m)`` -> ``(B, n, m)``, ``n = T d``.
+
+    ``bounds="active"``: rows of active variables are zero and the free block solves with
+    ``H_FF``; ``bounds="ignore"``: the paper's ``-H^{-1} C`` with the full Hessian.
+    """
+    if hasattr(problem, "check"):
+        problem.check(xi, p)
+    with torch.no_grad():
+        xi, p = xi.detach(), p.detach()
+        fac, _ = factor(problem, xi, p, bounds, hessian)
+        c = D.cross_hessian(problem, xi, p, method=hessian).to_dense()
+        return -fac.solve(c)
+
+
+def direction(problem, xi: torch.Tensor, p: torch.Tensor, dp: torch.Tensor, bounds: str = "ignore",
+              hessian: str = "auto", warn: bool = False):
+    """``(d xi*/dp) dp`` with one solve and one right-hand side: ``(B, n)``; also the factor."""
+    fac, _ = factor(problem, xi, p, bounds, hessian, warn=warn)
+    return -fac.solve(D.cross_jvp(problem, xi, p, dp)), fac
+
+
+def vjp(problem, xi: torch.Tensor, p: torch.Tensor, v: torch.Tensor, bounds: str = "active",
+        hessian: str = "auto") -> torch.Tensor:
+    """``u = -H_FF^{-1} v_F`` (``u_A = 0``), so that ``v^T d xi*/d theta = d/d theta <grad_xi f, u>``."""
+    fac, _ = factor(problem, xi, p, bounds, hessian)
+    return -fac.solve(v.reshape(xi.shape[0], -1)).reshape(xi.shape)

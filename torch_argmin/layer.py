@@ -1,0 +1,89 @@
+"""``ArgminLayer``: the solution of a bound-constrained problem as a differentiable torch layer."""
+from __future__ import annotations
+
+import warnings
+
+import torch
+from torch import nn
+from torch.autograd.function import once_differentiable
+
+from . import implicit
+from .solve import SolveResult, check_inputs, solve
+
+
+class _Argmin(torch.autograd.Function):
+    @staticmethod
+    def forward(ctx, layer, p, xi0, *tensors):
+        res = solve(layer.problem, p.detach(), None if xi0 is None else xi0.detach(), **layer.solver_options)
+        layer.last_result = res
+        if not bool(res.converged.all()):
+            bad = torch.nonzero(~res.converged).flatten().tolist()
+            warnings.warn(f"ArgminLayer: problems {bad[:10]}{'...' if len(bad) > 10 else ''} did not "
+                          f"converge ({sorted(set(res.status[i] for i in bad))}); their gradients are "
+                          "computed at the returned point", RuntimeWarning, stacklevel=3)
+        ctx.layer = layer
+        ctx.save_for_backward(res.xi, p.detach())
+        return res.xi.clone()
+
+    @staticmethod
+    @once_differentiable
+    def backward(ctx, grad_xi):
+        layer = ctx.layer
+        xi, p = ctx.saved_tensors
+        problem = layer.problem
+        u = implicit.vjp(problem, xi, p, grad_xi, layer.bounds, layer.hessian)
+        tensors = layer._grad_tensors
+        want_p = ctx.needs_input_grad[1]
+        with torch.enable_grad():
+            x = xi.detach().requires_grad_(True)
+            pp = p.detach().requires_grad_(want_p)
+            (g,) = torch.autograd.grad(problem.cost(x, pp).sum(), x, create_graph=True)
+            inputs = ([pp] if want_p else []) + list(tensors)
+            grads = torch.autograd.grad((g * u).sum(), inputs, allow_unused=True) if inputs else []
+        grads = list(grads)
+        grad_p = grads.pop(0) if want_p else None
+        return (None, grad_p, None, *grads)
+
+
+class ArgminLayer(nn.Module):
+    """``xi*(p) = argmin_xi f(xi, p)`` s.t. ``lower <= xi <= upper``, differentiable.
+
+    ``forward(p (B, m), xi0 (B, T, d) | None) -> xi* (B, T, d)``. Gradients flow to ``p`` and to
+    every tensor of ``problem.tensors()`` that requires grad (cost weights, targets, context),
+    by the implicit function theorem: one Hessian solve on the free variables and one autograd call
+    (``bounds="active"``, the default; ``"ignore"`` uses the full Hessian as the paper does).
+    The solve itself builds no graph. A second-order backward raises an error.
+    ``solver_options`` go to :func:`torch_argmin.solve` (``method``, ``tol``, ``max_iters``, ...);
+    the last :class:`SolveResult` is kept in ``last_result``.
+    """
+
+    def __init__(self, problem, bounds: str = "active", hessian: str = "auto", **solver_options):
+        super().__init__()
+        if bounds not in implicit.BOUNDS:
+            raise ValueError(f"bounds: expected one of {list(implicit.BOUNDS)}, got {bounds!r}")
+        self.problem = problem
+        self.bounds = bounds
+        self.hessian = hessian
+        self.solver_options = dict(solver_options, hessian=hessian)
+        self.last_result: SolveResult | None = None
+
+    @property
+    def _grad_tensors(self):
+        if not hasattr(self.problem, "tensors"):
+            return []
+        seen, out = set(), []
+        for t in self.problem.tensors().values():
+            if isinstance(t, torch.Tensor) and t.requires_grad and id(t) not in seen:
+                seen.add(id(t))
+                out.append(t)
+        return out
+
+    def forward(self, p: torch.Tensor, xi0: torch.Tensor | None = None) -> torch.Tensor:
+        xi0 = check_inputs(self.problem, p, xi0)
+        return _Argmin.apply(self, p, xi0.detach(), *self._grad_tensors)
+
+
+def sensitivity(problem, xi: torch.Tensor, p: torch.Tensor, bounds: str = "active",
+                hessian: str = "auto") -> torch.Tensor:
+    """``d xi*/d p (B, T*d, m)`` at a solution ``xi (B, T, d)``; see :func:`implicit.sensitivity`."""
+    return implicit.sensitivity(problem, xi, p, bounds, hessian)

@@ -1,0 +1,238 @@
+"""Batched bound-constrained solvers: projected Newton (ours) and SciPy backends (baselines).
+
+``solve(problem, p, xi0)`` minimises ``f(xi, p)`` subject to ``lower <= xi <= upper`` for each of
+the B problems of a batch. The solve never builds an autograd graph; differentiate the solution
+with :func:`torch_argmin.sensitivity` or :class:`torch_argmin.ArgminLayer`.
+"""
+from __future__ import annotations
+
+import contextlib
+import time
+import warnings
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+
+from . import _checks
+from . import derivatives as D
+
+METHODS = ("newton", "slsqp", "lbfgsb")
+STATUSES = ("converged", "max_iters", "line_search_failed", "nonfinite", "failed")
+_ARMIJO = 1e-4
+_MAX_HALVINGS = 30
+
+
+@dataclass
+class SolveResult:
+    """Per problem of the batch (leading dimension B).
+
+    xi (B, T, d): solution; cost (B,); iterations (B,) long; converged (B,) bool;
+    status: list of B strings, one of ``STATUSES``; projected_gradient (B,): infinity norm of
+    ``xi - clip(xi - grad)``; active (B, T, d) bool: variables held at a bound; clipped_start (B,)
+    bool: the start was outside the bounds and was clipped; damped (B,) bool: some Newton step
+    needed a damped Hessian; seconds: wall time of the whole call.
+    """
+
+    xi: torch.Tensor
+    cost: torch.Tensor
+    iterations: torch.Tensor
+    converged: torch.Tensor
+    status: list
+    projected_gradient: torch.Tensor
+    active: torch.Tensor
+    clipped_start: torch.Tensor
+    damped: torch.Tensor
+    seconds: float = 0.0
+    info: dict = field(default_factory=dict)
+
+
+def _bounds(problem, xi):
+    lo = torch.as_tensor(problem.lower, dtype=xi.dtype, device=xi.device)
+    hi = torch.as_tensor(problem.upper, dtype=xi.dtype, device=xi.device)
+    return lo, hi
+
+
+def check_inputs(problem, p, xi0):
+    """Validate ``p (B, m)`` and ``xi0 (B, T, d)`` (or None: ``problem.initial_guess``)."""
+    if hasattr(problem, "check"):
+        problem.check(None, p)
+    else:
+        _checks.tensor("p", p, ndim=2)
+    if xi0 is None:
+        if not hasattr(problem, "initial_guess"):
+            raise ValueError("xi0: expected a start (the problem has no initial_guess)")
+        xi0 = problem.initial_guess(p)
+    if hasattr(problem, "check"):
+        problem.check(xi0, p)
+    else:
+        _checks.tensor("xi0", xi0)
+        if xi0.shape[0] != p.shape[0]:
+            raise ValueError(f"xi0: expected batch size {p.shape[0]} (that of p), got {xi0.shape[0]}")
+    return xi0
+
+
+def solve(problem, p: torch.Tensor, xi0: torch.Tensor | None = None, method: str = "newton",
+          tol: float | None = None, max_iters: int | None = None, hessian: str = "auto",
+          options: dict | None = None) -> SolveResult:
+    """Minimise ``problem.cost(xi, p)`` within ``problem.lower/upper`` for every problem of the batch.
+
+    p: (B, m); xi0: (B, T, d) start (default ``problem.initial_guess(p)``; clipped into the bounds
+    and reported). ``method``: ``"newton"`` (batched projected Newton with the exact, structured
+    Hessian), ``"slsqp"`` or ``"lbfgsb"`` (SciPy, one problem at a time, exact gradient).
+    ``tol``: tolerance on the infinity norm of the projected gradient (default 1e-8 in float64,
+    1e-3 in float32); the SciPy methods use their own criteria (``options``) and report the
+    projected gradient reached. ``max_iters``: default 100 (Newton), 600 (SciPy).
+    """
+    _checks.choice("method", method, METHODS)
+    xi0 = check_inputs(problem, p, xi0)
+    if tol is None:
+        tol = 1e-8 if xi0.dtype == torch.float64 else 1e-3
+    if max_iters is None:
+        max_iters = 100 if method == "newton" else 600
+    if not (isinstance(max_iters, int) and max_iters >= 0):
+        raise ValueError(f"max_iters: expected an int >= 0, got {max_iters!r}")
+    t0 = time.perf_counter()
+    with torch.no_grad():
+        p = p.detach()
+        lo, hi = _bounds(problem, xi0)
+        xi = torch.maximum(torch.minimum(xi0.detach(), hi), lo)
+        clipped = (xi != xi0.detach()).flatten(1).any(1)
+        if method == "newton":
+            res = _newton(problem, p, xi, lo, hi, tol, max_iters, hessian)
+        else:
+            res = _scipy(problem, p, xi, lo, hi, method, max_iters, options or {})
+    res.clipped_start = clipped
+    res.seconds = time.perf_counter() - t0
+    return res
+
+
+def _finish(problem, p, xi, lo, hi, iterations, status, damped):
+    g = D.gradient(problem, xi, p)
+    pg = D.projected_gradient(xi, g, lo, hi).flatten(1).abs().amax(1)
+    active = D.active_set(xi, g, lo, hi)
+    cost = problem.cost(xi, p)
+    converged = torch.tensor([s == "converged" for s in status], device=xi.device)
+    return SolveResult(xi, cost, iterations, converged, list(status), pg, active,
+                       torch.zeros_like(converged), damped)
+
+
+def _newton(problem, p, xi, lo, hi, tol, max_iters, hessian_method):
+    b = xi.shape[0]
+    dev = xi.device
+    status = ["max_iters"] * b
+    iterations = torch.zeros(b, dtype=torch.long, device=dev)
+    damped = torch.zeros(b, dtype=torch.bool, device=dev)
+    run = torch.arange(b, device=dev)
+    for it in range(max_iters + 1):
+        if run.numel() == 0:
+            break
+        prob = problem.take(run) if hasattr(problem, "take") else problem
+        x, pr = xi[run], p[run]
+        f = prob.cost(x, pr)
+        g = D.gradient(prob, x, pr)
+        pg = D.projected_gradient(x, g, lo, hi)
+        pgn = pg.flatten(1).abs().amax(1)
+        bad = ~(torch.isfinite(f) & torch.isfinite(g).flatten(1).all(1))
+        done = (pgn <= tol) & ~bad
+        for i in run[bad].tolist():
+            status[i] = "nonfinite"
+        for i in run[done].tolist():
+            status[i] = "converged"
+        keep = ~(bad | done)
+        if it == max_iters or not bool(keep.any()):
+            run = run[keep]
+            break
+        run, prob = run[keep], (prob.take(torch.nonzero(keep).flatten()) if hasattr(prob, "take") else prob)
+        x, pr, f, g, pgn = x[keep], pr[keep], f[keep], g[keep], pgn[keep]
+        # Bertsekas' projected Newton: variables within eps of a bound that the gradient pushes
+        # against are held; Newton on the rest.
+        eps = torch.clamp(pgn, max=1e-3).reshape(-1, *[1] * (x.dim() - 1))
+        active = ((x <= lo + eps) & (g > 0)) | ((x >= hi - eps) & (g < 0))
+        free = ~active
+        h = D.hessian(prob, x, pr, method=hessian_method)
+        fac = h.factor(free.flatten(1))
+        damped[run] |= fac.damped
+        step = -fac.solve(g.flatten(1)).reshape(x.shape)
+        step = torch.where(active, -g, step)
+        # projected backtracking line search, problem by problem until each accepts
+        alpha = torch.ones(run.numel(), dtype=x.dtype, device=dev)
+        accepted = torch.zeros(run.numel(), dtype=torch.bool, device=dev)
+        new_x = x.clone()
+        pending = torch.arange(run.numel(), device=dev)
+        sub = prob
+        for _ in range(_MAX_HALVINGS):
+            a = alpha[pending].reshape(-1, *[1] * (x.dim() - 1))
+            cand = torch.maximum(torch.minimum(x[pending] + a * step[pending], hi), lo)
+            fc = sub.cost(cand, pr[pending])
+            decrease = (g[pending] * (cand - x[pending])).flatten(1).sum(1)
+            slack = 1e-13 * (1.0 + f[pending].abs())  # round-off of f near the optimum
+            ok = torch.isfinite(fc) & (fc <= f[pending] + _ARMIJO * decrease + slack)
+            new_x[pending[ok]] = cand[ok]
+            accepted[pending[ok]] = True
+            pending = pending[~ok]
+            if pending.numel() == 0:
+                break
+            alpha[pending] *= 0.5
+            sub = prob.take(pending) if hasattr(prob, "take") else prob
+        for i in run[~accepted].tolist():
+            status[i] = "line_search_failed"
+        xi[run] = new_x
+        iterations[run] += accepted.long()
+        run = run[accepted]
+    return _finish(problem, p, xi, lo, hi, iterations, status, damped)
+
+
+@contextlib.contextmanager
+def _one_thread():
+    """SciPy's optimisers call torch from Python: keep torch to one thread to avoid oversubscribing."""
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(n)
+
+
+def _scipy(problem, p, xi, lo, hi, method, max_iters, options):
+    from scipy.optimize import minimize
+
+    b = xi.shape[0]
+    shape = xi.shape[1:]
+    status, iters = [], torch.zeros(b, dtype=torch.long, device=xi.device)
+    out = xi.clone()
+    lo_np = lo.expand(shape).reshape(-1).cpu().double().numpy()
+    hi_np = hi.expand(shape).reshape(-1).cpu().double().numpy()
+    bounds = list(zip(lo_np, hi_np))
+    info = {"messages": []}
+    with _one_thread():
+        for i in range(b):
+            idx = torch.tensor([i], device=xi.device)
+            prob = problem.take(idx) if hasattr(problem, "take") else problem
+            pi = p[i:i + 1]
+
+            def fun(z):
+                x = torch.as_tensor(z, dtype=xi.dtype, device=xi.device).reshape(1, *shape)
+                with torch.enable_grad():
+                    x.requires_grad_(True)
+                    f = prob.cost(x, pi).sum()
+                    (g,) = torch.autograd.grad(f, x)
+                return float(f), g.reshape(-1).double().cpu().numpy()
+
+            opts = {"maxiter": max_iters, **options}
+            res = minimize(fun, xi[i].reshape(-1).double().cpu().numpy(), jac=True,
+                           method="SLSQP" if method == "slsqp" else "L-BFGS-B", bounds=bounds,
+                           options=opts)
+            out[i] = torch.as_tensor(res.x, dtype=xi.dtype, device=xi.device).reshape(shape)
+            iters[i] = int(res.nit)
+            if res.success:
+                status.append("converged")
+            elif res.nit >= max_iters:
+                status.append("max_iters")
+            else:
+                status.append("failed")
+            info["messages"].append(str(res.message))
+    out = torch.maximum(torch.minimum(out, hi), lo)
+    r = _finish(problem, p, out, lo, hi, iters, status, torch.zeros(b, dtype=torch.bool, device=xi.device))
+    r.info = info
+    return r
