@@ -1,0 +1,165 @@
+"""Algorithm 1 of the paper: adapt prior optimal trajectories to perturbed task parameters.
+
+For each of B problems, starting from a prior ``xi_0`` optimal for ``p_0``, repeat: the direction
+``delta = -H^{-1} C (p_bar - p_k)`` (one structured solve, one right-hand side), score the candidates
+``clip(xi_k + eta delta)`` for every eta of every running problem in one batched cost call, keep the
+selected one, and roll forward ``p_{k+1} = achieved(xi_{k+1})`` (DESIGN section 3).
+"""
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+
+import torch
+
+from . import _checks
+from . import implicit
+from .solve import solve
+
+PAPER_ETAS = tuple(round(0.05 * k, 2) for k in range(1, 21))  # 0.05, 0.10, ..., 1.00
+SELECT = ("min-cost", "max-eta")
+STOP_REASONS = ("no_decrease", "reached", "max_iters", "nonfinite")
+
+
+@dataclass
+class AdaptResult:
+    """Per problem of the batch (leading dimension B).
+
+    xi (B, T, d): adapted trajectory; p_reached (B, m) = ``achieved(xi)``; cost (B,):
+    ``f(xi, p_target)``; iterations (B,): accepted line-search steps; stop_reason: list of B strings
+    (``STOP_REASONS``); eta_history (B, max_iters) and cost_history (B, max_iters + 1), NaN-padded
+    (cost_history[:, 0] is the prior's cost on the perturbed problem); clipped_prior (B,) bool;
+    damped (B,) bool: some direction used a damped Hessian; polish: the :class:`SolveResult` of the
+    polishing Newton steps, or None; seconds: wall time.
+    """
+
+    xi: torch.Tensor
+    p_reached: torch.Tensor
+    cost: torch.Tensor
+    iterations: torch.Tensor
+    stop_reason: list
+    eta_history: torch.Tensor
+    cost_history: torch.Tensor
+    clipped_prior: torch.Tensor
+    damped: torch.Tensor
+    polish: object = None
+    seconds: float = 0.0
+    info: dict = field(default_factory=dict)
+
+
+def _check(problem, xi_prior, p_prior, p_target, etas, max_iters, select, bounds, polish):
+    _checks.choice("select", select, SELECT)
+    _checks.choice("bounds", bounds, implicit.BOUNDS)
+    if hasattr(problem, "check"):
+        problem.check(xi_prior, p_prior)
+    for name, t in (("p_prior", p_prior), ("p_target", p_target)):
+        _checks.tensor(name, t, ndim=2, dtype=xi_prior.dtype, device=xi_prior.device)
+    if p_target.shape != p_prior.shape:
+        raise ValueError(f"p_target: expected shape {tuple(p_prior.shape)} (that of p_prior), "
+                         f"got {tuple(p_target.shape)}")
+    etas = tuple(float(e) for e in etas)
+    if not etas or any(not (e > 0 and math.isfinite(e)) for e in etas):
+        raise ValueError(f"etas: expected positive finite step scales, got {etas!r}")
+    if not (isinstance(max_iters, int) and max_iters >= 0):
+        raise ValueError(f"max_iters: expected an int >= 0, got {max_iters!r}")
+    if not (isinstance(polish, int) and polish >= 0):
+        raise ValueError(f"polish: expected an int >= 0, got {polish!r}")
+    return etas
+
+
+def adapt(problem, xi_prior: torch.Tensor, p_prior: torch.Tensor, p_target: torch.Tensor,
+          etas=PAPER_ETAS, max_iters: int = 30, select: str = "min-cost", bounds: str = "ignore",
+          polish: int = 0, tol: float = 1e-6, hessian: str = "auto") -> AdaptResult:
+    """Adapt ``xi_prior (B, T, d)``, optimal for ``p_prior (B, m)``, to ``p_target (B, m)``.
+
+    ``select="min-cost"`` takes the candidate of least cost (the authors' code), ``"max-eta"`` the
+    largest eta that lowers the cost (the paper's text). ``bounds="ignore"`` uses the full Hessian
+    (the paper), ``"active"`` holds active variables fixed (ours). ``polish=k`` adds k projected
+    Newton steps on the perturbed problem at the end (ours; 0 is the paper's algorithm).
+    A problem stops when no candidate lowers ``f(xi_k, p_target)`` (``no_decrease``, keeping
+    ``xi_k``), when ``|p_target - p_k|_inf <= tol`` (``reached``), after ``max_iters`` steps, or
+    on a non-finite value; a stopped problem leaves the batch and never changes again.
+    """
+    etas = _check(problem, xi_prior, p_prior, p_target, etas, max_iters, select, bounds, polish)
+    t0 = time.perf_counter()
+    dev, dt = xi_prior.device, xi_prior.dtype
+    b = xi_prior.shape[0]
+    lo = torch.as_tensor(problem.lower, dtype=dt, device=dev)
+    hi = torch.as_tensor(problem.upper, dtype=dt, device=dev)
+    eta = torch.tensor(etas, dtype=dt, device=dev)
+    k_eta = eta.numel()
+    take = (lambda pr, idx: pr.take(idx)) if hasattr(problem, "take") else (lambda pr, idx: pr)
+    with torch.no_grad():
+        xi_prior, p_prior, p_target = xi_prior.detach(), p_prior.detach(), p_target.detach()
+        xi = torch.maximum(torch.minimum(xi_prior, hi), lo)
+        clipped = (xi != xi_prior).flatten(1).any(1)
+        p_k = p_prior.clone()
+        f_k = problem.cost(xi, p_target)
+        eta_hist = torch.full((b, max_iters), float("nan"), dtype=dt, device=dev)
+        cost_hist = torch.full((b, max_iters + 1), float("nan"), dtype=dt, device=dev)
+        cost_hist[:, 0] = f_k
+        iters = torch.zeros(b, dtype=torch.long, device=dev)
+        damped = torch.zeros(b, dtype=torch.bool, device=dev)
+        reason = ["max_iters"] * b
+        run = torch.arange(b, device=dev)
+        bad0 = ~torch.isfinite(f_k)
+        for i in run[bad0].tolist():
+            reason[i] = "nonfinite"
+        run = run[~bad0]
+        for it in range(max_iters):
+            if run.numel() == 0:
+                break
+            dp = p_target[run] - p_k[run]
+            reached = dp.abs().amax(1) <= tol
+            for i in run[reached].tolist():
+                reason[i] = "reached"
+            run = run[~reached]
+            if run.numel() == 0:
+                break
+            dp = dp[~reached]
+            prob = take(problem, run)
+            x = xi[run]
+            delta, fac = implicit.direction(prob, x, p_k[run], dp, bounds, hessian)
+            damped[run] |= fac.damped
+            delta = delta.reshape(x.shape)
+            # all candidates of all running problems, scored in one batched call
+            cand = x[:, None] + eta.reshape(1, k_eta, *[1] * (x.dim() - 1)) * delta[:, None]
+            cand = torch.maximum(torch.minimum(cand, hi), lo)
+            rep = torch.arange(run.numel(), device=dev).repeat_interleave(k_eta)
+            fc = take(prob, rep).cost(cand.reshape(-1, *x.shape[1:]), p_target[run][rep])
+            fc = fc.reshape(run.numel(), k_eta)
+            f_cur = f_k[run]
+            lower = torch.isfinite(fc) & (fc < f_cur[:, None])
+            if select == "min-cost":
+                best = torch.where(torch.isfinite(fc), fc, torch.full_like(fc, float("inf"))).argmin(1)
+            else:  # the largest eta that lowers the cost
+                idx = torch.arange(k_eta, device=dev).expand_as(fc)
+                best = torch.where(lower, idx, torch.full_like(idx, -1)).amax(1).clamp(min=0)
+            ok = lower.gather(1, best[:, None]).squeeze(1)
+            nonfinite = ~torch.isfinite(delta.flatten(1)).all(1)
+            ok &= ~nonfinite
+            for i in run[nonfinite].tolist():
+                reason[i] = "nonfinite"
+            for i in run[~ok & ~nonfinite].tolist():
+                reason[i] = "no_decrease"
+            acc = run[ok]
+            if acc.numel():
+                rows = torch.nonzero(ok).flatten()
+                new = cand[rows, best[rows]]
+                xi[acc] = new
+                f_k[acc] = fc[rows, best[rows]]
+                eta_hist[acc, it] = eta[best[rows]]
+                cost_hist[acc, it + 1] = f_k[acc]
+                iters[acc] += 1
+                p_k[acc] = take(problem, acc).achieved(new)
+            run = acc
+        polish_res = None
+        if polish:
+            polish_res = solve(problem, p_target, xi, max_iters=polish, hessian=hessian)
+            better = polish_res.cost <= f_k
+            xi = torch.where(better.reshape(-1, *[1] * (xi.dim() - 1)), polish_res.xi, xi)
+            f_k = torch.where(better, polish_res.cost, f_k)
+        p_reached = problem.achieved(xi)
+    return AdaptResult(xi, p_reached, f_k, iters, reason, eta_hist, cost_hist, clipped, damped,
+                       polish_res, time.perf_counter() - t0)
