@@ -48,11 +48,20 @@ class AdaptResult:
     info: dict = field(default_factory=dict)
 
 
-def _check(problem, xi_prior, p_prior, p_target, etas, max_iters, select, bounds, polish):
+def _check(problem, xi_prior, p_prior, p_target, etas, max_iters, select, bounds, polish, tol, hessian):
     _checks.choice("select", select, SELECT)
     _checks.choice("bounds", bounds, implicit.BOUNDS)
+    _checks.choice("hessian", hessian, ("auto", "structured", "dense"))
+    _checks.tensor("xi_prior", xi_prior)
     if hasattr(problem, "check"):
-        problem.check(xi_prior, p_prior)
+        try:
+            problem.check(xi_prior, p_prior)
+        except ValueError as exc:  # name the arguments of this function
+            msg = str(exc)
+            for old, new in (("xi:", "xi_prior:"), ("p:", "p_prior:")):
+                if msg.startswith(old):
+                    msg = new + msg[len(old):]
+            raise ValueError(msg) from None
     for name, t in (("p_prior", p_prior), ("p_target", p_target)):
         _checks.tensor(name, t, ndim=2, dtype=xi_prior.dtype, device=xi_prior.device)
     if p_target.shape != p_prior.shape:
@@ -61,10 +70,11 @@ def _check(problem, xi_prior, p_prior, p_target, etas, max_iters, select, bounds
     etas = tuple(float(e) for e in etas)
     if not etas or any(not (e > 0 and math.isfinite(e)) for e in etas):
         raise ValueError(f"etas: expected positive finite step scales, got {etas!r}")
-    if not (isinstance(max_iters, int) and max_iters >= 0):
-        raise ValueError(f"max_iters: expected an int >= 0, got {max_iters!r}")
-    if not (isinstance(polish, int) and polish >= 0):
-        raise ValueError(f"polish: expected an int >= 0, got {polish!r}")
+    for name, v in (("max_iters", max_iters), ("polish", polish)):
+        if not (isinstance(v, int) and not isinstance(v, bool) and v >= 0):
+            raise ValueError(f"{name}: expected an int >= 0, got {v!r}")
+    if not (isinstance(tol, (int, float)) and math.isfinite(tol) and tol >= 0):
+        raise ValueError(f"tol: expected a finite number >= 0, got {tol!r}")
     return etas
 
 
@@ -81,7 +91,7 @@ def adapt(problem, xi_prior: torch.Tensor, p_prior: torch.Tensor, p_target: torc
     ``xi_k``), when ``|p_target - p_k|_inf <= tol`` (``reached``), after ``max_iters`` steps, or
     on a non-finite value; a stopped problem leaves the batch and never changes again.
     """
-    etas = _check(problem, xi_prior, p_prior, p_target, etas, max_iters, select, bounds, polish)
+    etas = _check(problem, xi_prior, p_prior, p_target, etas, max_iters, select, bounds, polish, tol, hessian)
     t0 = time.perf_counter()
     dev, dt = xi_prior.device, xi_prior.dtype
     b = xi_prior.shape[0]
@@ -133,9 +143,8 @@ def adapt(problem, xi_prior: torch.Tensor, p_prior: torch.Tensor, p_target: torc
             lower = torch.isfinite(fc) & (fc < f_cur[:, None])
             if select == "min-cost":
                 best = torch.where(torch.isfinite(fc), fc, torch.full_like(fc, float("inf"))).argmin(1)
-            else:  # the largest eta that lowers the cost
-                idx = torch.arange(k_eta, device=dev).expand_as(fc)
-                best = torch.where(lower, idx, torch.full_like(idx, -1)).amax(1).clamp(min=0)
+            else:  # the largest eta (by value) that lowers the cost
+                best = torch.where(lower, eta.expand_as(fc), torch.full_like(fc, -math.inf)).argmax(1)
             ok = lower.gather(1, best[:, None]).squeeze(1)
             nonfinite = ~torch.isfinite(delta.flatten(1)).all(1)
             ok &= ~nonfinite
@@ -154,6 +163,10 @@ def adapt(problem, xi_prior: torch.Tensor, p_prior: torch.Tensor, p_target: torc
                 iters[acc] += 1
                 p_k[acc] = take(problem, acc).achieved(new)
             run = acc
+        # a problem whose last allowed step reached the target has "reached", not "max_iters"
+        for i in run.tolist():
+            if float((p_target[i] - p_k[i]).abs().max()) <= tol:
+                reason[i] = "reached"
         polish_res = None
         if polish:
             polish_res = solve(problem, p_target, xi, max_iters=polish, hessian=hessian)

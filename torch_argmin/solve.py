@@ -85,13 +85,16 @@ def solve(problem, p: torch.Tensor, xi0: torch.Tensor | None = None, method: str
     projected gradient reached. ``max_iters``: default 100 (Newton), 600 (SciPy).
     """
     _checks.choice("method", method, METHODS)
+    _checks.choice("hessian", hessian, ("auto", "structured", "dense"))
     xi0 = check_inputs(problem, p, xi0)
     if tol is None:
         tol = 1e-8 if xi0.dtype == torch.float64 else 1e-3
     if max_iters is None:
         max_iters = 100 if method == "newton" else 600
-    if not (isinstance(max_iters, int) and max_iters >= 0):
+    if not (isinstance(max_iters, int) and not isinstance(max_iters, bool) and max_iters >= 0):
         raise ValueError(f"max_iters: expected an int >= 0, got {max_iters!r}")
+    if not (isinstance(tol, (int, float)) and tol == tol and tol >= 0):
+        raise ValueError(f"tol: expected a number >= 0, got {tol!r}")
     t0 = time.perf_counter()
     with torch.no_grad():
         p = p.detach()

@@ -1,0 +1,57 @@
+"""The paper's metrics (DESIGN section 4) of adapted trajectories against a reference re-solve."""
+from __future__ import annotations
+
+import torch
+
+from torch_argmin.orientation import roll_pitch_yaw
+
+THRESHOLDS = {"orientation_gap": 0.1, "residual_ratio": 1.2, "smoothness_gap": 0.05}
+
+
+def residual(benchmark: str, robot, xi: torch.Tensor, p_target: torch.Tensor) -> torch.Tensor:
+    """End-effector distance (m) between what ``xi (N, T, d)`` achieves and the target: ``(N,)``.
+
+    final-configuration: FK of q_T against FK of the target q_m; via-point: the mid way-point
+    (``T // 2``) against x_via; final-position: q_T against x_goal.
+    """
+    T, d = xi.shape[1], xi.shape[2]
+    if benchmark == "final-configuration":
+        x, target = robot.fk(xi[:, -1]).position, robot.fk(p_target[:, d:]).position
+    elif benchmark == "via-point":
+        x, target = robot.fk(xi[:, T // 2]).position, p_target
+    elif benchmark == "final-position":
+        x, target = robot.fk(xi[:, -1]).position, p_target
+    else:
+        raise ValueError(f"benchmark: unknown {benchmark!r}")
+    return (x - target).norm(dim=-1)
+
+
+def orientation_gap(robot, xi_a: torch.Tensor, xi_r: torch.Tensor) -> torch.Tensor:
+    """``max_t max(|roll_a - roll_r|, |pitch_a - pitch_r|)`` (rad): ``(N,)``."""
+    a = roll_pitch_yaw(robot.fk(xi_a).rotation)[..., :2]
+    r = roll_pitch_yaw(robot.fk(xi_r).rotation)[..., :2]
+    return (a - r).abs().amax(dim=(-1, -2))
+
+
+def smoothness_gap(xi_a: torch.Tensor, xi_r: torch.Tensor) -> torch.Tensor:
+    """``| |D1 q_a|_2 - |D1 q_r|_2 |`` with first differences along time, all joints: ``(N,)``."""
+    na = (xi_a[:, 1:] - xi_a[:, :-1]).flatten(1).norm(dim=1)
+    nr = (xi_r[:, 1:] - xi_r[:, :-1]).flatten(1).norm(dim=1)
+    return (na - nr).abs()
+
+
+def compare(benchmark: str, robot, xi_a, xi_r, p_target) -> dict:
+    """All metrics of ``xi_a`` against the reference ``xi_r``, as float64 numpy arrays ``(N,)``."""
+    with torch.no_grad():
+        res_a = residual(benchmark, robot, xi_a, p_target)
+        res_r = residual(benchmark, robot, xi_r, p_target)
+        out = {"orientation_gap": orientation_gap(robot, xi_a, xi_r),
+               "residual": res_a, "residual_ref": res_r,
+               "residual_ratio": res_a / res_r.clamp(min=1e-12),
+               "smoothness_gap": smoothness_gap(xi_a, xi_r)}
+    return {k: v.double().cpu().numpy() for k, v in out.items()}
+
+
+def within(metrics: dict) -> dict:
+    """Booleans: each metric under the paper's threshold."""
+    return {k: metrics[k] < t for k, t in THRESHOLDS.items()}

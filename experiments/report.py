@@ -1,0 +1,219 @@
+"""Summaries of a reproduction run: per-perturbation CSV, Markdown and JSON summary, figures."""
+from __future__ import annotations
+
+import csv
+import io
+import json
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from . import datasets, metrics
+from .reproduce import METHODS, PAPER, _atomic_write, _load_run, _read_jsonl
+
+REFERENCE = "newton"
+FIG_METHODS = ("alg1-paper", "alg1-active-polish1")
+
+
+def _collect(out: Path, robot, benchmarks, bands):
+    """Everything on disk, with metrics computed: {bench: {band: {...}}}."""
+    found = {}
+    for bench in benchmarks:
+        dpath = out / "data" / f"{bench}.npz"
+        if not dpath.exists():
+            continue
+        ds = datasets.load(dpath)
+        key = ds.key()
+        for band in bands:
+            run = _load_run(out / "runs" / f"{bench}-{band}.npz", key)
+            if run is None:
+                continue
+            as_t = lambda a: torch.as_tensor(a, dtype=robot.dtype)
+            p_target = as_t(ds.bands[band]["p_target"])
+            ref = as_t(run["newton/xi"])
+            entry = {"ds": ds, "run": run, "n": int(run["n"]), "metrics": {}, "slsqp": {}}
+            for m in METHODS:
+                entry["metrics"][m] = metrics.compare(bench, robot, as_t(run[f"{m}/xi"]), ref, p_target)
+            rows = _read_jsonl(out / "runs" / f"{bench}-{band}-slsqp.jsonl", key)
+            if rows:
+                idx = torch.tensor([r["index"] for r in rows])
+                xs = as_t(np.array([r["xi"] for r in rows])).reshape(len(rows), *ref.shape[1:])
+                entry["slsqp_rows"] = rows
+                for m in (*METHODS, REFERENCE):
+                    xa = ref[idx] if m == REFERENCE else as_t(run[f"{m}/xi"])[idx]
+                    entry["slsqp"][m] = metrics.compare(bench, robot, xa, xs, p_target[idx])
+            found.setdefault(bench, {})[band] = entry
+    return found
+
+
+def _pct(mask) -> float:
+    return float(100.0 * np.mean(mask)) if len(mask) else float("nan")
+
+
+def _shares(m: dict) -> dict:
+    w = metrics.within(m)
+    return {k: _pct(v) for k, v in w.items()}
+
+
+def _quartiles(m: dict) -> dict:
+    return {k: [float(np.percentile(m[k], q)) for q in (25, 50, 75)]
+            for k in ("orientation_gap", "residual_ratio", "smoothness_gap", "residual", "residual_ref")}
+
+
+def summarize(found: dict) -> dict:
+    summary = {"table1": {}, "bands": {}, "vs_slsqp": {}, "newton": {}}
+    for bench, per_band in found.items():
+        slsqp_times = [r["seconds"] for e in per_band.values() for r in e.get("slsqp_rows", [])]
+        slsqp_iters = [r["iterations"] for e in per_band.values() for r in e.get("slsqp_rows", [])]
+        n_total = sum(e["n"] for e in per_band.values())
+        newton_s = sum(float(e["run"]["newton/seconds"]) for e in per_band.values()) / max(n_total, 1)
+        t1 = {"slsqp_s": float(np.mean(slsqp_times)) if slsqp_times else None, "slsqp_n": len(slsqp_times),
+              "slsqp_iterations": float(np.mean(slsqp_iters)) if slsqp_iters else None,
+              "newton_s_per_problem": newton_s, "n": n_total, "paper": PAPER[bench], "methods": {}}
+        for m in METHODS:
+            allm = {k: np.concatenate([e["metrics"][m][k] for e in per_band.values()])
+                    for k in metrics.THRESHOLDS}
+            batched = sum(float(e["run"][f"{m}/seconds"]) for e in per_band.values()) / max(n_total, 1)
+            lat = np.concatenate([e["run"][f"{m}/latency"] for e in per_band.values()])
+            lat_med = float(np.median(lat)) if lat.size else None
+            row = {"batched_s_per_adaptation": batched, "latency_s": lat_med, **_shares(allm)}
+            if t1["slsqp_s"]:
+                row["speedup_latency"] = t1["slsqp_s"] / lat_med if lat_med else None
+                row["speedup_batched"] = t1["slsqp_s"] / batched
+            t1["methods"][m] = row
+        summary["table1"][bench] = t1
+        summary["bands"][bench] = {
+            band: {m: {"n": e["n"], **_shares(e["metrics"][m]), "quartiles": _quartiles(e["metrics"][m]),
+                       "seconds": float(e["run"][f"{m}/seconds"]),
+                       "stop": {s: int(c) for s, c in zip(*np.unique(e["run"][f"{m}/stop"], return_counts=True))}}
+                   for m in METHODS}
+            for band, e in per_band.items()}
+        summary["newton"][bench] = {
+            band: {"converged": int(np.sum(e["run"]["newton/status"] == "converged")), "n": e["n"],
+                   "seconds": float(e["run"]["newton/seconds"]),
+                   "iterations_median": float(np.median(e["run"]["newton/iterations"]))}
+            for band, e in per_band.items()}
+        vs = {}
+        for m in (*METHODS, REFERENCE):
+            parts = [e["slsqp"][m] for e in per_band.values() if e["slsqp"]]
+            if parts:
+                allm = {k: np.concatenate([p[k] for p in parts]) for k in metrics.THRESHOLDS}
+                vs[m] = {"n": int(len(allm["orientation_gap"])), **_shares(allm)}
+        summary["vs_slsqp"][bench] = vs
+    return summary
+
+
+def _f(x, fmt="{:.3g}"):
+    return "-" if x is None or (isinstance(x, float) and np.isnan(x)) else fmt.format(x)
+
+
+def markdown(summary: dict, settings: dict) -> str:
+    lines = ["# torch_argmin: reproduction of the paper's benchmarks", "",
+             f"Settings: {json.dumps(settings)}", "",
+             "## Table I analog", "",
+             "Times on this machine (2-core CPU, float64). Alg. 1 = the paper's algorithm "
+             "(min-cost selection, bounds ignored, no polish). Shares are of all perturbations of all "
+             "bands, against the warm-started Newton re-solve (the exact reference). "
+             "Paper: JAX on an RTX 2080 GPU, one perturbation at a time, against SLSQP.", "",
+             "| benchmark | SLSQP re-solve s (n) | Newton re-solve s/problem (batched) | Alg. 1 s, B=1 | "
+             "Alg. 1 s/adaptation, batched | speed-up vs SLSQP, B=1 / batched | orientation gap < 0.1 | "
+             "residual ratio < 1.2 | smoothness gap < 0.05 | paper: SLSQP s / Alg. 1 s / orient. / resid. |",
+             "|---|---|---|---|---|---|---|---|---|---|"]
+    for bench, t in summary["table1"].items():
+        m = t["methods"]["alg1-paper"]
+        p = t["paper"]
+        lines.append(
+            f"| {bench} | {_f(t['slsqp_s'])} ({t['slsqp_n']}) | {_f(t['newton_s_per_problem'])} | "
+            f"{_f(m['latency_s'])} | {_f(m['batched_s_per_adaptation'])} | "
+            f"{_f(m.get('speedup_latency'), '{:.0f}')}x / {_f(m.get('speedup_batched'), '{:.0f}')}x | "
+            f"{_f(m['orientation_gap'], '{:.1f}')} % | {_f(m['residual_ratio'], '{:.1f}')} % | "
+            f"{_f(m['smoothness_gap'], '{:.1f}')} % | {p['slsqp_s']} / {p['alg1_s']} / {p['orientation']} % / "
+            f"{p['residual']} % |")
+    lines += ["", "## Our variants beside the paper's algorithm (all bands)", "",
+              "| benchmark | method | s, B=1 | s/adaptation, batched | orientation gap < 0.1 | "
+              "residual ratio < 1.2 | smoothness gap < 0.05 |", "|---|---|---|---|---|---|---|"]
+    for bench, t in summary["table1"].items():
+        for name, m in t["methods"].items():
+            lines.append(f"| {bench} | {name} | {_f(m['latency_s'])} | {_f(m['batched_s_per_adaptation'])} | "
+                         f"{_f(m['orientation_gap'], '{:.1f}')} % | {_f(m['residual_ratio'], '{:.1f}')} % | "
+                         f"{_f(m['smoothness_gap'], '{:.1f}')} % |")
+    lines += ["", "## Per band (against the Newton re-solve)", "",
+              "| benchmark | band | method | n | orientation gap < 0.1 | residual ratio < 1.2 | "
+              "smoothness gap < 0.05 | orientation gap quartiles | residual ratio quartiles | "
+              "smoothness gap quartiles | stop reasons |", "|---|---|---|---|---|---|---|---|---|---|---|"]
+    q = lambda v: " / ".join(f"{x:.3g}" for x in v)
+    for bench, per_band in summary["bands"].items():
+        for band, per_m in per_band.items():
+            for name, m in per_m.items():
+                qq = m["quartiles"]
+                lines.append(f"| {bench} | {band} | {name} | {m['n']} | {m['orientation_gap']:.1f} % | "
+                             f"{m['residual_ratio']:.1f} % | {m['smoothness_gap']:.1f} % | "
+                             f"{q(qq['orientation_gap'])} | {q(qq['residual_ratio'])} | "
+                             f"{q(qq['smoothness_gap'])} | {m['stop']} |")
+    lines += ["", "## Against SLSQP on its sample", "",
+              "| benchmark | method | n | orientation gap < 0.1 | residual ratio < 1.2 | smoothness gap < 0.05 |",
+              "|---|---|---|---|---|---|"]
+    for bench, per_m in summary["vs_slsqp"].items():
+        for name, m in per_m.items():
+            lines.append(f"| {bench} | {name} | {m['n']} | {m['orientation_gap']:.1f} % | "
+                         f"{m['residual_ratio']:.1f} % | {m['smoothness_gap']:.1f} % |")
+    lines += ["", "## Newton re-solves (the reference)", "",
+              "| benchmark | band | converged | seconds (batch) | median iterations |", "|---|---|---|---|---|"]
+    for bench, per_band in summary["newton"].items():
+        for band, r in per_band.items():
+            lines.append(f"| {bench} | {band} | {r['converged']}/{r['n']} | {r['seconds']:.2f} | "
+                         f"{r['iterations_median']:.0f} |")
+    return "\n".join(lines) + "\n"
+
+
+def per_perturbation_csv(found: dict) -> str:
+    buf = io.StringIO()
+    w = csv.writer(buf)
+    w.writerow(["benchmark", "band", "index", "prior", "displacement_m", "method", "reference",
+                "orientation_gap", "residual", "residual_ref", "residual_ratio", "smoothness_gap",
+                "iterations", "stop", "batch_seconds_per_item"])
+    for bench, per_band in found.items():
+        for band, e in per_band.items():
+            ds, run, n = e["ds"], e["run"], e["n"]
+            prior, disp = ds.bands[band]["prior"], ds.bands[band]["displacement"]
+            for m in METHODS:
+                mm = e["metrics"][m]
+                per = float(run[f"{m}/seconds"]) / n
+                for i in range(n):
+                    w.writerow([bench, band, i, int(prior[i]), f"{disp[i]:.6f}", m, REFERENCE,
+                                *(f"{mm[k][i]:.6g}" for k in ("orientation_gap", "residual", "residual_ref",
+                                                              "residual_ratio", "smoothness_gap")),
+                                int(run[f"{m}/iterations"][i]), str(run[f"{m}/stop"][i]), f"{per:.6g}"])
+            for m, mm in e["slsqp"].items():
+                for j, r in enumerate(e["slsqp_rows"]):
+                    i = r["index"]
+                    it = int(run["newton/iterations"][i]) if m == REFERENCE else int(run[f"{m}/iterations"][i])
+                    w.writerow([bench, band, i, int(prior[i]), f"{disp[i]:.6f}", m, "slsqp",
+                                *(f"{mm[k][j]:.6g}" for k in ("orientation_gap", "residual", "residual_ref",
+                                                              "residual_ratio", "smoothness_gap")),
+                                it, "", ""])
+    return buf.getvalue()
+
+
+def build(out: Path, robot, benchmarks, bands, figures: bool = True) -> list:
+    """Write summary.md, summary.json, per_perturbation.csv and figures; returns their paths."""
+    out = Path(out)
+    found = _collect(out, robot, benchmarks, bands)
+    summary = summarize(found)
+    settings = {}
+    for bench, per_band in found.items():
+        e = next(iter(per_band.values()))
+        settings[bench] = {"priors": int(e["ds"].xi_prior.shape[0]), "T": e["ds"].T, "seed": e["ds"].seed,
+                           "per_band": e["n"], "bands": list(per_band)}
+    summary["settings"] = settings
+    md = markdown(summary, settings)
+    paths = [out / "summary.md", out / "summary.json", out / "per_perturbation.csv"]
+    _atomic_write(paths[0], lambda fh: fh.write(md.encode()))
+    _atomic_write(paths[1], lambda fh: fh.write(json.dumps(summary, indent=1).encode()))
+    _atomic_write(paths[2], lambda fh: fh.write(per_perturbation_csv(found).encode()))
+    if figures and found:
+        from . import figures as figs
+
+        paths += figs.draw(out / "figures", robot, found, FIG_METHODS)
+    return paths
