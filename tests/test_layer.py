@@ -338,7 +338,9 @@ def test_layer_in_sequential_training_step(panda, configs):
     # the target: the optimal trajectories for via points 3 cm away from the model's initial ones
     with torch.no_grad():
         p_target = model[0](z) + torch.tensor([0.0, 0.03, -0.02], dtype=F64)
-    target = solve(prob, p_target).xi
+    reference = solve(prob, p_target)
+    assert reference.status == ["converged"] * 2
+    target = reference.xi
     xi = model(z)
     assert xi.shape == (2, T_GRADCHECK, 7) and xi.requires_grad
     assert model[1].last_result.status == ["converged"] * 2

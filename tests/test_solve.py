@@ -153,7 +153,7 @@ def test_batched_equals_one_at_a_time(cases, solved, name):
         one = solve(prob.take(idx), p[idx], xi0[idx])
         assert one.status == [res.status[i]]
         err = float((one.xi[0] - res.xi[i]).abs().max())
-        assert err < 1e-8, (i, err)
+        assert err < 1e-10, (i, err)
         assert float(one.cost[0]) == pytest.approx(float(res.cost[i]), rel=1e-12)
 
 

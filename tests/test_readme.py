@@ -1,0 +1,30 @@
+"""The README's usage example runs and does what it says."""
+from __future__ import annotations
+
+import re
+from pathlib import Path
+
+README = Path(__file__).resolve().parents[1] / "README.md"
+
+
+def _python_blocks():
+    return re.findall(r"```python\n(.*?)```", README.read_text(), flags=re.S)
+
+
+def test_readme_commands_at_top():
+    head = README.read_text().splitlines()[:20]
+    text = "\n".join(head)
+    assert "pip install torch==2.13.0 -e . && python -m experiments reproduce --quick" in text
+    assert "pip install torch==2.13.0 -e '.[test]' && pytest -q" in text
+
+
+def test_readme_example_runs(capsys):
+    blocks = _python_blocks()
+    assert blocks, "README has no python example"
+    scope: dict = {}
+    exec(compile(blocks[0], str(README), "exec"), scope)
+    prior, adapted, p_req = scope["prior"], scope["adapted"], scope["p_req"]
+    assert prior.status == ["converged"]
+    assert adapted.cost[0] <= scope["problem"].cost(prior.xi, scope["p_new"])[0]
+    assert p_req.grad is not None and p_req.grad.shape == (1, 14)
+    assert bool(p_req.grad.abs().sum() > 0)
