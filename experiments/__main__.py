@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import os
 import sys
 
 # command -> (module, one-line help)
@@ -29,6 +30,12 @@ def main(argv: list[str] | None = None) -> int:
         parser.print_help()
         return 0 if argv else 2
     args, rest = parser.parse_known_args(argv[:1])
+    # The hot loops here are many small batched ops; on a few cores torch's intra-op threads
+    # only contend (measured: a 7x7 batched Cholesky 100x slower with 2 threads while another
+    # process runs). One thread unless TORCH_ARGMIN_THREADS says otherwise.
+    import torch
+
+    torch.set_num_threads(int(os.environ.get("TORCH_ARGMIN_THREADS", "1")))
     module = importlib.import_module(COMMANDS[args.command][0])
     return int(module.main(argv[1:]) or 0)
 

@@ -157,6 +157,10 @@ class BlockBanded:
         self.blocks = blocks
         self.B, self.T, self.d = blocks.shape[0], blocks.shape[1], blocks.shape[2]
         self.W = band.shape[1]
+        # way-points per super-block of the factorisation: >= W - 1 keeps it block tridiagonal;
+        # larger groups mean fewer sequential steps (what costs time at these sizes)
+        # (measured here: 5 way-points per group is fastest for a few problems, 3 for large batches)
+        self.group = max(self.W - 1, 1, 5 if self.B <= 8 else 3)
 
     @property
     def n(self) -> int:
@@ -184,72 +188,79 @@ class BlockBanded:
             y[:, :-k] += c * xt[:, k:]
         return y.reshape(self.B, self.n)
 
-    def _columns(self, free, idx, lam):
-        """Block columns of the free-restricted, damped matrix for problems ``idx``, padded with
-        ``W - 1`` identity blocks before and after: ``(b, T + 2(W-1), W*d, d)``, where column ``s``
-        holds the blocks ``(s-W+1 .. s, s)``."""
-        T, d, W = self.T, self.d, self.W
+    def _superblocks(self, free, idx, lam):
+        """The free-restricted, damped matrix of problems ``idx`` as a block-tridiagonal matrix of
+        super-blocks of ``g`` way-points (``g >= W - 1``, so only neighbouring super-blocks couple):
+        diagonal ``(b, S, g d, g d)`` and sub-diagonal ``(b, S, g d, g d)`` (block (s, s-1); s = 0 is
+        zero). ``T`` is padded with identity way-points to ``S g``."""
+        T, d, W, g = self.T, self.d, self.W, self.group
         dt, dev = self.blocks.dtype, self.blocks.device
+        S = -(-T // g)
+        tp = S * g
+        q = torch.zeros(tp, tp, dtype=dt, device=dev)  # the scalar T x T band, padded: small
+        for k in range(W):
+            diag = self.band[k:, k]
+            q[:T, :T] += torch.diag(diag, -k) + (torch.diag(diag, k) if k else 0)
+        blocks = torch.zeros(idx.numel(), tp, d, d, dtype=dt, device=dev)
+        blocks[:, :T] = self.blocks[idx]
+        f = torch.zeros(idx.numel(), tp, d, dtype=dt, device=dev)
+        f[:, :T] = 1.0 if free is None else free.reshape(self.B, T, d)[idx].to(dt)
         eye = torch.eye(d, dtype=dt, device=dev)
-        blocks = self.blocks[idx]
-        b = blocks.shape[0]
-        f = torch.ones(b, T, d, dtype=dt, device=dev) if free is None else \
-            free.reshape(self.B, T, d)[idx].to(dt)
-        diag = blocks + self.band[:, 0, None, None] * eye
-        diag = f[..., :, None] * diag * f[..., None, :] + torch.diag_embed(1.0 - f) \
-            + lam[:, None, None, None] * eye
-        pad = W - 1
-        tp = T + 2 * pad
-        cols = torch.zeros(b, tp, W, d, d, dtype=dt, device=dev)
-        cols[:, :pad, W - 1] = eye
-        cols[:, tp - pad:, W - 1] = eye
-        cols[:, pad:pad + T, W - 1] = diag
-        for k in range(1, W):  # block (s-k, s) = band[s, k] * diag(f_{s-k} f_s), s >= k
-            c = self.band[k:, k, None] * f[:, k:] * f[:, :-k]  # (b, T-k, d)
-            cols[:, pad + k:pad + T, W - 1 - k] = torch.diag_embed(c)
-        return cols.reshape(b, tp, W * d, d)
+        # (b, S, g, g', d, d'): way-point rows t = s g + i, columns s' g + j of super-block (s, s')
+        qd = q.reshape(S, g, S, g)
+        sd = torch.arange(S, device=dev)
+        diag_q = qd[sd, :, sd, :]  # (S, g, g)
+        sub_q = torch.zeros_like(diag_q)
+        sub_q[1:] = qd[sd[1:], :, sd[1:] - 1, :]
+        fr = f.reshape(-1, S, g, d)
+        dia = diag_q[None, :, :, None, :, None] * eye[None, None, None, :, None, :]
+        dia = dia.expand(fr.shape[0], S, g, d, g, d).clone()
+        gi = torch.arange(g, device=dev)
+        dia[:, :, gi, :, gi, :] += blocks.reshape(-1, S, g, d, d).permute(2, 0, 1, 3, 4)
+        sub = (sub_q[None, :, :, None, :, None] * eye[None, None, None, :, None, :]).expand_as(dia)
+        if free is not None or tp > T:
+            dia = dia * fr[:, :, :, :, None, None] * fr[:, :, None, None, :, :]
+            fprev = torch.zeros_like(fr)
+            fprev[:, 1:] = fr[:, :-1]
+            sub = sub * fr[:, :, :, :, None, None] * fprev[:, :, None, None, :, :]
+        dia = dia.reshape(-1, S, g * d, g * d)
+        dia = dia + torch.diag_embed(1.0 - fr.reshape(-1, S, g * d) + lam[:, None, None])
+        return dia, sub.reshape(-1, S, g * d, g * d)
 
     def factor(self, free: torch.Tensor | None = None, damping: torch.Tensor | None = None) -> Factor:
         """Batched block-banded Cholesky of the free-restricted matrix; ``free (B, n)`` bool.
 
-        Where plain Cholesky fails the matrix is damped (``H_FF + lambda I``) and the factor says so;
-        ``damping (B,)`` forces a given damping instead."""
-        T, d, W = self.T, self.d, self.W
-        pad, wd = W - 1, W * d
+        Way-points are grouped into super-blocks of ``group`` (>= W - 1) so that the matrix is
+        block tridiagonal: a handful of batched Cholesky / triangular-solve steps, never the dense
+        n x n matrix. Where plain Cholesky fails the matrix is damped (``H_FF + lambda I``) and the
+        factor says so; ``damping (B,)`` forces a given damping instead."""
+        T, d = self.T, self.d
         dt, dev = self.blocks.dtype, self.blocks.device
-        eye = torch.eye(d, dtype=dt, device=dev)
         f = None if free is None else free.reshape(self.B, T, d).to(dt)
         diag = self.blocks.diagonal(dim1=-2, dim2=-1) + self.band[:, 0, None]
         if f is not None:
             diag = diag * f + (1.0 - f)
         scale = 1.0 + diag.abs().amax(dim=(1, 2))
+        gd = self.group * d
 
         def attempt(idx, lam):
-            """Right-looking block Cholesky over a rolling window of W block rows."""
-            cols = self._columns(free, idx, lam)  # (b, Tp, W d, d)
-            b = cols.shape[0]
-            window = torch.zeros(b, wd, wd, dtype=dt, device=dev)
-            for j in range(W):  # the first W padded columns, both triangles
-                for i in range(j + 1):
-                    blk = cols[:, j, (W - 1 - j + i) * d:(W - j + i) * d]  # block (i, j)
-                    window[:, i * d:(i + 1) * d, j * d:(j + 1) * d] = blk
-                    window[:, j * d:(j + 1) * d, i * d:(i + 1) * d] = blk.transpose(1, 2)
-            l00s, lcs = [], []
+            dia, sub = self._superblocks(free, idx, lam)
+            b, S = dia.shape[0], dia.shape[1]
+            eye = torch.eye(gd, dtype=dt, device=dev)
             ok = torch.ones(b, dtype=torch.bool, device=dev)
-            for t in range(T + pad):
-                l00, info = torch.linalg.cholesky_ex(window[:, :d, :d].contiguous())
+            ls, offs = [], []
+            off = None  # L(s, s-1)
+            for s in range(S):
+                a = dia[:, s] if off is None else dia[:, s] - off @ off.transpose(1, 2)
+                l, info = torch.linalg.cholesky_ex(a)
                 ok &= info == 0
-                l00 = torch.where(ok[:, None, None], l00, eye)  # failed problems are redone
-                lc = torch.linalg.solve_triangular(l00, window[:, d:, :d].transpose(1, 2),
-                                                   upper=False).transpose(1, 2)  # (b, (W-1) d, d)
-                trailing = window[:, d:, d:] - lc @ lc.transpose(1, 2)
-                l00s.append(l00)
-                lcs.append(lc)
-                if t + W < T + 2 * pad:
-                    new = cols[:, t + W]  # blocks (t+1 .. t+W, t+W)
-                    window = torch.cat((torch.cat((trailing, new[:, :-d]), 2),
-                                        new.transpose(1, 2)), 1)
-            return (torch.stack(l00s, 1), torch.stack(lcs, 1)), ok
+                l = torch.where(ok[:, None, None], l, eye)  # failed problems are redone
+                ls.append(l)
+                offs.append(torch.zeros_like(l) if off is None else off)
+                if s + 1 < S:  # L(s+1, s) = E(s+1) L(s, s)^-T
+                    off = torch.linalg.solve_triangular(l, sub[:, s + 1].transpose(1, 2),
+                                                        upper=False).transpose(1, 2)
+            return (torch.stack(ls, 1), torch.stack(offs, 1)), ok
 
         # kron(Q, I_d) is positive semi-definite for the trajectory problems (Gram matrices of
         # differences, anchors), so H + lambda I is positive definite once lambda exceeds minus the
@@ -260,37 +271,33 @@ class BlockBanded:
             guess = _SAFETY * (-least).clamp(min=0.0)
         damping, ok, pieces = _damped_retry(scale, attempt, guess, fixed=damping)
         if len(pieces) == 1:
-            l00, lc = pieces[0][1]
+            ldiag, loff = pieces[0][1]
         else:
-            steps = T + pad
-            l00 = eye.expand(self.B, steps, d, d).clone()
-            lc = torch.zeros(self.B, steps, wd - d, d, dtype=dt, device=dev)
-            for idx, (p00, pc), good in pieces:
-                l00[idx[good]] = p00[good]
-                lc[idx[good]] = pc[good]
+            S = -(-T // self.group)
+            ldiag = torch.eye(gd, dtype=dt, device=dev).expand(self.B, S, gd, gd).clone()
+            loff = torch.zeros(self.B, S, gd, gd, dtype=dt, device=dev)
+            for idx, (pd, po), good in pieces:
+                ldiag[idx[good]] = pd[good]
+                loff[idx[good]] = po[good]
+        S = ldiag.shape[1]
+        tp = S * self.group
         mask = f
 
         def solve(rhs):  # (B, n, k)
             k_rhs = rhs.shape[-1]
-            r = rhs.reshape(self.B, T, d, k_rhs)
-            if mask is not None:
-                r = r * mask[..., None]
-            r = torch.cat((torch.zeros(self.B, pad, d, k_rhs, dtype=dt, device=dev), r), 1)
-            pending = torch.zeros(self.B, wd - d, k_rhs, dtype=dt, device=dev)
-            zeros = torch.zeros(self.B, d, k_rhs, dtype=dt, device=dev)
+            r = torch.zeros(self.B, tp, d, k_rhs, dtype=dt, device=dev)
+            r[:, :T] = rhs.reshape(self.B, T, d, k_rhs) if mask is None else \
+                rhs.reshape(self.B, T, d, k_rhs) * mask[..., None]
+            r = r.reshape(self.B, S, gd, k_rhs)
             ys = []
-            for t in range(T + pad):
-                y = torch.linalg.solve_triangular(l00[:, t], r[:, t] + pending[:, :d], upper=False)
-                pending = torch.cat((pending[:, d:], zeros), 1) - lc[:, t] @ y
-                ys.append(y)
-            xs = []
-            later = torch.zeros(self.B, wd - d, k_rhs, dtype=dt, device=dev)  # x_{t+1 .. t+W-1}
-            for t in range(T + pad - 1, -1, -1):
-                x = torch.linalg.solve_triangular(l00[:, t].transpose(1, 2),
-                                                  ys[t] - lc[:, t].transpose(1, 2) @ later, upper=True)
-                later = torch.cat((x, later[:, :-d]), 1)
-                xs.append(x)
-            out = torch.stack(xs[::-1][pad:], 1)  # (B, T, d, k)
+            for s in range(S):
+                v = r[:, s] if s == 0 else r[:, s] - loff[:, s] @ ys[-1]
+                ys.append(torch.linalg.solve_triangular(ldiag[:, s], v, upper=False))
+            xs = [None] * S
+            for s in range(S - 1, -1, -1):
+                v = ys[s] if s == S - 1 else ys[s] - loff[:, s + 1].transpose(1, 2) @ xs[s + 1]
+                xs[s] = torch.linalg.solve_triangular(ldiag[:, s].transpose(1, 2), v, upper=True)
+            out = torch.stack(xs, 1).reshape(self.B, tp, d, k_rhs)[:, :T]
             out = torch.where(ok[:, None, None, None], out, torch.zeros_like(out))
             if mask is not None:
                 out = out * mask[..., None]
