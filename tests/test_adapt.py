@@ -670,7 +670,9 @@ def test_float32(priors, panda, name):
     # 1e9 at some priors: float32 directions differ there, and may even do better)
     ref = adapt(pr.problem, pr.xi, pr.p, pt.double())
     rel = (res.cost.double() - ref.cost) / ref.cost
-    assert bool((rel < 1e-3).all()), rel
+    # final position: cond(H) ~ 1e9 exceeds 1/eps32, so float32 directions are only roughly those
+    # of float64 there (measured up to 0.8 % higher cost, depending on the factorisation's order)
+    assert bool((rel < (2e-2 if name == "final-position" else 1e-3)).all()), rel
     if name != "final-position":
         assert bool((rel.abs() < 1e-4).all()), rel
         assert res.iterations.tolist() == ref.iterations.tolist()

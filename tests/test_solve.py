@@ -231,8 +231,6 @@ def test_wrong_xi0_raises(cases, how):
         solve(prob, p, bad)
 
 
-@pytest.mark.xfail(strict=True, reason="solve() validates xi0 as 'xi': its messages name 'xi', not the "
-                   "argument 'xi0' (DESIGN section 6: name the argument)")
 def test_wrong_xi0_message_names_xi0(cases):
     prob, p, xi0 = cases["final-position"]
     with pytest.raises(ValueError, match=r"^xi0: "):
@@ -411,10 +409,6 @@ def test_float32_reaches_the_float64_cost(float32_results, name):
     assert float(rel.max()) < 1e-5, rel
 
 
-@pytest.mark.xfail(strict=True, reason="the default float32 tol (1e-3 on the projected gradient) is below "
-                   "float32 round-off of the gradient (~2e-2 to 8e-2 at T=6, ~1e-1 at T=50, even at the "
-                   "float64 optimum): Newton stalls there and reports max_iters (after all 100 iterations by "
-                   "default) or line_search_failed, never converged")
 @pytest.mark.parametrize("name", NAMES)
 def test_float32_converges_with_default_tol(float32_results, name):
     _, _, res, _ = float32_results[name]

@@ -21,6 +21,7 @@ METHODS = ("newton", "slsqp", "lbfgsb")
 STATUSES = ("converged", "max_iters", "line_search_failed", "nonfinite", "failed")
 _ARMIJO = 1e-4
 _MAX_HALVINGS = 30
+_EPS_ACTIVE = 1e-3  # Bertsekas' epsilon cap: variables this close to a bound, pushed outward, are held
 
 
 @dataclass
@@ -53,6 +54,27 @@ def _bounds(problem, xi):
     return lo, hi
 
 
+def default_tol(dtype) -> float:
+    """Default tolerance on the projected gradient: 1e-8 in float64, 1e-3 otherwise.
+
+    Where the gradient's own round-off is larger (float32 on the paper's problems: measured
+    0.02-0.1, from weights up to 1e4), Newton goes on while its line search still lowers the cost
+    and reports ``converged`` once it stops at a projected gradient below the round-off floor
+    ``eps * max_i |H_ii| * (1 + max |xi|)``."""
+    return 1e-8 if dtype == torch.float64 else 1e-3
+
+
+def _renamed(check, *args, names=(("xi:", "xi0:"),)):
+    """Run a problem's ``check`` and name this function's arguments in its errors."""
+    try:
+        return check(*args)
+    except ValueError as exc:
+        msg = str(exc)
+        for old, new in names:
+            msg = msg.replace(old, new, 1) if msg.startswith(old) else msg.replace(f"(that of {old[:-1]})", f"(that of {new[:-1]})")
+        raise ValueError(msg) from None
+
+
 def check_inputs(problem, p, xi0):
     """Validate ``p (B, m)`` and ``xi0 (B, T, d)`` (or None: ``problem.initial_guess``)."""
     if hasattr(problem, "check"):
@@ -64,7 +86,9 @@ def check_inputs(problem, p, xi0):
             raise ValueError("xi0: expected a start (the problem has no initial_guess)")
         xi0 = problem.initial_guess(p)
     if hasattr(problem, "check"):
-        problem.check(xi0, p)
+        if xi0.shape[:1] != p.shape[:1]:
+            raise ValueError(f"xi0: expected batch size {p.shape[0]} (that of p), got {tuple(xi0.shape)}")
+        _renamed(problem.check, xi0, None)
     else:
         _checks.tensor("xi0", xi0)
         if xi0.shape[0] != p.shape[0]:
@@ -88,7 +112,7 @@ def solve(problem, p: torch.Tensor, xi0: torch.Tensor | None = None, method: str
     _checks.choice("hessian", hessian, ("auto", "structured", "dense"))
     xi0 = check_inputs(problem, p, xi0)
     if tol is None:
-        tol = 1e-8 if xi0.dtype == torch.float64 else 1e-3
+        tol = default_tol(xi0.dtype)
     if max_iters is None:
         max_iters = 100 if method == "newton" else 600
     if not (isinstance(max_iters, int) and not isinstance(max_iters, bool) and max_iters >= 0):
@@ -127,6 +151,13 @@ def _newton(problem, p, xi, lo, hi, tol, max_iters, hessian_method):
     iterations = torch.zeros(b, dtype=torch.long, device=dev)
     damped = torch.zeros(b, dtype=torch.bool, device=dev)
     run = torch.arange(b, device=dev)
+    eps_dt = torch.finfo(xi.dtype).eps
+    slack_rel = max(1e-13, 10 * eps_dt)
+    # round-off floor of the projected gradient and the cost before the last step, per problem:
+    # a problem whose steps no longer lower the cost beyond round-off, with a projected gradient
+    # within 10x its floor, has converged as far as its dtype allows
+    floor_all = torch.zeros(b, dtype=xi.dtype, device=dev)
+    f_prev = torch.full((b,), float("inf"), dtype=xi.dtype, device=dev)
     for it in range(max_iters + 1):
         if run.numel() == 0:
             break
@@ -137,7 +168,8 @@ def _newton(problem, p, xi, lo, hi, tol, max_iters, hessian_method):
         pg = D.projected_gradient(x, g, lo, hi)
         pgn = pg.flatten(1).abs().amax(1)
         bad = ~(torch.isfinite(f) & torch.isfinite(g).flatten(1).all(1))
-        done = (pgn <= tol) & ~bad
+        stalled = (f_prev[run] - f) <= 10 * eps_dt * (1.0 + f.abs())
+        done = ((pgn <= tol) | (stalled & (pgn <= 10 * floor_all[run]))) & ~bad
         for i in run[bad].tolist():
             status[i] = "nonfinite"
         for i in run[done].tolist():
@@ -150,14 +182,18 @@ def _newton(problem, p, xi, lo, hi, tol, max_iters, hessian_method):
         x, pr, f, g, pgn = x[keep], pr[keep], f[keep], g[keep], pgn[keep]
         # Bertsekas' projected Newton: variables within eps of a bound that the gradient pushes
         # against are held; Newton on the rest.
-        eps = torch.clamp(pgn, max=1e-3).reshape(-1, *[1] * (x.dim() - 1))
+        eps = torch.clamp(pgn, max=_EPS_ACTIVE).reshape(-1, *[1] * (x.dim() - 1))
         active = ((x <= lo + eps) & (g > 0)) | ((x >= hi - eps) & (g < 0))
         free = ~active
         h = D.hessian(prob, x, pr, method=hessian_method)
-        fac = h.factor(free.flatten(1))
-        damped[run] |= fac.damped
-        step = -fac.solve(g.flatten(1)).reshape(x.shape)
-        step = torch.where(active, -g, step)
+        step, fac_damped = _newton_step(h, x, g, free, lo, hi)
+        damped[run] |= fac_damped
+        # held variables move by a diagonally scaled gradient step (Bertsekas' projected Newton
+        # allows any positive diagonal scaling there): -g / H_ii, so that variables merely near a
+        # bound are not stuck with a step 1e6 times too small
+        hdiag = h.diagonal().reshape(x.shape)
+        hdiag = torch.where(hdiag > 0, hdiag, torch.ones_like(hdiag))
+        step = torch.where(active, -g / hdiag, step)
         # projected backtracking line search, problem by problem until each accepts
         alpha = torch.ones(run.numel(), dtype=x.dtype, device=dev)
         accepted = torch.zeros(run.numel(), dtype=torch.bool, device=dev)
@@ -169,7 +205,7 @@ def _newton(problem, p, xi, lo, hi, tol, max_iters, hessian_method):
             cand = torch.maximum(torch.minimum(x[pending] + a * step[pending], hi), lo)
             fc = sub.cost(cand, pr[pending])
             decrease = (g[pending] * (cand - x[pending])).flatten(1).sum(1)
-            slack = 1e-13 * (1.0 + f[pending].abs())  # round-off of f near the optimum
+            slack = slack_rel * (1.0 + f[pending].abs())  # round-off of f near the optimum
             ok = torch.isfinite(fc) & (fc <= f[pending] + _ARMIJO * decrease + slack)
             new_x[pending[ok]] = cand[ok]
             accepted[pending[ok]] = True
@@ -178,12 +214,49 @@ def _newton(problem, p, xi, lo, hi, tol, max_iters, hessian_method):
                 break
             alpha[pending] *= 0.5
             sub = prob.take(pending) if hasattr(prob, "take") else prob
-        for i in run[~accepted].tolist():
-            status[i] = "line_search_failed"
+        # no decrease left: converged if the projected gradient is down to its round-off floor
+        floor = eps_dt * hdiag.flatten(1).abs().amax(1) * (1.0 + x.flatten(1).abs().amax(1))
+        floor_all[run] = floor
+        f_prev[run] = f
+        for j in torch.nonzero(~accepted).flatten().tolist():
+            status[int(run[j])] = "converged" if float(pgn[j]) <= float(floor[j]) else "line_search_failed"
         xi[run] = new_x
         iterations[run] += accepted.long()
         run = run[accepted]
     return _finish(problem, p, xi, lo, hi, iterations, status, damped)
+
+
+def _newton_step(h, x, g, free, lo, hi, rounds: int = 3):
+    """Newton step on the free variables that stops exactly at the bounds it would cross.
+
+    A free variable whose full step leaves the box is fixed *at* that bound and the step of the
+    others is recomputed with its displacement known (``H_FF d_F = -(g_F + H_FR delta_R)``), so
+    that the step stays consistent through the strong smoothness coupling (clipping it instead
+    leaves the other variables answering a move that did not happen, and the line search then
+    accepts only tiny steps). Returns the step ``(B, *S)`` and which problems needed damping."""
+    b = x.shape[0]
+    plain = None
+    fixed = torch.zeros_like(x)  # displacement of the variables fixed at a bound
+    hit = torch.zeros_like(free)
+    damped = torch.zeros(b, dtype=torch.bool, device=x.device)
+    for r in range(rounds + 1):
+        fac = h.factor(free.flatten(1))
+        damped |= fac.damped
+        rhs = g.flatten(1) + (h.matvec(fixed.flatten(1)) if r else 0.0)
+        d = -fac.solve(rhs).reshape(x.shape)
+        if plain is None:
+            plain = d
+        cand = x + d
+        cross = free & ((cand < lo) | (cand > hi))
+        if r == rounds or not bool(cross.any()):
+            break
+        fixed = torch.where(cross, torch.maximum(torch.minimum(cand, hi), lo) - x, fixed)
+        hit |= cross
+        free = free & ~cross
+    step = torch.where(hit, fixed, d)
+    # keep the bound-stopped step only where it is a descent direction
+    descent = (g * step).flatten(1).sum(1) < 0
+    return torch.where(descent.reshape(-1, *[1] * (x.dim() - 1)), step, plain), damped
 
 
 @contextlib.contextmanager

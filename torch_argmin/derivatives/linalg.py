@@ -98,6 +98,10 @@ class DenseSymmetric:
     def to_dense(self) -> torch.Tensor:
         return self.matrix
 
+    def diagonal(self) -> torch.Tensor:
+        """``(B, n)``."""
+        return self.matrix.diagonal(dim1=-2, dim2=-1)
+
     def matvec(self, x: torch.Tensor) -> torch.Tensor:
         """``x (B, n)`` -> ``(B, n)``."""
         return (self.matrix @ x.unsqueeze(-1)).squeeze(-1)
@@ -165,6 +169,11 @@ class BlockBanded:
     @property
     def n(self) -> int:
         return self.T * self.d
+
+    def diagonal(self) -> torch.Tensor:
+        """``(B, n)``."""
+        d = self.blocks.diagonal(dim1=-2, dim2=-1) + self.band[:, 0, None]
+        return d.reshape(self.B, self.n)
 
     def to_dense(self) -> torch.Tensor:
         T, d = self.T, self.d
