@@ -181,11 +181,14 @@ def generate(benchmark: str, robot, seed: int = 0, priors: int = 6, per_band: in
                    q_goal.numpy(), context, out_bands)
 
 
-def _configuration_targets(robot, q_start, q_goal, prior, length, gen, lo, hi, rounds: int = 10):
+def _configuration_targets(robot, q_start, q_goal, prior, length, gen, lo, hi, rounds: int = 40):
     """(A): goal configurations whose end effector moved by ``length`` at the target orientation.
 
     Solved by IK from q_m; perturbations whose IK does not converge, or whose achieved
-    displacement falls outside the band, are drawn again (in a new direction)."""
+    displacement falls outside the band, are drawn again (in a new direction); after half the
+    rounds, a perturbation that still fails moves on to the next prior (``prior`` is updated in
+    place, so the data set records the prior actually used)."""
+    n_priors = q_goal.shape[0]
     n = prior.shape[0]
     p_target = torch.zeros(n, 2 * robot.dof, dtype=robot.dtype)
     achieved = torch.zeros(n, dtype=torch.float64)
@@ -204,6 +207,8 @@ def _configuration_targets(robot, q_start, q_goal, prior, length, gen, lo, hi, r
         todo = todo[~good]
         if todo.numel() == 0:
             break
+        if _ >= rounds // 2:
+            prior[todo] = (prior[todo] + 1) % n_priors
     if todo.numel():
         raise RuntimeError(f"final-configuration: {todo.numel()} goal configurations could not be "
                            f"placed {lo:.2f}-{hi:.2f} m away at the target orientation")

@@ -44,6 +44,16 @@ def batch(name: str, x: torch.Tensor, b: int) -> None:
         raise ValueError(f"{name}: expected batch size 1 or {b} (that of xi/p), got {x.shape[0]}")
 
 
+def problem_check(problem, xi, p, names) -> None:
+    """``problem.check(xi, p)`` with the caller's argument names, where the problem supports it."""
+    if not hasattr(problem, "check"):
+        return
+    try:
+        problem.check(xi, p, names=names)
+    except TypeError:  # a user problem whose check takes no names
+        problem.check(xi, p)
+
+
 def choice(name: str, value, options) -> None:
     if value not in options:
         raise ValueError(f"{name}: expected one of {list(options)}, got {value!r}")

@@ -53,15 +53,7 @@ def _check(problem, xi_prior, p_prior, p_target, etas, max_iters, select, bounds
     _checks.choice("bounds", bounds, implicit.BOUNDS)
     _checks.choice("hessian", hessian, ("auto", "structured", "dense"))
     _checks.tensor("xi_prior", xi_prior)
-    if hasattr(problem, "check"):
-        try:
-            problem.check(xi_prior, p_prior)
-        except ValueError as exc:  # name the arguments of this function
-            msg = str(exc)
-            for old, new in (("xi:", "xi_prior:"), ("p:", "p_prior:")):
-                if msg.startswith(old):
-                    msg = new + msg[len(old):]
-            raise ValueError(msg) from None
+    _checks.problem_check(problem, xi_prior, p_prior, ("xi_prior", "p_prior"))
     for name, t in (("p_prior", p_prior), ("p_target", p_target)):
         _checks.tensor(name, t, ndim=2, dtype=xi_prior.dtype, device=xi_prior.device)
     if p_target.shape != p_prior.shape:

@@ -64,17 +64,6 @@ def default_tol(dtype) -> float:
     return 1e-8 if dtype == torch.float64 else 1e-3
 
 
-def _renamed(check, *args, names=(("xi:", "xi0:"),)):
-    """Run a problem's ``check`` and name this function's arguments in its errors."""
-    try:
-        return check(*args)
-    except ValueError as exc:
-        msg = str(exc)
-        for old, new in names:
-            msg = msg.replace(old, new, 1) if msg.startswith(old) else msg.replace(f"(that of {old[:-1]})", f"(that of {new[:-1]})")
-        raise ValueError(msg) from None
-
-
 def check_inputs(problem, p, xi0):
     """Validate ``p (B, m)`` and ``xi0 (B, T, d)`` (or None: ``problem.initial_guess``)."""
     if hasattr(problem, "check"):
@@ -86,9 +75,10 @@ def check_inputs(problem, p, xi0):
             raise ValueError("xi0: expected a start (the problem has no initial_guess)")
         xi0 = problem.initial_guess(p)
     if hasattr(problem, "check"):
+        _checks.tensor("xi0", xi0, finite=False)
         if xi0.shape[:1] != p.shape[:1]:
             raise ValueError(f"xi0: expected batch size {p.shape[0]} (that of p), got {tuple(xi0.shape)}")
-        _renamed(problem.check, xi0, None)
+        _checks.problem_check(problem, xi0, None, ("xi0", "p"))
     else:
         _checks.tensor("xi0", xi0)
         if xi0.shape[0] != p.shape[0]:

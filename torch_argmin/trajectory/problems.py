@@ -121,16 +121,19 @@ class TrajectoryProblem:
         return out
 
     # -- checks -----------------------------------------------------------------------------
-    def check(self, xi: torch.Tensor | None = None, p: torch.Tensor | None = None) -> int:
-        """Validate ``xi (B, T, d)`` and ``p (B, m)``; returns B."""
+    def check(self, xi: torch.Tensor | None = None, p: torch.Tensor | None = None,
+              names: tuple[str, str] = ("xi", "p")) -> int:
+        """Validate ``xi (B, T, d)`` and ``p (B, m)``; returns B. ``names``: how the caller calls
+        them, for the error messages."""
+        nx, np_ = names
         b = None
         if xi is not None:
-            _checks.tensor("xi", xi, ndim=3, last=(self.T, self.dof), dtype=self.dtype, device=self.device)
+            _checks.tensor(nx, xi, ndim=3, last=(self.T, self.dof), dtype=self.dtype, device=self.device)
             b = xi.shape[0]
         if p is not None:
-            _checks.tensor("p", p, ndim=2, last=(self.param_dim,), dtype=self.dtype, device=self.device)
+            _checks.tensor(np_, p, ndim=2, last=(self.param_dim,), dtype=self.dtype, device=self.device)
             if b is not None and p.shape[0] != b:
-                raise ValueError(f"p: expected batch size {b} (that of xi), got {p.shape[0]}")
+                raise ValueError(f"{np_}: expected batch size {b} (that of {nx}), got {p.shape[0]}")
             b = p.shape[0]
         if b is not None:
             for k, v in self.context.items():
