@@ -258,12 +258,28 @@ def load_or_generate(path: Path, benchmark, robot, seed, priors, per_band, bands
         ds = load(path)
         want = dict(benchmark=benchmark, seed=seed, T=T, bounds=bounds, priors=priors)
         got = dict(benchmark=ds.benchmark, seed=ds.seed, T=ds.T, bounds=ds.bounds, priors=ds.xi_prior.shape[0])
-        missing = [b for b in bands if b not in ds.bands or ds.bands[b]["prior"].shape[0] != per_band]
-        if want != got or missing:
-            raise ValueError(f"{path} holds a data set made with {got} (bands {sorted(ds.bands)}); "
-                             f"this run asks for {want}, {per_band} per band in {list(bands)}. "
+        sizes = {b: int(d["prior"].shape[0]) for b, d in ds.bands.items()}
+        wrong = {b: n for b, n in sizes.items() if b in bands and n != per_band}
+        if want != got or wrong:
+            diff = {k: (got[k], want[k]) for k in want if got[k] != want[k]}
+            diff.update({f"per_band[{b}]": (n, per_band) for b, n in wrong.items()})
+            raise ValueError(f"{path} holds a data set made with other settings (saved, asked): {diff}. "
                              "Use another --out folder or delete the file.")
-        return ds
+        missing = [b for b in bands if b not in ds.bands]
+        if not missing:
+            return ds
+        # More bands than were saved: draw the whole set again with all bands in their canonical
+        # order (a seed gives the same draws), and use it only if the saved bands come out equal.
+        union = tuple(b for b in BANDS if b in ds.bands or b in bands)
+        full = generate(benchmark, robot, seed, priors, per_band, union, T, bounds, progress)
+        same = np.array_equal(full.xi_prior, ds.xi_prior) and all(
+            np.array_equal(full.bands[b]["p_target"], ds.bands[b]["p_target"]) for b in ds.bands)
+        if not same:
+            raise ValueError(f"{path} holds bands {sorted(ds.bands)}; adding {missing} with seed {seed} would "
+                             "not reproduce the saved ones (they were drawn in another band order). "
+                             "Use another --out folder.")
+        save(full, path)
+        return full
     ds = generate(benchmark, robot, seed, priors, per_band, bands, T, bounds, progress)
     save(ds, path)
     return ds

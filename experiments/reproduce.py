@@ -109,8 +109,10 @@ def _read_jsonl(path: Path, key: str) -> list:
 
 def _append_jsonl(path: Path, row: dict) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
+    cut = path.exists() and path.stat().st_size > 0 and not path.read_bytes().endswith(b"\n")
     with open(path, "a") as fh:
-        fh.write(json.dumps(row) + "\n")
+        # a kill may have cut the last line: end it, so that this row stands on a line of its own
+        fh.write(("\n" if cut else "") + json.dumps(row) + "\n")
         fh.flush()
         os.fsync(fh.fileno())
 

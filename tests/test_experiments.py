@@ -88,13 +88,18 @@ def _run_arrays(out, band):
 
 
 def _slsqp_rows(out, band="small"):
+    """The SLSQP rows that count: readable, and of the data set now in the folder (rows of an
+    earlier data set, e.g. before bands were added, are ignored by the pipeline too)."""
     path = out / "runs" / f"{BENCH}-{band}-slsqp.jsonl"
+    key = datasets.load(out / "data" / f"{BENCH}.npz").key()
     rows = []
     for line in path.read_text().splitlines():
         try:
-            rows.append(json.loads(line))
+            row = json.loads(line)
         except json.JSONDecodeError:
             continue
+        if row.get("key") == key:
+            rows.append(row)
     return rows
 
 
@@ -409,8 +414,8 @@ def test_load_refuses_another_format_version(tmp_path, via_point_set):
 
 
 @pytest.mark.parametrize("change", [
-    dict(seed=4), dict(T=T_SMALL + 1), dict(priors=2), dict(per_band=3), dict(bands=("small", "medium")),
-    dict(bands=("medium",)), dict(bounds="urdf"), dict(benchmark="final-position"),
+    dict(seed=4), dict(T=T_SMALL + 1), dict(priors=2), dict(per_band=3), dict(bounds="urdf"),
+    dict(benchmark="final-position"),
 ], ids=lambda c: ",".join(f"{k}={v}" for k, v in c.items()))
 def test_load_or_generate_refuses_other_settings(tmp_path, panda, via_point_set, monkeypatch, change):
     path = tmp_path / "data" / "via-point.npz"
@@ -558,9 +563,6 @@ def test_resume_after_a_kill_between_bands(reference_run, tmp_path, monkeypatch)
     _assert_same_results(out, reference_run)
 
 
-@pytest.mark.xfail(strict=True, raises=ValueError,
-                   reason="adding a band to an existing output folder is refused: load_or_generate raises "
-                          "ValueError when the saved data set lacks a requested band, instead of extending it")
 def test_resume_adding_a_band(reference_run, tmp_path):
     """``--bands small`` first, then ``--bands small,medium`` into the same folder."""
     out = tmp_path / "out"
@@ -582,9 +584,6 @@ def test_resume_ignores_a_cut_slsqp_line(reference_run, tmp_path):
     _assert_same_results(out, reference_run)
 
 
-@pytest.mark.xfail(strict=True, raises=AssertionError,
-                   reason="_append_jsonl appends after a cut line that has no newline, so the redone SLSQP "
-                          "row is glued onto the fragment, unreadable, and missing from the summary")
 def test_resume_redoes_an_slsqp_sample_cut_mid_line(reference_run, tmp_path):
     """The kill hit while the only SLSQP row was written: the rerun redoes it and counts it."""
     out = _copy(reference_run, tmp_path / "out")
@@ -615,7 +614,7 @@ def test_resume_recreates_a_deleted_run_file(reference_run, tmp_path, band):
 def test_rerun_with_another_seed_refuses_to_mix(reference_run, tmp_path):
     out = _copy(reference_run, tmp_path / "out")
     before = {p.relative_to(out): p.read_bytes() for p in out.rglob("*") if p.is_file()}
-    with pytest.raises(ValueError, match=r"'seed': 0.*'seed': 1.*another --out folder"):
+    with pytest.raises(ValueError, match=r"'seed': \(0, 1\).*another --out folder"):
         reproduce.main(_args(out, "--no-figures", "--seed", "1"))
     after = {p.relative_to(out): p.read_bytes() for p in out.rglob("*") if p.is_file()}
     assert after == before  # nothing written, nothing mixed
