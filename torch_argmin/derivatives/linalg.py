@@ -40,7 +40,12 @@ class Factor:
         return self._solve(rhs)
 
 
-_LADDER = (1e-4, 1e-3, 1e-2, 1e-1, 1.0)  # fractions of the safe damping tried at once
+_LADDER = (1e-3, 1e-1, 1.0)  # fractions of the safe damping tried at once
+
+
+def _select(payload, rows):
+    """Rows of an attempt's payload: a tensor or a tuple of tensors with the batch first."""
+    return tuple(p[rows] for p in payload) if isinstance(payload, tuple) else payload[rows]
 
 
 def _damped_retry(diag_scale: torch.Tensor, attempt, first: torch.Tensor | None = None,
@@ -67,12 +72,13 @@ def _damped_retry(diag_scale: torch.Tensor, attempt, first: torch.Tensor | None 
         levels = torch.tensor(_LADDER, dtype=diag_scale.dtype, device=dev)
         floor = _DAMPING_START * diag_scale[todo]
         lam = torch.maximum(first[todo][None, :] * levels[:, None], floor[None, :])  # (L, F)
-        _, ok_l = attempt(todo.repeat(len(_LADDER)), lam.reshape(-1))
+        payload_l, ok_l = attempt(todo.repeat(len(_LADDER)), lam.reshape(-1))
         ok_l = ok_l.reshape(len(_LADDER), -1)
         pick = torch.where(ok_l.any(0), ok_l.float().argmax(0), torch.full_like(todo, len(_LADDER) - 1))
         lam_pick = lam.gather(0, pick[None]).squeeze(0)
-        payload, ok = attempt(todo, lam_pick)
-        pieces.append((todo, payload, ok))
+        cols = torch.arange(todo.numel(), device=dev)
+        ok = ok_l[pick, cols]
+        pieces.append((todo, _select(payload_l, pick * todo.numel() + cols), ok))
         damping[todo] = torch.where(ok, lam_pick, damping[todo])
         todo = todo[~ok]
     base = _DAMPING_START * diag_scale if first is None else torch.maximum(first, _DAMPING_START * diag_scale)
@@ -252,8 +258,14 @@ class BlockBanded:
         scale = 1.0 + diag.abs().amax(dim=(1, 2))
         gd = self.group * d
 
+        all_idx = torch.arange(self.B, device=dev)
+        base_dia, base_sub = self._superblocks(free, all_idx, torch.zeros(self.B, dtype=dt, device=dev))
+
         def attempt(idx, lam):
-            dia, sub = self._superblocks(free, idx, lam)
+            everyone = idx.numel() == self.B and bool((idx == all_idx).all())
+            dia = base_dia[idx] if not everyone else base_dia.clone()
+            dia.diagonal(dim1=-2, dim2=-1).add_(lam[:, None, None])
+            sub = base_sub if everyone else base_sub[idx]
             b, S = dia.shape[0], dia.shape[1]
             eye = torch.eye(gd, dtype=dt, device=dev)
             ok = torch.ones(b, dtype=torch.bool, device=dev)
