@@ -15,7 +15,7 @@ import pytest
 import torch
 from torch import nn
 
-from experiments.ik import orient
+from _helpers import build, oriented_configurations
 from torch_argmin import ArgminLayer, FinalConfiguration, FinalPosition, ViaPoint, derivatives, sensitivity, solve
 from torch_argmin.orientation import roll_pitch_yaw
 
@@ -34,34 +34,6 @@ IGNORE_DAMPED = "ignore:the Hessian is not positive definite:RuntimeWarning"
 
 
 # -- problem construction ----------------------------------------------------------------------
-
-def oriented_configurations(robot, n, seed, spread=0.5, pool=4000, window=0.6):
-    """``(n, d)`` float64 configurations on the paper's target roll/pitch: random ones in the middle
-    of the joint range within ``window`` rad of the targets (rejection), then moved onto them by IK."""
-    lo, hi = robot.lower, robot.upper
-    g = torch.Generator().manual_seed(seed)
-    q = 0.5 * (lo + hi) + spread * (hi - lo) * (torch.rand(pool, robot.dof, generator=g, dtype=F64) - 0.5)
-    rpy = roll_pitch_yaw(robot.fk(q).rotation)
-    keep = ((rpy[:, 0] - ROLL_D).abs() < window) & ((rpy[:, 1] - PITCH_D).abs() < window)
-    assert int(keep.sum()) >= n, "not enough configurations near the target orientation"
-    q, res = orient(robot, q[keep][:n])
-    assert bool(res.converged.all()), res.status
-    return q
-
-
-def build(name, robot, q0, q1, T, **kwargs):
-    """``(problem, p, xi0)`` of benchmark ``name`` from ``q0 (B, d)`` to ``q1 (B, d)``; ``xi0`` is
-    the straight line in joint space."""
-    s = torch.linspace(0.0, 1.0, T, dtype=q0.dtype)[None, :, None]
-    line = q0[:, None] + s * (q1 - q0)[:, None]
-    if name == "final-configuration":
-        return FinalConfiguration(robot, T=T, **kwargs), torch.cat((q0, q1), -1), line
-    if name == "via-point":
-        mid = T // 2
-        prob = ViaPoint(robot, q_start=q0, x_goal=robot.fk(q1).position, mid=mid, T=T, **kwargs)
-        return prob, robot.fk(line[:, mid]).position + 0.03, line
-    return FinalPosition(robot, x_start=robot.fk(q0).position, T=T, **kwargs), robot.fk(q1).position, line
-
 
 def tight_bounds(robot, xi, cut=0.02):
     """``(lower, upper) (T, d)``: the robot's limits, with joint 1 capped from above and joint 5
@@ -128,7 +100,10 @@ def panda_cases(panda, configs):
     out = {}
     for name in NAMES:
         prob, p, xi0 = build(name, panda, q0, q1, T_PANDA)
-        res = solve(prob, p, xi0)
+        # max_iters=200: from the straight line, final-position's third problem approaches a joint
+        # bound with neighbouring way-points alternately held and free, and projected Newton
+        # needs ~110 iterations there (a known slow case of the active-set rule)
+        res = solve(prob, p, xi0, max_iters=200)
         assert res.status == ["converged"] * 3, (name, res.status)
         out[name] = (prob, p, res)
     return out

@@ -12,7 +12,7 @@ import math
 import pytest
 import torch
 
-from experiments.ik import orient
+from _helpers import build, oriented_configurations
 from torch_argmin import FinalConfiguration, FinalPosition, SolveResult, ViaPoint, derivatives, solve
 from torch_argmin.orientation import roll_pitch_yaw
 from torch_argmin.solve import STATUSES
@@ -31,37 +31,6 @@ SAME_BASIN = {"final-configuration": 0, "via-point": 0, "final-position": 1}
 
 
 # -- problem construction ----------------------------------------------------------------------
-
-def oriented_configurations(robot, n, seed, spread=0.5, pool=4000, window=0.6):
-    """``(n, d)`` float64 configurations on the paper's target roll/pitch: random ones in the middle
-    of the joint range whose roll/pitch are within ``window`` rad of the targets (rejection from a
-    random pool), then moved exactly onto them by a small IK solve."""
-    lo, hi = robot.lower, robot.upper
-    g = torch.Generator().manual_seed(seed)
-    q = 0.5 * (lo + hi) + spread * (hi - lo) * (torch.rand(pool, robot.dof, generator=g, dtype=F64) - 0.5)
-    rpy = roll_pitch_yaw(robot.fk(q).rotation)
-    keep = ((rpy[:, 0] - ROLL_D).abs() < window) & ((rpy[:, 1] - PITCH_D).abs() < window)
-    assert int(keep.sum()) >= n, "not enough configurations near the target orientation"
-    q, res = orient(robot, q[keep][:n])
-    assert bool(res.converged.all()), res.status
-    return q
-
-
-def build(name, robot, q0, q1, T, **kwargs):
-    """``(problem, p, xi0)`` of benchmark ``name`` between start ``q0 (B, d)`` and goal ``q1 (B, d)``
-    (in the robot's dtype); ``xi0`` is the straight line in joint space (clipped by the solver)."""
-    s = torch.linspace(0.0, 1.0, T, dtype=q0.dtype)[None, :, None]
-    line = q0[:, None] + s * (q1 - q0)[:, None]
-    if name == "final-configuration":
-        prob = FinalConfiguration(robot, T=T, **kwargs)
-        return prob, torch.cat((q0, q1), -1), line
-    if name == "via-point":
-        mid = T // 2
-        prob = ViaPoint(robot, q_start=q0, x_goal=robot.fk(q1).position, mid=mid, T=T, **kwargs)
-        return prob, robot.fk(line[:, mid]).position + 0.03, line
-    prob = FinalPosition(robot, x_start=robot.fk(q0).position, T=T, **kwargs)
-    return prob, robot.fk(q1).position, line
-
 
 def assert_away_from_wrap(robot, xi, margin=0.3):
     roll = roll_pitch_yaw(robot.fk(xi).rotation)[..., 0]
