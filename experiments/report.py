@@ -86,7 +86,7 @@ def summarize(found: dict) -> dict:
         summary["bands"][bench] = {
             band: {m: {"n": e["n"], **_shares(e["metrics"][m]), "quartiles": _quartiles(e["metrics"][m]),
                        "seconds": float(e["run"][f"{m}/seconds"]),
-                       "stop": {s: int(c) for s, c in zip(*np.unique(e["run"][f"{m}/stop"], return_counts=True))}}
+                       "stop": {str(s): int(c) for s, c in zip(*np.unique(e["run"][f"{m}/stop"], return_counts=True))}}
                    for m in METHODS}
             for band, e in per_band.items()}
         summary["newton"][bench] = {
