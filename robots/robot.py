@@ -70,12 +70,15 @@ class Robot:
         self.dof = len(chain.joints)
         self._lower64 = torch.tensor([j.lower for j in chain.joints], dtype=torch.float64)
         self._upper64 = torch.tensor([j.upper for j in chain.joints], dtype=torch.float64)
-        self._fast = FastKinematics(chain, dtype, device)
-        self._pk = None
-        self.dtype = dtype
-        self.device = torch.device(device)
-        self.lower = self._lower64.to(dtype=dtype, device=device)
+        try:
+            self.lower = self._lower64.to(dtype=dtype, device=device)
+        except (RuntimeError, AssertionError, TypeError) as exc:
+            raise ValueError(f"device: expected a device torch can use here, got {device!r} ({exc})") from None
         self.upper = self._upper64.to(dtype=dtype, device=device)
+        self.device = self.lower.device  # normalised: "cuda" -> "cuda:0"
+        self.dtype = dtype
+        self._fast = FastKinematics(chain, dtype, self.device)
+        self._pk = None
 
     def __repr__(self) -> str:
         return (f"Robot({self.name!r}, dof={self.dof}, ee_link={self.ee_link!r}, "

@@ -45,12 +45,35 @@ def batch(name: str, x: torch.Tensor, b: int) -> None:
 
 
 def problem_check(problem, xi, p, names) -> None:
-    """``problem.check(xi, p)`` with the caller's argument names, where the problem supports it."""
+    """``problem.check(xi, p)`` with the caller's argument names where the problem supports it;
+    for a problem without ``check``, the generic checks: tensors, finite, one dtype and device,
+    ``p`` 2-D, equal batch sizes."""
     if not hasattr(problem, "check"):
+        nx, np_ = names
+        ref = None
+        for name, t in ((nx, xi), (np_, p)):
+            if t is None:
+                continue
+            tensor(name, t, ndim=2 if name == np_ else None)
+            if t.ndim == 0:
+                raise ValueError(f"{name}: expected a batch dimension first, got a 0-dim tensor")
+            if ref is not None:
+                if t.dtype != ref.dtype or t.device != ref.device:
+                    raise ValueError(f"{name}: expected dtype {ref.dtype} on {ref.device} (that of {nx}), "
+                                     f"got {t.dtype} on {t.device}")
+                if t.shape[0] != ref.shape[0]:
+                    raise ValueError(f"{name}: expected batch size {ref.shape[0]} (that of {nx}), got {t.shape[0]}")
+            ref = t
         return
+    import inspect
+
     try:
+        takes_names = "names" in inspect.signature(problem.check).parameters
+    except (TypeError, ValueError):
+        takes_names = False
+    if takes_names:
         problem.check(xi, p, names=names)
-    except TypeError:  # a user problem whose check takes no names
+    else:
         problem.check(xi, p)
 
 

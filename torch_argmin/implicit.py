@@ -29,7 +29,8 @@ def free_mask(problem, xi: torch.Tensor, p: torch.Tensor, bounds: str = "active"
 
 
 def factor(problem, xi, p, bounds="active", hessian="auto", warn: bool = True):
-    """Factor ``H_FF`` at ``(xi, p)``; returns ``(factor, free)``. Warns about damped problems."""
+    """Factor ``H_FF`` at ``(xi, p)``: a :class:`~torch_argmin.derivatives.Factor`. Warns about
+    damped problems."""
     free = free_mask(problem, xi, p, bounds)
     fac = D.hessian(problem, xi, p, method=hessian).factor(free)
     if warn and bool(fac.damped.any()):
@@ -38,7 +39,7 @@ def factor(problem, xi, p, bounds="active", hessian="auto", warn: bool = True):
                       f"{'...' if len(idx) > 10 else ''}: a damped solve was used (damping "
                       f"{fac.damping[fac.damped].max().item():.3g}); is xi a local minimum?",
                       RuntimeWarning, stacklevel=3)
-    return fac, free
+    return fac
 
 
 def sensitivity(problem, xi: torch.Tensor, p: torch.Tensor, bounds: str = "active",
@@ -48,11 +49,11 @@ def sensitivity(problem, xi: torch.Tensor, p: torch.Tensor, bounds: str = "activ
     ``bounds="active"``: rows of active variables are zero and the free block solves with
     ``H_FF``; ``bounds="ignore"``: the paper's ``-H^{-1} C`` with the full Hessian.
     """
-    if hasattr(problem, "check"):
-        problem.check(xi, p)
+    _checks.choice("bounds", bounds, BOUNDS)
+    _checks.problem_check(problem, xi, p, ("xi", "p"))
     with torch.no_grad():
         xi, p = xi.detach(), p.detach()
-        fac, _ = factor(problem, xi, p, bounds, hessian)
+        fac = factor(problem, xi, p, bounds, hessian)
         c = D.cross_hessian(problem, xi, p, method=hessian).to_dense()
         return -fac.solve(c)
 
@@ -60,12 +61,12 @@ def sensitivity(problem, xi: torch.Tensor, p: torch.Tensor, bounds: str = "activ
 def direction(problem, xi: torch.Tensor, p: torch.Tensor, dp: torch.Tensor, bounds: str = "ignore",
               hessian: str = "auto", warn: bool = False):
     """``(d xi*/dp) dp`` with one solve and one right-hand side: ``(B, n)``; also the factor."""
-    fac, _ = factor(problem, xi, p, bounds, hessian, warn=warn)
+    fac = factor(problem, xi, p, bounds, hessian, warn=warn)
     return -fac.solve(D.cross_jvp(problem, xi, p, dp)), fac
 
 
 def vjp(problem, xi: torch.Tensor, p: torch.Tensor, v: torch.Tensor, bounds: str = "active",
         hessian: str = "auto") -> torch.Tensor:
     """``u = -H_FF^{-1} v_F`` (``u_A = 0``), so that ``v^T d xi*/d theta = d/d theta <grad_xi f, u>``."""
-    fac, _ = factor(problem, xi, p, bounds, hessian)
+    fac = factor(problem, xi, p, bounds, hessian)
     return -fac.solve(v.reshape(xi.shape[0], -1)).reshape(xi.shape)

@@ -22,6 +22,7 @@ class _Argmin(torch.autograd.Function):
                           f"converge ({sorted(set(res.status[i] for i in bad))}); their gradients are "
                           "computed at the returned point", RuntimeWarning, stacklevel=3)
         ctx.layer = layer
+        ctx.tensors = tensors  # exactly those given to apply: one gradient each
         ctx.save_for_backward(res.xi, p.detach())
         return res.xi.clone()
 
@@ -32,14 +33,15 @@ class _Argmin(torch.autograd.Function):
         xi, p = ctx.saved_tensors
         problem = layer.problem
         u = implicit.vjp(problem, xi, p, grad_xi, layer.bounds, layer.hessian)
-        tensors = layer._grad_tensors
+        tensors = ctx.tensors
         want_p = ctx.needs_input_grad[1]
         with torch.enable_grad():
             x = xi.detach().requires_grad_(True)
             pp = p.detach().requires_grad_(want_p)
             (g,) = torch.autograd.grad(problem.cost(x, pp).sum(), x, create_graph=True)
             inputs = ([pp] if want_p else []) + list(tensors)
-            grads = torch.autograd.grad((g * u).sum(), inputs, allow_unused=True) if inputs else []
+            grads = torch.autograd.grad((g * u).sum(), inputs, allow_unused=True,
+                                        materialize_grads=True) if inputs else []
         grads = list(grads)
         grad_p = grads.pop(0) if want_p else None
         return (None, grad_p, None, *grads)
@@ -79,6 +81,7 @@ class ArgminLayer(nn.Module):
         return out
 
     def forward(self, p: torch.Tensor, xi0: torch.Tensor | None = None) -> torch.Tensor:
+        """``p (B, m)``, optional start ``xi0 (B, T, d)`` -> ``xi* (B, T, d)``."""
         xi0 = check_inputs(self.problem, p, xi0)
         return _Argmin.apply(self, p, xi0.detach(), *self._grad_tensors)
 

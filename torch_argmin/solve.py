@@ -8,10 +8,8 @@ from __future__ import annotations
 
 import contextlib
 import time
-import warnings
 from dataclasses import dataclass, field
 
-import numpy as np
 import torch
 
 from . import _checks
@@ -74,15 +72,10 @@ def check_inputs(problem, p, xi0):
         if not hasattr(problem, "initial_guess"):
             raise ValueError("xi0: expected a start (the problem has no initial_guess)")
         xi0 = problem.initial_guess(p)
-    if hasattr(problem, "check"):
-        _checks.tensor("xi0", xi0, finite=False)
-        if xi0.shape[:1] != p.shape[:1]:
-            raise ValueError(f"xi0: expected batch size {p.shape[0]} (that of p), got {tuple(xi0.shape)}")
-        _checks.problem_check(problem, xi0, None, ("xi0", "p"))
-    else:
-        _checks.tensor("xi0", xi0)
-        if xi0.shape[0] != p.shape[0]:
-            raise ValueError(f"xi0: expected batch size {p.shape[0]} (that of p), got {xi0.shape[0]}")
+    _checks.tensor("xi0", xi0, finite=False)
+    if xi0.shape[:1] != p.shape[:1]:
+        raise ValueError(f"xi0: expected batch size {p.shape[0]} (that of p), got {tuple(xi0.shape)}")
+    _checks.problem_check(problem, xi0, p if not hasattr(problem, "check") else None, ("xi0", "p"))
     return xi0
 
 
@@ -293,7 +286,7 @@ def _scipy(problem, p, xi, lo, hi, method, max_iters, options):
             iters[i] = int(res.nit)
             if res.success:
                 status.append("converged")
-            elif res.nit >= max_iters:
+            elif res.nit >= opts["maxiter"]:
                 status.append("max_iters")
             else:
                 status.append("failed")

@@ -48,11 +48,12 @@ def _select(payload, rows):
     return tuple(p[rows] for p in payload) if isinstance(payload, tuple) else payload[rows]
 
 
-def _damped_retry(diag_scale: torch.Tensor, attempt, first: torch.Tensor | None = None,
+def _damped_retry(diag_scale: torch.Tensor, attempt, first=None,
                   fixed: torch.Tensor | None = None):
     """Run ``attempt(index, damping) -> (payload, ok)`` on the problems ``index``.
 
-    First undamped; where that fails and a safe damping ``first (B,)`` is known, the ladder
+    First undamped; where that fails and a safe damping ``first`` is known (a ``(B,)`` tensor, or
+    a function of the failed indices, so that it is computed only when needed), the ladder
     ``first * _LADDER`` is tried in one batched attempt and the least damping that works is kept
     (over-damping slows Newton down); what still fails gets geometrically growing damping.
     With ``fixed (B,)`` only that damping is tried.
@@ -68,10 +69,12 @@ def _damped_retry(diag_scale: torch.Tensor, attempt, first: torch.Tensor | None 
     payload, ok = attempt(todo, damping)
     pieces = [(todo, payload, ok)]
     todo = todo[~ok]
+    safe = torch.zeros_like(diag_scale)  # the safe damping, computed only where it is needed
     if todo.numel() and first is not None:
+        safe[todo] = first(todo) if callable(first) else first[todo]
         levels = torch.tensor(_LADDER, dtype=diag_scale.dtype, device=dev)
         floor = _DAMPING_START * diag_scale[todo]
-        lam = torch.maximum(first[todo][None, :] * levels[:, None], floor[None, :])  # (L, F)
+        lam = torch.maximum(safe[todo][None, :] * levels[:, None], floor[None, :])  # (L, F)
         payload_l, ok_l = attempt(todo.repeat(len(_LADDER)), lam.reshape(-1))
         ok_l = ok_l.reshape(len(_LADDER), -1)
         pick = torch.where(ok_l.any(0), ok_l.float().argmax(0), torch.full_like(todo, len(_LADDER) - 1))
@@ -81,7 +84,7 @@ def _damped_retry(diag_scale: torch.Tensor, attempt, first: torch.Tensor | None 
         pieces.append((todo, _select(payload_l, pick * todo.numel() + cols), ok))
         damping[todo] = torch.where(ok, lam_pick, damping[todo])
         todo = todo[~ok]
-    base = _DAMPING_START * diag_scale if first is None else torch.maximum(first, _DAMPING_START * diag_scale)
+    base = torch.maximum(safe, _DAMPING_START * diag_scale)
     for i in range(_DAMPING_TRIES):
         if todo.numel() == 0:
             break
@@ -286,10 +289,10 @@ class BlockBanded:
         # kron(Q, I_d) is positive semi-definite for the trajectory problems (Gram matrices of
         # differences, anchors), so H + lambda I is positive definite once lambda exceeds minus the
         # least eigenvalue of the way-point blocks: a safe damping to start the ladder from.
-        guess = None
-        if damping is None:
-            least = torch.linalg.eigvalsh(self.blocks).amin(dim=(1, 2))
-            guess = _SAFETY * (-least).clamp(min=0.0)
+        def guess(idx):
+            blocks = torch.nan_to_num(self.blocks[idx], nan=0.0, posinf=0.0, neginf=0.0)
+            return _SAFETY * (-torch.linalg.eigvalsh(blocks).amin(dim=(1, 2))).clamp(min=0.0)
+
         damping, ok, pieces = _damped_retry(scale, attempt, guess, fixed=damping)
         if len(pieces) == 1:
             ldiag, loff = pieces[0][1]

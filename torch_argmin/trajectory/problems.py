@@ -185,7 +185,9 @@ class TrajectoryProblem:
 
     def initial_guess(self, p: torch.Tensor) -> torch.Tensor:
         """A start for the solver: ``p (B, m)`` -> ``xi0 (B, T, d)`` inside the bounds."""
-        mid = 0.5 * (self.lower + self.upper)
+        lo, hi = self.lower, self.upper
+        mid = torch.where(torch.isfinite(lo) & torch.isfinite(hi), 0.5 * (lo + hi),
+                          self.clip(torch.zeros_like(lo)))  # infinite bounds: 0, clipped
         return mid.expand(p.shape[0], self.T, self.dof).clone()
 
     def clip(self, xi: torch.Tensor) -> torch.Tensor:
