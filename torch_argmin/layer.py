@@ -55,6 +55,9 @@ class ArgminLayer(nn.Module):
     by the implicit function theorem: one Hessian solve on the free variables and one autograd call
     (``bounds="active"``, the default; ``"ignore"`` uses the full Hessian as the paper does).
     The solve itself builds no graph. A second-order backward raises an error.
+    The problem's tensors stay the caller's: to learn a cost weight, create it with
+    ``requires_grad=True`` (or as an ``nn.Parameter`` owned by your model) and give it to the
+    optimizer yourself; ``layer.parameters()`` does not list it.
     ``solver_options`` go to :func:`torch_argmin.solve` (``method``, ``tol``, ``max_iters``, ...);
     the last :class:`SolveResult` is kept in ``last_result``.
     """
