@@ -8,8 +8,19 @@ pytorch_kinematics).
 from __future__ import annotations
 
 import pytest
+import torch
 
 import robots
+
+
+@pytest.fixture(scope="session", autouse=True)
+def one_thread():
+    """Torch on one thread for the whole suite: the tiny batched factorisations here run 10-100x
+    slower with a second intra-op thread on a shared 2-core machine."""
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
 
 
 @pytest.fixture(scope="module")

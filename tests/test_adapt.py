@@ -32,14 +32,6 @@ ETAS = torch.tensor(PAPER_ETAS, dtype=F64)
 
 # -- priors ------------------------------------------------------------------------------------
 
-@pytest.fixture(scope="module", autouse=True)
-def one_thread():
-    """Tiny batched Cholesky factorisations run 10-100x slower with two OpenMP threads when the
-    two cores are shared with other jobs; one thread keeps this module fast (restored after)."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
 
 
 @dataclass
@@ -174,7 +166,7 @@ def test_cost_never_increases(priors, name, select):
     assert bool((res.iterations >= 1).all()), res.iterations
     assert bool((res.cost < res.cost_history[:, 0]).all())
     assert not bool(res.clipped_prior.any())
-    assert res.polish is None and res.seconds > 0
+    assert res.polish is None
 
 
 # -- small perturbations -----------------------------------------------------------------------

@@ -40,12 +40,6 @@ TIMING_KEYS = {"seconds", "batched_s_per_adaptation", "latency_s", "speedup_late
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 
 
-@pytest.fixture(scope="module", autouse=True)
-def _one_thread():
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
 
 
 def _args(out, *extra, bands="small,medium"):
@@ -55,7 +49,7 @@ def _args(out, *extra, bands="small,medium"):
 
 
 @pytest.fixture(scope="module")
-def reference_run(_one_thread, tmp_path_factory):
+def reference_run(one_thread, tmp_path_factory):
     """One uninterrupted run with both bands and figures; tests copy it, never change it."""
     out = tmp_path_factory.mktemp("reference")
     assert reproduce.main(_args(out)) == 0
@@ -306,7 +300,7 @@ SMALL = dict(seed=3, priors=1, per_band=2, bands=("small",), T=T_SMALL)
 
 
 @pytest.fixture(scope="module")
-def via_point_set(panda, _one_thread):
+def via_point_set(panda, one_thread):
     return datasets.generate("via-point", panda, **SMALL)
 
 

@@ -78,13 +78,6 @@ def dense_restricted_sensitivity(prob, xi, p, active):
 
 # -- fixtures ------------------------------------------------------------------------------------
 
-@pytest.fixture(scope="module", autouse=True)
-def one_thread():
-    """Tiny batched factorisations run faster on one thread, and the 2-core machine is shared."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
 
 
 @pytest.fixture(scope="module")

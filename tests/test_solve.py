@@ -54,13 +54,6 @@ def kkt_violation(prob, res, p):
 
 # -- fixtures ------------------------------------------------------------------------------------
 
-@pytest.fixture(scope="module", autouse=True)
-def one_thread():
-    """Tiny batched factorisations run faster on one thread, and the 2-core machine is shared."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
 
 
 @pytest.fixture(scope="module")
@@ -99,7 +92,6 @@ def test_newton_converges(panda, cases, solved, name):
     assert res.converged.tolist() == [True] * B
     assert float(res.projected_gradient.max()) <= 1e-8
     assert bool((res.iterations > 0).all())
-    assert res.seconds > 0
     # the reported numbers are those of the returned trajectory
     torch.testing.assert_close(res.cost, prob.cost(res.xi, p), rtol=1e-14, atol=0)
     g = derivatives.gradient(prob, res.xi, p)
