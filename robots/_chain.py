@@ -30,7 +30,6 @@ class SerialChainData:
     ee_link: str
     joints: tuple[ChainJoint, ...]
     tail: np.ndarray  # (4, 4) fixed transform from the last movable joint's frame to ee_link
-    links: tuple[str, ...]  # every link of the URDF (for error messages)
 
 
 def load_urdf(path: Path):
@@ -70,18 +69,14 @@ def serial_chain(urdf, root_link: str, ee_link: str) -> SerialChainData:
                              "prismatic and fixed joints are supported")
         axis = np.array([1.0, 0.0, 0.0]) if j.axis is None else np.asarray(j.axis, dtype=np.float64)
         axis = axis / np.linalg.norm(axis)
-        lim = j.limit
-        if j.type == "continuous" or lim is None or lim.lower is None or lim.upper is None \
-                or lim.lower >= lim.upper:
-            lo, hi = (-np.pi, np.pi) if j.type != "prismatic" else (-1.0, 1.0)
-            if lim is not None and lim.lower is not None and lim.upper is not None \
-                    and lim.lower < lim.upper:
-                lo, hi = float(lim.lower), float(lim.upper)
-        else:
+        lim = j.limit  # the URDF's limits where it gives a proper range, else a default one
+        if lim is not None and lim.lower is not None and lim.upper is not None and lim.lower < lim.upper:
             lo, hi = float(lim.lower), float(lim.upper)
+        else:
+            lo, hi = (-1.0, 1.0) if j.type == "prismatic" else (-np.pi, np.pi)
         joints.append(ChainJoint(j.name, "prismatic" if j.type == "prismatic" else "revolute",
                                  pending @ origin, axis, lo, hi))
         pending = np.eye(4)
     if not joints:
         raise ValueError(f"the chain {root_link!r} -> {ee_link!r} has no movable joint")
-    return SerialChainData(root_link, ee_link, tuple(joints), pending, links)
+    return SerialChainData(root_link, ee_link, tuple(joints), pending)

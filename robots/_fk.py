@@ -90,6 +90,18 @@ class FastKinematics:
         return pos, rot
 
 
+def _linear_columns(pos, axes, origins, rev):
+    """``dx/dq_j`` for every joint: ``z_j x (x - o_j)`` (revolute) or ``z_j`` (prismatic), ``(N, dof, 3)``."""
+    return torch.where(rev[:, None], torch.cross(axes, pos[:, None, :] - origins, dim=-1), axes)
+
+
+def geometric_jacobian(kin: FastKinematics, q: torch.Tensor):
+    """Linear and angular Jacobian columns, ``q (N, dof)`` -> two ``(N, dof, 3)`` (differentiable)."""
+    pos, _, axes, origins = kin.forward(q, frames=True)
+    rev = torch.tensor(kin.revolute, device=q.device)
+    return _linear_columns(pos, axes, origins, rev), axes * rev[:, None]
+
+
 def first_order(kin: FastKinematics, q: torch.Tensor):
     """Pose and its first derivatives, ``q (N, dof)``, plus what :func:`contract_second` needs.
 
@@ -98,7 +110,7 @@ def first_order(kin: FastKinematics, q: torch.Tensor):
     """
     pos, rot, axes, origins = kin.forward(q, frames=True)
     rev = torch.tensor(kin.revolute, device=q.device)
-    dpos = torch.where(rev[:, None], torch.cross(axes, pos[:, None, :] - origins, dim=-1), axes)
+    dpos = _linear_columns(pos, axes, origins, rev)
     # d R / d q_j = [z_j]x R: the cross product of z_j with each column of R
     n, dof = q.shape
     drot = torch.cross(axes[:, :, :, None].expand(n, dof, 3, 3), rot[:, None].expand(n, dof, 3, 3), dim=2)

@@ -134,10 +134,7 @@ class Robot:
         """
         q = self._check_q(q)
         lead = q.shape[:-1]
-        pos, _, axes, origins = self._fast.forward(q.reshape(-1, self.dof), frames=True)
-        revolute = torch.tensor(self._fast.revolute, device=q.device)
-        lin = torch.where(revolute[:, None], torch.cross(axes, pos[:, None, :] - origins, dim=-1), axes)
-        ang = torch.where(revolute[:, None], axes, torch.zeros_like(axes))
+        lin, ang = _fk.geometric_jacobian(self._fast, q.reshape(-1, self.dof))
         jac = torch.cat((lin, ang), dim=-1).transpose(-1, -2)
         return jac.reshape(*lead, 6, self.dof)
 

@@ -15,6 +15,7 @@ import torch
 
 from . import _checks
 from . import implicit
+from ._problem import box, clip, take
 from .solve import solve
 
 PAPER_ETAS = tuple(round(0.05 * k, 2) for k in range(1, 21))  # 0.05, 0.10, ..., 1.00
@@ -87,14 +88,12 @@ def adapt(problem, xi_prior: torch.Tensor, p_prior: torch.Tensor, p_target: torc
     t0 = time.perf_counter()
     dev, dt = xi_prior.device, xi_prior.dtype
     b = xi_prior.shape[0]
-    lo = torch.as_tensor(problem.lower, dtype=dt, device=dev)
-    hi = torch.as_tensor(problem.upper, dtype=dt, device=dev)
+    lo, hi = box(problem, xi_prior)
     eta = torch.tensor(etas, dtype=dt, device=dev)
     k_eta = eta.numel()
-    take = (lambda pr, idx: pr.take(idx)) if hasattr(problem, "take") else (lambda pr, idx: pr)
     with torch.no_grad():
         xi_prior, p_prior, p_target = xi_prior.detach(), p_prior.detach(), p_target.detach()
-        xi = torch.maximum(torch.minimum(xi_prior, hi), lo)
+        xi = clip(xi_prior, lo, hi)
         clipped = (xi != xi_prior).flatten(1).any(1)
         p_k = p_prior.clone()
         f_k = problem.cost(xi, p_target)
@@ -127,7 +126,7 @@ def adapt(problem, xi_prior: torch.Tensor, p_prior: torch.Tensor, p_target: torc
             delta = delta.reshape(x.shape)
             # all candidates of all running problems, scored in one batched call
             cand = x[:, None] + eta.reshape(1, k_eta, *[1] * (x.dim() - 1)) * delta[:, None]
-            cand = torch.maximum(torch.minimum(cand, hi), lo)
+            cand = clip(cand, lo, hi)
             rep = torch.arange(run.numel(), device=dev).repeat_interleave(k_eta)
             fc = take(prob, rep).cost(cand.reshape(-1, *x.shape[1:]), p_target[run][rep])
             fc = fc.reshape(run.numel(), k_eta)

@@ -12,6 +12,7 @@ import torch
 
 from . import _checks
 from . import derivatives as D
+from ._problem import box
 
 BOUNDS = ("active", "ignore")
 
@@ -23,8 +24,7 @@ def free_mask(problem, xi: torch.Tensor, p: torch.Tensor, bounds: str = "active"
     if bounds == "ignore":
         return None
     g = D.gradient(problem, xi, p)
-    lo = torch.as_tensor(problem.lower, dtype=xi.dtype, device=xi.device)
-    hi = torch.as_tensor(problem.upper, dtype=xi.dtype, device=xi.device)
+    lo, hi = box(problem, xi)
     return ~D.active_set(xi, g, lo, hi, tol).reshape(xi.shape[0], -1)
 
 

@@ -8,13 +8,13 @@ from torch import nn
 from torch.autograd.function import once_differentiable
 
 from . import implicit
-from .solve import SolveResult, check_inputs, solve
+from .solve import SolveResult, solve
 
 
 class _Argmin(torch.autograd.Function):
     @staticmethod
     def forward(ctx, layer, p, xi0, *tensors):
-        res = solve(layer.problem, p.detach(), None if xi0 is None else xi0.detach(), **layer.solver_options)
+        res = solve(layer.problem, p, xi0, **layer.solver_options)  # validates; builds no graph
         layer.last_result = res
         if not bool(res.converged.all()):
             bad = torch.nonzero(~res.converged).flatten().tolist()
@@ -85,8 +85,7 @@ class ArgminLayer(nn.Module):
 
     def forward(self, p: torch.Tensor, xi0: torch.Tensor | None = None) -> torch.Tensor:
         """``p (B, m)``, optional start ``xi0 (B, T, d)`` -> ``xi* (B, T, d)``."""
-        xi0 = check_inputs(self.problem, p, xi0)
-        return _Argmin.apply(self, p, xi0.detach(), *self._grad_tensors)
+        return _Argmin.apply(self, p, xi0, *self._grad_tensors)
 
 
 def sensitivity(problem, xi: torch.Tensor, p: torch.Tensor, bounds: str = "active",

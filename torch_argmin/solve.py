@@ -14,6 +14,7 @@ import torch
 
 from . import _checks
 from . import derivatives as D
+from ._problem import box, clip, take
 
 METHODS = ("newton", "slsqp", "lbfgsb")
 STATUSES = ("converged", "max_iters", "line_search_failed", "nonfinite", "failed")
@@ -44,12 +45,6 @@ class SolveResult:
     damped: torch.Tensor
     seconds: float = 0.0
     info: dict = field(default_factory=dict)
-
-
-def _bounds(problem, xi):
-    lo = torch.as_tensor(problem.lower, dtype=xi.dtype, device=xi.device)
-    hi = torch.as_tensor(problem.upper, dtype=xi.dtype, device=xi.device)
-    return lo, hi
 
 
 def default_tol(dtype) -> float:
@@ -105,8 +100,8 @@ def solve(problem, p: torch.Tensor, xi0: torch.Tensor | None = None, method: str
     t0 = time.perf_counter()
     with torch.no_grad():
         p = p.detach()
-        lo, hi = _bounds(problem, xi0)
-        xi = torch.maximum(torch.minimum(xi0.detach(), hi), lo)
+        lo, hi = box(problem, xi0)
+        xi = clip(xi0.detach(), lo, hi)
         clipped = (xi != xi0.detach()).flatten(1).any(1)
         if method == "newton":
             res = _newton(problem, p, xi, lo, hi, tol, max_iters, hessian)
@@ -144,7 +139,7 @@ def _newton(problem, p, xi, lo, hi, tol, max_iters, hessian_method):
     for it in range(max_iters + 1):
         if run.numel() == 0:
             break
-        prob = problem.take(run) if hasattr(problem, "take") else problem
+        prob = take(problem, run)
         x, pr = xi[run], p[run]
         f = prob.cost(x, pr)
         g = D.gradient(prob, x, pr)
@@ -161,7 +156,7 @@ def _newton(problem, p, xi, lo, hi, tol, max_iters, hessian_method):
         if it == max_iters or not bool(keep.any()):
             run = run[keep]
             break
-        run, prob = run[keep], (prob.take(torch.nonzero(keep).flatten()) if hasattr(prob, "take") else prob)
+        run, prob = run[keep], take(prob, torch.nonzero(keep).flatten())
         x, pr, f, g, pgn = x[keep], pr[keep], f[keep], g[keep], pgn[keep]
         # Bertsekas' projected Newton: variables within eps of a bound that the gradient pushes
         # against are held; Newton on the rest.
@@ -185,7 +180,7 @@ def _newton(problem, p, xi, lo, hi, tol, max_iters, hessian_method):
         sub = prob
         for _ in range(_MAX_HALVINGS):
             a = alpha[pending].reshape(-1, *[1] * (x.dim() - 1))
-            cand = torch.maximum(torch.minimum(x[pending] + a * step[pending], hi), lo)
+            cand = clip(x[pending] + a * step[pending], lo, hi)
             fc = sub.cost(cand, pr[pending])
             decrease = (g[pending] * (cand - x[pending])).flatten(1).sum(1)
             slack = slack_rel * (1.0 + f[pending].abs())  # round-off of f near the optimum
@@ -196,7 +191,7 @@ def _newton(problem, p, xi, lo, hi, tol, max_iters, hessian_method):
             if pending.numel() == 0:
                 break
             alpha[pending] *= 0.5
-            sub = prob.take(pending) if hasattr(prob, "take") else prob
+            sub = take(prob, pending)
         # no decrease left: converged if the projected gradient is down to its round-off floor
         floor = eps_dt * hdiag.flatten(1).abs().amax(1) * (1.0 + x.flatten(1).abs().amax(1))
         floor_all[run] = floor
@@ -233,7 +228,7 @@ def _newton_step(h, x, g, free, lo, hi, rounds: int = 3):
         cross = free & ((cand < lo) | (cand > hi))
         if r == rounds or not bool(cross.any()):
             break
-        fixed = torch.where(cross, torch.maximum(torch.minimum(cand, hi), lo) - x, fixed)
+        fixed = torch.where(cross, clip(cand, lo, hi) - x, fixed)
         hit |= cross
         free = free & ~cross
     step = torch.where(hit, fixed, d)
@@ -267,7 +262,7 @@ def _scipy(problem, p, xi, lo, hi, method, max_iters, options):
     with _one_thread():
         for i in range(b):
             idx = torch.tensor([i], device=xi.device)
-            prob = problem.take(idx) if hasattr(problem, "take") else problem
+            prob = take(problem, idx)
             pi = p[i:i + 1]
 
             def fun(z):
@@ -291,7 +286,7 @@ def _scipy(problem, p, xi, lo, hi, method, max_iters, options):
             else:
                 status.append("failed")
             info["messages"].append(str(res.message))
-    out = torch.maximum(torch.minimum(out, hi), lo)
+    out = clip(out, lo, hi)
     r = _finish(problem, p, out, lo, hi, iters, status, torch.zeros(b, dtype=torch.bool, device=xi.device))
     r.info = info
     return r

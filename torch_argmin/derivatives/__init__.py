@@ -9,6 +9,7 @@ from dataclasses import dataclass
 
 import torch
 
+from .._problem import clip
 from . import dense as _dense
 from . import structured as _structured
 from .linalg import BlockBanded, DenseSymmetric, Factor
@@ -80,7 +81,7 @@ def active_set(xi: torch.Tensor, grad: torch.Tensor, lower: torch.Tensor, upper:
 
 def projected_gradient(xi, grad, lower, upper) -> torch.Tensor:
     """``xi - clip(xi - grad)``: zero exactly at a first-order point of the box problem."""
-    return xi - torch.maximum(torch.minimum(xi - grad, upper), lower)
+    return xi - clip(xi - grad, lower, upper)
 
 
 __all__ = ["gradient", "hessian", "cross_hessian", "cross_jvp", "active_set", "projected_gradient",

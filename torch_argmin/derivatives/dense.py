@@ -25,6 +25,24 @@ def gradient(problem, xi: torch.Tensor, p: torch.Tensor) -> torch.Tensor:
     return g
 
 
+def batched_vjp(out: torch.Tensor, inputs: tuple, vs: torch.Tensor) -> tuple:
+    """``K`` vector-Jacobian products of ``out`` at once: ``vs (K, *out.shape)`` ->
+    one ``(K, *input.shape)`` tensor per input (zeros for an input ``out`` does not use).
+
+    Vectorised over K with ``is_grads_batched``; an op without a batching rule falls back to
+    one product at a time. The graph of ``out`` is kept."""
+    try:
+        grads = torch.autograd.grad(out, inputs, grad_outputs=vs, retain_graph=True,
+                                    is_grads_batched=True, allow_unused=True)
+    except RuntimeError:
+        each = [torch.autograd.grad(out, inputs, grad_outputs=v, retain_graph=True, allow_unused=True)
+                for v in vs]
+        grads = [None if any(e[i] is None for e in each) else torch.stack([e[i] for e in each])
+                 for i in range(len(inputs))]
+    return tuple(torch.zeros(vs.shape[0], *x.shape, dtype=x.dtype, device=x.device) if g is None else g
+                 for g, x in zip(grads, inputs))
+
+
 def _rows(out: torch.Tensor, wrt: torch.Tensor, count: int) -> torch.Tensor:
     """Jacobian rows of ``out (B, count)`` with respect to ``wrt (B, k)``: ``(B, count, k)``."""
     b = out.shape[0]
@@ -32,15 +50,7 @@ def _rows(out: torch.Tensor, wrt: torch.Tensor, count: int) -> torch.Tensor:
     pieces = []
     for start in range(0, count, _CHUNK):
         e = eye[start:start + _CHUNK]
-        v = e[:, None, :].expand(e.shape[0], b, count)
-        try:
-            (rows,) = torch.autograd.grad(out, wrt, grad_outputs=v, retain_graph=True,
-                                          is_grads_batched=True, allow_unused=True)
-        except RuntimeError:  # an op without a batching rule: one row at a time
-            rows = torch.stack([torch.autograd.grad(out, wrt, grad_outputs=vi, retain_graph=True,
-                                                    allow_unused=True)[0] for vi in v])
-        if rows is None:
-            rows = torch.zeros(e.shape[0], *wrt.shape, dtype=out.dtype, device=out.device)
+        (rows,) = batched_vjp(out, (wrt,), e[:, None, :].expand(e.shape[0], b, count))
         pieces.append(rows.transpose(0, 1))
     return torch.cat(pieces, dim=1)
 

@@ -11,6 +11,8 @@ from dataclasses import dataclass
 
 import torch
 
+from .dense import batched_vjp
+from .dense import cross_hessian as _dense_cross_hessian
 from .linalg import BlockBanded
 
 
@@ -36,16 +38,7 @@ def _pose_blocks(problem, xi, p):
         h_pose = None
         if g.requires_grad:
             e = torch.eye(12, dtype=xi.dtype, device=xi.device)[:, None, None, :].expand(12, b, T, 12)
-            try:
-                hp, hr = torch.autograd.grad(g, (pos, rot), grad_outputs=e, is_grads_batched=True,
-                                             allow_unused=True, materialize_grads=True)
-            except RuntimeError:  # an op without a batching rule
-                pieces = [torch.autograd.grad(g, (pos, rot), grad_outputs=ek, retain_graph=True,
-                                              allow_unused=True, materialize_grads=True) for ek in e]
-                hp = torch.stack([x[0] for x in pieces])
-                hr = torch.stack([x[1] for x in pieces])
-            hp = hp if hp.dim() == 4 else hp.expand(12, *pos.shape)  # unused input: zeros
-            hr = hr if hr.dim() == 5 else hr.expand(12, *rot.shape)
+            hp, hr = batched_vjp(g, (pos, rot), e)
             h_pose = torch.cat((hp, hr.reshape(12, b, T, 9)), dim=-1).permute(1, 2, 0, 3)  # (B,T,12,12)
     blocks = exp.contract(gpos.detach(), grot.detach())
     if h_pose is not None:
@@ -75,10 +68,7 @@ def waypoint_blocks(problem, xi: torch.Tensor, p: torch.Tensor, kinematics: str 
         # Because each term depends on one way-point, the product with "e_j at every way-point"
         # returns column j of every block at once.
         e = torch.eye(d, dtype=xi.dtype, device=xi.device)[:, None, None, :].expand(d, b, T, d)
-        try:
-            (cols,) = torch.autograd.grad(g, x, grad_outputs=e, is_grads_batched=True)
-        except RuntimeError:
-            cols = torch.stack([torch.autograd.grad(g, x, grad_outputs=ej, retain_graph=True)[0] for ej in e])
+        (cols,) = batched_vjp(g, (x,), e)
     blocks = cols.permute(1, 2, 3, 0)  # (B, T, d_row, d_col)
     return 0.5 * (blocks + blocks.transpose(-1, -2))
 
@@ -119,19 +109,10 @@ class BlockSparseCross:
 
 
 def cross_hessian(problem, xi: torch.Tensor, p: torch.Tensor) -> BlockSparseCross:
-    """Block-sparse cross-Hessian of a trajectory problem."""
+    """Block-sparse cross-Hessian of a trajectory problem: the m products of the dense path
+    (cheap: only the terms that see ``p`` are in their graph), kept at the way-points where they
+    are non-zero."""
     b, T, d = xi.shape
-    m = p.shape[1]
-    with torch.enable_grad():
-        x = xi.detach().requires_grad_(True)
-        pp = p.detach().requires_grad_(True)
-        (gp,) = torch.autograd.grad(problem.cost(x, pp).sum(), pp, create_graph=True)
-        e = torch.eye(m, dtype=xi.dtype, device=xi.device)[:, None, :].expand(m, b, m)
-        try:
-            (cols,) = torch.autograd.grad(gp, x, grad_outputs=e, is_grads_batched=True, allow_unused=True)
-        except RuntimeError:
-            cols = torch.stack([torch.autograd.grad(gp, x, grad_outputs=ej, retain_graph=True,
-                                                    allow_unused=True)[0] for ej in e])
-    full = cols.permute(1, 2, 3, 0)  # (B, T, d, m)
+    full = _dense_cross_hessian(problem, xi, p).reshape(b, T, d, p.shape[1])
     rows = torch.nonzero(full.abs().amax(dim=(0, 2, 3)) > 0).flatten()
     return BlockSparseCross(rows, full[:, rows].contiguous(), T)

@@ -13,6 +13,7 @@ import math
 import torch
 
 from .. import _checks
+from .._problem import clip
 from .terms import BANDS, JointAnchor, Orientation, Position, Smoothness, degrees
 
 # The authors' published settings (DESIGN section 4).
@@ -33,7 +34,6 @@ class TrajectoryProblem:
     """
 
     param_dim: int = 0
-    _context_names: tuple[str, ...] = ()
 
     def __init__(self, robot, T: int, weights: dict, bounds, roll, pitch, context: dict):
         self.robot = robot
@@ -191,7 +191,7 @@ class TrajectoryProblem:
         return mid.expand(p.shape[0], self.T, self.dof).clone()
 
     def clip(self, xi: torch.Tensor) -> torch.Tensor:
-        return torch.maximum(torch.minimum(xi, self.upper), self.lower)
+        return clip(xi, self.lower, self.upper)
 
 
 def _check_T(T) -> int:
