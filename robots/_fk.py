@@ -9,6 +9,8 @@ order (no custom backward that drops curvature).
 """
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 import torch
 
@@ -22,6 +24,18 @@ def _z_to(a: np.ndarray) -> np.ndarray:
     x /= np.linalg.norm(x)
     y = np.cross(a, x)
     return np.stack([x, y, a], axis=1)
+
+
+@dataclass(frozen=True)
+class FoldedChain:
+    """Folded constants of a serial chain (see :meth:`robots.Robot.folded_chain`): ``k (dof, 3, 3)``,
+    ``u (dof, 3)``, ``w (dof, 3)``, ``tail (4, 4)``, ``revolute`` (dof bools)."""
+
+    k: np.ndarray
+    u: np.ndarray
+    w: np.ndarray
+    tail: np.ndarray
+    revolute: tuple
 
 
 class FastKinematics:
@@ -38,11 +52,22 @@ class FastKinematics:
             ws.append(k @ j.axis if j.kind == "prismatic" else np.zeros(3))
             revolute.append(j.kind == "revolute")
             p_prev = p_j
-        self._np = dict(k=np.stack(ks), u=np.stack(us), w=np.stack(ws),
-                        kf=p_prev.T @ data.tail[:3, :3], uf=p_prev.T @ data.tail[:3, 3])
+        tail = np.eye(4)
+        tail[:3, :3], tail[:3, 3] = p_prev.T @ data.tail[:3, :3], p_prev.T @ data.tail[:3, 3]
+        # the joint axis in the joint's own frame: z for a revolute joint (after P), the URDF's
+        # axis for a prismatic one
+        es = [np.array([0.0, 0.0, 1.0]) if r else j.axis for r, j in zip(revolute, data.joints)]
+        self._np = dict(k=np.stack(ks), u=np.stack(us), w=np.stack(ws), tail=tail, e=np.stack(es),
+                        bottom=np.array([[0.0, 0.0, 0.0, 1.0]]),
+                        rev_float=np.array(revolute, dtype=float))
         self.revolute = tuple(revolute)
+        self.has_prismatic = not all(revolute)
         self.dof = len(revolute)
         self.to(dtype, device)
+
+    def folded(self) -> FoldedChain:
+        n = self._np
+        return FoldedChain(n["k"].copy(), n["u"].copy(), n["w"].copy(), n["tail"].copy(), self.revolute)
 
     def to(self, dtype, device):
         self.dtype, self.device = dtype, torch.device(device)
@@ -55,40 +80,31 @@ class FastKinematics:
 
         With ``frames=True`` also returns the world joint axes ``(N, dof, 3)`` and joint origins
         ``(N, dof, 3)`` that the geometric Jacobian needs.
-        """
-        cos, sin = torch.cos(q), torch.sin(q)
-        n = q.shape[0]
-        v = None  # world rotation in the current joint's P-frame, (N, 3, 3)
-        p = None  # (N, 3)
-        axes, origins = [], []
-        for j in range(self.dof):
-            k, u = self.k[j], self.u[j]
-            if v is None:
-                m = k.expand(n, 3, 3)
-                p = u.expand(n, 3)
-            else:
-                p = p + torch.matmul(v, u)
-                m = torch.matmul(v, k)
-            if self.revolute[j]:
-                c, s = cos[:, j:j + 1], sin[:, j:j + 1]
-                m0, m1 = m[..., 0], m[..., 1]
-                v = torch.stack((c * m0 + s * m1, c * m1 - s * m0, m[..., 2]), dim=-1)
-                if frames:
-                    axes.append(v[..., 2])
-                    origins.append(p)
-            else:
-                axis_world = self.w[j].expand(n, 3) if v is None else torch.matmul(v, self.w[j])
-                p = p + axis_world * q[:, j:j + 1]
-                v = m
-                if frames:
-                    axes.append(axis_world)
-                    origins.append(p)
-        pos = p + torch.matmul(v, self.uf)
-        rot = torch.matmul(v, self.kf)
-        if frames:
-            return pos, rot, torch.stack(axes, dim=1), torch.stack(origins, dim=1)
-        return pos, rot
 
+        Every joint's local transform ``[[K_j Rz(q_j), u_j + w_j q_j], [0, 1]]`` is built for all
+        joints at once; the chain is then one 4x4 product per joint (few, larger tensor
+        operations: at small batches their count is what costs time).
+        """
+        n = q.shape[0]
+        qr = q * self.rev_float if self.has_prismatic else q
+        c, s = torch.cos(qr), torch.sin(qr)
+        zero, one = torch.zeros_like(c), torch.ones_like(c)
+        rz = torch.stack((c, -s, zero, s, c, zero, zero, zero, one), dim=-1).reshape(n, self.dof, 3, 3)
+        rot = torch.matmul(self.k, rz)  # (N, dof, 3, 3)
+        t = self.u + self.w * q[..., None] if self.has_prismatic else self.u.expand(n, self.dof, 3)
+        m = torch.cat((torch.cat((rot, t[..., None]), dim=-1), self.bottom.expand(n, self.dof, 1, 4)), dim=-2)
+        g = m[:, 0]
+        chain = [g]
+        for j in range(1, self.dof):
+            g = torch.matmul(g, m[:, j])
+            chain.append(g)
+        end = torch.matmul(g, self.tail)
+        pos, rot_end = end[:, :3, 3], end[:, :3, :3]
+        if frames:
+            gs = torch.stack(chain, dim=1)  # (N, dof, 4, 4)
+            axes = torch.matmul(gs[..., :3, :3], self.e[..., None]).squeeze(-1)
+            return pos, rot_end, axes, gs[..., :3, 3]
+        return pos, rot_end
 
 def _linear_columns(pos, axes, origins, rev):
     """``dx/dq_j`` for every joint: ``z_j x (x - o_j)`` (revolute) or ``z_j`` (prismatic), ``(N, dof, 3)``."""

@@ -150,6 +150,16 @@ class Robot:
             pos, rot, dpos, drot, axes = _fk.first_order(self._fast, flat)
         return PoseExpansion(self._fast, q.shape[:-1], pos, rot, dpos, drot, axes)
 
+    def folded_chain(self) -> "_fk.FoldedChain":
+        """The chain's constants as the fast kernel uses them (float64 numpy arrays), for
+        building the same kinematics elsewhere (e.g. symbolically, for a CasADi baseline).
+
+        The end-link pose is ``G_0 G_1 ... G_{dof-1} tail`` with the joint transforms
+        ``G_j = [[k_j Rz(q_j), u_j], [0, 1]]`` (revolute) or ``[[k_j, u_j + w_j q_j], [0, 1]]``
+        (prismatic), 4x4 homogeneous, in the root link's frame.
+        """
+        return self._fast.folded()
+
     # -- pytorch-kinematics reference chain ---------------------------------------------------
     @property
     def pk_chain(self):

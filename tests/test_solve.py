@@ -96,7 +96,8 @@ def test_newton_converges(panda, cases, solved, name):
     torch.testing.assert_close(res.cost, prob.cost(res.xi, p), rtol=1e-14, atol=0)
     g = derivatives.gradient(prob, res.xi, p)
     pg = derivatives.projected_gradient(res.xi, g, prob.lower, prob.upper).flatten(1).abs().amax(1)
-    torch.testing.assert_close(res.projected_gradient, pg, rtol=1e-12, atol=1e-15)
+    # the solver's closed-form gradient and autograd's differ by round-off only (|H| |xi| eps)
+    torch.testing.assert_close(res.projected_gradient, pg, rtol=0, atol=1e-12)
     torch.testing.assert_close(res.active, derivatives.active_set(res.xi, g, prob.lower, prob.upper),
                                rtol=0, atol=0)
     assert bool((res.xi >= prob.lower).all() and (res.xi <= prob.upper).all())

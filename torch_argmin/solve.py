@@ -14,13 +14,11 @@ import torch
 
 from . import _checks
 from . import derivatives as D
+from ._newton import newton
 from ._problem import box, clip, take
 
-METHODS = ("newton", "slsqp", "lbfgsb")
+METHODS = ("newton", "ipopt", "slsqp", "lbfgsb")
 STATUSES = ("converged", "max_iters", "line_search_failed", "nonfinite", "failed")
-_ARMIJO = 1e-4
-_MAX_HALVINGS = 30
-_EPS_ACTIVE = 1e-3  # Bertsekas' epsilon cap: variables this close to a bound, pushed outward, are held
 
 
 @dataclass
@@ -80,11 +78,15 @@ def solve(problem, p: torch.Tensor, xi0: torch.Tensor | None = None, method: str
     """Minimise ``problem.cost(xi, p)`` within ``problem.lower/upper`` for every problem of the batch.
 
     p: (B, m); xi0: (B, T, d) start (default ``problem.initial_guess(p)``; clipped into the bounds
-    and reported). ``method``: ``"newton"`` (batched projected Newton with the exact, structured
-    Hessian), ``"slsqp"`` or ``"lbfgsb"`` (SciPy, one problem at a time, exact gradient).
+    and reported). ``method``: ``"newton"`` (batched Newton with exact, structured Hessians and
+    box-QP steps, see :mod:`torch_argmin._newton`), ``"ipopt"`` (IPOPT through CasADi, exact
+    Hessian, warm start; the optional ``baselines`` extra, see :mod:`torch_argmin.ipopt`),
+    ``"slsqp"`` or ``"lbfgsb"`` (SciPy, one problem at a time, exact gradient). For ``"ipopt"``
+    ``options`` are IPOPT options in CasADi's naming (``{"ipopt.tol": 1e-8}``), and
+    ``info["solver_seconds"]`` holds IPOPT's own time per problem.
     ``tol``: tolerance on the infinity norm of the projected gradient (default 1e-8 in float64,
-    1e-3 in float32); the SciPy methods use their own criteria (``options``) and report the
-    projected gradient reached. ``max_iters``: default 100 (Newton), 600 (SciPy).
+    1e-3 in float32); IPOPT and the SciPy methods use their own criteria (``options``) and report
+    the projected gradient reached. ``max_iters``: default 100 (Newton), 3000 (IPOPT), 600 (SciPy).
     """
     _checks.choice("method", method, METHODS)
     _checks.choice("hessian", hessian, ("auto", "structured", "dense"))
@@ -92,7 +94,7 @@ def solve(problem, p: torch.Tensor, xi0: torch.Tensor | None = None, method: str
     if tol is None:
         tol = default_tol(xi0.dtype)
     if max_iters is None:
-        max_iters = 100 if method == "newton" else 600
+        max_iters = {"newton": 100, "ipopt": 3000}.get(method, 600)
     if not (isinstance(max_iters, int) and not isinstance(max_iters, bool) and max_iters >= 0):
         raise ValueError(f"max_iters: expected an int >= 0, got {max_iters!r}")
     if not (isinstance(tol, (int, float)) and tol == tol and tol >= 0):
@@ -105,6 +107,8 @@ def solve(problem, p: torch.Tensor, xi0: torch.Tensor | None = None, method: str
         clipped = (xi != xi0.detach()).flatten(1).any(1)
         if method == "newton":
             res = _newton(problem, p, xi, lo, hi, tol, max_iters, hessian)
+        elif method == "ipopt":
+            res = _ipopt(problem, p, xi, lo, hi, max_iters, options or {})
         else:
             res = _scipy(problem, p, xi, lo, hi, method, max_iters, options or {})
     res.clipped_start = clipped
@@ -123,118 +127,28 @@ def _finish(problem, p, xi, lo, hi, iterations, status, damped):
 
 
 def _newton(problem, p, xi, lo, hi, tol, max_iters, hessian_method):
+    out = newton(problem, p, xi, lo, hi, tol, max_iters, hessian_method)
+    g = out.gradient
+    pg = D.projected_gradient(out.xi, g, lo, hi).flatten(1).abs().amax(1)
+    converged = torch.tensor([s == "converged" for s in out.status], device=xi.device)
+    return SolveResult(out.xi, out.cost, out.iterations, converged, out.status, pg,
+                       D.active_set(out.xi, g, lo, hi), torch.zeros_like(converged), out.damped,
+                       info={"factorisations": out.qp_rounds})
+
+
+def _ipopt(problem, p, xi, lo, hi, max_iters, options):
+    from . import ipopt
+
+    ipopt._context_names(problem)  # a clear error for problems without a CasADi form
+    g = D.gradient(problem, xi, p)
+    with _one_thread():
+        out, iters, status, seconds, messages = ipopt.solve_batch(problem, p, xi, lo, hi, g, max_iters, options)
+    out = clip(out, lo, hi)
     b = xi.shape[0]
-    dev = xi.device
-    status = ["max_iters"] * b
-    iterations = torch.zeros(b, dtype=torch.long, device=dev)
-    damped = torch.zeros(b, dtype=torch.bool, device=dev)
-    run = torch.arange(b, device=dev)
-    eps_dt = torch.finfo(xi.dtype).eps
-    slack_rel = max(1e-13, 10 * eps_dt)
-    # round-off floor of the projected gradient and the cost before the last step, per problem:
-    # a problem whose steps no longer lower the cost beyond round-off, with a projected gradient
-    # within 10x its floor, has converged as far as its dtype allows
-    floor_all = torch.zeros(b, dtype=xi.dtype, device=dev)
-    f_prev = torch.full((b,), float("inf"), dtype=xi.dtype, device=dev)
-    for it in range(max_iters + 1):
-        if run.numel() == 0:
-            break
-        prob = take(problem, run)
-        x, pr = xi[run], p[run]
-        f = prob.cost(x, pr)
-        g = D.gradient(prob, x, pr)
-        pg = D.projected_gradient(x, g, lo, hi)
-        pgn = pg.flatten(1).abs().amax(1)
-        bad = ~(torch.isfinite(f) & torch.isfinite(g).flatten(1).all(1))
-        stalled = (f_prev[run] - f) <= 10 * eps_dt * (1.0 + f.abs())
-        done = ((pgn <= tol) | (stalled & (pgn <= 10 * floor_all[run]))) & ~bad
-        for i in run[bad].tolist():
-            status[i] = "nonfinite"
-        for i in run[done].tolist():
-            status[i] = "converged"
-        keep = ~(bad | done)
-        if it == max_iters or not bool(keep.any()):
-            run = run[keep]
-            break
-        run, prob = run[keep], take(prob, torch.nonzero(keep).flatten())
-        x, pr, f, g, pgn = x[keep], pr[keep], f[keep], g[keep], pgn[keep]
-        # Bertsekas' projected Newton: variables within eps of a bound that the gradient pushes
-        # against are held; Newton on the rest.
-        eps = torch.clamp(pgn, max=_EPS_ACTIVE).reshape(-1, *[1] * (x.dim() - 1))
-        active = ((x <= lo + eps) & (g > 0)) | ((x >= hi - eps) & (g < 0))
-        free = ~active
-        h = D.hessian(prob, x, pr, method=hessian_method)
-        step, fac_damped = _newton_step(h, x, g, free, lo, hi)
-        damped[run] |= fac_damped
-        # held variables move by a diagonally scaled gradient step (Bertsekas' projected Newton
-        # allows any positive diagonal scaling there): -g / H_ii, so that variables merely near a
-        # bound are not stuck with a step 1e6 times too small
-        hdiag = h.diagonal().reshape(x.shape)
-        hdiag = torch.where(hdiag > 0, hdiag, torch.ones_like(hdiag))
-        step = torch.where(active, -g / hdiag, step)
-        # projected backtracking line search, problem by problem until each accepts
-        alpha = torch.ones(run.numel(), dtype=x.dtype, device=dev)
-        accepted = torch.zeros(run.numel(), dtype=torch.bool, device=dev)
-        new_x = x.clone()
-        pending = torch.arange(run.numel(), device=dev)
-        sub = prob
-        for _ in range(_MAX_HALVINGS):
-            a = alpha[pending].reshape(-1, *[1] * (x.dim() - 1))
-            cand = clip(x[pending] + a * step[pending], lo, hi)
-            fc = sub.cost(cand, pr[pending])
-            decrease = (g[pending] * (cand - x[pending])).flatten(1).sum(1)
-            slack = slack_rel * (1.0 + f[pending].abs())  # round-off of f near the optimum
-            ok = torch.isfinite(fc) & (fc <= f[pending] + _ARMIJO * decrease + slack)
-            new_x[pending[ok]] = cand[ok]
-            accepted[pending[ok]] = True
-            pending = pending[~ok]
-            if pending.numel() == 0:
-                break
-            alpha[pending] *= 0.5
-            sub = take(prob, pending)
-        # no decrease left: converged if the projected gradient is down to its round-off floor
-        floor = eps_dt * hdiag.flatten(1).abs().amax(1) * (1.0 + x.flatten(1).abs().amax(1))
-        floor_all[run] = floor
-        f_prev[run] = f
-        for j in torch.nonzero(~accepted).flatten().tolist():
-            status[int(run[j])] = "converged" if float(pgn[j]) <= float(floor[j]) else "line_search_failed"
-        xi[run] = new_x
-        iterations[run] += accepted.long()
-        run = run[accepted]
-    return _finish(problem, p, xi, lo, hi, iterations, status, damped)
-
-
-def _newton_step(h, x, g, free, lo, hi, rounds: int = 3):
-    """Newton step on the free variables that stops exactly at the bounds it would cross.
-
-    A free variable whose full step leaves the box is fixed *at* that bound and the step of the
-    others is recomputed with its displacement known (``H_FF d_F = -(g_F + H_FR delta_R)``), so
-    that the step stays consistent through the strong smoothness coupling (clipping it instead
-    leaves the other variables answering a move that did not happen, and the line search then
-    accepts only tiny steps). Returns the step ``(B, *S)`` and which problems needed damping."""
-    b = x.shape[0]
-    plain = None
-    fixed = torch.zeros_like(x)  # displacement of the variables fixed at a bound
-    hit = torch.zeros_like(free)
-    damped = torch.zeros(b, dtype=torch.bool, device=x.device)
-    for r in range(rounds + 1):
-        fac = h.factor(free.flatten(1))
-        damped |= fac.damped
-        rhs = g.flatten(1) + (h.matvec(fixed.flatten(1)) if r else 0.0)
-        d = -fac.solve(rhs).reshape(x.shape)
-        if plain is None:
-            plain = d
-        cand = x + d
-        cross = free & ((cand < lo) | (cand > hi))
-        if r == rounds or not bool(cross.any()):
-            break
-        fixed = torch.where(cross, clip(cand, lo, hi) - x, fixed)
-        hit |= cross
-        free = free & ~cross
-    step = torch.where(hit, fixed, d)
-    # keep the bound-stopped step only where it is a descent direction
-    descent = (g * step).flatten(1).sum(1) < 0
-    return torch.where(descent.reshape(-1, *[1] * (x.dim() - 1)), step, plain), damped
+    r = _finish(problem, p, out, lo, hi, torch.tensor(iters, dtype=torch.long, device=xi.device), status,
+                torch.zeros(b, dtype=torch.bool, device=xi.device))
+    r.info = {"solver_seconds": seconds, "messages": messages}
+    return r
 
 
 @contextlib.contextmanager

@@ -55,6 +55,16 @@ def hessian(problem, xi: torch.Tensor, p: torch.Tensor, method: str = "auto"):
     return DenseSymmetric(_dense.hessian(problem, xi, p))
 
 
+def evaluate(problem, xi: torch.Tensor, p: torch.Tensor, method: str = "auto"):
+    """Cost ``(B,)``, gradient (shape of ``xi``) and Hessian (as :func:`hessian`) at once.
+
+    Trajectory problems with closed-form derivatives take one kinematics pass and no autograd
+    (:func:`torch_argmin.derivatives.structured.evaluate`); other problems get autograd."""
+    if _use_structured(problem, method) and _structured.closed_form(problem):
+        return _structured.evaluate(problem, xi, p)
+    return problem.cost(xi, p), gradient(problem, xi, p), hessian(problem, xi, p, method)
+
+
 def cross_hessian(problem, xi: torch.Tensor, p: torch.Tensor, method: str = "auto"):
     """``C = d2f/(dxi dp)``: a :class:`BlockSparseCross` or :class:`DenseCross` ``(B, n, m)``."""
     if _use_structured(problem, method):
@@ -84,5 +94,5 @@ def projected_gradient(xi, grad, lower, upper) -> torch.Tensor:
     return xi - clip(xi - grad, lower, upper)
 
 
-__all__ = ["gradient", "hessian", "cross_hessian", "cross_jvp", "active_set", "projected_gradient",
+__all__ = ["evaluate", "gradient", "hessian", "cross_hessian", "cross_jvp", "active_set", "projected_gradient",
            "BlockBanded", "DenseSymmetric", "BlockSparseCross", "DenseCross", "Factor"]

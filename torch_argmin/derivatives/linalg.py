@@ -7,8 +7,10 @@ per problem, the damping it needed, so nothing is damped silently.
 """
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
+import numpy as np
 import torch
 
 _DAMPING_START = 1e-10  # relative to 1 + max |diag|
@@ -49,14 +51,15 @@ def _select(payload, rows):
 
 
 def _damped_retry(diag_scale: torch.Tensor, attempt, first=None,
-                  fixed: torch.Tensor | None = None):
+                  fixed: torch.Tensor | None = None, start: torch.Tensor | None = None):
     """Run ``attempt(index, damping) -> (payload, ok)`` on the problems ``index``.
 
     First undamped; where that fails and a safe damping ``first`` is known (a ``(B,)`` tensor, or
     a function of the failed indices, so that it is computed only when needed), the ladder
     ``first * _LADDER`` is tried in one batched attempt and the least damping that works is kept
     (over-damping slows Newton down); what still fails gets geometrically growing damping.
-    With ``fixed (B,)`` only that damping is tried.
+    With ``fixed (B,)`` only that damping is tried; with ``start (B,)`` the first attempt uses
+    that damping instead of none, and later ones at least 10 times it.
     Returns the damping per problem ``(B,)``, ok ``(B,)``, and (index, payload, ok) pieces."""
     b = diag_scale.shape[0]
     dev = diag_scale.device
@@ -64,9 +67,10 @@ def _damped_retry(diag_scale: torch.Tensor, attempt, first=None,
         idx = torch.arange(b, device=dev)
         payload, ok = attempt(idx, fixed.to(diag_scale))
         return fixed.to(diag_scale), ok, [(idx, payload, ok)]
-    damping = torch.zeros(b, dtype=diag_scale.dtype, device=dev)
+    damping = torch.zeros(b, dtype=diag_scale.dtype, device=dev) if start is None else start.to(diag_scale).clone()
     todo = torch.arange(b, device=dev)
     payload, ok = attempt(todo, damping)
+    least = 10.0 * damping  # what a retry must exceed
     pieces = [(todo, payload, ok)]
     todo = todo[~ok]
     safe = torch.zeros_like(diag_scale)  # the safe damping, computed only where it is needed
@@ -74,7 +78,7 @@ def _damped_retry(diag_scale: torch.Tensor, attempt, first=None,
         safe[todo] = first(todo) if callable(first) else first[todo]
         levels = torch.tensor(_LADDER, dtype=diag_scale.dtype, device=dev)
         floor = _DAMPING_START * diag_scale[todo]
-        lam = torch.maximum(safe[todo][None, :] * levels[:, None], floor[None, :])  # (L, F)
+        lam = torch.maximum(safe[todo][None, :] * levels[:, None], torch.maximum(floor, least[todo])[None, :])
         payload_l, ok_l = attempt(todo.repeat(len(_LADDER)), lam.reshape(-1))
         ok_l = ok_l.reshape(len(_LADDER), -1)
         pick = torch.where(ok_l.any(0), ok_l.float().argmax(0), torch.full_like(todo, len(_LADDER) - 1))
@@ -84,7 +88,7 @@ def _damped_retry(diag_scale: torch.Tensor, attempt, first=None,
         pieces.append((todo, _select(payload_l, pick * todo.numel() + cols), ok))
         damping[todo] = torch.where(ok, lam_pick, damping[todo])
         todo = todo[~ok]
-    base = torch.maximum(safe, _DAMPING_START * diag_scale)
+    base = torch.maximum(torch.maximum(safe, _DAMPING_START * diag_scale), least)
     for i in range(_DAMPING_TRIES):
         if todo.numel() == 0:
             break
@@ -115,8 +119,18 @@ class DenseSymmetric:
         """``x (B, n)`` -> ``(B, n)``."""
         return (self.matrix @ x.unsqueeze(-1)).squeeze(-1)
 
-    def factor(self, free: torch.Tensor | None = None, damping: torch.Tensor | None = None) -> Factor:
-        """``free (B, n)`` bool or None (all free); ``damping (B,)``: use exactly this damping."""
+    def take(self, rows: torch.Tensor) -> "DenseSymmetric":
+        """The problems ``rows`` of the batch."""
+        return DenseSymmetric(self.matrix[rows])
+
+    def assign(self, rows: torch.Tensor, other: "DenseSymmetric") -> None:
+        """Overwrite the problems ``rows`` with those of ``other`` (in place)."""
+        self.matrix[rows] = other.matrix
+
+    def factor(self, free: torch.Tensor | None = None, damping: torch.Tensor | None = None,
+               start: torch.Tensor | None = None) -> Factor:
+        """``free (B, n)`` bool or None (all free); ``damping (B,)``: use exactly this damping;
+        ``start (B,)``: the least damping to try first (more where it fails)."""
         a = self.matrix
         b, n = a.shape[0], a.shape[-1]
         if free is not None:
@@ -130,14 +144,9 @@ class DenseSymmetric:
             return chol, info == 0
 
 
-        guess = None
-        if damping is None:
-            chol0, info = torch.linalg.cholesky_ex(a)
-            if bool((info == 0).all()):
-                return self._factor_from(chol0, torch.zeros_like(scale), info == 0, free)
-            # the least eigenvalue says how much damping makes the matrix positive definite
-            guess = _SAFETY * (-torch.linalg.eigvalsh(a)[:, 0]).clamp(min=0.0)
-        damping, ok, pieces = _damped_retry(scale, attempt, guess, fixed=damping)
+        # the least eigenvalue says how much damping makes the matrix positive definite
+        guess = lambda idx: _SAFETY * (-torch.linalg.eigvalsh(a[idx])[:, 0]).clamp(min=0.0)
+        damping, ok, pieces = _damped_retry(scale, attempt, guess, fixed=damping, start=start)
         chol = torch.zeros_like(a)
         for idx, c, good in pieces:
             chol[idx[good]] = c[good]
@@ -156,6 +165,31 @@ class DenseSymmetric:
         return Factor(damping, ok, solve)
 
 
+@functools.lru_cache(maxsize=32)
+def _band_layout(T: int, d: int, W: int):
+    """Index maps from the way-point blocks ``(T, W, d, d)`` (block ``[t, L]`` couples way-point
+    ``t`` with ``t - L``) into LAPACK's lower band storage ``ab (kd + 1, n)``, ``ab[i - j, j] =
+    A[i, j]``, ``kd = W d - 1``: source and destination flat indices, and the row and column of
+    every destination entry."""
+    t, L, a, b = np.meshgrid(np.arange(T), np.arange(W), np.arange(d), np.arange(d), indexing="ij")
+    keep = (t >= L) & ((L > 0) | (a >= b))
+    t, L, a, b = t[keep], L[keep], a[keep], b[keep]
+    n = T * d
+    col = (t - L) * d + b
+    row = t * d + a
+    src = ((t * W + L) * d + a) * d + b
+    dst = (row - col) * n + col
+    return tuple(torch.as_tensor(x, dtype=torch.long) for x in (src, dst, row, col))
+
+
+def dense_band(band: torch.Tensor) -> torch.Tensor:
+    """The symmetric ``T x T`` matrix of the lower band ``(T, W)``, ``band[t, k] = Q[t, t-k]``."""
+    q = torch.diag(band[:, 0])
+    for k in range(1, band.shape[1]):
+        q = q + torch.diag(band[k:, k], -k) + torch.diag(band[k:, k], k)
+    return q
+
+
 class BlockBanded:
     """``kron(Q, I_d) + blockdiag(D_1 .. D_T)`` for ``T`` way-points of ``d`` variables.
 
@@ -165,9 +199,10 @@ class BlockBanded:
     :meth:`to_dense`.
     """
 
-    def __init__(self, band: torch.Tensor, blocks: torch.Tensor):
+    def __init__(self, band: torch.Tensor, blocks: torch.Tensor, q: torch.Tensor | None = None):
         self.band = band.to(dtype=blocks.dtype, device=blocks.device)
         self.blocks = blocks
+        self._q = q  # the dense T x T matrix Q (built on first use when not given)
         self.B, self.T, self.d = blocks.shape[0], blocks.shape[1], blocks.shape[2]
         self.W = band.shape[1]
         # way-points per super-block of the factorisation: >= W - 1 keeps it block tridiagonal;
@@ -196,14 +231,17 @@ class BlockBanded:
             dense[:, t * d:(t + 1) * d, t * d:(t + 1) * d] += self.blocks[:, t]
         return dense
 
+    @property
+    def q(self) -> torch.Tensor:
+        """The dense ``T x T`` matrix ``Q`` (small: T^2 numbers)."""
+        if self._q is None:
+            self._q = dense_band(self.band)
+        return self._q.to(dtype=self.blocks.dtype, device=self.blocks.device)
+
     def matvec(self, x: torch.Tensor) -> torch.Tensor:
         """``x (B, n)`` -> ``(B, n)``."""
         xt = x.reshape(self.B, self.T, self.d)
-        y = torch.einsum("btij,btj->bti", self.blocks, xt) + self.band[:, 0, None] * xt
-        for k in range(1, self.W):
-            c = self.band[k:, k, None]
-            y[:, k:] += c * xt[:, :-k]
-            y[:, :-k] += c * xt[:, k:]
+        y = (self.blocks @ xt[..., None]).squeeze(-1) + self.q @ xt
         return y.reshape(self.B, self.n)
 
     def _superblocks(self, free, idx, lam):
@@ -245,7 +283,105 @@ class BlockBanded:
         dia = dia + torch.diag_embed(1.0 - fr.reshape(-1, S, g * d) + lam[:, None, None])
         return dia, sub.reshape(-1, S, g * d, g * d)
 
-    def factor(self, free: torch.Tensor | None = None, damping: torch.Tensor | None = None) -> Factor:
+    def take(self, rows: torch.Tensor) -> "BlockBanded":
+        """The problems ``rows`` of the batch."""
+        return BlockBanded(self.band, self.blocks[rows], self._q)
+
+    def assign(self, rows: torch.Tensor, other: "BlockBanded") -> None:
+        """Overwrite the problems ``rows`` with those of ``other`` (same band; in place)."""
+        self.blocks[rows] = other.blocks
+
+    def lapack_band(self, free: torch.Tensor | None = None) -> torch.Tensor:
+        """The free-restricted matrix in LAPACK's lower band storage, float64 on the CPU:
+        ``(B, W d, n)``; fixed variables get an identity row and column."""
+        T, d, W = self.T, self.d, self.W
+        src, dst, row, col = _band_layout(T, d, W)
+        eye = torch.eye(d, dtype=torch.float64)
+        bb = (self.band.detach().to("cpu", torch.float64)[:, :, None, None] * eye).expand(self.B, T, W, d, d).clone()
+        bb[:, :, 0] += self.blocks.detach().to("cpu", torch.float64)
+        n = self.n
+        ab = torch.zeros(self.B, W * d * n, dtype=torch.float64)
+        vals = bb.reshape(self.B, -1)[:, src]
+        if free is not None:
+            f = free.reshape(self.B, n).to("cpu", torch.float64)
+            vals = vals * f[:, row] * f[:, col]
+        ab[:, dst] = vals
+        ab = ab.reshape(self.B, W * d, n)
+        if free is not None:
+            ab[:, 0] += 1.0 - f
+        return ab
+
+    def factor(self, free: torch.Tensor | None = None, damping: torch.Tensor | None = None,
+               route: str = "auto", start: torch.Tensor | None = None) -> Factor:
+        """Cholesky of the free-restricted matrix; ``free (B, n)`` bool.
+
+        ``route="lapack"`` (the default on the CPU): LAPACK's banded Cholesky (``dpbtrf``) problem
+        by problem, in float64; ``"blocks"`` (the default elsewhere): a batched block-tridiagonal
+        Cholesky in torch. Where plain Cholesky fails the matrix is damped (``H_FF + lambda I``)
+        and the factor says so; ``damping (B,)`` forces a given damping instead; ``start (B,)`` is
+        the least damping to try first."""
+        if route not in ("auto", "lapack", "blocks"):
+            raise ValueError(f"route: expected 'auto', 'lapack' or 'blocks', got {route!r}")
+        if route == "lapack" or (route == "auto" and self.blocks.device.type == "cpu"):
+            return self._factor_lapack(free, damping, start)
+        return self._factor_blocks(free, damping, start)
+
+    def _damping_guess(self, idx):
+        # kron(Q, I_d) is positive semi-definite for the trajectory problems (Gram matrices of
+        # differences, anchors), so H + lambda I is positive definite once lambda exceeds minus the
+        # least eigenvalue of the way-point blocks: a safe damping to start the ladder from.
+        blocks = torch.nan_to_num(self.blocks[idx], nan=0.0, posinf=0.0, neginf=0.0)
+        return _SAFETY * (-torch.linalg.eigvalsh(blocks).amin(dim=(1, 2))).clamp(min=0.0)
+
+    def _factor_lapack(self, free, damping, start=None) -> Factor:
+        from scipy.linalg import lapack
+
+        ab = self.lapack_band(free)
+        abn = ab.numpy()
+        scale = 1.0 + ab[:, 0].abs().amax(1)
+
+        def attempt(idx, lam):
+            ok = torch.zeros(idx.numel(), dtype=torch.bool)
+            out = np.empty((idx.numel(),) + abn.shape[1:])
+            lam_np = lam.detach().to("cpu", torch.float64).numpy()
+            for k, i in enumerate(idx.tolist()):
+                a = abn[i]
+                if lam_np[k]:
+                    a = a.copy()
+                    a[0] += lam_np[k]
+                out[k], info = lapack.dpbtrf(a, lower=1)
+                ok[k] = info == 0
+            return torch.from_numpy(out), ok
+
+        dev = self.blocks.device
+        guess = lambda idx: self._damping_guess(idx.to(dev)).to("cpu", torch.float64)
+        damping, ok, pieces = _damped_retry(scale, attempt, guess,
+                                            fixed=None if damping is None else damping.to("cpu", torch.float64),
+                                            start=None if start is None else start.to("cpu", torch.float64))
+        if len(pieces) == 1:
+            chol = pieces[0][1].numpy()
+        else:
+            chol = np.zeros_like(abn)
+            for idx, c, good in pieces:
+                chol[idx[good].numpy()] = c[good].numpy()
+        ok_np = ok.numpy()
+        mask = None if free is None else free.reshape(self.B, self.n).to("cpu", torch.float64).numpy()
+        dt, n = self.blocks.dtype, self.n
+
+        def solve(rhs):  # (B, n, k)
+            r = rhs.detach().to("cpu", torch.float64).numpy()
+            out = np.zeros_like(r)
+            for i in range(self.B):
+                if ok_np[i]:
+                    ri = r[i] if mask is None else r[i] * mask[i][:, None]
+                    x, _ = lapack.dpbtrs(chol[i], ri, lower=1)
+                    out[i] = x if mask is None else x * mask[i][:, None]
+            return torch.from_numpy(out).to(dtype=dt, device=rhs.device)
+
+        return Factor(damping.to(dtype=dt, device=dev), ok.to(dev), solve)
+
+    def _factor_blocks(self, free: torch.Tensor | None = None, damping: torch.Tensor | None = None,
+                       start: torch.Tensor | None = None) -> Factor:
         """Batched block-banded Cholesky of the free-restricted matrix; ``free (B, n)`` bool.
 
         Way-points are grouped into super-blocks of ``group`` (>= W - 1) so that the matrix is
@@ -286,14 +422,7 @@ class BlockBanded:
                                                         upper=False).transpose(1, 2)
             return (torch.stack(ls, 1), torch.stack(offs, 1)), ok
 
-        # kron(Q, I_d) is positive semi-definite for the trajectory problems (Gram matrices of
-        # differences, anchors), so H + lambda I is positive definite once lambda exceeds minus the
-        # least eigenvalue of the way-point blocks: a safe damping to start the ladder from.
-        def guess(idx):
-            blocks = torch.nan_to_num(self.blocks[idx], nan=0.0, posinf=0.0, neginf=0.0)
-            return _SAFETY * (-torch.linalg.eigvalsh(blocks).amin(dim=(1, 2))).clamp(min=0.0)
-
-        damping, ok, pieces = _damped_retry(scale, attempt, guess, fixed=damping)
+        damping, ok, pieces = _damped_retry(scale, attempt, self._damping_guess, fixed=damping, start=start)
         if len(pieces) == 1:
             ldiag, loff = pieces[0][1]
         else:

@@ -13,7 +13,47 @@ import torch
 
 from .dense import batched_vjp
 from .dense import cross_hessian as _dense_cross_hessian
-from .linalg import BlockBanded
+from .linalg import BlockBanded, dense_band
+
+
+def closed_form(problem) -> bool:
+    """Whether the problem and its robot give closed-form derivatives (``joint_derivatives``,
+    ``pose_derivatives``, ``robot.fk_second_order``): one kinematics pass, no autograd."""
+    return (supports(problem) and hasattr(problem, "pose_derivatives")
+            and hasattr(problem, "joint_derivatives") and hasattr(problem.robot, "fk_second_order"))
+
+
+def evaluate(problem, xi: torch.Tensor, p: torch.Tensor):
+    """Cost ``(B,)``, gradient ``(B, T, d)`` and Hessian (:class:`BlockBanded`) of a trajectory
+    problem in one kinematics pass, from closed-form derivatives (see :func:`closed_form`).
+
+    gradient = joint gradient + ``J_x^T g_x + dR^T g_R``; blocks = ``sum_k g_k d2 pose_k``
+    (analytic second-order kinematics) + ``c_t J_x^T J_x`` + ``J_u^T H_u J_u`` with ``u`` the
+    rotation's last row."""
+    exp = problem.robot.fk_second_order(xi)
+    pd = problem.pose_derivatives(exp.position, exp.rotation, p)
+    jv, jg = problem.joint_derivatives(xi, p)
+    cost = jv + pd.value
+    dpos, drot = exp.dposition, exp.drotation  # (B, T, 3, d), (B, T, 3, 3, d)
+    grad = (jg + (dpos * pd.grad_position[..., None]).sum(-2)
+            + (drot * pd.grad_rotation[..., None]).sum((-3, -2)))
+    ju = drot[:, :, 2]  # (B, T, 3, d)
+    blocks = exp.contract(pd.grad_position, pd.grad_rotation)
+    blocks = blocks + pd.curvature_position[..., None, None] * (dpos.transpose(-1, -2) @ dpos)
+    blocks = blocks + ju.transpose(-1, -2) @ (pd.hess_rotation_row @ ju)
+    band, q = _band(problem)
+    return cost, grad, BlockBanded(band, blocks, q)
+
+
+def _band(problem):
+    """``problem.band()`` and its dense ``Q``, cached on the problem for its current weights."""
+    key = tuple(float(w) for w in getattr(problem, "weights", {}).values()) + (problem.T,)
+    cached = getattr(problem, "_band_cache", None)
+    if cached is None or cached[0] != key:
+        band = problem.band()
+        cached = (key, band, dense_band(band).to(device=problem.device, dtype=problem.dtype))
+        problem._band_cache = cached
+    return cached[1], cached[2]
 
 
 def supports(problem) -> bool:

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import copy
 import math
+from dataclasses import dataclass
 
 import torch
 
@@ -26,11 +27,32 @@ PAPER_PANDA_LOWER_DEG = (-165.0, -100.0, -165.0, -165.0, -165.0, -1.0, -165.0)
 PAPER_PANDA_UPPER_DEG = (165.0, 101.0, 165.0, 1.0, 165.0, 214.0, 165.0)
 
 
+@dataclass
+class PoseDerivatives:
+    """Closed-form derivatives of the way-point terms in every way-point's end-effector pose.
+
+    value ``(B,)``; grad_position ``(B, T, 3)``; grad_rotation ``(B, T, 3, 3)`` (only the last row
+    is non-zero for the roll/pitch terms); curvature_position ``(B, T)``: the Hessian in a
+    way-point's position is ``curvature_position[b, t] * I_3``; hess_rotation_row ``(B, T, 3, 3)``:
+    the Hessian in the rotation's last row. No cross terms between position and rotation.
+    """
+
+    value: torch.Tensor
+    grad_position: torch.Tensor
+    grad_rotation: torch.Tensor
+    curvature_position: torch.Tensor
+    hess_rotation_row: torch.Tensor
+
+
 class TrajectoryProblem:
     """Base of the trajectory problems. Subclasses define the terms and the forward roll.
 
     Attributes: ``robot``, ``T``, ``dof`` (= d), ``param_dim`` (= m), ``lower``/``upper (T, d)``,
     ``weights`` (name -> 0-dim tensor), ``roll``/``pitch`` targets (0-dim tensors, radians).
+
+    The paper's problems also give their derivatives in closed form, which the solver's fast path
+    uses (a subclass without them gets autograd): ``joint_derivatives(xi, p) -> (value (B,),
+    gradient (B, T, d))`` and ``pose_derivatives(position, rotation, p) -> PoseDerivatives``.
     """
 
     param_dim: int = 0
@@ -158,6 +180,30 @@ class TrajectoryProblem:
         pose = self.robot.fk(xi)
         return self.pose_terms(pose.position, pose.rotation, p)
 
+    def _pose_derivatives(self, position, rotation, positions) -> PoseDerivatives:
+        """Orientation at every way-point plus ``positions``: ``[(Position term, target (B|1, 3))]``."""
+        value, g_row, h_row = self._orient.derivatives(rotation)
+        value = value.sum(-1)
+        b, T = rotation.shape[0], rotation.shape[1]
+        g_pos = torch.zeros_like(position).expand(b, T, 3).clone()
+        curv = torch.zeros(b, T, dtype=position.dtype, device=position.device)
+        for term, target in positions:
+            v, g, c = term.derivatives(position, target)
+            value = value + v
+            g_pos[:, term.waypoint] += g
+            curv[:, term.waypoint] += c
+        g_rot = torch.nn.functional.pad(g_row[..., None, :], (0, 0, 2, 0))
+        return PoseDerivatives(value, g_pos, g_rot, curv, h_row)
+
+    def _joint_derivatives(self, xi, anchors):
+        """Smoothness plus ``anchors``: ``[(JointAnchor term, target (B|1, d))]``."""
+        value, grad = self._smooth.value_and_gradient(xi)
+        for term, target in anchors:
+            v, g = term.value_and_gradient(xi, target)
+            value = value + v
+            grad[:, term.waypoint] += g
+        return value, grad
+
     def pose_cost(self, position, rotation, p) -> torch.Tensor:
         return sum(self.pose_terms(position, rotation, p).values())
 
@@ -240,6 +286,13 @@ class FinalConfiguration(TrajectoryProblem):
     def pose_terms(self, pos, rot, p):
         return {"orientation": self._orient.per_waypoint(rot).sum(-1)}
 
+    def joint_derivatives(self, xi, p):
+        d = self.dof
+        return self._joint_derivatives(xi, [(self._start, p[:, :d]), (self._goal, p[:, d:])])
+
+    def pose_derivatives(self, position, rotation, p):
+        return self._pose_derivatives(position, rotation, [])
+
     def band(self):
         return self._smooth.band(self.T) + self._start.band(self.T) + self._goal.band(self.T)
 
@@ -286,6 +339,13 @@ class ViaPoint(TrajectoryProblem):
         return {"orientation": self._orient.per_waypoint(rot).sum(-1),
                 "goal": self._goal.value(pos, self.context["x_goal"]), "via": self._via.value(pos, p)}
 
+    def joint_derivatives(self, xi, p):
+        return self._joint_derivatives(xi, [(self._start, self.context["q_start"])])
+
+    def pose_derivatives(self, position, rotation, p):
+        return self._pose_derivatives(position, rotation, [(self._goal, self.context["x_goal"]),
+                                                           (self._via, p)])
+
     def band(self):
         return self._smooth.band(self.T) + self._start.band(self.T)
 
@@ -326,6 +386,13 @@ class FinalPosition(TrajectoryProblem):
         return {"orientation": self._orient.per_waypoint(rot).sum(-1),
                 "goal": self._goal.value(pos, p), "start": self._first.value(pos, self.context["x_start"])}
 
+    def joint_derivatives(self, xi, p):
+        return self._joint_derivatives(xi, [])
+
+    def pose_derivatives(self, position, rotation, p):
+        return self._pose_derivatives(position, rotation, [(self._goal, p),
+                                                           (self._first, self.context["x_start"])])
+
     def band(self):
         return self._smooth.band(self.T)
 
@@ -333,4 +400,4 @@ class FinalPosition(TrajectoryProblem):
         return self.robot.fk(xi[:, -1]).position
 
 
-__all__ = ["TrajectoryProblem", "FinalConfiguration", "ViaPoint", "FinalPosition", "BANDS"]
+__all__ = ["TrajectoryProblem", "PoseDerivatives", "FinalConfiguration", "ViaPoint", "FinalPosition", "BANDS"]

@@ -8,6 +8,7 @@ Weights are tensors and may require grad.
 """
 from __future__ import annotations
 
+import functools
 import math
 
 import torch
@@ -23,8 +24,15 @@ def _diff(xi: torch.Tensor, order: int) -> torch.Tensor:
     return xi
 
 
+def _diff_transpose(r: torch.Tensor) -> torch.Tensor:
+    """``D_1^T r`` for first differences along time: ``(B, L, d)`` -> ``(B, L + 1, d)``."""
+    return torch.nn.functional.pad(r, (0, 0, 1, 0)) - torch.nn.functional.pad(r, (0, 0, 0, 1))
+
+
+@functools.lru_cache(maxsize=64)
 def _difference_gram(T: int, order: int) -> torch.Tensor:
-    """``D^T D`` for the ``order``-th difference matrix ``D`` of length ``T`` (float64)."""
+    """``D^T D`` for the ``order``-th difference matrix ``D`` of length ``T`` (float64; cached,
+    not to be modified)."""
     d = torch.eye(T, dtype=torch.float64)
     for _ in range(order):
         d = d[1:] - d[:-1]
@@ -51,6 +59,20 @@ class Smoothness:
         """``xi (B, T, d)`` -> ``(B,)``."""
         return sum(r * _diff(xi, k + 1).square().sum(dim=(1, 2)) for k, r in enumerate(self.rho))
 
+    def value_and_gradient(self, xi: torch.Tensor):
+        """``xi (B, T, d)`` -> value ``(B,)`` and gradient ``(B, T, d)``, in closed form.
+
+        With ``r_k = D_k xi`` the k-th differences, the gradient is ``sum_k 2 rho_k D_k^T r_k``,
+        evaluated from the highest order down (``D_k^T = D_1^T D_{k-1}^T``)."""
+        r1 = _diff(xi, 1)
+        r2 = r1[:, 1:] - r1[:, :-1]
+        r3 = r2[:, 1:] - r2[:, :-1]
+        rv, ra, rj = self.rho
+        value = rv * r1.square().sum(dim=(1, 2)) + ra * r2.square().sum(dim=(1, 2)) + rj * r3.square().sum(dim=(1, 2))
+        g = _diff_transpose(2.0 * rj * r3) + 2.0 * ra * r2
+        g = _diff_transpose(g) + 2.0 * rv * r1
+        return value, _diff_transpose(g)
+
     def band(self, T: int) -> torch.Tensor:
         """Lower band ``(T, 4)`` of the Hessian's ``Q`` (float64, detached)."""
         q = sum(2.0 * float(r.detach()) * _difference_gram(T, k + 1) for k, r in enumerate(self.rho))
@@ -66,6 +88,11 @@ class JointAnchor:
     def value(self, xi: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
         """``xi (B, T, d)``, ``target (B, d)`` -> ``(B,)``."""
         return self.rho * (xi[:, self.waypoint] - target).square().sum(-1)
+
+    def value_and_gradient(self, xi: torch.Tensor, target: torch.Tensor):
+        """Value ``(B,)`` and the gradient at the anchored way-point ``(B, d)`` (zero elsewhere)."""
+        r = xi[:, self.waypoint] - target
+        return self.rho * r.square().sum(-1), 2.0 * self.rho * r
 
     def band(self, T: int) -> torch.Tensor:
         band = torch.zeros(T, BANDS, dtype=torch.float64)
@@ -86,6 +113,39 @@ class Orientation:
         rpy = roll_pitch_yaw(rotation)
         return self.rho * ((rpy[..., 0] - self.roll).square() + (rpy[..., 1] - self.pitch).square())
 
+    def derivatives(self, rotation: torch.Tensor):
+        """Closed-form value and derivatives in the rotation's last row ``u = (R31, R32, R33)``.
+
+        ``rotation (B, T, 3, 3)`` -> value ``(B, T)``, gradient ``(B, T, 3)`` and Hessian
+        ``(B, T, 3, 3)`` in ``u``. roll = atan2(R32, R33) and pitch = -asin(R31) depend on ``u``
+        only; on rotation matrices ``1 - R31^2 = R32^2 + R33^2 = s^2``, which the formulas use
+        (so that, composed with a rotation ``R(q)``, they give the exact joint-space derivatives
+        of :meth:`per_waypoint`). At the singularity ``s = 0`` the derivatives are set to zero,
+        as :func:`roll_pitch_yaw` sets its roll gradient there.
+        """
+        a, b, c = rotation[..., 2, 0], rotation[..., 2, 1], rotation[..., 2, 2]
+        s2 = b * b + c * c
+        ok = s2 > 0
+        s2 = torch.where(ok, s2, torch.ones_like(s2))
+        s = torch.sqrt(s2)
+        er = torch.where(ok, torch.atan2(b, c), torch.zeros_like(b)) - self.roll
+        ep = -torch.atan2(a, s) - self.pitch
+        value = self.rho * (er.square() + ep.square())
+        zero = torch.zeros_like(a)
+        okf = ok.to(a.dtype)
+        p_a = -okf / s  # d pitch / d R31
+        r_b, r_c = okf * c / s2, -okf * b / s2  # d roll / d R32, d R33
+        s4 = s2 * s2
+        p_aa = -okf * a / (s2 * s)
+        r_bb, r_cc, r_bc = -2.0 * okf * b * c / s4, 2.0 * okf * b * c / s4, okf * (b * b - c * c) / s4
+        two = 2.0 * self.rho
+        grad = two * torch.stack((ep * p_a, er * r_b, er * r_c), dim=-1)
+        hess = two * torch.stack((
+            torch.stack((p_a * p_a + ep * p_aa, zero, zero), -1),
+            torch.stack((zero, r_b * r_b + er * r_bb, r_b * r_c + er * r_bc), -1),
+            torch.stack((zero, r_b * r_c + er * r_bc, r_c * r_c + er * r_cc), -1)), dim=-2)
+        return value, grad, hess
+
 
 class Position:
     """``rho |x(q_t) - target|^2`` for one way-point ``t``."""
@@ -96,6 +156,12 @@ class Position:
     def value(self, position: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
         """``position (B, T, 3)`` of every way-point, ``target (B, 3)`` -> ``(B,)``."""
         return self.rho * (position[:, self.waypoint] - target).square().sum(-1)
+
+    def derivatives(self, position: torch.Tensor, target: torch.Tensor):
+        """Value ``(B,)``, gradient in the way-point's position ``(B, 3)`` and its (isotropic)
+        curvature ``2 rho`` (the Hessian in the position is ``2 rho I_3``)."""
+        r = position[:, self.waypoint] - target
+        return self.rho * r.square().sum(-1), 2.0 * self.rho * r, 2.0 * self.rho
 
 
 def degrees(x: float) -> float:

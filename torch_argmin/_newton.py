@@ -1,0 +1,227 @@
+"""Batched Newton for bound-constrained problems, with exact box-QP steps.
+
+Each iteration, for every running problem of the batch:
+
+1. **evaluate** cost, gradient and Hessian at once (one kinematics pass for trajectory problems);
+2. **test** convergence on the projected gradient; a converged problem leaves the batch at once;
+3. **step**: the Newton step is the solution of the box-constrained quadratic model
+   ``min_d g.d + 1/2 d.H d`` s.t. ``lower - x <= d <= upper - x``, found by a primal-dual active
+   set iteration (each round one banded factorisation of ``H`` on the free variables; the
+   multipliers ``g + H d`` of the variables held at a bound decide which are released). Variables
+   enter and leave the active set together, so a chain of way-points at a joint bound is settled
+   in one or two rounds instead of one variable per iteration. The active set of the last step is
+   the next step's first guess. An indefinite ``H_FF`` is damped (and reported);
+4. **line search** along the feasible segment ``x + alpha d``: ``alpha = 1`` is evaluated with
+   its derivatives (they are the next iteration's when it is accepted, as it nearly always is
+   near a solution); otherwise a dozen halvings are scored in one batched cost call.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+
+from . import derivatives as D
+from ._problem import clip, take
+
+ARMIJO = 1e-4
+HALVINGS = 12  # alpha = 1/2 .. 1/4096, scored in one batched cost call
+QP_ROUNDS = 8  # primal-dual active-set rounds per Newton step
+
+
+@dataclass
+class NewtonOutput:
+    """Per problem: xi (B, *S), cost (B,), gradient (B, *S), iterations (B,), status (B strings),
+    damped (B,) bool, qp_rounds (B,) long: factorisations spent on the steps."""
+
+    xi: torch.Tensor
+    cost: torch.Tensor
+    gradient: torch.Tensor
+    iterations: torch.Tensor
+    status: list
+    damped: torch.Tensor
+    qp_rounds: torch.Tensor
+
+
+def _flat(x):
+    return x.reshape(x.shape[0], -1)
+
+
+def box_qp(h, g, l, u, at_lo=None, at_hi=None, rounds: int = QP_ROUNDS, damping=None):
+    """Solve ``min_d g.d + 1/2 d.H d`` s.t. ``l <= d <= u`` for every problem of the batch.
+
+    h: a :class:`~torch_argmin.derivatives.BlockBanded` or ``DenseSymmetric`` ``(B, n, n)``;
+    g, l, u: ``(B, n)`` (``l <= 0 <= u``); at_lo / at_hi ``(B, n)`` bool: a first guess of the
+    variables at their lower / upper bound (default: at the bound with ``g`` pushing outward).
+    Primal-dual active set (Hintermueller, Ito, Kunisch 2003) with the scaling ``c = diag H``:
+    a variable is at its lower bound next round if ``lam + c (l - d) > 0``, at its upper bound
+    if ``lam + c (u - d) < 0``, ``lam = g + H d`` its multiplier. Stops when the sets repeat
+    (the exact minimiser of the damped model) or after ``rounds`` (then ``clip(d)``).
+    ``damping (B,)``: the least damping ``H + lambda I`` to use (more where that is not
+    positive definite on the free variables).
+    Returns d ``(B, n)``, at_lo, at_hi, the damping used ``(B,)``, exact ``(B,)`` bool and
+    rounds ``(B,)``.
+    """
+    b, n = g.shape
+    dev = g.device
+    if at_lo is None:
+        at_lo = (l >= 0) & (g > 0)
+        at_hi = (u <= 0) & (g < 0)
+    at_lo, at_hi = at_lo & torch.isfinite(l), at_hi & torch.isfinite(u) & ~at_lo
+    c = h.diagonal().abs().clamp(min=1e-12)
+    tiny = 64 * torch.finfo(g.dtype).eps * (1.0 + c)  # round-off of d, relative to the scale
+    d_out = torch.zeros_like(g)
+    used_damping = torch.zeros(b, dtype=g.dtype, device=dev) if damping is None else damping.clone()
+    exact = torch.zeros(b, dtype=torch.bool, device=dev)
+    used = torch.zeros(b, dtype=torch.long, device=dev)
+    todo = torch.arange(b, device=dev)
+    hh, gg, ll, uu, cc, tt, lam_s = h, g, l, u, c, tiny, damping
+    lo_s, hi_s = at_lo.clone(), at_hi.clone()
+    for r in range(rounds):
+        fixed = lo_s | hi_s
+        dfix = torch.where(lo_s, ll, torch.where(hi_s, uu, torch.zeros_like(gg)))
+        fac = hh.factor(~fixed, start=lam_s)
+        used_damping[todo] = torch.maximum(used_damping[todo], fac.damping)
+        used[todo] += 1
+        rhs = gg + hh.matvec(dfix)
+        d = torch.where(fixed, dfix, -fac.solve(rhs))
+        lam = torch.where(fixed, gg + hh.matvec(d), torch.zeros_like(gg))
+        new_lo = (lam + cc * (ll - d) > tt) & torch.isfinite(ll)
+        new_hi = (lam + cc * (uu - d) < -tt) & torch.isfinite(uu) & ~new_lo
+        same = ((new_lo == lo_s) & (new_hi == hi_s)).all(1) | (r == rounds - 1)
+        fin = torch.nonzero(same).flatten()
+        d_out[todo[fin]] = d[fin]
+        at_lo[todo[fin]], at_hi[todo[fin]] = lo_s[fin], hi_s[fin]
+        exact[todo[fin]] = (new_lo[fin] == lo_s[fin]).all(1) & (new_hi[fin] == hi_s[fin]).all(1)
+        if bool(same.all()):
+            break
+        keep = torch.nonzero(~same).flatten()
+        todo = todo[keep]
+        hh, gg, ll, uu, cc, tt = hh.take(keep), gg[keep], ll[keep], uu[keep], cc[keep], tt[keep]
+        lam_s = None if lam_s is None else lam_s[keep]
+        lo_s, hi_s = new_lo[keep], new_hi[keep]
+    d_out = clip(d_out, l, u)
+    # a step that does not descend (cap reached on a cycling active set): a scaled projected
+    # gradient step, always a descent direction where the projected gradient is not zero
+    slope = (g * d_out).sum(1)
+    bad = ~(slope < 0)
+    if bool(bad.any()):
+        d_out = torch.where(bad[:, None], clip(-g / c, l, u), d_out)
+    return d_out, at_lo, at_hi, used_damping, exact, used
+
+
+def _line_search(problem, x, p, f, g, d, lo, hi, method):
+    """Armijo search on ``x + alpha d``. Returns accepted ``(R,)`` bool, full ``(R,)`` bool (the
+    whole step was taken), and for the accepted rows in their order the new x, cost, gradient
+    and Hessian."""
+    b = x.shape[0]
+    dev, dt = x.device, x.dtype
+    slope = (g * d).flatten(1).sum(1)
+    slack = max(1e-13, 10 * torch.finfo(dt).eps) * (1.0 + f.abs())  # round-off of f near the optimum
+    x1 = clip(x + d, lo, hi)
+    f1, g1, h1 = D.evaluate(problem, x1, p, method)
+    ok = torch.isfinite(f1) & (f1 <= f + ARMIJO * slope + slack)
+    full = ok.clone()
+    if bool(ok.all()):
+        return ok, full, x1, f1, g1, h1
+    rej = torch.nonzero(~ok).flatten()
+    alpha = 0.5 ** torch.arange(1, HALVINGS + 1, dtype=dt, device=dev)  # (K,)
+    k = alpha.numel()
+    shape = (1, k) + (1,) * (x.dim() - 1)
+    cand = clip(x[rej, None] + alpha.reshape(shape) * d[rej, None], lo, hi)  # (R, K, *S)
+    rep = rej.repeat_interleave(k)
+    fc = take(problem, rep).cost(cand.reshape(-1, *x.shape[1:]), p[rep]).reshape(-1, k)
+    passes = torch.isfinite(fc) & (fc <= f[rej, None] + ARMIJO * alpha * slope[rej, None] + slack[rej, None])
+    found = passes.any(1)
+    if bool(found.any()):
+        rows = torch.nonzero(found).flatten()
+        first = passes[rows].to(torch.int8).argmax(1)  # the largest alpha that passes
+        idx = rej[rows]
+        x2 = cand[rows, first]
+        f2, g2, h2 = D.evaluate(take(problem, idx), x2, p[idx], method)
+        x1[idx], f1[idx], g1[idx] = x2, f2, g2
+        h1.assign(idx, h2)
+        ok[idx] = True
+    acc = torch.nonzero(ok).flatten()
+    if acc.numel() == b:
+        return ok, full, x1, f1, g1, h1
+    return ok, full, x1[acc], f1[acc], g1[acc], h1.take(acc)
+
+
+def newton(problem, p, xi, lo, hi, tol: float, max_iters: int, method: str = "auto") -> NewtonOutput:
+    """Minimise every problem of the batch from ``xi (B, *S)`` (inside ``[lo, hi]``)."""
+    b = xi.shape[0]
+    dev, dt = xi.device, xi.dtype
+    eps = torch.finfo(dt).eps
+    status = ["max_iters"] * b
+    iterations = torch.zeros(b, dtype=torch.long, device=dev)
+    damped = torch.zeros(b, dtype=torch.bool, device=dev)
+    rounds = torch.zeros(b, dtype=torch.long, device=dev)
+    xi = xi.clone()
+    f_all = torch.zeros(b, dtype=dt, device=dev)
+    g_all = torch.zeros_like(xi)
+    run = torch.arange(b, device=dev)
+    prob = problem
+    x, pr = xi.clone(), p
+    f, g, h = D.evaluate(prob, x, pr, method)
+    f_prev = torch.full((b,), float("inf"), dtype=dt, device=dev)
+    at_lo = at_hi = None
+    lam = torch.zeros(b, dtype=dt, device=dev)  # least damping of the next step
+    for it in range(max_iters + 1):
+        f_all[run], g_all[run], xi[run] = f, g, x
+        # -- convergence test -------------------------------------------------------------------
+        pg = _flat(D.projected_gradient(x, g, lo, hi)).abs().amax(1)
+        # round-off floor of the projected gradient: a problem whose last step no longer lowered
+        # the cost beyond round-off, with a projected gradient within 10x that floor, has
+        # converged as far as its dtype allows (float32 on weights up to 1e4)
+        floor = eps * h.diagonal().abs().amax(1) * (1.0 + _flat(x).abs().amax(1))
+        bad = ~(torch.isfinite(f) & torch.isfinite(_flat(g)).all(1))
+        stalled = (f_prev - f) <= 10 * eps * (1.0 + f.abs())
+        done = ((pg <= tol) | (stalled & (pg <= 10 * floor))) & ~bad
+        for i in run[bad].tolist():
+            status[i] = "nonfinite"
+        for i in run[done].tolist():
+            status[i] = "converged"
+        keep = ~(bad | done)
+        if it == max_iters or not bool(keep.any()):
+            break
+        if not bool(keep.all()):
+            rows = torch.nonzero(keep).flatten()
+            run, prob = run[rows], take(prob, rows)
+            x, pr, f, g, h, f_prev, floor, pg = x[rows], pr[rows], f[rows], g[rows], h.take(rows), \
+                f_prev[rows], floor[rows], pg[rows]
+            lam = lam[rows]
+            if at_lo is not None:
+                at_lo, at_hi = at_lo[rows], at_hi[rows]
+        # -- Newton step: the box-constrained quadratic model ---------------------------------------
+        l, u = _flat(lo - x), _flat(hi - x)
+        gf = _flat(g)
+        step, at_lo, at_hi, lam_used, _, used = box_qp(h, gf, l, u, at_lo, at_hi, damping=lam)
+        damped[run] |= lam_used > 0
+        rounds[run] += used
+        predicted = -((gf * step).sum(1) + 0.5 * (step * h.matvec(step)).sum(1))
+        step = step.reshape(x.shape)
+        # -- line search -------------------------------------------------------------------------------
+        ok, full, x_new, f_new, g_new, h_new = _line_search(prob, x, pr, f, g, step, lo, hi, method)
+        # Levenberg-Marquardt control of the damping: relax it after a step that the quadratic
+        # model predicted well, raise it after a poor or shortened one
+        grow = torch.maximum(4.0 * lam_used, 1e-5 * (1.0 + h.diagonal().abs().amax(1)))
+        ratio = torch.zeros_like(f)
+        ratio[torch.nonzero(ok).flatten()] = (f[ok] - f_new) / predicted[ok].clamp(min=1e-300)
+        lam = torch.where(full & (ratio > 0.75), 0.25 * lam_used,
+                          torch.where(full & (ratio > 0.25), lam_used, grow))
+        lam = torch.where(lam < 1e-8 * (1.0 + h.diagonal().abs().amax(1)), torch.zeros_like(lam), lam)
+        for j in torch.nonzero(~ok).flatten().tolist():
+            status[int(run[j])] = "converged" if float(pg[j]) <= 10 * float(floor[j]) else "line_search_failed"
+        acc = torch.nonzero(ok).flatten()
+        iterations[run[acc]] += 1
+        if acc.numel() == 0:
+            break
+        if acc.numel() < run.numel():
+            run, prob, pr = run[acc], take(prob, acc), pr[acc]
+            at_lo, at_hi, lam = at_lo[acc], at_hi[acc], lam[acc]
+            f_prev = f[acc]
+        else:
+            f_prev = f
+        x, f, g, h = x_new, f_new, g_new, h_new
+    return NewtonOutput(xi, f_all, g_all, iterations, status, damped, rounds)

@@ -1,0 +1,199 @@
+"""IPOPT through CasADi: the re-solve a robotics user would reach for, as a baseline.
+
+``solve(problem, p, xi0, method="ipopt")`` runs this. The paper's three trajectory problems are
+written as CasADi expressions (SX, so IPOPT gets the exact Hessian by automatic differentiation)
+from the robot's folded chain (:meth:`robots.Robot.folded_chain`, the same URDF data as the fast
+FK) and the problem's weights, targets and bounds. One NLP is built per problem structure (class,
+robot, T, weights, targets, via way-point) and cached; ``p`` and the context (start
+configuration, fixed end-effector points) are its parameters, so a batch reuses it.
+
+Settings (chosen so that IPOPT stops at the optimum Newton reaches, and warm starts as a user
+would): exact Hessian, MUMPS, ``tol`` 1e-10 and ``dual_inf_tol`` 1e-8 (the latter is IPOPT's
+unscaled gradient test; its default of 1 stops far too early here), warm start from ``xi0`` with
+the bound multipliers estimated from the gradient there (``-g`` on variables at a bound),
+``mu_init`` 1e-6 and all warm-start pushes 1e-9. Needs the ``baselines`` extra
+(``pip install -e '.[baselines]'``).
+"""
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import torch
+
+_CACHE: dict = {}
+
+OPTIONS = {
+    "ipopt.hessian_approximation": "exact",
+    "ipopt.linear_solver": "mumps",
+    "ipopt.tol": 1e-10,
+    "ipopt.dual_inf_tol": 1e-8,
+    "ipopt.compl_inf_tol": 1e-8,
+    "ipopt.mu_init": 1e-6,
+    "ipopt.warm_start_init_point": "yes",
+    "ipopt.warm_start_bound_push": 1e-9,
+    "ipopt.warm_start_bound_frac": 1e-9,
+    "ipopt.warm_start_slack_bound_push": 1e-9,
+    "ipopt.warm_start_slack_bound_frac": 1e-9,
+    "ipopt.warm_start_mult_bound_push": 1e-9,
+    "ipopt.print_level": 0,
+    "ipopt.sb": "yes",
+    "print_time": False,
+}
+
+
+def _casadi():
+    try:
+        import casadi
+    except ImportError:
+        raise ValueError("method: 'ipopt' needs CasADi, the optional 'baselines' extra: "
+                         "pip install -e '.[baselines]' (or pip install casadi)") from None
+    return casadi
+
+
+def fk(ca, chain, q):
+    """End-link position ``(3, 1)`` and rotation ``(3, 3)`` of the folded chain at ``q`` (CasADi)."""
+    g = None
+    for j, rev in enumerate(chain.revolute):
+        k = ca.DM(chain.k[j])
+        if rev:
+            c, s = ca.cos(q[j]), ca.sin(q[j])
+            rz = ca.vertcat(ca.horzcat(c, -s, 0), ca.horzcat(s, c, 0), ca.horzcat(0, 0, 1))
+            rot, t = ca.mtimes(k, rz), ca.DM(chain.u[j])
+        else:
+            rot, t = k, ca.DM(chain.u[j]) + ca.DM(chain.w[j]) * q[j]
+        m = ca.vertcat(ca.horzcat(rot, t), ca.DM([[0, 0, 0, 1]]))
+        g = m if g is None else ca.mtimes(g, m)
+    g = ca.mtimes(g, ca.DM(chain.tail))
+    return g[:3, 3], g[:3, :3]
+
+
+def _weights(problem):
+    return {k: float(v) for k, v in problem.weights.items()}
+
+
+def _key(problem):
+    robot = problem.robot
+    return (type(problem).__name__, getattr(robot, "name", id(robot)), getattr(robot, "ee_link", None),
+            problem.T, problem.dof, tuple(sorted(_weights(problem).items())), float(problem.roll),
+            float(problem.pitch), getattr(problem, "mid", None))
+
+
+def _context_names(problem) -> list:
+    from .trajectory import FinalConfiguration, FinalPosition, ViaPoint
+
+    if isinstance(problem, FinalConfiguration):
+        return []
+    if isinstance(problem, ViaPoint):
+        return ["q_start", "x_goal"]
+    if isinstance(problem, FinalPosition):
+        return ["x_start"]
+    raise ValueError("method: 'ipopt' needs a problem with a CasADi form (FinalConfiguration, ViaPoint "
+                     f"or FinalPosition), got {type(problem).__name__}")
+
+
+def symbolic_cost(ca, problem, x, p, context: dict):
+    """The problem's cost as a CasADi expression: ``x (T, d)``, ``p (m, 1)`` and the context
+    (name -> column) symbolic."""
+    from .trajectory import FinalConfiguration, FinalPosition, ViaPoint
+
+    w = _weights(problem)
+    T, d = problem.T, problem.dof
+    chain = problem.robot.folded_chain()
+    roll_d, pitch_d = float(problem.roll), float(problem.pitch)
+    f = 0
+    diff = x
+    for name in ("rho_v", "rho_a", "rho_j"):
+        diff = diff[1:, :] - diff[:-1, :]
+        f = f + w[name] * ca.sumsqr(diff)
+    poses = [fk(ca, chain, x[t, :].T) for t in range(T)]
+    orient = 0
+    for _, rot in poses:
+        roll = ca.atan2(rot[2, 1], rot[2, 2])
+        pitch = -ca.atan2(rot[2, 0], ca.sqrt(rot[2, 1] ** 2 + rot[2, 2] ** 2))
+        orient = orient + (roll - roll_d) ** 2 + (pitch - pitch_d) ** 2
+    f = f + w["rho_o"] * orient
+    if isinstance(problem, FinalConfiguration):
+        f = f + w["rho_b"] * (ca.sumsqr(x[0, :].T - p[:d]) + ca.sumsqr(x[T - 1, :].T - p[d:]))
+    elif isinstance(problem, ViaPoint):
+        f = f + w["rho_b"] * ca.sumsqr(x[0, :].T - context["q_start"])
+        f = f + w["rho_x"] * (ca.sumsqr(poses[T - 1][0] - context["x_goal"])
+                              + ca.sumsqr(poses[problem.mid][0] - p))
+    elif isinstance(problem, FinalPosition):
+        f = f + w["rho_x"] * (ca.sumsqr(poses[T - 1][0] - p) + ca.sumsqr(poses[0][0] - context["x_start"]))
+    return f
+
+
+def _build(problem, max_iters: int = 3000, options: dict | None = None):
+    """(solver, cost function, names) for the problem's structure and options, cached.
+    ``options``: IPOPT options over :data:`OPTIONS` (CasADi names, e.g. ``"ipopt.tol"``)."""
+    opts = dict(OPTIONS, **{"ipopt.max_iter": int(max_iters)}, **(options or {}))
+    key = _key(problem) + (tuple(sorted((k, str(v)) for k, v in opts.items())),)
+    if key in _CACHE:
+        return _CACHE[key]
+    ca = _casadi()
+    names = _context_names(problem)
+    T, d, m = problem.T, problem.dof, problem.param_dim
+    xv = ca.SX.sym("xi", T * d)
+    x = ca.reshape(xv, d, T).T  # time-major: x[t, j] = xi[t * d + j]
+    p = ca.SX.sym("p", m)
+    ctx = {n: ca.SX.sym(n, 3 if n.startswith("x_") else d) for n in names}
+    f = symbolic_cost(ca, problem, x, p, ctx)
+    params = ca.vertcat(p, *[ctx[n] for n in names])
+    solver = ca.nlpsol("ipopt_" + key[0], "ipopt", {"x": xv, "p": params, "f": f}, opts)
+    cost = ca.Function("cost", [xv, params], [f, ca.gradient(f, xv)])
+    _CACHE[key] = (solver, cost, names)
+    return _CACHE[key]
+
+
+def cost_and_gradient(problem, xi: torch.Tensor, p: torch.Tensor):
+    """The CasADi cost ``(B,)`` and gradient ``(B, T, d)`` (float64), for checking the
+    expressions against the torch ones."""
+    _, fn, names = _build(problem)
+    vals, grads = [], []
+    for i in range(xi.shape[0]):
+        par = _params(problem, p, names, i)
+        fv, gv = fn(xi[i].detach().cpu().double().numpy().reshape(-1), par)
+        vals.append(float(fv))
+        grads.append(np.asarray(gv).reshape(xi.shape[1:]))
+    return torch.tensor(vals, dtype=torch.float64), torch.from_numpy(np.stack(grads))
+
+
+def _params(problem, p, names, i):
+    cols = [p[i].detach().cpu().double().numpy()]
+    for n in names:
+        v = problem.context[n]
+        cols.append(v[i if v.shape[0] > 1 else 0].detach().cpu().double().numpy())
+    return np.concatenate(cols)
+
+
+def solve_batch(problem, p, xi, lo, hi, gradient, max_iters: int, options: dict):
+    """IPOPT on every problem of the batch, one at a time, warm-started at ``xi``.
+
+    ``gradient (B, T, d)`` at ``xi`` gives the bound-multiplier estimate. Returns the solutions
+    ``(B, T, d)``, iterations, statuses and, per problem, IPOPT's wall time (the solver call,
+    without building the NLP)."""
+    solver, _, names = _build(problem, max_iters, options)
+    b = xi.shape[0]
+    shape = xi.shape[1:]
+    lo_np = lo.expand(shape).reshape(-1).cpu().double().numpy()
+    hi_np = hi.expand(shape).reshape(-1).cpu().double().numpy()
+    out = np.empty((b,) + tuple(shape))
+    iters, status, seconds, messages = [], [], [], []
+    xi_np = xi.detach().cpu().double().numpy().reshape(b, -1)
+    g_np = gradient.detach().cpu().double().numpy().reshape(b, -1)
+    for i in range(b):
+        at_bound = (xi_np[i] <= lo_np) & (g_np[i] > 0) | (xi_np[i] >= hi_np) & (g_np[i] < 0)
+        lam = np.where(at_bound, -g_np[i], 0.0)
+        args = dict(x0=xi_np[i], p=_params(problem, p, names, i), lbx=lo_np, ubx=hi_np, lam_x0=lam)
+        t0 = time.perf_counter()
+        sol = solver(**args)
+        seconds.append(time.perf_counter() - t0)
+        st = solver.stats()
+        out[i] = np.asarray(sol["x"]).reshape(shape)
+        iters.append(int(st.get("iter_count", 0)))
+        ret = st.get("return_status", "")
+        messages.append(ret)
+        status.append("converged" if st.get("success", False) else
+                      "max_iters" if ret == "Maximum_Iterations_Exceeded" else "failed")
+    return torch.from_numpy(out).to(dtype=xi.dtype, device=xi.device), iters, status, seconds, messages
