@@ -1,7 +1,16 @@
-"""``python -m experiments bench-solve``: Newton warm re-solves vs SciPy SLSQP, measured in one run."""
+"""``python -m experiments bench-solve``: warm re-solves by Newton, IPOPT and SLSQP, in one run.
+
+On the reproduction's data sets (``--data``, one ``.npz`` per benchmark): every perturbation of a
+band is re-solved warm from its prior by IPOPT (CasADi, exact Hessian; one problem at a time),
+by our Newton one problem at a time (B=1) and as one batch, and by SciPy SLSQP on a small sample.
+"Best" is the lower of the Newton and IPOPT costs; a solve has converged when its projected
+gradient is <= 1e-8 and its cost within 1e-8 (relative) of the best.
+"""
 from __future__ import annotations
 
 import argparse
+import statistics
+import time
 from pathlib import Path
 
 import torch
@@ -10,47 +19,105 @@ import robots
 import torch_argmin as ta
 
 from . import datasets
-from ._timing import median_time, table
+from ._timing import table
 
 
 def band_batch(bench: str, band: str, robot, n: int, seed: int = 0, folder="results/bench"):
     """A saved data set of ``n`` perturbations in ``band`` over 6 priors: problem, xi_prior, p_prior, p_target."""
     ds = datasets.load_or_generate(Path(folder) / f"{bench}-{band}-{n}-s{seed}.npz", bench, robot, seed, 6, n,
                                    (band,), 50, "paper", progress=print)
+    return _inputs(ds, band, robot)
+
+
+def _inputs(ds, band, robot):
     d = ds.bands[band]
     prior = torch.as_tensor(d["prior"])
     as_t = lambda a: torch.as_tensor(a, dtype=robot.dtype)
     return ds.problem(robot, d["prior"]), as_t(ds.xi_prior)[prior], as_t(ds.p_prior)[prior], as_t(d["p_target"])
 
 
-def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m experiments bench-solve")
-    ap.add_argument("--batch", type=int, default=180)
-    ap.add_argument("--band", default="small", choices=list(datasets.BANDS))
-    ap.add_argument("--slsqp", type=int, default=1, help="SLSQP re-solves (one problem each)")
-    ap.add_argument("--repeats", type=int, default=5)
-    args = ap.parse_args(argv)
+def _one_at_a_time(problem, p, xi, **kw):
+    """Each problem solved alone; returns (results, seconds per problem)."""
+    out, secs = [], []
+    for i in range(xi.shape[0]):
+        idx = torch.tensor([i])
+        r = ta.solve(problem.take(idx), p[idx], xi[idx], **kw)
+        out.append(r)
+        secs.append(r.seconds)
+    return out, secs
+
+
+def _cat(results, field):
+    return torch.cat([getattr(r, field) for r in results])
+
+
+def _good(res_cost, res_pg, best):
+    return (res_pg <= 1e-8) & ((res_cost - best) <= 1e-8 * best.abs())
+
+
+def run(data: Path, bands, slsqp: int, limit: int | None = None) -> tuple[list, list]:
     robot = robots.load("panda")
-    rows = []
+    rows, ratio_rows = [], []
     for bench in datasets.BENCHMARKS:
-        prob, xi_prior, _, p_target = band_batch(bench, args.band, robot, args.batch)
-        one = torch.tensor([0])
-        t1 = median_time(lambda: ta.solve(prob.take(one), p_target[one], xi_prior[one]), args.repeats)
-        res1 = ta.solve(prob.take(one), p_target[one], xi_prior[one])
-        res = ta.solve(prob, p_target, xi_prior)
-        tb = res.seconds
-        slsqp = [ta.solve(prob.take(torch.tensor([i])), p_target[i:i + 1], xi_prior[i:i + 1], method="slsqp",
-                          max_iters=600) for i in range(args.slsqp)]
-        ts = sum(r.seconds for r in slsqp) / max(len(slsqp), 1)
-        gap = max(float((r.cost - res.cost[i]) / res.cost[i].abs()) for i, r in enumerate(slsqp)) if slsqp else float("nan")
-        rows.append([bench, f"{t1 * 1e3:.0f}", int(res1.iterations[0]), f"{tb:.2f}", f"{tb / args.batch * 1e3:.1f}",
-                     f"{int(res.converged.sum())}/{args.batch}", f"{int(res.iterations.median())}",
-                     f"{ts:.1f}", f"{slsqp[0].iterations[0].item() if slsqp else '-'}",
-                     f"{ts / t1:.0f}x", f"{ts / (tb / args.batch):.0f}x", f"{gap:+.1e}"])
-    print(f"Warm re-solves of {args.band}-band perturbations, Panda, T=50, float64, {torch.get_num_threads()} "
-          "torch threads. Newton B=1: median of {args.repeats} after a warm-up; B={args.batch}: one batched call; "
-          "SLSQP: maxiter 600, exact gradient, warm start, one problem at a time".replace("{args.repeats}", str(args.repeats)).replace("{args.batch}", str(args.batch)))
-    print(table(["benchmark", "Newton B=1 ms", "iters", f"Newton B={args.batch} s", "ms/problem", "converged",
-                 "median iters", "SLSQP s", "SLSQP iters", "SLSQP / Newton B=1", "SLSQP / Newton batched",
-                 "SLSQP cost - Newton cost (rel)"], rows))
+        ds = datasets.load(Path(data) / f"{bench}.npz")
+        for band in bands:
+            prob, xi_prior, _, p_target = _inputs(ds, band, robot)
+            if limit:
+                idx = torch.arange(min(limit, xi_prior.shape[0]))
+                prob, xi_prior, p_target = prob.take(idx), xi_prior[idx], p_target[idx]
+            n = xi_prior.shape[0]
+            ta.solve(prob.take(torch.tensor([0])), p_target[:1], xi_prior[:1], method="ipopt")  # build once
+            ip, ip_s = _one_at_a_time(prob, p_target, xi_prior, method="ipopt")
+            ip_s = [r.info["solver_seconds"][0] for r in ip]  # IPOPT's own call
+            nw1, nw1_s = _one_at_a_time(prob, p_target, xi_prior)
+            t0 = time.perf_counter()
+            nwb = ta.solve(prob, p_target, xi_prior)
+            tb = time.perf_counter() - t0
+            ip_cost, nw_cost = _cat(ip, "cost"), nwb.cost
+            best = torch.minimum(ip_cost, torch.minimum(nw_cost, _cat(nw1, "cost")))
+            ip_ok = (ip_cost - best) <= 1e-8 * best.abs()  # an interior point: judged on its cost
+            nw1_ok = _good(_cat(nw1, "cost"), _cat(nw1, "projected_gradient"), best)
+            nwb_ok = _good(nwb.cost, nwb.projected_gradient, best)
+            worse = int((nwb.cost > ip_cost * (1 + 1e-8) + 1e-12).sum())
+            sl = [ta.solve(prob.take(torch.tensor([i])), p_target[i:i + 1], xi_prior[i:i + 1], method="slsqp")
+                  for i in range(min(slsqp, n))]
+            sl_s = statistics.median([r.seconds for r in sl]) if sl else float("nan")
+            sl_gap = max(float((r.cost[0] - best[i]) / best[i].abs()) for i, r in enumerate(sl)) if sl else float("nan")
+            ip_med, nw1_med = statistics.median(ip_s), statistics.median(nw1_s)
+            it30 = int((_cat(nw1, "iterations") <= 30).sum())
+            rows.append([bench, band, n,
+                         f"{ip_med * 1e3:.1f}", f"{statistics.median(r.iterations.item() for r in ip):.0f}",
+                         f"{int(ip_ok.sum())}/{n}",
+                         f"{nw1_med * 1e3:.1f}", f"{statistics.median(r.iterations.item() for r in nw1):.0f}",
+                         f"{int(nw1_ok.sum())}/{n}", f"{it30}/{n}",
+                         f"{tb:.2f}", f"{tb / n * 1e3:.1f}", f"{int(nwb_ok.sum())}/{n}", worse,
+                         f"{sl_s:.1f}" if sl else "-", f"{sl_gap:+.1e}" if sl else "-"])
+            ratio_rows.append([bench, band, f"{nw1_med / ip_med:.2f}", "<= 0.5",
+                               f"{ip_med / (tb / n):.1f}", ">= 8"])
+    return rows, ratio_rows
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m experiments bench-solve",
+                                 description="Warm re-solves: IPOPT vs Newton (B=1 and batched) vs SLSQP.")
+    ap.add_argument("--data", type=Path, default=Path("results/full/data"),
+                    help="folder with the reproduction's data sets (<benchmark>.npz)")
+    ap.add_argument("--bands", nargs="+", default=["medium", "xlarge"], choices=list(datasets.BANDS),
+                    help="bands to re-solve")
+    ap.add_argument("--slsqp", type=int, default=2, help="SLSQP re-solves per band (one problem each)")
+    ap.add_argument("--limit", type=int, default=None, help="use only the first N perturbations of a band")
+    args = ap.parse_args(argv)
+    if args.slsqp < 0 or (args.limit is not None and args.limit < 1):
+        ap.error("--slsqp must be >= 0 and --limit >= 1")
+    rows, ratios = run(args.data, args.bands, args.slsqp, args.limit)
+    print(f"Warm re-solves from the prior, Panda, T=50, float64, {torch.get_num_threads()} torch thread(s). "
+          "IPOPT: its own call time, median over the band; Newton B=1: median over the band; batched: one call "
+          "for the whole band. ok = projected gradient <= 1e-8 and cost within 1e-8 of the best found (IPOPT, an "
+          "interior-point method that stays off the bounds: its cost only).")
+    print(table(["benchmark", "band", "n", "IPOPT ms", "IPOPT iters", "IPOPT ok", "Newton B=1 ms",
+                 "Newton iters", "Newton ok", "<= 30 iters", "batched s", "batched ms/problem", "batched ok",
+                 "Newton worse than IPOPT", "SLSQP s", "SLSQP cost vs best"], rows))
+    print()
+    print(table(["benchmark", "band", "Newton B=1 / IPOPT", "target", "IPOPT / batched per problem", "target"],
+                ratios))
     return 0

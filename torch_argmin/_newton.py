@@ -174,7 +174,8 @@ def newton(problem, p, xi, lo, hi, tol: float, max_iters: int, method: str = "au
         # round-off floor of the projected gradient: a problem whose last step no longer lowered
         # the cost beyond round-off, with a projected gradient within 10x that floor, has
         # converged as far as its dtype allows (float32 on weights up to 1e4)
-        floor = eps * h.diagonal().abs().amax(1) * (1.0 + _flat(x).abs().amax(1))
+        # (the median curvature: a near-singular orientation can make single entries huge)
+        floor = eps * h.diagonal().abs().median(1).values * (1.0 + _flat(x).abs().amax(1))
         bad = ~(torch.isfinite(f) & torch.isfinite(_flat(g)).all(1))
         stalled = (f_prev - f) <= 10 * eps * (1.0 + f.abs())
         done = ((pg <= tol) | (stalled & (pg <= 10 * floor))) & ~bad
@@ -205,12 +206,12 @@ def newton(problem, p, xi, lo, hi, tol: float, max_iters: int, method: str = "au
         ok, full, x_new, f_new, g_new, h_new = _line_search(prob, x, pr, f, g, step, lo, hi, method)
         # Levenberg-Marquardt control of the damping: relax it after a step that the quadratic
         # model predicted well, raise it after a poor or shortened one
-        grow = torch.maximum(4.0 * lam_used, 1e-5 * (1.0 + h.diagonal().abs().amax(1)))
+        scale = 1.0 + h.diagonal().abs().median(1).values
+        grow = torch.minimum(torch.maximum(4.0 * lam, 1e-5 * scale), 1e3 * scale)
         ratio = torch.zeros_like(f)
         ratio[torch.nonzero(ok).flatten()] = (f[ok] - f_new) / predicted[ok].clamp(min=1e-300)
-        lam = torch.where(full & (ratio > 0.75), 0.25 * lam_used,
-                          torch.where(full & (ratio > 0.25), lam_used, grow))
-        lam = torch.where(lam < 1e-8 * (1.0 + h.diagonal().abs().amax(1)), torch.zeros_like(lam), lam)
+        lam = torch.where(full & (ratio > 0.75), 0.25 * lam, torch.where(full & (ratio > 0.25), lam, grow))
+        lam = torch.where(lam < 1e-8 * scale, torch.zeros_like(lam), lam)
         for j in torch.nonzero(~ok).flatten().tolist():
             status[int(run[j])] = "converged" if float(pg[j]) <= 10 * float(floor[j]) else "line_search_failed"
         acc = torch.nonzero(ok).flatten()

@@ -12,7 +12,9 @@ would): exact Hessian, MUMPS, ``tol`` 1e-10 and ``dual_inf_tol`` 1e-8 (the latte
 unscaled gradient test; its default of 1 stops far too early here), warm start from ``xi0`` with
 the bound multipliers estimated from the gradient there (``-g`` on variables at a bound),
 ``mu_init`` 1e-6 and all warm-start pushes 1e-9. Needs the ``baselines`` extra
-(``pip install -e '.[baselines]'``).
+(``pip install -e '.[baselines]'``). The statuses "Solved_To_Acceptable_Level" and
+"Search_Direction_Becomes_Too_Small" are reported as converged (IPOPT's own message is kept in
+``info["messages"]``).
 """
 from __future__ import annotations
 
@@ -22,6 +24,9 @@ import numpy as np
 import torch
 
 _CACHE: dict = {}
+# IPOPT's returns that mean "no further progress possible at this tolerance": with tol 1e-10 it
+# says so at the optimum (its cost agrees with Newton's to ~1e-12 there), so they count as converged
+_AT_OPTIMUM = ("Solved_To_Acceptable_Level", "Search_Direction_Becomes_Too_Small")
 
 OPTIONS = {
     "ipopt.hessian_approximation": "exact",
@@ -194,6 +199,6 @@ def solve_batch(problem, p, xi, lo, hi, gradient, max_iters: int, options: dict)
         iters.append(int(st.get("iter_count", 0)))
         ret = st.get("return_status", "")
         messages.append(ret)
-        status.append("converged" if st.get("success", False) else
+        status.append("converged" if st.get("success", False) or ret in _AT_OPTIMUM else
                       "max_iters" if ret == "Maximum_Iterations_Exceeded" else "failed")
     return torch.from_numpy(out).to(dtype=xi.dtype, device=xi.device), iters, status, seconds, messages
