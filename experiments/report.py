@@ -68,7 +68,10 @@ def summarize(found: dict) -> dict:
         slsqp_iters = [r["iterations"] for e in per_band.values() for r in e.get("slsqp_rows", [])]
         n_total = sum(e["n"] for e in per_band.values())
         newton_s = sum(float(e["run"]["newton/seconds"]) for e in per_band.values()) / max(n_total, 1)
-        t1 = {"slsqp_s": float(np.mean(slsqp_times)) if slsqp_times else None, "slsqp_n": len(slsqp_times),
+        ip = [e["run"] for e in per_band.values() if "ipopt/seconds_each" in e["run"]]
+        ip_s = np.concatenate([r["ipopt/seconds_each"] for r in ip]) if ip else np.array([])
+        t1 = {"ipopt_s_median": float(np.median(ip_s)) if ip_s.size else None, "ipopt_n": int(ip_s.size),
+              "slsqp_s": float(np.mean(slsqp_times)) if slsqp_times else None, "slsqp_n": len(slsqp_times),
               "slsqp_iterations": float(np.mean(slsqp_iters)) if slsqp_iters else None,
               "newton_s_per_problem": newton_s, "n": n_total, "paper": PAPER[bench], "methods": {}}
         for m in METHODS:
@@ -89,11 +92,7 @@ def summarize(found: dict) -> dict:
                        "stop": {str(s): int(c) for s, c in zip(*np.unique(e["run"][f"{m}/stop"], return_counts=True))}}
                    for m in METHODS}
             for band, e in per_band.items()}
-        summary["newton"][bench] = {
-            band: {"converged": int(np.sum(e["run"]["newton/status"] == "converged")), "n": e["n"],
-                   "seconds": float(e["run"]["newton/seconds"]),
-                   "iterations_median": float(np.median(e["run"]["newton/iterations"]))}
-            for band, e in per_band.items()}
+        summary["newton"][bench] = {band: _reference_row(e) for band, e in per_band.items()}
         vs = {}
         for m in (*METHODS, REFERENCE):
             parts = [e["slsqp"][m] for e in per_band.values() if e["slsqp"]]
@@ -102,6 +101,26 @@ def summarize(found: dict) -> dict:
                 vs[m] = {"n": int(len(allm["orientation_gap"])), **_shares(allm)}
         summary["vs_slsqp"][bench] = vs
     return summary
+
+
+def _ratio(a, b) -> str:
+    return "-" if not a or not b else f"{a / b:.1f}x"
+
+
+def _reference_row(e) -> dict:
+    """Newton (the reference) and, where it ran, IPOPT on one band."""
+    run = e["run"]
+    row = {"converged": int(np.sum(run["newton/status"] == "converged")), "n": e["n"],
+           "seconds": float(run["newton/seconds"]), "iterations_median": float(np.median(run["newton/iterations"]))}
+    if "ipopt/cost" in run:
+        nc, ic = run["newton/cost"], run["ipopt/cost"]
+        best = np.minimum(nc, ic)
+        row.update(ipopt_ms_median=1e3 * float(np.median(run["ipopt/seconds_each"])),
+                   ipopt_iterations_median=float(np.median(run["ipopt/iterations"])),
+                   newton_at_best=int(np.sum(nc - best <= 1e-8 * np.abs(best))),
+                   ipopt_at_best=int(np.sum(ic - best <= 1e-8 * np.abs(best))),
+                   newton_worse=int(np.sum(nc > ic * (1 + 1e-8) + 1e-12)))
+    return row
 
 
 def _f(x, fmt="{:.3g}"):
@@ -116,17 +135,20 @@ def markdown(summary: dict, settings: dict) -> str:
              "(min-cost selection, bounds ignored, no polish). Shares are of all perturbations of all "
              "bands, against the warm-started Newton re-solve (the exact reference). "
              "Paper: JAX on an RTX 2080 GPU, one perturbation at a time, against SLSQP.", "",
-             "| benchmark | SLSQP re-solve s (n) | Newton re-solve s/problem (batched) | Alg. 1 s, B=1 | "
-             "Alg. 1 s/adaptation, batched | speed-up vs SLSQP, B=1 / batched | orientation gap < 0.1 | "
+             "| benchmark | SLSQP re-solve s (n) | IPOPT re-solve s, median (n) | Newton re-solve s/problem (batched) | "
+             "Alg. 1 s, B=1 | Alg. 1 s/adaptation, batched | speed-up vs SLSQP, B=1 / batched | "
+             "speed-up vs IPOPT, B=1 / batched | orientation gap < 0.1 | "
              "residual ratio < 1.2 | smoothness gap < 0.05 | paper: SLSQP s / Alg. 1 s / orient. / resid. |",
-             "|---|---|---|---|---|---|---|---|---|---|"]
+             "|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for bench, t in summary["table1"].items():
         m = t["methods"]["alg1-paper"]
         p = t["paper"]
         lines.append(
-            f"| {bench} | {_f(t['slsqp_s'])} ({t['slsqp_n']}) | {_f(t['newton_s_per_problem'])} | "
-            f"{_f(m['latency_s'])} | {_f(m['batched_s_per_adaptation'])} | "
+            f"| {bench} | {_f(t['slsqp_s'])} ({t['slsqp_n']}) | {_f(t.get('ipopt_s_median'))} ({t.get('ipopt_n', 0)}) | "
+            f"{_f(t['newton_s_per_problem'])} | {_f(m['latency_s'])} | {_f(m['batched_s_per_adaptation'])} | "
             f"{_f(m.get('speedup_latency'), '{:.0f}')}x / {_f(m.get('speedup_batched'), '{:.0f}')}x | "
+            f"{_ratio(t.get('ipopt_s_median'), m['latency_s'])} / "
+            f"{_ratio(t.get('ipopt_s_median'), m['batched_s_per_adaptation'])} | "
             f"{_f(m['orientation_gap'], '{:.1f}')} % | {_f(m['residual_ratio'], '{:.1f}')} % | "
             f"{_f(m['smoothness_gap'], '{:.1f}')} % | {p['slsqp_s']} / {p['alg1_s']} / {p['orientation']} % / "
             f"{p['residual']} % |")
@@ -158,12 +180,20 @@ def markdown(summary: dict, settings: dict) -> str:
         for name, m in per_m.items():
             lines.append(f"| {bench} | {name} | {m['n']} | {m['orientation_gap']:.1f} % | "
                          f"{m['residual_ratio']:.1f} % | {m['smoothness_gap']:.1f} % |")
-    lines += ["", "## Newton re-solves (the reference)", "",
-              "| benchmark | band | converged | seconds (batch) | median iterations |", "|---|---|---|---|---|"]
+    lines += ["", "## Newton re-solves (the reference) beside IPOPT", "",
+              "Newton: one batched call per band. IPOPT (CasADi, exact Hessian, warm start): one problem "
+              "at a time, its own solver time. 'at best': cost within 1e-8 (relative) of the lower of the "
+              "two; 'Newton worse': Newton ended at a higher cost than IPOPT (another local optimum, or "
+              "not converged).", "",
+              "| benchmark | band | Newton converged | Newton s (batch) | Newton median iterations | "
+              "IPOPT ms, median | IPOPT median iterations | Newton at best | IPOPT at best | Newton worse |",
+              "|---|---|---|---|---|---|---|---|---|---|"]
     for bench, per_band in summary["newton"].items():
         for band, r in per_band.items():
             lines.append(f"| {bench} | {band} | {r['converged']}/{r['n']} | {r['seconds']:.2f} | "
-                         f"{r['iterations_median']:.0f} |")
+                         f"{r['iterations_median']:.0f} | {_f(r.get('ipopt_ms_median'), '{:.1f}')} | "
+                         f"{_f(r.get('ipopt_iterations_median'), '{:.0f}')} | {r.get('newton_at_best', '-')} | "
+                         f"{r.get('ipopt_at_best', '-')} | {r.get('newton_worse', '-')} |")
     return "\n".join(lines) + "\n"
 
 

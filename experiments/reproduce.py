@@ -26,16 +26,24 @@ import torch_argmin as ta
 from . import datasets, metrics
 
 METHODS = {  # name -> adapt() options; "alg1-paper" is the paper's algorithm as the authors ran it
-    "alg1-paper": dict(select="min-cost", bounds="ignore", polish=0),
-    "alg1-active": dict(select="min-cost", bounds="active", polish=0),
-    "alg1-active-polish1": dict(select="min-cost", bounds="active", polish=1),
+    "alg1-paper": dict(select="min-cost", bounds="ignore", polish=0, linear_solver="lu"),
+    "alg1-damped": dict(select="min-cost", bounds="ignore", polish=0, linear_solver="damped"),
+    "alg1-active": dict(select="min-cost", bounds="active", polish=0, linear_solver="damped"),
+    "alg1-active-polish1": dict(select="min-cost", bounds="active", polish=1, linear_solver="damped"),
 }
 PAPER = {  # Table I of the paper (JAX on an RTX 2080, one perturbation at a time)
     "final-configuration": dict(slsqp_s=43.91, alg1_s=0.039, orientation=100.0, residual=97.05),
     "via-point": dict(slsqp_s=53.05, alg1_s=0.09, orientation=100.0, residual=62.50),
     "final-position": dict(slsqp_s=35.91, alg1_s=0.18, orientation=69.41, residual=82.94),
 }
-RUN_VERSION = 1
+RUN_VERSION = 2  # 2: Newton with box-QP steps as the reference, IPOPT re-solves
+
+
+def ipopt_available() -> bool:
+    """Whether CasADi (the ``baselines`` extra) is installed for the IPOPT re-solves."""
+    import importlib.util
+
+    return importlib.util.find_spec("casadi") is not None
 
 
 def _atomic_write(path: Path, write) -> None:
@@ -70,6 +78,17 @@ def run_band(ds, band, robot, latency_samples: int) -> dict:
     out.update({"newton/xi": res.xi.numpy(), "newton/seconds": np.array(res.seconds),
                 "newton/iterations": res.iterations.numpy(), "newton/status": np.array(res.status),
                 "newton/cost": res.cost.numpy()})
+    if ipopt_available():  # the peer a user would pick: IPOPT, warm, one problem at a time
+        costs, its, secs, status = [], [], [], []
+        for i in range(n):
+            idx = torch.tensor([i])
+            r = ta.solve(problem.take(idx), p_target[idx], xi_prior[idx], method="ipopt")
+            costs.append(float(r.cost[0]))
+            its.append(int(r.iterations[0]))
+            secs.append(r.info["solver_seconds"][0])
+            status.append(r.status[0])
+        out.update({"ipopt/cost": np.array(costs), "ipopt/iterations": np.array(its),
+                    "ipopt/seconds_each": np.array(secs), "ipopt/status": np.array(status)})
     for name, opts in METHODS.items():
         a = ta.adapt(problem, xi_prior, p_prior, p_target, **opts)
         out.update({f"{name}/xi": a.xi.numpy(), f"{name}/seconds": np.array(a.seconds),
@@ -165,6 +184,9 @@ def main(argv=None) -> int:
     robot = robots.load("panda")
     t_start = time.perf_counter()
     print(f"torch_argmin reproduction -> {out.resolve()}")
+    if not ipopt_available():
+        print("note: CasADi is not installed, so there are no IPOPT re-solves in this run "
+              "(pip install -e '.[baselines]')")
     try:
         for bench in args.benchmark:
             ds = datasets.load_or_generate(out / "data" / f"{bench}.npz", bench, robot, args.seed,

@@ -73,6 +73,10 @@ class FastKinematics:
         self.dtype, self.device = dtype, torch.device(device)
         for name, value in self._np.items():
             setattr(self, name, torch.as_tensor(value, dtype=dtype, device=device))
+        self.rev_bool = torch.tensor(self.revolute, device=device)
+        ii = torch.arange(self.dof, device=device)
+        self.upper_mask = ((ii[:, None] <= ii[None, :]) & self.rev_bool[:, None]).to(dtype)
+        self.offdiag_mask = (ii[:, None] != ii[None, :]).to(dtype)
         return self
 
     def forward(self, q: torch.Tensor, frames: bool = False):
@@ -114,7 +118,7 @@ def _linear_columns(pos, axes, origins, rev):
 def geometric_jacobian(kin: FastKinematics, q: torch.Tensor):
     """Linear and angular Jacobian columns, ``q (N, dof)`` -> two ``(N, dof, 3)`` (differentiable)."""
     pos, _, axes, origins = kin.forward(q, frames=True)
-    rev = torch.tensor(kin.revolute, device=q.device)
+    rev = kin.rev_bool
     return _linear_columns(pos, axes, origins, rev), axes * rev[:, None]
 
 
@@ -125,12 +129,14 @@ def first_order(kin: FastKinematics, q: torch.Tensor):
     (derivative with respect to joint j in slot j) and ``axes (N, dof, 3)`` (world joint axes).
     """
     pos, rot, axes, origins = kin.forward(q, frames=True)
-    rev = torch.tensor(kin.revolute, device=q.device)
-    dpos = _linear_columns(pos, axes, origins, rev)
-    # d R / d q_j = [z_j]x R: the cross product of z_j with each column of R
     n, dof = q.shape
+    # d R / d q_j = [z_j]x R: the cross product of z_j with each column of R
     drot = torch.cross(axes[:, :, :, None].expand(n, dof, 3, 3), rot[:, None].expand(n, dof, 3, 3), dim=2)
-    drot = drot * rev[:, None, None]
+    if kin.has_prismatic:
+        dpos = _linear_columns(pos, axes, origins, kin.rev_bool)
+        drot = drot * kin.rev_float[:, None, None]
+    else:
+        dpos = torch.cross(axes, pos[:, None, :] - origins, dim=-1)
     return pos, rot, dpos, drot, axes
 
 
@@ -141,12 +147,7 @@ def contract_second(kin: FastKinematics, dpos, drot, axes, w_pos, w_rot) -> torc
     (this also holds for a prismatic j). With ``(z x m) . w = z . (m x w)`` the contraction is
     ``z_i . w_j``, ``w_j = dx/dq_j x w_pos + sum_b (dR/dq_j)[:, b] x w_rot[:, b]``: ``(N, dof, dof)``.
     """
-    n, dof, _ = dpos.shape
     wj = torch.cross(dpos, w_pos[:, None, :].expand_as(dpos), dim=-1)
     wj = wj + torch.cross(drot, w_rot[:, None].expand_as(drot), dim=2).sum(-1)
-    h = torch.einsum("nia,nja->nij", axes, wj)
-    ii = torch.arange(dof, device=dpos.device)
-    rev = torch.tensor(kin.revolute, device=dpos.device)
-    upper = (ii[:, None] <= ii[None, :]) & rev[:, None]
-    h = h * upper
-    return h + h.transpose(1, 2) * (ii[:, None] != ii[None, :])
+    h = torch.matmul(axes, wj.transpose(1, 2)) * kin.upper_mask  # z_i . w_j for i <= j (revolute i)
+    return h + h.transpose(1, 2) * kin.offdiag_mask

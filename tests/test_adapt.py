@@ -91,7 +91,7 @@ def priors(panda, one_thread):
     out = {}
     for name in NAMES:
         prob, p, line = make_problem(name, panda, q0, q1)
-        res = solve(prob, p, line, max_iters=40)
+        res = solve(prob, p, line, max_iters=300)  # one final-position prior needs ~190 (IPOPT: 176)
         keep = res.converged & ~res.active.flatten(1).any(1) & far_from_wrap(panda, res.xi)
         idx = torch.nonzero(keep).flatten()[:B]
         assert idx.numel() == B, f"{name}: only {idx.numel()} usable priors"
@@ -668,3 +668,49 @@ def test_float32(priors, panda, name):
     if name != "final-position":
         assert bool((rel.abs() < 1e-4).all()), rel
         assert res.iterations.tolist() == ref.iterations.tolist()
+
+
+def _dense_algorithm1(problem, xi, p_prior, p_target, etas, max_iters):
+    """An independent Algorithm 1 on one problem: dense autograd Hessian and cross-Hessian, the
+    full system solved by torch.linalg.solve (LU), the candidates scored one by one."""
+    from torch_argmin import derivatives as Dv
+
+    lo, hi = problem.lower, problem.upper
+    x = torch.maximum(torch.minimum(xi.clone(), hi), lo)
+    p_k = p_prior.clone()
+    f = problem.cost(x, p_target)
+    indefinite = False
+    for _ in range(max_iters):
+        h = Dv.hessian(problem, x, p_k, method="dense").to_dense()[0]
+        indefinite |= bool(torch.linalg.eigvalsh(h)[0] < 0)
+        c = Dv.cross_hessian(problem, x, p_k, method="dense").to_dense()[0]
+        delta = -torch.linalg.solve(h, c @ (p_target - p_k)[0]).reshape(x.shape)
+        best, best_f = None, f
+        costs = []
+        for e in etas:
+            cand = torch.maximum(torch.minimum(x + e * delta, hi), lo)
+            costs.append((float(problem.cost(cand, p_target)), cand))
+        fmin, cand = min(costs, key=lambda t: t[0])
+        if not fmin < float(f):
+            break
+        x, f = cand, torch.tensor([fmin], dtype=x.dtype)
+        p_k = problem.achieved(x)
+    return x, indefinite
+
+
+def test_faithful_default_matches_an_independent_dense_algorithm1(priors):
+    """The default (LU, no damping) is the authors' Algorithm 1, also where H is indefinite."""
+    indefinite = []
+    for name in NAMES:
+        pr = priors[name]
+        p_target = perturb(name, pr.p, 0.2 if name != "final-configuration" else 1.0, seed=3)
+        for i in range(2):
+            idx = torch.tensor([i])
+            prob = pr.problem.take(idx)
+            ref, indef = _dense_algorithm1(prob, pr.xi[idx], pr.p[idx], p_target[idx], PAPER_ETAS, 30)
+            if indef:
+                indefinite.append((name, i))
+            res = adapt(prob, pr.xi[idx], pr.p[idx], p_target[idx])
+            assert not bool(res.damped.any())
+            torch.testing.assert_close(res.xi, ref, rtol=0, atol=1e-9)
+    assert len(indefinite) >= 2, f"the comparison should include indefinite Hessians, got {indefinite}"

@@ -33,10 +33,10 @@ BENCH = "final-position"
 # The tiny reproduction of test 3; every run in this module derives from it.
 RUN_ARGS = ["--benchmark", BENCH, "--bands", "small,medium", "--priors", "1", "--per-band", "2",
             "--slsqp-sample", "1", "--slsqp-bands", "small", "--latency-samples", "1", "--T", str(T_SMALL)]
-METHODS = ("alg1-paper", "alg1-active", "alg1-active-polish1")
+METHODS = ("alg1-paper", "alg1-damped", "alg1-active", "alg1-active-polish1")
 # Fields of summary.json and of the run files that are wall times: they differ from run to run.
 TIMING_KEYS = {"seconds", "batched_s_per_adaptation", "latency_s", "speedup_latency", "speedup_batched",
-               "slsqp_s", "newton_s_per_problem"}
+               "slsqp_s", "newton_s_per_problem", "ipopt_ms_median", "ipopt_s_median"}
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 
 
@@ -103,7 +103,7 @@ def _assert_same_runs(out, ref, bands=("small", "medium")):
         a, r = _run_arrays(out, band), _run_arrays(ref, band)
         assert sorted(a) == sorted(r)
         for k in r:
-            if k.endswith("/seconds") or k.endswith("/latency"):
+            if k.endswith("/seconds") or k.endswith("/latency") or k.endswith("/seconds_each"):
                 continue
             assert np.array_equal(a[k], r[k]), f"{band}: {k} differs"
         for k in ("newton/xi", "alg1-paper/xi"):  # the trajectories, named as the brief does

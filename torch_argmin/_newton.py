@@ -64,40 +64,50 @@ def box_qp(h, g, l, u, at_lo=None, at_hi=None, rounds: int = QP_ROUNDS, damping=
     """
     b, n = g.shape
     dev = g.device
+    fin_l, fin_u = torch.isfinite(l), torch.isfinite(u)
     if at_lo is None:
         at_lo = (l >= 0) & (g > 0)
         at_hi = (u <= 0) & (g < 0)
-    at_lo, at_hi = at_lo & torch.isfinite(l), at_hi & torch.isfinite(u) & ~at_lo
+    lo_s, hi_s = at_lo & fin_l, at_hi & fin_u & ~at_lo
     c = h.diagonal().abs().clamp(min=1e-12)
     tiny = 64 * torch.finfo(g.dtype).eps * (1.0 + c)  # round-off of d, relative to the scale
     d_out = torch.zeros_like(g)
+    at_lo, at_hi = lo_s.clone(), hi_s.clone()
     used_damping = torch.zeros(b, dtype=g.dtype, device=dev) if damping is None else damping.clone()
     exact = torch.zeros(b, dtype=torch.bool, device=dev)
     used = torch.zeros(b, dtype=torch.long, device=dev)
-    todo = torch.arange(b, device=dev)
-    hh, gg, ll, uu, cc, tt, lam_s = h, g, l, u, c, tiny, damping
-    lo_s, hi_s = at_lo.clone(), at_hi.clone()
+    todo = None  # None: every problem of the batch is still in the loop
+    hh, gg, ll, uu, cc, tt, fl, fu, lam_s = h, g, l, u, c, tiny, fin_l, fin_u, damping
     for r in range(rounds):
         fixed = lo_s | hi_s
         dfix = torch.where(lo_s, ll, torch.where(hi_s, uu, torch.zeros_like(gg)))
         fac = hh.factor(~fixed, start=lam_s)
-        used_damping[todo] = torch.maximum(used_damping[todo], fac.damping)
-        used[todo] += 1
         rhs = gg + hh.matvec(dfix)
         d = torch.where(fixed, dfix, -fac.solve(rhs))
         lam = torch.where(fixed, gg + hh.matvec(d), torch.zeros_like(gg))
-        new_lo = (lam + cc * (ll - d) > tt) & torch.isfinite(ll)
-        new_hi = (lam + cc * (uu - d) < -tt) & torch.isfinite(uu) & ~new_lo
-        same = ((new_lo == lo_s) & (new_hi == hi_s)).all(1) | (r == rounds - 1)
+        new_lo = (lam + cc * (ll - d) > tt) & fl
+        new_hi = (lam + cc * (uu - d) < -tt) & fu & ~new_lo
+        stable = ((new_lo == lo_s) & (new_hi == hi_s)).all(1)
+        same = stable | (r == rounds - 1)
+        if todo is None:
+            used += 1
+            used_damping = torch.maximum(used_damping, fac.damping)
+            if bool(same.all()):  # the common case: every problem done at once
+                d_out, at_lo, at_hi, exact = d, lo_s, hi_s, stable
+                break
+            todo = torch.arange(b, device=dev)
+        else:
+            used[todo] += 1
+            used_damping[todo] = torch.maximum(used_damping[todo], fac.damping)
         fin = torch.nonzero(same).flatten()
-        d_out[todo[fin]] = d[fin]
-        at_lo[todo[fin]], at_hi[todo[fin]] = lo_s[fin], hi_s[fin]
-        exact[todo[fin]] = (new_lo[fin] == lo_s[fin]).all(1) & (new_hi[fin] == hi_s[fin]).all(1)
-        if bool(same.all()):
+        rows = todo[fin]
+        d_out[rows], at_lo[rows], at_hi[rows], exact[rows] = d[fin], lo_s[fin], hi_s[fin], stable[fin]
+        if fin.numel() == todo.numel():
             break
         keep = torch.nonzero(~same).flatten()
         todo = todo[keep]
-        hh, gg, ll, uu, cc, tt = hh.take(keep), gg[keep], ll[keep], uu[keep], cc[keep], tt[keep]
+        hh, gg, ll, uu, cc, tt, fl, fu = hh.take(keep), gg[keep], ll[keep], uu[keep], cc[keep], tt[keep], \
+            fl[keep], fu[keep]
         lam_s = None if lam_s is None else lam_s[keep]
         lo_s, hi_s = new_lo[keep], new_hi[keep]
     d_out = clip(d_out, l, u)
@@ -207,10 +217,14 @@ def newton(problem, p, xi, lo, hi, tol: float, max_iters: int, method: str = "au
         # Levenberg-Marquardt control of the damping: relax it after a step that the quadratic
         # model predicted well, raise it after a poor or shortened one
         scale = 1.0 + h.diagonal().abs().median(1).values
-        grow = torch.minimum(torch.maximum(4.0 * lam, 1e-5 * scale), 1e3 * scale)
+        grow = torch.minimum(torch.maximum(4.0 * lam_used, 1e-5 * scale), 1e3 * scale)
         ratio = torch.zeros_like(f)
         ratio[torch.nonzero(ok).flatten()] = (f[ok] - f_new) / predicted[ok].clamp(min=1e-300)
-        lam = torch.where(full & (ratio > 0.75), 0.25 * lam, torch.where(full & (ratio > 0.25), lam, grow))
+        # (a positive definite, undamped step that the line search shortened stays undamped: in
+        # a long flat valley those steps make the most progress)
+        lam = torch.where(full & (ratio > 0.75), 0.25 * lam_used,
+                          torch.where(full & (ratio > 0.25), lam_used,
+                                      torch.where(ok & ~full & (lam_used == 0), lam_used, grow)))
         lam = torch.where(lam < 1e-8 * scale, torch.zeros_like(lam), lam)
         for j in torch.nonzero(~ok).flatten().tolist():
             status[int(run[j])] = "converged" if float(pg[j]) <= 10 * float(floor[j]) else "line_search_failed"

@@ -20,7 +20,7 @@ from .solve import solve
 
 PAPER_ETAS = tuple(round(0.05 * k, 2) for k in range(1, 21))  # 0.05, 0.10, ..., 1.00
 SELECT = ("min-cost", "max-eta")
-STOP_REASONS = ("no_decrease", "reached", "max_iters", "nonfinite")
+STOP_REASONS = ("no_decrease", "reached", "max_iters", "nonfinite", "singular")
 
 
 @dataclass
@@ -73,7 +73,8 @@ def _check(problem, xi_prior, p_prior, p_target, etas, max_iters, select, bounds
 
 def adapt(problem, xi_prior: torch.Tensor, p_prior: torch.Tensor, p_target: torch.Tensor,
           etas=PAPER_ETAS, max_iters: int = 30, select: str = "min-cost", bounds: str = "ignore",
-          polish: int = 0, tol: float = 1e-6, hessian: str = "auto") -> AdaptResult:
+          polish: int = 0, tol: float = 1e-6, hessian: str = "auto",
+          linear_solver: str = "lu") -> AdaptResult:
     """Adapt ``xi_prior (B, T, d)``, optimal for ``p_prior (B, m)``, to ``p_target (B, m)``.
 
     ``select="min-cost"`` takes the candidate of least cost (the authors' code), ``"max-eta"`` the
@@ -81,10 +82,15 @@ def adapt(problem, xi_prior: torch.Tensor, p_prior: torch.Tensor, p_target: torc
     (the paper), ``"active"`` holds active variables fixed (ours). ``polish=k`` adds k projected
     Newton steps on the perturbed problem at the end (ours; 0 is the paper's algorithm).
     A problem stops when no candidate lowers ``f(xi_k, p_target)`` (``no_decrease``, keeping
-    ``xi_k``), when ``|p_target - p_k|_inf <= tol`` (``reached``), after ``max_iters`` steps, or
-    on a non-finite value; a stopped problem leaves the batch and never changes again.
+    ``xi_k``), when ``|p_target - p_k|_inf <= tol`` (``reached``), after ``max_iters`` steps, on
+    a non-finite value, or where the linear system is singular (``singular``); a stopped problem
+    leaves the batch and never changes again.
+    ``linear_solver="lu"`` (the authors' solve, the default) solves ``H delta = -C dp`` by LU with
+    no damping, also where ``H`` is indefinite; ``"damped"`` (ours) damps a Cholesky there
+    (``damped`` in the result says where).
     """
     etas = _check(problem, xi_prior, p_prior, p_target, etas, max_iters, select, bounds, polish, tol, hessian)
+    _checks.choice("linear_solver", linear_solver, implicit.LINEAR_SOLVERS)
     t0 = time.perf_counter()
     dev, dt = xi_prior.device, xi_prior.dtype
     b = xi_prior.shape[0]
@@ -121,8 +127,9 @@ def adapt(problem, xi_prior: torch.Tensor, p_prior: torch.Tensor, p_target: torc
             dp = dp[~reached]
             prob = take(problem, run)
             x = xi[run]
-            delta, fac = implicit.direction(prob, x, p_k[run], dp, bounds, hessian)
-            damped[run] |= fac.damped
+            delta, damping, singular = implicit.direction(prob, x, p_k[run], dp, bounds, hessian,
+                                                          linear_solver=linear_solver)
+            damped[run] |= damping > 0
             delta = delta.reshape(x.shape)
             # all candidates of all running problems, scored in one batched call
             cand = x[:, None] + eta.reshape(1, k_eta, *[1] * (x.dim() - 1)) * delta[:, None]
@@ -137,11 +144,13 @@ def adapt(problem, xi_prior: torch.Tensor, p_prior: torch.Tensor, p_target: torc
             else:  # the largest eta (by value) that lowers the cost
                 best = torch.where(lower, eta.expand_as(fc), torch.full_like(fc, -math.inf)).argmax(1)
             ok = lower.gather(1, best[:, None]).squeeze(1)
-            nonfinite = ~torch.isfinite(delta.flatten(1)).all(1)
-            ok &= ~nonfinite
+            nonfinite = ~torch.isfinite(delta.flatten(1)).all(1) & ~singular
+            ok &= ~nonfinite & ~singular
             for i in run[nonfinite].tolist():
                 reason[i] = "nonfinite"
-            for i in run[~ok & ~nonfinite].tolist():
+            for i in run[singular].tolist():
+                reason[i] = "singular"
+            for i in run[~ok & ~nonfinite & ~singular].tolist():
                 reason[i] = "no_decrease"
             acc = run[ok]
             if acc.numel():

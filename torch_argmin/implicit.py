@@ -58,11 +58,25 @@ def sensitivity(problem, xi: torch.Tensor, p: torch.Tensor, bounds: str = "activ
         return -fac.solve(c)
 
 
+LINEAR_SOLVERS = ("lu", "damped")
+
+
 def direction(problem, xi: torch.Tensor, p: torch.Tensor, dp: torch.Tensor, bounds: str = "ignore",
-              hessian: str = "auto", warn: bool = False):
-    """``(d xi*/dp) dp`` with one solve and one right-hand side: ``(B, n)``; also the factor."""
+              hessian: str = "auto", warn: bool = False, linear_solver: str = "damped"):
+    """``(d xi*/dp) dp`` with one solve and one right-hand side: ``(B, n)``; also the damping
+    used ``(B,)`` and which problems had a singular matrix ``(B,)``.
+
+    ``linear_solver="lu"``: LU with partial pivoting and no damping (the paper's authors' solve;
+    an indefinite ``H`` is used as it is); ``"damped"``: Cholesky, damped where ``H`` is not
+    positive definite (ours)."""
+    _checks.choice("linear_solver", linear_solver, LINEAR_SOLVERS)
+    rhs = D.cross_jvp(problem, xi, p, dp)
+    if linear_solver == "lu":
+        free = free_mask(problem, xi, p, bounds)
+        x, singular = D.hessian(problem, xi, p, method=hessian).solve_lu(rhs, free)
+        return -x, torch.zeros(xi.shape[0], dtype=xi.dtype, device=xi.device), singular.to(xi.device)
     fac = factor(problem, xi, p, bounds, hessian, warn=warn)
-    return -fac.solve(D.cross_jvp(problem, xi, p, dp)), fac
+    return -fac.solve(rhs), fac.damping, ~fac.ok
 
 
 def vjp(problem, xi: torch.Tensor, p: torch.Tensor, v: torch.Tensor, bounds: str = "active",

@@ -119,6 +119,21 @@ class DenseSymmetric:
         """``x (B, n)`` -> ``(B, n)``."""
         return (self.matrix @ x.unsqueeze(-1)).squeeze(-1)
 
+    def solve_lu(self, rhs: torch.Tensor, free: torch.Tensor | None = None):
+        """``A x = rhs`` by LU with partial pivoting, no damping (indefinite is fine):
+        ``rhs (B, n)`` -> x ``(B, n)`` and singular ``(B,)`` bool (x = 0 there). ``free (B, n)``:
+        restrict to the free variables (fixed ones get an identity row and column, x = 0)."""
+        a = self.matrix
+        if free is not None:
+            f = free.to(a.dtype)
+            a = f[:, :, None] * a * f[:, None, :] + torch.diag_embed(1.0 - f)
+            rhs = rhs * f
+        lu, piv, info = torch.linalg.lu_factor_ex(a)
+        singular = info != 0
+        x = torch.linalg.lu_solve(lu, piv, rhs.unsqueeze(-1)).squeeze(-1)
+        return torch.where(singular[:, None] | ~torch.isfinite(x), torch.zeros_like(x), x), singular | \
+            ~torch.isfinite(x).all(1)
+
     def take(self, rows: torch.Tensor) -> "DenseSymmetric":
         """The problems ``rows`` of the batch."""
         return DenseSymmetric(self.matrix[rows])
@@ -167,19 +182,18 @@ class DenseSymmetric:
 
 @functools.lru_cache(maxsize=32)
 def _band_layout(T: int, d: int, W: int):
-    """Index maps from the way-point blocks ``(T, W, d, d)`` (block ``[t, L]`` couples way-point
-    ``t`` with ``t - L``) into LAPACK's lower band storage ``ab (kd + 1, n)``, ``ab[i - j, j] =
-    A[i, j]``, ``kd = W d - 1``: source and destination flat indices, and the row and column of
-    every destination entry."""
-    t, L, a, b = np.meshgrid(np.arange(T), np.arange(W), np.arange(d), np.arange(d), indexing="ij")
-    keep = (t >= L) & ((L > 0) | (a >= b))
-    t, L, a, b = t[keep], L[keep], a[keep], b[keep]
+    """Index maps into LAPACK's lower band storage ``ab (W d, n)``, ``ab[i - j, j] = A[i, j]``:
+    where the lower triangles of the way-point blocks ``(T, d, d)`` go (source and destination
+    flat indices), and the row ``j + k`` of every storage position ``(k, j)`` (clamped)."""
+    t, a, b = np.meshgrid(np.arange(T), np.arange(d), np.arange(d), indexing="ij")
+    keep = a >= b
+    t, a, b = t[keep], a[keep], b[keep]
     n = T * d
-    col = (t - L) * d + b
-    row = t * d + a
-    src = ((t * W + L) * d + a) * d + b
-    dst = (row - col) * n + col
-    return tuple(torch.as_tensor(x, dtype=torch.long) for x in (src, dst, row, col))
+    src = (t * d + a) * d + b
+    dst = (a - b) * n + t * d + b
+    k, j = np.meshgrid(np.arange(W * d), np.arange(n), indexing="ij")
+    row = np.minimum(j + k, n - 1)
+    return tuple(torch.as_tensor(x, dtype=torch.long) for x in (src, dst, row.reshape(-1)))
 
 
 def dense_band(band: torch.Tensor) -> torch.Tensor:
@@ -283,6 +297,35 @@ class BlockBanded:
         dia = dia + torch.diag_embed(1.0 - fr.reshape(-1, S, g * d) + lam[:, None, None])
         return dia, sub.reshape(-1, S, g * d, g * d)
 
+    def solve_lu(self, rhs: torch.Tensor, free: torch.Tensor | None = None):
+        """``A x = rhs`` by LU with partial pivoting, no damping (indefinite is fine), as the
+        paper's authors solve: LAPACK's banded LU (``gbsv``) on the CPU, a dense LU elsewhere.
+        ``rhs (B, n)`` -> x ``(B, n)`` and singular ``(B,)`` bool (x = 0 there)."""
+        if self.blocks.device.type != "cpu":
+            return DenseSymmetric(self.to_dense()).solve_lu(rhs, free)
+        from scipy.linalg import LinAlgError, solve_banded
+
+        low = self.lapack_band(free).numpy()  # (kd + 1, n) per problem, lower storage
+        kd, n = low.shape[1] - 1, self.n
+        r = rhs.detach().to("cpu", torch.float64).numpy()
+        if free is not None:
+            r = r * free.reshape(self.B, n).to("cpu", torch.float64).numpy()
+        out = np.zeros_like(r)
+        singular = np.zeros(self.B, dtype=bool)
+        full = np.zeros((2 * kd + 1, n))
+        for i in range(self.B):
+            full[:] = 0.0
+            for k in range(kd + 1):  # general band storage: full[kd + i - j, j] = A[i, j]
+                full[kd + k, :n - k] = low[i, k, :n - k]
+                full[kd - k, k:] = low[i, k, :n - k]
+            try:
+                out[i] = solve_banded((kd, kd), full, r[i], check_finite=False)
+            except (LinAlgError, ValueError):
+                singular[i] = True
+        bad = singular | ~np.isfinite(out).all(1)
+        out[bad] = 0.0
+        return torch.from_numpy(out).to(dtype=self.blocks.dtype, device=rhs.device), torch.from_numpy(bad)
+
     def take(self, rows: torch.Tensor) -> "BlockBanded":
         """The problems ``rows`` of the batch."""
         return BlockBanded(self.band, self.blocks[rows], self._q)
@@ -294,21 +337,21 @@ class BlockBanded:
     def lapack_band(self, free: torch.Tensor | None = None) -> torch.Tensor:
         """The free-restricted matrix in LAPACK's lower band storage, float64 on the CPU:
         ``(B, W d, n)``; fixed variables get an identity row and column."""
-        T, d, W = self.T, self.d, self.W
-        src, dst, row, col = _band_layout(T, d, W)
-        eye = torch.eye(d, dtype=torch.float64)
-        bb = (self.band.detach().to("cpu", torch.float64)[:, :, None, None] * eye).expand(self.B, T, W, d, d).clone()
-        bb[:, :, 0] += self.blocks.detach().to("cpu", torch.float64)
-        n = self.n
+        T, d, W, n = self.T, self.d, self.W, self.n
+        src, dst, row = _band_layout(T, d, W)
+        # kron(Q, I_d) only has the rows k = L d of the storage: Q[t, t - L] at column (t - L) d + a
+        band = self.band.detach().to("cpu", torch.float64)
+        const = torch.zeros(W * d, n, dtype=torch.float64)
+        for L in range(W):
+            const[L * d, :n - L * d] = band[L:, L].repeat_interleave(d)
         ab = torch.zeros(self.B, W * d * n, dtype=torch.float64)
-        vals = bb.reshape(self.B, -1)[:, src]
+        ab[:, dst] = self.blocks.detach().to("cpu", torch.float64).reshape(self.B, -1)[:, src]
+        ab = ab.reshape(self.B, W * d, n) + const
         if free is not None:
             f = free.reshape(self.B, n).to("cpu", torch.float64)
-            vals = vals * f[:, row] * f[:, col]
-        ab[:, dst] = vals
-        ab = ab.reshape(self.B, W * d, n)
-        if free is not None:
-            ab[:, 0] += 1.0 - f
+            if not bool(f.all()):
+                ab = ab * (f[:, None, :] * f[:, row].reshape(self.B, W * d, n))
+                ab[:, 0] += 1.0 - f
         return ab
 
     def factor(self, free: torch.Tensor | None = None, damping: torch.Tensor | None = None,
@@ -354,6 +397,13 @@ class BlockBanded:
             return torch.from_numpy(out), ok
 
         dev = self.blocks.device
+        if damping is None and (start is None or not bool(start.any())):
+            # the common case first: plain Cholesky of every problem, no bookkeeping
+            first = [lapack.dpbtrf(abn[i], lower=1) for i in range(self.B)]
+            if all(info == 0 for _, info in first):
+                return self._lapack_factor(np.stack([c for c, _ in first]),
+                                           torch.zeros(self.B, dtype=self.blocks.dtype, device=dev),
+                                           np.ones(self.B, dtype=bool), free)
         guess = lambda idx: self._damping_guess(idx.to(dev)).to("cpu", torch.float64)
         damping, ok, pieces = _damped_retry(scale, attempt, guess,
                                             fixed=None if damping is None else damping.to("cpu", torch.float64),
@@ -364,21 +414,28 @@ class BlockBanded:
             chol = np.zeros_like(abn)
             for idx, c, good in pieces:
                 chol[idx[good].numpy()] = c[good].numpy()
-        ok_np = ok.numpy()
+        return self._lapack_factor(chol, damping.to(dtype=self.blocks.dtype, device=dev), ok.numpy(), free)
+
+    def _lapack_factor(self, chol, damping, ok_np, free) -> Factor:
+        """A :class:`Factor` from LAPACK band factors ``chol (B, W d, n)``."""
+        from scipy.linalg import lapack
+
         mask = None if free is None else free.reshape(self.B, self.n).to("cpu", torch.float64).numpy()
-        dt, n = self.blocks.dtype, self.n
+        dt = self.blocks.dtype
 
         def solve(rhs):  # (B, n, k)
             r = rhs.detach().to("cpu", torch.float64).numpy()
+            if mask is not None:
+                r = r * mask[:, :, None]
             out = np.zeros_like(r)
             for i in range(self.B):
                 if ok_np[i]:
-                    ri = r[i] if mask is None else r[i] * mask[i][:, None]
-                    x, _ = lapack.dpbtrs(chol[i], ri, lower=1)
-                    out[i] = x if mask is None else x * mask[i][:, None]
+                    out[i], _ = lapack.dpbtrs(chol[i], r[i], lower=1)
+            if mask is not None:
+                out *= mask[:, :, None]
             return torch.from_numpy(out).to(dtype=dt, device=rhs.device)
 
-        return Factor(damping.to(dtype=dt, device=dev), ok.to(dev), solve)
+        return Factor(damping, torch.from_numpy(ok_np).to(damping.device), solve)
 
     def _factor_blocks(self, free: torch.Tensor | None = None, damping: torch.Tensor | None = None,
                        start: torch.Tensor | None = None) -> Factor:

@@ -123,27 +123,25 @@ class Orientation:
         of :meth:`per_waypoint`). At the singularity ``s = 0`` the derivatives are set to zero,
         as :func:`roll_pitch_yaw` sets its roll gradient there.
         """
-        a, b, c = rotation[..., 2, 0], rotation[..., 2, 1], rotation[..., 2, 2]
+        a, b, c = rotation[..., 2, :].unbind(-1)
         s2 = b * b + c * c
         ok = s2 > 0
-        s2 = torch.where(ok, s2, torch.ones_like(s2))
+        inv = torch.where(ok, 1.0 / torch.where(ok, s2, torch.ones_like(s2)), torch.zeros_like(s2))  # 1/s^2, 0 at s = 0
         s = torch.sqrt(s2)
-        er = torch.where(ok, torch.atan2(b, c), torch.zeros_like(b)) - self.roll
+        er = torch.atan2(b, c) * ok - self.roll
         ep = -torch.atan2(a, s) - self.pitch
-        value = self.rho * (er.square() + ep.square())
-        zero = torch.zeros_like(a)
-        okf = ok.to(a.dtype)
-        p_a = -okf / s  # d pitch / d R31
-        r_b, r_c = okf * c / s2, -okf * b / s2  # d roll / d R32, d R33
-        s4 = s2 * s2
-        p_aa = -okf * a / (s2 * s)
-        r_bb, r_cc, r_bc = -2.0 * okf * b * c / s4, 2.0 * okf * b * c / s4, okf * (b * b - c * c) / s4
+        value = self.rho * (er * er + ep * ep)
+        p_a = -s * inv  # d pitch / d R31 = -1/s
+        r_b, r_c = c * inv, -b * inv  # d roll / d R32, d R33
+        er_inv2 = er * inv * inv
+        bc = 2.0 * b * c * er_inv2
         two = 2.0 * self.rho
+        zero = torch.zeros_like(a)
         grad = two * torch.stack((ep * p_a, er * r_b, er * r_c), dim=-1)
-        hess = two * torch.stack((
-            torch.stack((p_a * p_a + ep * p_aa, zero, zero), -1),
-            torch.stack((zero, r_b * r_b + er * r_bb, r_b * r_c + er * r_bc), -1),
-            torch.stack((zero, r_b * r_c + er * r_bc, r_c * r_c + er * r_cc), -1)), dim=-2)
+        h_bc = r_b * r_c + (b * b - c * c) * er_inv2
+        hess = two * torch.stack((p_a * p_a + ep * a * p_a * inv, zero, zero,
+                                  zero, r_b * r_b - bc, h_bc,
+                                  zero, h_bc, r_c * r_c + bc), dim=-1).reshape(*a.shape, 3, 3)
         return value, grad, hess
 
 
