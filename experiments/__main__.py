@@ -14,10 +14,11 @@ COMMANDS = {
     "demo": ("experiments.demo", "load the Panda, FK on a batch, print positions and timings"),
     "bench-fk": ("experiments.bench_fk", "pytorch-kinematics vs the fast FK path"),
     "bench-hessian": ("experiments.bench_hessian", "dense vs structured Hessian + solve"),
-    "bench-solve": ("experiments.bench_solve", "Newton warm re-solves vs SciPy SLSQP"),
+    "bench-solve": ("experiments.bench_solve", "warm re-solves: IPOPT vs Newton vs SciPy SLSQP"),
     "bench-adapt": ("experiments.bench_adapt", "Algorithm 1 latency and throughput vs re-solves"),
     "learn": ("experiments.learn", "train a network through ArgminLayer"),
     "reproduce": ("experiments.reproduce", "the paper's three benchmarks, metrics, table, figures"),
+    "dataset-stats": ("experiments.dataset_stats", "how planner-like the saved data sets are"),
 }
 
 

@@ -1,13 +1,23 @@
-"""The reproduction's data sets (DESIGN section 4): priors and perturbations, from a seed, saved.
+"""The reproduction's data sets: planner-like priors and their perturbations, from a seed, saved.
 
 Per benchmark: ``priors`` prior trajectories, each optimal for its own problem, and for each band
-of end-effector displacement ``per_band`` perturbations (spread evenly over the priors).
-Start and goal configurations are random configurations inside the joint limits moved onto the
-target roll/pitch by a small IK solve, their end effectors 25-50 cm apart; each prior is the
-Newton solution of its problem from the linear interpolation (priors that do not converge are
-drawn again). (B), (C): the target point moves by a vector of the band's length in a uniformly
-random direction; (A): the new goal configuration solves a small IK problem for the displaced
-end-effector position at the target orientation, started from q_m.
+of end-effector displacement ``per_band`` perturbations (spread evenly over the priors). The tasks
+are made to look like a planner's (as the paper's do):
+
+- a start is a random configuration from the middle half of the problem's bounds (after a 15
+  degree margin), moved onto the target roll/pitch by an IK that moves the joints least, its
+  end effector 35-80 % of the arm's reach from the shoulder;
+- its goal is reached from it by continuation (straight end-effector steps of 3 cm, each an IK
+  solve from the previous configuration), so start and goal share an IK branch; the end
+  effectors are 50-120 cm apart;
+- the prior is the Newton solution from the joint-space line; it is kept only if its worst
+  roll/pitch error is <= 0.1 rad and at most 2 way-points touch a bound (rejections are counted
+  and reported);
+- (A) a perturbed goal: the goal's end effector displaced by a vector in the band, reached from
+  ``q_m`` by continuation at the target orientation (least joint motion); (B), (C): the target
+  point moves by a vector of the band's length in a random direction, or, with
+  ``direction="authors"``, each coordinate by a uniform amount in the band (always towards
+  +x+y+z, as the authors' data).
 """
 from __future__ import annotations
 
@@ -26,10 +36,17 @@ from torch_argmin.trajectory import FinalConfiguration, FinalPosition, ViaPoint
 
 from . import ik
 
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2  # 2: planner-like tasks (continuation IK, prior filters)
 BENCHMARKS = ("final-configuration", "via-point", "final-position")
 BANDS = {"small": (0.0, 0.10), "medium": (0.10, 0.20), "large": (0.20, 0.30), "xlarge": (0.30, 0.40)}
-_SEPARATION = (0.25, 0.50)  # metres between the start and goal end effectors of a prior
+_SEPARATION = (0.50, 1.20)  # metres between the start and goal end effectors of a prior
+MARGIN = 15.0 * 3.141592653589793 / 180.0  # starts this far inside the problem's bounds (rad)
+MAX_ORIENTATION_ERROR = 0.1  # rad: a prior must satisfy the orientation task
+MAX_AT_BOUND = 2  # way-points of a prior that may touch a bound
+_STEP = 0.03  # metres per continuation step
+SPREAD = 0.5  # starts are drawn from the middle half of the (margin) box, where planners start
+REACH = (0.35, 0.80)  # end effector's distance from the shoulder, as fractions of the arm's reach
+DIRECTIONS = ("random", "authors")
 
 
 @dataclass
@@ -50,6 +67,8 @@ class Dataset:
     q_goal: np.ndarray
     context: dict
     bands: dict  # band -> {"prior": (N,), "p_target": (N, m), "displacement": (N,)}
+    rejected: dict = None  # priors the generator drew again, by reason
+    direction: str = "random"  # how (B), (C) targets move: "random" or "authors"
 
     def key(self) -> str:
         """A digest of the content: results computed on other data are never mixed in."""
@@ -83,42 +102,81 @@ def _unit_vectors(n, gen, dtype):
     return (v / v.norm(dim=1, keepdim=True)).to(dtype)
 
 
-def _random_configs(robot, n, gen):
-    u = torch.rand(n, robot.dof, generator=gen, dtype=torch.float64).to(robot.dtype)
-    return robot.lower + (robot.upper - robot.lower) * u
+def problem_box(robot, T, bounds):
+    """The joint box ``(lower, upper)`` (each ``(d,)``) that the benchmark's problems use."""
+    prob = FinalConfiguration(robot, T=4, bounds=bounds)
+    return prob.lower[0], prob.upper[0]
 
 
-def _clear_of_wrap(robot, a, b, T: int = 50, limit: float = 2.6):
-    """Whether the linear interpolation from ``a`` to ``b`` keeps |roll| below ``limit`` (rad).
-
-    The paper's orientation error ``roll - roll_d`` jumps by 2 pi where roll crosses +-pi; a
-    start that crosses it is far from any sensible prior, so such pairs are drawn again."""
-    s = torch.linspace(0, 1, T, dtype=a.dtype)[None, :, None]
+def orientation_error(robot, q: torch.Tensor) -> torch.Tensor:
+    """``max(|roll - roll_d|, |pitch - pitch_d|)`` of ``q (..., d)``: ``(...)`` (rad)."""
     from torch_argmin.orientation import roll_pitch_yaw
+    from torch_argmin.trajectory import PAPER_PITCH, PAPER_ROLL
 
-    roll = roll_pitch_yaw(robot.fk(a[:, None] + s * (b - a)[:, None]).rotation)[..., 0]
-    return roll.abs().amax(1) < limit
+    rpy = roll_pitch_yaw(robot.fk(q).rotation)
+    return torch.maximum((rpy[..., 0] - PAPER_ROLL).abs(), (rpy[..., 1] - PAPER_PITCH).abs())
 
 
-def _draw_endpoints(robot, n, gen, max_rounds=50):
-    """``n`` pairs (q_start, q_goal) on the target orientation, end effectors 25-50 cm apart."""
+def _shoulder(robot, q):
+    """The shoulder: the origin of the second joint, ``(N, 3)``."""
+    return robot.joint_positions(q)[:, 1]
+
+
+def max_reach(robot) -> float:
+    """The largest end-effector distance from the shoulder over 4000 random configurations (m)."""
+    g = torch.Generator().manual_seed(12345)
+    q = robot.lower + (robot.upper - robot.lower) * torch.rand(4000, robot.dof, generator=g, dtype=torch.float64).to(robot.dtype)
+    return float((robot.fk(q).position - _shoulder(robot, q)).norm(dim=1).max())
+
+
+def _in_reach(robot, q, x, r_max):
+    r = (x - _shoulder(robot, q)).norm(dim=1)
+    return (r >= REACH[0] * r_max) & (r <= REACH[1] * r_max) & (x[:, 2] > 0.1)
+
+
+def _draw_starts(robot, n, gen, lo, hi, r_max):
+    """``n`` configurations inside ``[lo, hi]`` shrunk by the margin, on the target roll/pitch,
+    their end effectors within the comfortable part of the reach (:data:`REACH`)."""
+    inner_lo, inner_hi = lo + MARGIN, hi - MARGIN
+    out = []
+    for _ in range(50):
+        u = torch.rand(4 * n, robot.dof, generator=gen, dtype=torch.float64).to(robot.dtype) - 0.5
+        q = 0.5 * (inner_lo + inner_hi) + SPREAD * (inner_hi - inner_lo) * u
+        q, res = ik.orient(robot, q, tol=1e-9, max_iters=60, lower=inner_lo, upper=inner_hi)
+        x = robot.fk(q).position
+        keep = res.converged & (orientation_error(robot, q) < 1e-3) & _in_reach(robot, q, x, r_max)
+        out.append(q[keep])
+        if sum(o.shape[0] for o in out) >= n:
+            break
+    q = torch.cat(out)
+    if q.shape[0] < n:
+        raise RuntimeError(f"could only draw {q.shape[0]} of {n} oriented starts")
+    return q[:n]
+
+
+def _draw_endpoints(robot, n, gen, lo, hi, max_rounds=30):
+    r_max = max_reach(robot)
+    """``n`` pairs (q_start, q_goal) on the target orientation, the goal reached from the start
+    by continuation, end effectors 50-120 cm apart, both inside the margin box."""
+    inner_lo, inner_hi = lo + MARGIN, hi - MARGIN
     starts, goals = [], []
     for _ in range(max_rounds):
-        q = _random_configs(robot, 8 * n, gen)
-        q, res = ik.orient(robot, q, tol=1e-7, max_iters=50)
-        q = q[res.converged]
-        half = q.shape[0] // 2
-        a, b = q[:half], q[half:2 * half]
-        dist = (robot.fk(a).position - robot.fk(b).position).norm(dim=1)
-        keep = (dist >= _SEPARATION[0]) & (dist <= _SEPARATION[1]) & _clear_of_wrap(robot, a, b)
-        starts.append(a[keep])
-        goals.append(b[keep])
+        qs = _draw_starts(robot, 4 * n, gen, lo, hi, r_max)
+        xs = robot.fk(qs).position
+        length = _SEPARATION[0] + (_SEPARATION[1] - _SEPARATION[0]) * torch.rand(qs.shape[0], generator=gen,
+                                                                                dtype=torch.float64)
+        xg = xs + _unit_vectors(qs.shape[0], gen, robot.dtype) * length[:, None].to(robot.dtype)
+        qg, ok = ik.continuation(robot, qs, xg, _STEP, lower=inner_lo, upper=inner_hi)
+        reached = (robot.fk(qg).position - xg).norm(dim=1) < 5e-3
+        keep = ok & reached & (orientation_error(robot, qg) < 1e-2) & _in_reach(robot, qg, xg, r_max)
+        starts.append(qs[keep])
+        goals.append(qg[keep])
         if sum(s.shape[0] for s in starts) >= n:
             break
     qs, qg = torch.cat(starts), torch.cat(goals)
     if qs.shape[0] < n:
         raise RuntimeError(f"could only draw {qs.shape[0]} of {n} start/goal pairs")
-    return qs, qg
+    return qs[:n], qg[:n]
 
 
 def _prior_problem(benchmark, robot, T, bounds, qs, qg):
@@ -136,56 +194,81 @@ def _prior_problem(benchmark, robot, T, bounds, qs, qg):
     return build_problem(benchmark, robot, T, bounds, ctx), p, line, ctx
 
 
+def prior_quality(robot, xi: torch.Tensor, lo, hi):
+    """Worst orientation error ``(P,)`` (rad) and way-points touching a bound ``(P,)`` of priors."""
+    worst = orientation_error(robot, xi).amax(1)
+    touch = ((xi <= lo + 1e-6) | (xi >= hi - 1e-6)).any(-1).sum(1)
+    return worst, touch
+
+
 def generate(benchmark: str, robot, seed: int = 0, priors: int = 6, per_band: int = 180,
-             bands=tuple(BANDS), T: int = 50, bounds: str = "paper", progress=None) -> Dataset:
+             bands=tuple(BANDS), T: int = 50, bounds: str = "paper", progress=None,
+             direction: str = "random") -> Dataset:
     """Draw a data set; deterministic for a seed (and the same torch build)."""
     if benchmark not in BENCHMARKS:
         raise ValueError(f"benchmark: expected one of {list(BENCHMARKS)}, got {benchmark!r}")
+    if direction not in DIRECTIONS:
+        raise ValueError(f"direction: expected one of {list(DIRECTIONS)}, got {direction!r}")
     gen = torch.Generator().manual_seed(seed * 1000 + BENCHMARKS.index(benchmark))
+    lo, hi = problem_box(robot, T, bounds)
     kept = {"xi": [], "p": [], "qs": [], "qg": [], "ctx": []}
-    for _ in range(20):
+    rejected = {"not converged": 0, "orientation": 0, "at bound": 0}
+    for _ in range(30):
         need = priors - len(kept["xi"])
         if need <= 0:
             break
-        qs, qg = _draw_endpoints(robot, need + 2, gen)
+        qs, qg = _draw_endpoints(robot, need + 2, gen, lo, hi)
         prob, p, line, ctx = _prior_problem(benchmark, robot, T, bounds, qs, qg)
-        res = solve(prob, p, line, tol=1e-8, max_iters=80)
-        ok = torch.nonzero(res.converged).flatten()[:need]
-        for i in ok.tolist():
+        res = solve(prob, p, line, tol=1e-8, max_iters=150)
+        worst, touch = prior_quality(robot, res.xi, lo, hi)
+        rejected["not converged"] += int((~res.converged).sum())
+        rejected["orientation"] += int((res.converged & (worst > MAX_ORIENTATION_ERROR)).sum())
+        rejected["at bound"] += int((res.converged & (worst <= MAX_ORIENTATION_ERROR) & (touch > MAX_AT_BOUND)).sum())
+        good = res.converged & (worst <= MAX_ORIENTATION_ERROR) & (touch <= MAX_AT_BOUND)
+        for i in torch.nonzero(good).flatten()[:need].tolist():
             kept["xi"].append(res.xi[i])
             kept["p"].append(p[i])
             kept["qs"].append(qs[i])
             kept["qg"].append(qg[i])
             kept["ctx"].append({k: v[i] for k, v in ctx.items()})
         if progress:
-            progress(f"{benchmark}: {len(kept['xi'])}/{priors} priors")
+            progress(f"{benchmark}: {len(kept['xi'])}/{priors} priors (rejected so far: {rejected})")
     if len(kept["xi"]) < priors:
-        raise RuntimeError(f"{benchmark}: only {len(kept['xi'])} of {priors} priors converged")
+        raise RuntimeError(f"{benchmark}: only {len(kept['xi'])} of {priors} priors passed (rejected: {rejected})")
     xi_prior = torch.stack(kept["xi"])
     p_prior = torch.stack(kept["p"])
     q_start, q_goal = torch.stack(kept["qs"]), torch.stack(kept["qg"])
     context = {k: torch.stack([c[k] for c in kept["ctx"]]).numpy() for k in (kept["ctx"][0] if kept["ctx"] else {})}
     out_bands = {}
     for band in bands:
-        lo, hi = BANDS[band]
+        b_lo, b_hi = BANDS[band]
         prior = torch.arange(per_band) % priors
-        length = lo + (hi - lo) * torch.rand(per_band, generator=gen, dtype=torch.float64)
-        shift = _unit_vectors(per_band, gen, robot.dtype) * length[:, None].to(robot.dtype)
+        length = b_lo + (b_hi - b_lo) * torch.rand(per_band, generator=gen, dtype=torch.float64)
+        if direction == "authors":  # each coordinate by a uniform amount in the band, towards +x+y+z
+            shift = (b_lo + (b_hi - b_lo) * torch.rand(per_band, 3, generator=gen, dtype=torch.float64)).to(robot.dtype)
+        else:
+            shift = _unit_vectors(per_band, gen, robot.dtype) * length[:, None].to(robot.dtype)
         if benchmark == "final-configuration":
-            p_target, length = _configuration_targets(robot, q_start, q_goal, prior, length, gen, lo, hi)
+            p_target, length = _configuration_targets(robot, q_start, q_goal, prior, length, gen, b_lo, b_hi,
+                                                      lo, hi, shift if direction == "authors" else None)
         else:
             p_target = p_prior[prior] + shift
+            length = shift.norm(dim=1).double()
         out_bands[band] = {"prior": prior.numpy(), "p_target": p_target.numpy(),
                            "displacement": length.numpy()}
+    if progress:
+        progress(f"{benchmark}: priors rejected by the filters: {rejected}")
     return Dataset(benchmark, seed, T, bounds, xi_prior.numpy(), p_prior.numpy(), q_start.numpy(),
-                   q_goal.numpy(), context, out_bands)
+                   q_goal.numpy(), context, out_bands, rejected, direction)
 
 
-def _configuration_targets(robot, q_start, q_goal, prior, length, gen, lo, hi, rounds: int = 40):
+def _configuration_targets(robot, q_start, q_goal, prior, length, gen, lo, hi, box_lo, box_hi,
+                           fixed_shift=None, rounds: int = 40):
     """(A): goal configurations whose end effector moved by ``length`` at the target orientation.
 
-    Solved by IK from q_m; perturbations whose IK does not converge, or whose achieved
-    displacement falls outside the band, are drawn again (in a new direction); after half the
+    Reached from q_m by continuation (steps of 2 cm, least joint motion) within the problem's
+    box; perturbations that fail (IK, a miss of more than 5 mm, an orientation error above
+    0.1 rad, a displacement outside the band) are drawn again in a new direction; after half the
     rounds, a perturbation that still fails moves on to the next prior (``prior`` is updated in
     place, so the data set records the prior actually used)."""
     n_priors = q_goal.shape[0]
@@ -193,21 +276,27 @@ def _configuration_targets(robot, q_start, q_goal, prior, length, gen, lo, hi, r
     p_target = torch.zeros(n, 2 * robot.dof, dtype=robot.dtype)
     achieved = torch.zeros(n, dtype=torch.float64)
     todo = torch.arange(n)
-    for _ in range(rounds):
+    for r in range(rounds):
         qm = q_goal[prior[todo]]
-        shift = _unit_vectors(todo.numel(), gen, robot.dtype) * length[todo, None].to(robot.dtype)
+        if fixed_shift is not None and r == 0:
+            shift = fixed_shift[todo]
+        elif fixed_shift is not None:
+            shift = (lo + (hi - lo) * torch.rand(todo.numel(), 3, generator=gen, dtype=torch.float64)).to(robot.dtype)
+        else:
+            shift = _unit_vectors(todo.numel(), gen, robot.dtype) * length[todo, None].to(robot.dtype)
         target = robot.fk(qm).position + shift
-        qm_new, res = ik.orient(robot, qm, x_target=target, w_x=100.0, tol=1e-9, max_iters=100)
+        qm_new, ok = ik.continuation(robot, qm, target, 0.02, lower=box_lo, upper=box_hi, w_r=0.1)
         moved = (robot.fk(qm_new).position - robot.fk(qm).position).norm(dim=1).double()
         miss = (robot.fk(qm_new).position - target).norm(dim=1)
-        good = res.converged & (miss < 5e-3) & (moved >= lo) & (moved <= max(hi, lo + 1e-9))
+        in_band = (moved >= lo) & (moved <= hi) if fixed_shift is None else torch.ones_like(ok)
+        good = ok & (miss < 5e-3) & (orientation_error(robot, qm_new) <= MAX_ORIENTATION_ERROR) & in_band
         rows = todo[good]
         p_target[rows] = torch.cat((q_start[prior[rows]], qm_new[good]), 1)
         achieved[rows] = moved[good]
         todo = todo[~good]
         if todo.numel() == 0:
             break
-        if _ >= rounds // 2:
+        if r >= rounds // 2:
             prior[todo] = (prior[todo] + 1) % n_priors
     if todo.numel():
         raise RuntimeError(f"final-configuration: {todo.numel()} goal configurations could not be "
@@ -220,7 +309,8 @@ def save(ds: Dataset, path: Path) -> None:
     arrays = {"format_version": np.array(FORMAT_VERSION), "seed": np.array(ds.seed), "T": np.array(ds.T),
               "benchmark": np.array(ds.benchmark), "bounds": np.array(ds.bounds),
               "xi_prior": ds.xi_prior, "p_prior": ds.p_prior, "q_start": ds.q_start, "q_goal": ds.q_goal,
-              "bands": np.array(json.dumps(sorted(ds.bands)))}
+              "bands": np.array(json.dumps(sorted(ds.bands))), "rejected": np.array(json.dumps(ds.rejected or {})),
+              "direction": np.array(ds.direction)}
     for k, v in ds.context.items():
         arrays[f"context/{k}"] = v
     for band, d in ds.bands.items():
@@ -238,16 +328,19 @@ def load(path: Path) -> Dataset:
     with np.load(path, allow_pickle=False) as z:
         version = int(z["format_version"])
         if version != FORMAT_VERSION:
-            raise ValueError(f"{path}: data set format version {version}, expected {FORMAT_VERSION}")
+            raise ValueError(f"{path}: data set format version {version}, expected {FORMAT_VERSION}: it was "
+                             "made by an older task generator; delete it (or choose another --out) to "
+                             "regenerate it")
         bands = json.loads(str(z["bands"]))
         ctx = {k.split("/", 1)[1]: z[k] for k in z.files if k.startswith("context/")}
         out_bands = {b: {k: z[f"band/{b}/{k}"] for k in ("prior", "p_target", "displacement")} for b in bands}
+        rejected = json.loads(str(z["rejected"])) if "rejected" in z.files else {}
         return Dataset(str(z["benchmark"]), int(z["seed"]), int(z["T"]), str(z["bounds"]), z["xi_prior"],
-                       z["p_prior"], z["q_start"], z["q_goal"], ctx, out_bands)
+                       z["p_prior"], z["q_start"], z["q_goal"], ctx, out_bands, rejected, str(z["direction"]))
 
 
 def load_or_generate(path: Path, benchmark, robot, seed, priors, per_band, bands, T, bounds,
-                     progress=None) -> Dataset:
+                     progress=None, direction: str = "random") -> Dataset:
     """Reuse the saved data set when it has this version, seed and size; else refuse to mix.
 
     A file that exists but was made with other settings raises, naming the difference: delete it
@@ -256,8 +349,9 @@ def load_or_generate(path: Path, benchmark, robot, seed, priors, per_band, bands
     path = Path(path)
     if path.exists():
         ds = load(path)
-        want = dict(benchmark=benchmark, seed=seed, T=T, bounds=bounds, priors=priors)
-        got = dict(benchmark=ds.benchmark, seed=ds.seed, T=ds.T, bounds=ds.bounds, priors=ds.xi_prior.shape[0])
+        want = dict(benchmark=benchmark, seed=seed, T=T, bounds=bounds, priors=priors, direction=direction)
+        got = dict(benchmark=ds.benchmark, seed=ds.seed, T=ds.T, bounds=ds.bounds, priors=ds.xi_prior.shape[0],
+                   direction=ds.direction)
         sizes = {b: int(d["prior"].shape[0]) for b, d in ds.bands.items()}
         wrong = {b: n for b, n in sizes.items() if b in bands and n != per_band}
         if want != got or wrong:
@@ -271,7 +365,7 @@ def load_or_generate(path: Path, benchmark, robot, seed, priors, per_band, bands
         # More bands than were saved: draw the whole set again with all bands in their canonical
         # order (a seed gives the same draws), and use it only if the saved bands come out equal.
         union = tuple(b for b in BANDS if b in ds.bands or b in bands)
-        full = generate(benchmark, robot, seed, priors, per_band, union, T, bounds, progress)
+        full = generate(benchmark, robot, seed, priors, per_band, union, T, bounds, progress, direction)
         same = np.array_equal(full.xi_prior, ds.xi_prior) and all(
             np.array_equal(full.bands[b]["p_target"], ds.bands[b]["p_target"]) for b in ds.bands)
         if not same:
@@ -280,6 +374,6 @@ def load_or_generate(path: Path, benchmark, robot, seed, priors, per_band, bands
                              "Use another --out folder.")
         save(full, path)
         return full
-    ds = generate(benchmark, robot, seed, priors, per_band, bands, T, bounds, progress)
+    ds = generate(benchmark, robot, seed, priors, per_band, bands, T, bounds, progress, direction)
     save(ds, path)
     return ds

@@ -5,7 +5,11 @@ import torch
 
 from torch_argmin.orientation import roll_pitch_yaw
 
-THRESHOLDS = {"orientation_gap": 0.1, "residual_ratio": 1.2, "smoothness_gap": 0.05}
+THRESHOLDS = {"orientation_gap": 0.1, "residual_ratio": 1.2, "smoothness_gap": 0.05,
+              "residual_ratio_authors": 1.2, "smoothness_gap_squared": 0.05}
+# ours: the end-effector distance and the norm of the velocities; the authors' code: the largest
+# joint (A) or coordinate (B) difference, and the squared norm (see residual_authors, smoothness_gap)
+AUTHORS = {"residual_ratio": "residual_ratio_authors", "smoothness_gap": "smoothness_gap_squared"}
 
 
 def residual(benchmark: str, robot, xi: torch.Tensor, p_target: torch.Tensor) -> torch.Tensor:
@@ -26,6 +30,21 @@ def residual(benchmark: str, robot, xi: torch.Tensor, p_target: torch.Tensor) ->
     return (x - target).norm(dim=-1)
 
 
+def residual_authors(benchmark: str, robot, xi: torch.Tensor, p_target: torch.Tensor) -> torch.Tensor:
+    """The task residual as the authors' code computed it: ``(N,)``.
+
+    final-configuration: the largest joint difference ``max_j |q_T - q_m|`` (rad); via-point: the
+    largest coordinate difference ``max_k |x(q_mid) - x_via|`` (m); final-position (no other form
+    in their code): the end-effector distance, as :func:`residual`.
+    """
+    T, d = xi.shape[1], xi.shape[2]
+    if benchmark == "final-configuration":
+        return (xi[:, -1] - p_target[:, d:]).abs().amax(-1)
+    if benchmark == "via-point":
+        return (robot.fk(xi[:, T // 2]).position - p_target).abs().amax(-1)
+    return residual(benchmark, robot, xi, p_target)
+
+
 def orientation_gap(robot, xi_a: torch.Tensor, xi_r: torch.Tensor) -> torch.Tensor:
     """``max_t max(|roll_a - roll_r|, |pitch_a - pitch_r|)`` (rad): ``(N,)``."""
     a = roll_pitch_yaw(robot.fk(xi_a).rotation)[..., :2]
@@ -33,11 +52,12 @@ def orientation_gap(robot, xi_a: torch.Tensor, xi_r: torch.Tensor) -> torch.Tens
     return (a - r).abs().amax(dim=(-1, -2))
 
 
-def smoothness_gap(xi_a: torch.Tensor, xi_r: torch.Tensor) -> torch.Tensor:
-    """``| |D1 q_a|_2 - |D1 q_r|_2 |`` with first differences along time, all joints: ``(N,)``."""
+def smoothness_gap(xi_a: torch.Tensor, xi_r: torch.Tensor, squared: bool = False) -> torch.Tensor:
+    """``| |D1 q_a|_2 - |D1 q_r|_2 |`` with first differences along time, all joints: ``(N,)``;
+    ``squared=True``: the difference of the squared norms (the authors' code)."""
     na = (xi_a[:, 1:] - xi_a[:, :-1]).flatten(1).norm(dim=1)
     nr = (xi_r[:, 1:] - xi_r[:, :-1]).flatten(1).norm(dim=1)
-    return (na - nr).abs()
+    return (na.square() - nr.square()).abs() if squared else (na - nr).abs()
 
 
 def compare(benchmark: str, robot, xi_a, xi_r, p_target) -> dict:
@@ -45,10 +65,15 @@ def compare(benchmark: str, robot, xi_a, xi_r, p_target) -> dict:
     with torch.no_grad():
         res_a = residual(benchmark, robot, xi_a, p_target)
         res_r = residual(benchmark, robot, xi_r, p_target)
+        auth_a = residual_authors(benchmark, robot, xi_a, p_target)
+        auth_r = residual_authors(benchmark, robot, xi_r, p_target)
         out = {"orientation_gap": orientation_gap(robot, xi_a, xi_r),
                "residual": res_a, "residual_ref": res_r,
                "residual_ratio": res_a / res_r.clamp(min=1e-12),
-               "smoothness_gap": smoothness_gap(xi_a, xi_r)}
+               "smoothness_gap": smoothness_gap(xi_a, xi_r),
+               "residual_authors": auth_a, "residual_ref_authors": auth_r,
+               "residual_ratio_authors": auth_a / auth_r.clamp(min=1e-12),
+               "smoothness_gap_squared": smoothness_gap(xi_a, xi_r, squared=True)}
     return {k: v.double().cpu().numpy() for k, v in out.items()}
 
 

@@ -74,8 +74,11 @@ def summarize(found: dict) -> dict:
               "slsqp_s": float(np.mean(slsqp_times)) if slsqp_times else None, "slsqp_n": len(slsqp_times),
               "slsqp_iterations": float(np.mean(slsqp_iters)) if slsqp_iters else None,
               "newton_s_per_problem": newton_s, "n": n_total, "paper": PAPER[bench], "methods": {}}
+        # the paper's shares are of its medium band (its histograms): so are the Table's
+        share_bands = ["medium"] if "medium" in per_band else list(per_band)
+        t1["shares_of"] = share_bands
         for m in METHODS:
-            allm = {k: np.concatenate([e["metrics"][m][k] for e in per_band.values()])
+            allm = {k: np.concatenate([per_band[b]["metrics"][m][k] for b in share_bands])
                     for k in metrics.THRESHOLDS}
             batched = sum(float(e["run"][f"{m}/seconds"]) for e in per_band.values()) / max(n_total, 1)
             lat = np.concatenate([e["run"][f"{m}/latency"] for e in per_band.values()])
@@ -101,6 +104,11 @@ def summarize(found: dict) -> dict:
                 vs[m] = {"n": int(len(allm["orientation_gap"])), **_shares(allm)}
         summary["vs_slsqp"][bench] = vs
     return summary
+
+
+def _both(m: dict, key: str) -> str:
+    """Our share and the authors' definition's share of one metric."""
+    return f"{_f(m.get(key), '{:.1f}')} % / {_f(m.get(metrics.AUTHORS[key]), '{:.1f}')} %"
 
 
 def _ratio(a, b) -> str:
@@ -131,14 +139,19 @@ def markdown(summary: dict, settings: dict) -> str:
     lines = ["# torch_argmin: reproduction of the paper's benchmarks", "",
              f"Settings: {json.dumps(settings)}", "",
              "## Table I analog", "",
-             "Times on this machine (2-core CPU, float64). Alg. 1 = the paper's algorithm "
-             "(min-cost selection, bounds ignored, no polish). Shares are of all perturbations of all "
-             "bands, against the warm-started Newton re-solve (the exact reference). "
-             "Paper: JAX on an RTX 2080 GPU, one perturbation at a time, against SLSQP.", "",
+             "Times on this machine (2-core CPU, float64; times over all bands). Alg. 1 = the paper's "
+             "algorithm as the authors ran it (min-cost selection, bounds ignored, the full Hessian solved by "
+             "LU without damping, no polish). Shares are of the medium band (10-20 cm), as the paper's "
+             "histograms, against the warm-started Newton re-solve (the exact reference); all bands are in "
+             "the per-band table. Two definitions each: residual ratio ours (end-effector distance) / the "
+             "authors' code ((A) largest joint difference, (B) largest coordinate difference, (C) as ours); "
+             "smoothness gap ours (difference of the velocity norms) / the authors' code (of the squared "
+             "norms). Paper: JAX on an RTX 2080 GPU, one perturbation at a time, against SLSQP.", "",
              "| benchmark | SLSQP re-solve s (n) | IPOPT re-solve s, median (n) | Newton re-solve s/problem (batched) | "
              "Alg. 1 s, B=1 | Alg. 1 s/adaptation, batched | speed-up vs SLSQP, B=1 / batched | "
              "speed-up vs IPOPT, B=1 / batched | orientation gap < 0.1 | "
-             "residual ratio < 1.2 | smoothness gap < 0.05 | paper: SLSQP s / Alg. 1 s / orient. / resid. |",
+             "residual ratio < 1.2, ours / authors' | smoothness gap < 0.05, ours / authors' | "
+             "paper: SLSQP s / Alg. 1 s / orient. / resid. |",
              "|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for bench, t in summary["table1"].items():
         m = t["methods"]["alg1-paper"]
@@ -149,20 +162,24 @@ def markdown(summary: dict, settings: dict) -> str:
             f"{_f(m.get('speedup_latency'), '{:.0f}')}x / {_f(m.get('speedup_batched'), '{:.0f}')}x | "
             f"{_ratio(t.get('ipopt_s_median'), m['latency_s'])} / "
             f"{_ratio(t.get('ipopt_s_median'), m['batched_s_per_adaptation'])} | "
-            f"{_f(m['orientation_gap'], '{:.1f}')} % | {_f(m['residual_ratio'], '{:.1f}')} % | "
-            f"{_f(m['smoothness_gap'], '{:.1f}')} % | {p['slsqp_s']} / {p['alg1_s']} / {p['orientation']} % / "
+            f"{_f(m['orientation_gap'], '{:.1f}')} % | {_both(m, 'residual_ratio')} | "
+            f"{_both(m, 'smoothness_gap')} | {p['slsqp_s']} / {p['alg1_s']} / {p['orientation']} % / "
             f"{p['residual']} % |")
-    lines += ["", "## Our variants beside the paper's algorithm (all bands)", "",
+    lines += ["", "## Our variants beside the paper's algorithm (medium band)", "",
+              "alg1-damped: the paper's algorithm with a damped Cholesky where H is indefinite; "
+              "alg1-active: bound-aware directions (active variables held); "
+              "alg1-active-polish1: the same plus one Newton step.", "",
               "| benchmark | method | s, B=1 | s/adaptation, batched | orientation gap < 0.1 | "
-              "residual ratio < 1.2 | smoothness gap < 0.05 |", "|---|---|---|---|---|---|---|"]
+              "residual ratio < 1.2, ours / authors' | smoothness gap < 0.05, ours / authors' |",
+              "|---|---|---|---|---|---|---|"]
     for bench, t in summary["table1"].items():
         for name, m in t["methods"].items():
             lines.append(f"| {bench} | {name} | {_f(m['latency_s'])} | {_f(m['batched_s_per_adaptation'])} | "
-                         f"{_f(m['orientation_gap'], '{:.1f}')} % | {_f(m['residual_ratio'], '{:.1f}')} % | "
-                         f"{_f(m['smoothness_gap'], '{:.1f}')} % |")
+                         f"{_f(m['orientation_gap'], '{:.1f}')} % | {_both(m, 'residual_ratio')} | "
+                         f"{_both(m, 'smoothness_gap')} |")
     lines += ["", "## Per band (against the Newton re-solve)", "",
-              "| benchmark | band | method | n | orientation gap < 0.1 | residual ratio < 1.2 | "
-              "smoothness gap < 0.05 | orientation gap quartiles | residual ratio quartiles | "
+              "| benchmark | band | method | n | orientation gap < 0.1 | residual ratio < 1.2, ours / authors' | "
+              "smoothness gap < 0.05, ours / authors' | orientation gap quartiles | residual ratio quartiles | "
               "smoothness gap quartiles | stop reasons |", "|---|---|---|---|---|---|---|---|---|---|---|"]
     q = lambda v: " / ".join(f"{x:.3g}" for x in v)
     for bench, per_band in summary["bands"].items():
@@ -170,7 +187,7 @@ def markdown(summary: dict, settings: dict) -> str:
             for name, m in per_m.items():
                 qq = m["quartiles"]
                 lines.append(f"| {bench} | {band} | {name} | {m['n']} | {m['orientation_gap']:.1f} % | "
-                             f"{m['residual_ratio']:.1f} % | {m['smoothness_gap']:.1f} % | "
+                             f"{_both(m, 'residual_ratio')} | {_both(m, 'smoothness_gap')} | "
                              f"{q(qq['orientation_gap'])} | {q(qq['residual_ratio'])} | "
                              f"{q(qq['smoothness_gap'])} | {m['stop']} |")
     lines += ["", "## Against SLSQP on its sample", "",
@@ -235,7 +252,8 @@ def build(out: Path, robot, benchmarks, bands, figures: bool = True) -> list:
     for bench, per_band in found.items():
         e = next(iter(per_band.values()))
         settings[bench] = {"priors": int(e["ds"].xi_prior.shape[0]), "T": e["ds"].T, "seed": e["ds"].seed,
-                           "per_band": e["n"], "bands": list(per_band)}
+                           "per_band": e["n"], "bands": list(per_band), "direction": e["ds"].direction,
+                           "priors_rejected": e["ds"].rejected or {}}
     summary["settings"] = settings
     md = markdown(summary, settings)
     paths = [out / "summary.md", out / "summary.json", out / "per_perturbation.csv"]

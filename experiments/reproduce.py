@@ -155,6 +155,9 @@ def parse(argv):
     ap.add_argument("--slsqp-bands", default=None, help="bands that get SLSQP samples (default: all)")
     ap.add_argument("--latency-samples", type=int, default=5, help="B=1 adaptations timed per band")
     ap.add_argument("--T", type=int, default=50)
+    ap.add_argument("--direction", default="random", choices=list(datasets.DIRECTIONS),
+                    help="how the via point / final position targets move: a random direction (ours) or "
+                         "each coordinate by a uniform amount in the band, towards +x+y+z (the authors')")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--out", default=None, help="output folder (default results/full, results/quick)")
     ap.add_argument("--quick", action="store_true",
@@ -191,7 +194,7 @@ def main(argv=None) -> int:
         for bench in args.benchmark:
             ds = datasets.load_or_generate(out / "data" / f"{bench}.npz", bench, robot, args.seed,
                                            args.priors, args.per_band, args.bands, args.T, "paper",
-                                           progress=lambda m: tqdm.write(m))
+                                           progress=lambda m: tqdm.write(m), direction=args.direction)
             key = ds.key()
             for band in tqdm(args.bands, desc=f"{bench}", unit="band"):
                 path = out / "runs" / f"{bench}-{band}.npz"

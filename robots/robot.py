@@ -138,6 +138,12 @@ class Robot:
         jac = torch.cat((lin, ang), dim=-1).transpose(-1, -2)
         return jac.reshape(*lead, 6, self.dof)
 
+    def joint_positions(self, q: torch.Tensor) -> torch.Tensor:
+        """World positions of the movable joints' origins: ``q (..., dof)`` -> ``(..., dof, 3)``."""
+        q = self._check_q(q)
+        _, _, _, origins = self._fast.forward(q.reshape(-1, self.dof), frames=True)
+        return origins.reshape(*q.shape[:-1], self.dof, 3)
+
     def fk_second_order(self, q: torch.Tensor) -> "PoseExpansion":
         """Pose, its analytic Jacobians, and contracted second derivatives, ``q (..., dof)``.
 

@@ -260,7 +260,9 @@ def test_compare_residual_ratio(panda, trajectories):
     xi_a = xi_r.clone()
     xi_a[:, :-1] += 0.01  # a different trajectory with the same q_T: same residual
     out = metrics.compare("final-position", panda, xi_a, xi_r, p_target)
-    assert set(out) == {"orientation_gap", "residual", "residual_ref", "residual_ratio", "smoothness_gap"}
+    assert set(out) == {"orientation_gap", "residual", "residual_ref", "residual_ratio", "smoothness_gap",
+                        "residual_authors", "residual_ref_authors", "residual_ratio_authors",
+                        "smoothness_gap_squared"}
     assert all(isinstance(v, np.ndarray) and v.dtype == np.float64 and v.shape == (2,) for v in out.values())
     np.testing.assert_allclose(out["residual"], [0.05, 0.1], rtol=0, atol=1e-13)
     np.testing.assert_allclose(out["residual_ref"], [0.05, 0.1], rtol=0, atol=1e-13)
@@ -280,11 +282,39 @@ def test_compare_residual_ratio(panda, trajectories):
     assert np.all(out["residual_ratio"] <= 1.0)  # 0 / clamp(0) = 0
 
 
+def test_authors_residuals_and_squared_smoothness_gap(panda, trajectories):
+    """The authors' definitions: (A) largest joint difference of q_T - q_m, (B) largest coordinate
+    difference at the via way-point, (C) the end-effector distance; squared velocity norms."""
+    xi, x = trajectories
+    T = xi.shape[1]
+    qm = xi[:, -1].clone()
+    qm[:, 2] += torch.tensor([0.3, -0.1], dtype=F64)
+    qm[:, 5] -= torch.tensor([0.1, 0.2], dtype=F64)
+    p_a = torch.cat((xi[:, 0], qm), 1)
+    torch.testing.assert_close(metrics.residual_authors("final-configuration", panda, xi, p_a),
+                               torch.tensor([0.3, 0.2], dtype=F64), rtol=0, atol=1e-14)
+    via = panda.fk(xi[:, T // 2]).position + torch.tensor([[0.01, -0.04, 0.02], [0.0, 0.0, -0.07]], dtype=F64)
+    torch.testing.assert_close(metrics.residual_authors("via-point", panda, xi, via),
+                               torch.tensor([0.04, 0.07], dtype=F64), rtol=0, atol=1e-14)
+    goal = x[:, -1] + OFFSETS
+    torch.testing.assert_close(metrics.residual_authors("final-position", panda, xi, goal),
+                               metrics.residual("final-position", panda, xi, goal), rtol=0, atol=0)
+    T5 = 5
+    q0 = torch.tensor(Q_CALM, dtype=F64)
+    a = torch.stack([_ramp(q0, [0.3, 0.4, 0, 0, 0, 0, 0], T5)])   # |D1| = 2 * 0.5 = 1.0
+    r = torch.stack([_ramp(q0, [0.0, 0.0, 0.12, 0, 0, 0.05, 0], T5)])  # |D1| = 0.26
+    torch.testing.assert_close(metrics.smoothness_gap(a, r, squared=True),
+                               torch.tensor([1.0 - 0.26 ** 2], dtype=F64), rtol=0, atol=1e-14)
+
+
 def test_within_thresholds():
-    assert metrics.THRESHOLDS == {"orientation_gap": 0.1, "residual_ratio": 1.2, "smoothness_gap": 0.05}
+    assert metrics.THRESHOLDS == {"orientation_gap": 0.1, "residual_ratio": 1.2, "smoothness_gap": 0.05,
+                                  "residual_ratio_authors": 1.2, "smoothness_gap_squared": 0.05}
     m = {"orientation_gap": np.array([0.0, 0.0999, 0.1, 0.3]),
          "residual_ratio": np.array([1.1999, 1.2, 0.5, 1.21]),
          "smoothness_gap": np.array([0.05, 0.0499, 0.2, 0.0]),
+         "residual_ratio_authors": np.array([1.1999, 1.2, 0.5, 1.21]),
+         "smoothness_gap_squared": np.array([0.05, 0.0499, 0.2, 0.0]),
          "residual": np.array([9.0, 9.0, 9.0, 9.0])}  # no threshold: not reported
     w = metrics.within(m)
     assert set(w) == set(metrics.THRESHOLDS)
@@ -343,14 +373,21 @@ def test_via_point_set_shapes_and_band(panda, via_point_set):
     # the via point moved by exactly the displacement
     moved = np.linalg.norm(b["p_target"] - ds.p_prior[b["prior"]], axis=1)
     np.testing.assert_allclose(moved, b["displacement"], rtol=0, atol=1e-12)
-    # start and goal: inside the joint limits, end effectors 25-50 cm apart
-    lower, upper = panda.lower.numpy(), panda.upper.numpy()
+    # planner-like: start and goal inside the problem's bounds with the margin, on the target
+    # orientation, end effectors 50-120 cm apart; the prior satisfies the orientation task and
+    # touches a bound at no more than 2 way-points
+    lo, hi = datasets.problem_box(panda, ds.T, ds.bounds)
     for q in (ds.q_start, ds.q_goal):
-        assert np.all(q >= lower - 1e-12) and np.all(q <= upper + 1e-12)
+        q = torch.as_tensor(q)
+        assert bool((q >= lo + datasets.MARGIN - 1e-9).all()) and bool((q <= hi - datasets.MARGIN + 1e-9).all())
+        assert float(datasets.orientation_error(panda, q).max()) < 1e-2
     xs = panda.fk(torch.as_tensor(ds.q_start)).position
     xg = panda.fk(torch.as_tensor(ds.q_goal)).position
     sep = float((xs - xg).norm())
-    assert 0.25 <= sep <= 0.50
+    assert 0.50 <= sep <= 1.20
+    worst, touch = datasets.prior_quality(panda, torch.as_tensor(ds.xi_prior), lo, hi)
+    assert float(worst.max()) <= datasets.MAX_ORIENTATION_ERROR and int(touch.max()) <= datasets.MAX_AT_BOUND
+    assert set(ds.rejected) == {"not converged", "orientation", "at bound"}
     np.testing.assert_allclose(ds.context["x_goal"], xg.numpy(), rtol=0, atol=1e-12)
     np.testing.assert_array_equal(ds.context["q_start"], ds.q_start)
 
@@ -468,8 +505,10 @@ def test_reproduce_writes_every_file(reference_run):
     assert all(s["bands"][BENCH][b][m]["n"] == 2 for b in ("small", "medium") for m in METHODS)
     assert set(s["vs_slsqp"][BENCH]) == {*METHODS, "newton"}
     assert all(v["n"] == 1 for v in s["vs_slsqp"][BENCH].values())
-    assert s["settings"][BENCH] == {"priors": 1, "T": T_SMALL, "seed": 0, "per_band": 2,
-                                    "bands": ["small", "medium"]}
+    settings = dict(s["settings"][BENCH])
+    assert set(settings.pop("priors_rejected")) == {"not converged", "orientation", "at bound"}
+    assert settings == {"priors": 1, "T": T_SMALL, "seed": 0, "per_band": 2, "bands": ["small", "medium"],
+                        "direction": "random"}
 
     ds = datasets.load(out / "data" / "final-position.npz")
     assert ds.benchmark == BENCH and ds.seed == 0 and ds.T == T_SMALL and sorted(ds.bands) == ["medium", "small"]

@@ -27,6 +27,7 @@ from ._problem import clip, take
 ARMIJO = 1e-4
 HALVINGS = 12  # alpha = 1/2 .. 1/4096, scored in one batched cost call
 QP_ROUNDS = 8  # primal-dual active-set rounds per Newton step
+_MAX_DAMPING = 1e8  # relative to the median curvature: beyond it a rejected step ends the solve
 
 
 @dataclass
@@ -211,6 +212,7 @@ def newton(problem, p, xi, lo, hi, tol: float, max_iters: int, method: str = "au
         damped[run] |= lam_used > 0
         rounds[run] += used
         predicted = -((gf * step).sum(1) + 0.5 * (step * h.matvec(step)).sum(1))
+        length = step.abs().amax(1)
         step = step.reshape(x.shape)
         # -- line search -------------------------------------------------------------------------------
         ok, full, x_new, f_new, g_new, h_new = _line_search(prob, x, pr, f, g, step, lo, hi, method)
@@ -222,21 +224,36 @@ def newton(problem, p, xi, lo, hi, tol: float, max_iters: int, method: str = "au
         ratio[torch.nonzero(ok).flatten()] = (f[ok] - f_new) / predicted[ok].clamp(min=1e-300)
         # (a positive definite, undamped step that the line search shortened stays undamped: in
         # a long flat valley those steps make the most progress)
-        lam = torch.where(full & (ratio > 0.75), 0.25 * lam_used,
-                          torch.where(full & (ratio > 0.25), lam_used,
+        # (after a step the model predicted well the next one starts undamped, as IPOPT's
+        # inertia correction does: where H is still indefinite the factorisation finds the least
+        # damping again; a damping kept from step to step would slow the final Newton steps)
+        lam = torch.where(full & (ratio > 0.75), torch.zeros_like(lam_used),
+                          torch.where(full & (ratio > 0.25), 0.5 * lam_used,
                                       torch.where(ok & ~full & (lam_used == 0), lam_used, grow)))
         lam = torch.where(lam < 1e-8 * scale, torch.zeros_like(lam), lam)
-        for j in torch.nonzero(~ok).flatten().tolist():
+        # a rejected step is retried with far more damping (a shorter, more gradient-like step)
+        # unless it was already negligible or the damping is exhausted
+        negligible = length <= 1e-12 * (1.0 + _flat(x).abs().amax(1))
+        retry = ~ok & ~negligible & (lam_used < _MAX_DAMPING * scale)
+        lam = torch.where(ok, lam, torch.maximum(100.0 * lam_used, 1e-3 * scale))
+        for j in torch.nonzero(~ok & ~retry).flatten().tolist():
             status[int(run[j])] = "converged" if float(pg[j]) <= 10 * float(floor[j]) else "line_search_failed"
         acc = torch.nonzero(ok).flatten()
         iterations[run[acc]] += 1
-        if acc.numel() == 0:
+        stay = ok | retry
+        if not bool(stay.any()):
             break
-        if acc.numel() < run.numel():
-            run, prob, pr = run[acc], take(prob, acc), pr[acc]
-            at_lo, at_hi, lam = at_lo[acc], at_hi[acc], lam[acc]
-            f_prev = f[acc]
+        if acc.numel() < run.numel():  # merge the accepted rows into the current state
+            f_prev = torch.where(ok, f, f_prev)
+            x, f, g = x.clone(), f.clone(), g.clone()
+            x[acc], f[acc], g[acc] = x_new, f_new, g_new
+            h.assign(acc, h_new)
+            rows = torch.nonzero(stay).flatten()
+            if rows.numel() < run.numel():
+                run, prob, pr = run[rows], take(prob, rows), pr[rows]
+                at_lo, at_hi, lam, f_prev = at_lo[rows], at_hi[rows], lam[rows], f_prev[rows]
+                x, f, g, h = x[rows], f[rows], g[rows], h.take(rows)
         else:
             f_prev = f
-        x, f, g, h = x_new, f_new, g_new, h_new
+            x, f, g, h = x_new, f_new, g_new, h_new
     return NewtonOutput(xi, f_all, g_all, iterations, status, damped, rounds)

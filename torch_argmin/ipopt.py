@@ -81,7 +81,7 @@ def _key(problem):
     robot = problem.robot
     return (type(problem).__name__, getattr(robot, "name", id(robot)), getattr(robot, "ee_link", None),
             problem.T, problem.dof, tuple(sorted(_weights(problem).items())), float(problem.roll),
-            float(problem.pitch), getattr(problem, "mid", None))
+            float(problem.pitch), getattr(problem, "mid", None), getattr(problem, "wrap_roll", False))
 
 
 def _context_names(problem) -> list:
@@ -116,7 +116,10 @@ def symbolic_cost(ca, problem, x, p, context: dict):
     for _, rot in poses:
         roll = ca.atan2(rot[2, 1], rot[2, 2])
         pitch = -ca.atan2(rot[2, 0], ca.sqrt(rot[2, 1] ** 2 + rot[2, 2] ** 2))
-        orient = orient + (roll - roll_d) ** 2 + (pitch - pitch_d) ** 2
+        er = roll - roll_d
+        if getattr(problem, "wrap_roll", False):
+            er = ca.atan2(ca.sin(er), ca.cos(er))
+        orient = orient + er ** 2 + (pitch - pitch_d) ** 2
     f = f + w["rho_o"] * orient
     if isinstance(problem, FinalConfiguration):
         f = f + w["rho_b"] * (ca.sumsqr(x[0, :].T - p[:d]) + ca.sumsqr(x[T - 1, :].T - p[d:]))

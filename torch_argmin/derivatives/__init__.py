@@ -59,7 +59,12 @@ def evaluate(problem, xi: torch.Tensor, p: torch.Tensor, method: str = "auto"):
     """Cost ``(B,)``, gradient (shape of ``xi``) and Hessian (as :func:`hessian`) at once.
 
     Trajectory problems with closed-form derivatives take one kinematics pass and no autograd
-    (:func:`torch_argmin.derivatives.structured.evaluate`); other problems get autograd."""
+    (:func:`torch_argmin.derivatives.structured.evaluate`); a problem with its own
+    ``derivatives(xi, p) -> (cost (B,), gradient (B, *S), hessian (B, n, n))`` uses those (with
+    ``method`` "auto"); other problems get autograd."""
+    if method == "auto" and hasattr(problem, "derivatives"):
+        cost, grad, hess = problem.derivatives(xi, p)
+        return cost, grad, DenseSymmetric(hess)
     if _use_structured(problem, method) and _structured.closed_form(problem):
         return _structured.evaluate(problem, xi, p)
     return problem.cost(xi, p), gradient(problem, xi, p), hessian(problem, xi, p, method)

@@ -48,7 +48,8 @@ class TrajectoryProblem:
     """Base of the trajectory problems. Subclasses define the terms and the forward roll.
 
     Attributes: ``robot``, ``T``, ``dof`` (= d), ``param_dim`` (= m), ``lower``/``upper (T, d)``,
-    ``weights`` (name -> 0-dim tensor), ``roll``/``pitch`` targets (0-dim tensors, radians).
+    ``weights`` (name -> 0-dim tensor), ``roll``/``pitch`` targets (0-dim tensors, radians),
+    ``wrap_roll``: the roll error wrapped to ``[-pi, pi)`` (default False: the paper's form).
 
     The paper's problems also give their derivatives in closed form, which the solver's fast path
     uses (a subclass without them gets autograd): ``joint_derivatives(xi, p) -> (value (B,),
@@ -57,7 +58,11 @@ class TrajectoryProblem:
 
     param_dim: int = 0
 
-    def __init__(self, robot, T: int, weights: dict, bounds, roll, pitch, context: dict):
+    def __init__(self, robot, T: int, weights: dict, bounds, roll, pitch, context: dict,
+                 wrap_roll: bool = False):
+        if not isinstance(wrap_roll, bool):
+            raise ValueError(f"wrap_roll: expected True or False, got {wrap_roll!r}")
+        self.wrap_roll = wrap_roll
         self.robot = robot
         self.dof = int(robot.dof)
         self.dtype, self.device = robot.dtype, robot.device
@@ -266,17 +271,17 @@ class FinalConfiguration(TrajectoryProblem):
     """
 
     def __init__(self, robot, T: int = PAPER_T, preset: str = "paper", bounds="urdf",
-                 roll=PAPER_ROLL, pitch=PAPER_PITCH, **weights):
+                 roll=PAPER_ROLL, pitch=PAPER_PITCH, wrap_roll: bool = False, **weights):
         self.param_dim = 2 * int(robot.dof)
         w = _preset_weights(preset, dict(rho_b=1000.0, rho_o=10.0), weights)
-        super().__init__(robot, T, w, bounds, roll, pitch, {})
+        super().__init__(robot, T, w, bounds, roll, pitch, {}, wrap_roll)
 
     def _build_terms(self):
         w = self.weights
         self._smooth = Smoothness(w["rho_v"], w["rho_a"], w["rho_j"])
         self._start = JointAnchor("start", 0, w["rho_b"])
         self._goal = JointAnchor("goal", -1, w["rho_b"])
-        self._orient = Orientation(w["rho_o"], self.roll, self.pitch)
+        self._orient = Orientation(w["rho_o"], self.roll, self.pitch, self.wrap_roll)
 
     def joint_terms(self, xi, p):
         d = self.dof
@@ -317,18 +322,18 @@ class ViaPoint(TrajectoryProblem):
 
     def __init__(self, robot, q_start: torch.Tensor, x_goal: torch.Tensor, mid: int = 25,
                  T: int = PAPER_T, preset: str = "paper", bounds="urdf", roll=PAPER_ROLL,
-                 pitch=PAPER_PITCH, **weights):
+                 pitch=PAPER_PITCH, wrap_roll: bool = False, **weights):
         if not isinstance(mid, int) or not 0 <= mid < _check_T(T):
             raise ValueError(f"mid: expected a way-point index in [0, {T}), got {mid!r}")
         self.mid = mid
         w = _preset_weights(preset, dict(rho_b=1000.0, rho_o=1000.0, rho_x=1000.0), weights)
-        super().__init__(robot, T, w, bounds, roll, pitch, {"q_start": q_start, "x_goal": x_goal})
+        super().__init__(robot, T, w, bounds, roll, pitch, {"q_start": q_start, "x_goal": x_goal}, wrap_roll)
 
     def _build_terms(self):
         w = self.weights
         self._smooth = Smoothness(w["rho_v"], w["rho_a"], w["rho_j"])
         self._start = JointAnchor("start", 0, w["rho_b"])
-        self._orient = Orientation(w["rho_o"], self.roll, self.pitch)
+        self._orient = Orientation(w["rho_o"], self.roll, self.pitch, self.wrap_roll)
         self._goal = Position("goal", -1, w["rho_x"])
         self._via = Position("via", self.mid, w["rho_x"])
 
@@ -368,14 +373,14 @@ class FinalPosition(TrajectoryProblem):
     param_dim = 3
 
     def __init__(self, robot, x_start: torch.Tensor, T: int = PAPER_T, preset: str = "paper",
-                 bounds="urdf", roll=PAPER_ROLL, pitch=PAPER_PITCH, **weights):
+                 bounds="urdf", roll=PAPER_ROLL, pitch=PAPER_PITCH, wrap_roll: bool = False, **weights):
         w = _preset_weights(preset, dict(rho_o=10.0, rho_x=100.0), weights)
-        super().__init__(robot, T, w, bounds, roll, pitch, {"x_start": x_start})
+        super().__init__(robot, T, w, bounds, roll, pitch, {"x_start": x_start}, wrap_roll)
 
     def _build_terms(self):
         w = self.weights
         self._smooth = Smoothness(w["rho_v"], w["rho_a"], w["rho_j"])
-        self._orient = Orientation(w["rho_o"], self.roll, self.pitch)
+        self._orient = Orientation(w["rho_o"], self.roll, self.pitch, self.wrap_roll)
         self._goal = Position("goal", -1, w["rho_x"])
         self._first = Position("start", 0, w["rho_x"])
 

@@ -101,17 +101,25 @@ class JointAnchor:
 
 
 class Orientation:
-    """``rho sum_t (roll_t - roll_d)^2 + (pitch_t - pitch_d)^2``; yaw is free. Angles in radians."""
+    """``rho sum_t (roll_t - roll_d)^2 + (pitch_t - pitch_d)^2``; yaw is free. Angles in radians.
+
+    ``wrap_roll=True`` wraps ``roll_t - roll_d`` to ``[-pi, pi)`` (for trajectories whose roll
+    crosses +-pi, where the paper's plain difference jumps by 2 pi); the paper's form is the default.
+    """
 
     name = "orientation"
 
-    def __init__(self, rho: torch.Tensor, roll: torch.Tensor, pitch: torch.Tensor):
-        self.rho, self.roll, self.pitch = rho, roll, pitch
+    def __init__(self, rho: torch.Tensor, roll: torch.Tensor, pitch: torch.Tensor, wrap_roll: bool = False):
+        self.rho, self.roll, self.pitch, self.wrap_roll = rho, roll, pitch, bool(wrap_roll)
+
+    def _roll_error(self, roll: torch.Tensor) -> torch.Tensor:
+        e = roll - self.roll
+        return torch.remainder(e + math.pi, 2.0 * math.pi) - math.pi if self.wrap_roll else e
 
     def per_waypoint(self, rotation: torch.Tensor) -> torch.Tensor:
         """``rotation (B, T, 3, 3)`` -> ``(B, T)``."""
         rpy = roll_pitch_yaw(rotation)
-        return self.rho * ((rpy[..., 0] - self.roll).square() + (rpy[..., 1] - self.pitch).square())
+        return self.rho * (self._roll_error(rpy[..., 0]).square() + (rpy[..., 1] - self.pitch).square())
 
     def derivatives(self, rotation: torch.Tensor):
         """Closed-form value and derivatives in the rotation's last row ``u = (R31, R32, R33)``.
@@ -128,7 +136,7 @@ class Orientation:
         ok = s2 > 0
         inv = torch.where(ok, 1.0 / torch.where(ok, s2, torch.ones_like(s2)), torch.zeros_like(s2))  # 1/s^2, 0 at s = 0
         s = torch.sqrt(s2)
-        er = torch.atan2(b, c) * ok - self.roll
+        er = self._roll_error(torch.atan2(b, c) * ok)
         ep = -torch.atan2(a, s) - self.pitch
         value = self.rho * (er * er + ep * ep)
         p_a = -s * inv  # d pitch / d R31 = -1/s
