@@ -5,13 +5,18 @@ Each iteration, for every running problem of the batch:
 1. **evaluate** cost, gradient and Hessian at once (one kinematics pass for trajectory problems);
 2. **test** convergence on the projected gradient; a converged problem leaves the batch at once;
 3. **step**: the Newton step is the solution of the box-constrained quadratic model
-   ``min_d g.d + 1/2 d.H d`` s.t. ``lower - x <= d <= upper - x``, found by a primal-dual active
-   set iteration (each round one banded factorisation of ``H`` on the free variables; the
-   multipliers ``g + H d`` of the variables held at a bound decide which are released). Variables
-   enter and leave the active set together, so a chain of way-points at a joint bound is settled
-   in one or two rounds instead of one variable per iteration. The active set of the last step is
-   the next step's first guess. An indefinite ``H_FF`` is damped (and reported);
-4. **line search** along the feasible segment ``x + alpha d``: ``alpha = 1`` is evaluated with
+   ``min_d g.d + 1/2 d.(H + lambda I) d`` s.t. ``lower - x <= d <= upper - x``, found by a
+   primal-dual active set iteration (each round one banded factorisation on the free variables;
+   the multipliers ``g + H d`` of the variables held at a bound decide which are released).
+   Variables enter and leave the active set together, so a chain of way-points at a joint bound
+   is settled in one or two rounds instead of one variable per iteration. The active set of the
+   last step is the next step's first guess;
+4. **damping** ``lambda``: the least that makes ``H_FF`` positive definite (found by the
+   factorisation's damping ladder and reported); after a step the quadratic model predicted well
+   the next one starts undamped again (as IPOPT's inertia correction does), after a poor or
+   shortened one it starts from 4x the last damping, and a rejected step is retried with 100x more
+   (a shorter, more gradient-like step) until the damping is exhausted;
+5. **line search** along the feasible segment ``x + alpha d``: ``alpha = 1`` is evaluated with
    its derivatives (they are the next iteration's when it is accepted, as it nearly always is
    near a solution); otherwise a dozen halvings are scored in one batched cost call.
 """
@@ -27,6 +32,8 @@ from ._problem import clip, take
 ARMIJO = 1e-4
 HALVINGS = 12  # alpha = 1/2 .. 1/4096, scored in one batched cost call
 QP_ROUNDS = 8  # primal-dual active-set rounds per Newton step
+MAX_STEP = float("inf")  # the longest step in any variable (xi's units)
+EXTRAPOLATE = torch.tensor([2.0, 4.0, 8.0])  # longer steps tried after a damped full step
 _MAX_DAMPING = 1e8  # relative to the median curvature: beyond it a rejected step ends the solve
 
 
@@ -57,7 +64,8 @@ def box_qp(h, g, l, u, at_lo=None, at_hi=None, rounds: int = QP_ROUNDS, damping=
     Primal-dual active set (Hintermueller, Ito, Kunisch 2003) with the scaling ``c = diag H``:
     a variable is at its lower bound next round if ``lam + c (l - d) > 0``, at its upper bound
     if ``lam + c (u - d) < 0``, ``lam = g + H d`` its multiplier. Stops when the sets repeat
-    (the exact minimiser of the damped model) or after ``rounds`` (then ``clip(d)``).
+    (the exact minimiser of the damped model) or after ``rounds`` (then ``clip(d)``; the rounds
+    can cycle on matrices like these: ``exact`` says where they did not).
     ``damping (B,)``: the least damping ``H + lambda I`` to use (more where that is not
     positive definite on the free variables).
     Returns d ``(B, n)``, at_lo, at_hi, the damping used ``(B,)``, exact ``(B,)`` bool and
@@ -121,7 +129,29 @@ def box_qp(h, g, l, u, at_lo=None, at_hi=None, rounds: int = QP_ROUNDS, damping=
     return d_out, at_lo, at_hi, used_damping, exact, used
 
 
-def _line_search(problem, x, p, f, g, d, lo, hi, method):
+def _extrapolate(problem, x, p, f, d, lo, hi, method, rows, x1, f1, g1, h1):
+    """For ``rows`` whose full (damped) step the model predicted well: try ``alpha`` = 2, 4, 8
+    in one batched cost call and move the rows where a longer step is lower (in place)."""
+    k = EXTRAPOLATE.numel()
+    alpha = EXTRAPOLATE.to(x)
+    shape = (1, k) + (1,) * (x.dim() - 1)
+    cand = clip(x[rows, None] + alpha.reshape(shape) * d[rows, None], lo, hi)
+    rep = rows.repeat_interleave(k)
+    fc = take(problem, rep).cost(cand.reshape(-1, *x.shape[1:]), p[rep]).reshape(-1, k)
+    fc = torch.where(torch.isfinite(fc), fc, torch.full_like(fc, float("inf")))
+    best = fc.argmin(1)
+    lower = fc.gather(1, best[:, None]).squeeze(1) < f1[rows]
+    if not bool(lower.any()):
+        return
+    sel = torch.nonzero(lower).flatten()
+    idx = rows[sel]
+    x2 = cand[sel, best[sel]]
+    f2, g2, h2 = D.evaluate(take(problem, idx), x2, p[idx], method)
+    x1[idx], f1[idx], g1[idx] = x2, f2, g2
+    h1.assign(idx, h2)
+
+
+def _line_search(problem, x, p, f, g, d, lo, hi, method, longer=None):
     """Armijo search on ``x + alpha d``. Returns accepted ``(R,)`` bool, full ``(R,)`` bool (the
     whole step was taken), and for the accepted rows in their order the new x, cost, gradient
     and Hessian."""
@@ -133,6 +163,10 @@ def _line_search(problem, x, p, f, g, d, lo, hi, method):
     f1, g1, h1 = D.evaluate(problem, x1, p, method)
     ok = torch.isfinite(f1) & (f1 <= f + ARMIJO * slope + slack)
     full = ok.clone()
+    if longer is not None:  # damped steps the model predicted well: a longer one may be lower
+        rows = torch.nonzero(ok & longer).flatten()
+        if rows.numel():
+            _extrapolate(problem, x, p, f, d, lo, hi, method, rows, x1, f1, g1, h1)
     if bool(ok.all()):
         return ok, full, x1, f1, g1, h1
     rej = torch.nonzero(~ok).flatten()
@@ -211,11 +245,17 @@ def newton(problem, p, xi, lo, hi, tol: float, max_iters: int, method: str = "au
         step, at_lo, at_hi, lam_used, _, used = box_qp(h, gf, l, u, at_lo, at_hi, damping=lam)
         damped[run] |= lam_used > 0
         rounds[run] += used
+        # no step longer than MAX_STEP in any variable: where the model is poor (far from a
+        # solution, indefinite), a long step lands in another basin or a near-singular region
+        # (scaling keeps it feasible and a descent direction)
+        longest = step.abs().amax(1)
+        step = step * torch.where(longest > MAX_STEP, MAX_STEP / longest, torch.ones_like(longest))[:, None]
         predicted = -((gf * step).sum(1) + 0.5 * (step * h.matvec(step)).sum(1))
         length = step.abs().amax(1)
         step = step.reshape(x.shape)
         # -- line search -------------------------------------------------------------------------------
-        ok, full, x_new, f_new, g_new, h_new = _line_search(prob, x, pr, f, g, step, lo, hi, method)
+        ok, full, x_new, f_new, g_new, h_new = _line_search(prob, x, pr, f, g, step, lo, hi, method,
+                                                            longer=lam_used > 0)
         # Levenberg-Marquardt control of the damping: relax it after a step that the quadratic
         # model predicted well, raise it after a poor or shortened one
         scale = 1.0 + h.diagonal().abs().median(1).values
