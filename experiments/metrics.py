@@ -1,4 +1,4 @@
-"""The paper's metrics (DESIGN section 4) of adapted trajectories against a reference re-solve."""
+"""The paper's metrics (docs/design.md, section 4) of adapted trajectories against a reference re-solve."""
 from __future__ import annotations
 
 import torch

@@ -1,4 +1,4 @@
-"""Tests of ``torch_argmin.adapt`` (the paper's Algorithm 1, DESIGN section 3).
+"""Tests of ``torch_argmin.adapt`` (the paper's Algorithm 1, docs/design.md, section 3).
 
 Priors are real optima: random Panda configurations moved onto the paper's target roll/pitch by a
 small IK solve (``experiments.ik.orient``), paired 10-30 cm apart, and the prior problem solved with

@@ -14,7 +14,7 @@ def _python_blocks():
 def test_readme_commands_at_top():
     head = README.read_text().splitlines()[:20]
     text = "\n".join(head)
-    assert "pip install torch==2.13.0 -e . && python -m experiments reproduce --quick" in text
+    assert "pip install torch==2.13.0 -e '.[baselines]' && python -m experiments reproduce --quick" in text
     assert "pip install torch==2.13.0 -e '.[test]' && pytest -q" in text
 
 

@@ -1,7 +1,7 @@
 """Tests of the paper's three trajectory problems (``torch_argmin.trajectory``).
 
 Every cost is checked against an independent reference written here with explicit loops over
-NumPy arrays (DESIGN section 4): smoothness from hand-written first, second and third differences,
+NumPy arrays (docs/design.md, section 4): smoothness from hand-written first, second and third differences,
 the joint anchors, roll = atan2(R32, R33) and pitch = -asin(R31) of ``robot.fk``'s rotation, and
 end-effector positions from ``robot.fk``. Then: ``achieved``, batching and broadcasting of the
 context, ``take``, float32, bounds, argument checks and gradients with respect to weights/targets.
@@ -23,7 +23,7 @@ KINDS = ("A", "B", "C")
 T_SMALL = 8
 MID = 3  # the via-point way-point of problem (B) at T_SMALL
 
-# The authors' published weights (DESIGN section 4), written out independently of the library.
+# The authors' published weights (docs/design.md, section 4), written out independently of the library.
 PAPER = {
     "A": dict(rho_v=100.0, rho_a=1000.0, rho_j=10000.0, rho_b=1000.0, rho_o=10.0),
     "B": dict(rho_v=100.0, rho_a=1000.0, rho_j=10000.0, rho_b=1000.0, rho_o=1000.0, rho_x=1000.0),

@@ -13,12 +13,14 @@ Each iteration, for every running problem of the batch:
    last step is the next step's first guess;
 4. **damping** ``lambda``: the least that makes ``H_FF`` positive definite (found by the
    factorisation's damping ladder and reported); after a step the quadratic model predicted well
-   the next one starts undamped again (as IPOPT's inertia correction does), after a poor or
-   shortened one it starts from 4x the last damping, and a rejected step is retried with 100x more
-   (a shorter, more gradient-like step) until the damping is exhausted;
+   the next one starts from a third of it (as IPOPT's inertia correction does), after a poor or
+   shortened one from 4x, and a rejected step is retried with 100x more (a shorter, more
+   gradient-like step) until the damping is exhausted;
 5. **line search** along the feasible segment ``x + alpha d``: ``alpha = 1`` is evaluated with
    its derivatives (they are the next iteration's when it is accepted, as it nearly always is
-   near a solution); otherwise a dozen halvings are scored in one batched cost call.
+   near a solution); otherwise halvings are scored in two batched cost calls (1/2 .. 1/8, then
+   down to 1/4096); after a damped full step the model predicted well, 2x, 4x and 8x longer
+   steps are scored in one more.
 """
 from __future__ import annotations
 
@@ -151,10 +153,11 @@ def _extrapolate(problem, x, p, f, d, lo, hi, method, rows, x1, f1, g1, h1):
     h1.assign(idx, h2)
 
 
-def _line_search(problem, x, p, f, g, d, lo, hi, method, longer=None):
+def _line_search(problem, x, p, f, g, d, lo, hi, method, longer=None, predicted=None):
     """Armijo search on ``x + alpha d``. Returns accepted ``(R,)`` bool, full ``(R,)`` bool (the
     whole step was taken), and for the accepted rows in their order the new x, cost, gradient
-    and Hessian."""
+    and Hessian. ``longer (R,)``: rows whose step was damped; where the full step lowered the
+    cost by at least 3/4 of ``predicted (R,)``, longer steps are tried too."""
     b = x.shape[0]
     dev, dt = x.device, x.dtype
     slope = (g * d).flatten(1).sum(1)
@@ -164,29 +167,35 @@ def _line_search(problem, x, p, f, g, d, lo, hi, method, longer=None):
     ok = torch.isfinite(f1) & (f1 <= f + ARMIJO * slope + slack)
     full = ok.clone()
     if longer is not None:  # damped steps the model predicted well: a longer one may be lower
-        rows = torch.nonzero(ok & longer).flatten()
+        good = (f - f1) >= 0.75 * predicted if predicted is not None else torch.ones_like(ok)
+        rows = torch.nonzero(ok & longer & good).flatten()
         if rows.numel():
             _extrapolate(problem, x, p, f, d, lo, hi, method, rows, x1, f1, g1, h1)
     if bool(ok.all()):
         return ok, full, x1, f1, g1, h1
     rej = torch.nonzero(~ok).flatten()
-    alpha = 0.5 ** torch.arange(1, HALVINGS + 1, dtype=dt, device=dev)  # (K,)
-    k = alpha.numel()
-    shape = (1, k) + (1,) * (x.dim() - 1)
-    cand = clip(x[rej, None] + alpha.reshape(shape) * d[rej, None], lo, hi)  # (R, K, *S)
-    rep = rej.repeat_interleave(k)
-    fc = take(problem, rep).cost(cand.reshape(-1, *x.shape[1:]), p[rep]).reshape(-1, k)
-    passes = torch.isfinite(fc) & (fc <= f[rej, None] + ARMIJO * alpha * slope[rej, None] + slack[rej, None])
-    found = passes.any(1)
-    if bool(found.any()):
-        rows = torch.nonzero(found).flatten()
-        first = passes[rows].to(torch.int8).argmax(1)  # the largest alpha that passes
-        idx = rej[rows]
-        x2 = cand[rows, first]
-        f2, g2, h2 = D.evaluate(take(problem, idx), x2, p[idx], method)
-        x1[idx], f1[idx], g1[idx] = x2, f2, g2
-        h1.assign(idx, h2)
-        ok[idx] = True
+    # two stages of halvings, each scored in one batched cost call: 1/2 .. 1/8, then the rest
+    for first_k, last_k in ((1, 3), (4, HALVINGS)):
+        if rej.numel() == 0:
+            break
+        alpha = 0.5 ** torch.arange(first_k, last_k + 1, dtype=dt, device=dev)  # (K,)
+        k = alpha.numel()
+        shape = (1, k) + (1,) * (x.dim() - 1)
+        cand = clip(x[rej, None] + alpha.reshape(shape) * d[rej, None], lo, hi)  # (R, K, *S)
+        rep = rej.repeat_interleave(k)
+        fc = take(problem, rep).cost(cand.reshape(-1, *x.shape[1:]), p[rep]).reshape(-1, k)
+        passes = torch.isfinite(fc) & (fc <= f[rej, None] + ARMIJO * alpha * slope[rej, None] + slack[rej, None])
+        found = passes.any(1)
+        if bool(found.any()):
+            rows = torch.nonzero(found).flatten()
+            first = passes[rows].to(torch.int8).argmax(1)  # the largest alpha that passes
+            idx = rej[rows]
+            x2 = cand[rows, first]
+            f2, g2, h2 = D.evaluate(take(problem, idx), x2, p[idx], method)
+            x1[idx], f1[idx], g1[idx] = x2, f2, g2
+            h1.assign(idx, h2)
+            ok[idx] = True
+        rej = rej[~found]
     acc = torch.nonzero(ok).flatten()
     if acc.numel() == b:
         return ok, full, x1, f1, g1, h1
@@ -255,7 +264,7 @@ def newton(problem, p, xi, lo, hi, tol: float, max_iters: int, method: str = "au
         step = step.reshape(x.shape)
         # -- line search -------------------------------------------------------------------------------
         ok, full, x_new, f_new, g_new, h_new = _line_search(prob, x, pr, f, g, step, lo, hi, method,
-                                                            longer=lam_used > 0)
+                                                            longer=lam_used > 0, predicted=predicted)
         # Levenberg-Marquardt control of the damping: relax it after a step that the quadratic
         # model predicted well, raise it after a poor or shortened one
         scale = 1.0 + h.diagonal().abs().median(1).values
@@ -264,10 +273,10 @@ def newton(problem, p, xi, lo, hi, tol: float, max_iters: int, method: str = "au
         ratio[torch.nonzero(ok).flatten()] = (f[ok] - f_new) / predicted[ok].clamp(min=1e-300)
         # (a positive definite, undamped step that the line search shortened stays undamped: in
         # a long flat valley those steps make the most progress)
-        # (after a step the model predicted well the next one starts undamped, as IPOPT's
-        # inertia correction does: where H is still indefinite the factorisation finds the least
-        # damping again; a damping kept from step to step would slow the final Newton steps)
-        lam = torch.where(full & (ratio > 0.75), torch.zeros_like(lam_used),
+        # (after a step the model predicted well the next one starts from a third of its
+        # damping, as IPOPT's inertia correction does: where H is still indefinite that is
+        # usually enough, and where it is not the factorisation raises it)
+        lam = torch.where(full & (ratio > 0.75), lam_used / 3.0,
                           torch.where(full & (ratio > 0.25), 0.5 * lam_used,
                                       torch.where(ok & ~full & (lam_used == 0), lam_used, grow)))
         lam = torch.where(lam < 1e-8 * scale, torch.zeros_like(lam), lam)

@@ -3,7 +3,7 @@
 For each of B problems, starting from a prior ``xi_0`` optimal for ``p_0``, repeat: the direction
 ``delta = -H^{-1} C (p_bar - p_k)`` (one structured solve, one right-hand side), score the candidates
 ``clip(xi_k + eta delta)`` for every eta of every running problem in one batched cost call, keep the
-selected one, and roll forward ``p_{k+1} = achieved(xi_{k+1})`` (DESIGN section 3).
+selected one, and roll forward ``p_{k+1} = achieved(xi_{k+1})`` (docs/design.md, section 3).
 """
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""Implicit differentiation of ``xi*(p) = argmin f(xi, p)`` within bounds (DESIGN section 2).
+"""Implicit differentiation of ``xi*(p) = argmin f(xi, p)`` within bounds (docs/design.md, section 2).
 
 At a solution, the active variables A (at a bound, gradient pushing outward) do not move:
 ``d xi_A / dp = 0``, and the free ones follow ``H_FF d xi_F / dp = -C_F``. Everything here is

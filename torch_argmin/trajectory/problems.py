@@ -1,4 +1,4 @@
-"""The paper's three trajectory problems (DESIGN section 4) on any robot with the Robot interface.
+"""The paper's three trajectory problems (docs/design.md, section 4) on any robot with the Robot interface.
 
 A problem is ``f(xi, p)`` over trajectories ``xi (B, T, d)`` and parameters ``p (B, m)``, with
 bounds ``lower <= xi <= upper`` (``(T, d)`` each). Its cost splits into *joint* terms (quadratic,
@@ -17,7 +17,7 @@ from .. import _checks
 from .._problem import clip
 from .terms import BANDS, JointAnchor, Orientation, Position, Smoothness, degrees
 
-# The authors' published settings (DESIGN section 4).
+# The authors' published settings (docs/design.md, section 4).
 PAPER_T = 50
 PAPER_SMOOTHNESS = dict(rho_v=100.0, rho_a=1000.0, rho_j=10000.0)
 PAPER_ROLL = degrees(-87.2)
