@@ -10,7 +10,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import statistics
 import sys
 import tempfile
 import time
@@ -23,7 +22,7 @@ from tqdm import tqdm
 import robots
 import torch_argmin as ta
 
-from . import datasets, metrics
+from . import datasets
 
 METHODS = {  # name -> adapt() options; "alg1-paper" is the paper's algorithm as the authors ran it
     "alg1-paper": dict(select="min-cost", bounds="ignore", polish=0, linear_solver="lu"),

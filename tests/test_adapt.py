@@ -685,7 +685,6 @@ def _dense_algorithm1(problem, xi, p_prior, p_target, etas, max_iters):
         indefinite |= bool(torch.linalg.eigvalsh(h)[0] < 0)
         c = Dv.cross_hessian(problem, x, p_k, method="dense").to_dense()[0]
         delta = -torch.linalg.solve(h, c @ (p_target - p_k)[0]).reshape(x.shape)
-        best, best_f = None, f
         costs = []
         for e in etas:
             cand = torch.maximum(torch.minimum(x + e * delta, hi), lo)

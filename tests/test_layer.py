@@ -16,8 +16,7 @@ import torch
 from torch import nn
 
 from _helpers import build, oriented_configurations
-from torch_argmin import ArgminLayer, FinalConfiguration, FinalPosition, ViaPoint, derivatives, sensitivity, solve
-from torch_argmin.orientation import roll_pitch_yaw
+from torch_argmin import ArgminLayer, ViaPoint, derivatives, sensitivity, solve
 
 F64 = torch.float64
 NAMES = ("final-configuration", "via-point", "final-position")

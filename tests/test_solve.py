@@ -13,7 +13,7 @@ import pytest
 import torch
 
 from _helpers import build, oriented_configurations
-from torch_argmin import FinalConfiguration, FinalPosition, SolveResult, ViaPoint, derivatives, solve
+from torch_argmin import SolveResult, derivatives, solve
 from torch_argmin.orientation import roll_pitch_yaw
 from torch_argmin.solve import STATUSES
 

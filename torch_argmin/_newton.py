@@ -32,9 +32,8 @@ from . import derivatives as D
 from ._problem import clip, take
 
 ARMIJO = 1e-4
-HALVINGS = 12  # alpha = 1/2 .. 1/4096, scored in one batched cost call
+HALVINGS = 12  # alpha down to 1/4096, scored in two batched cost calls
 QP_ROUNDS = 8  # primal-dual active-set rounds per Newton step
-MAX_STEP = float("inf")  # the longest step in any variable (xi's units)
 EXTRAPOLATE = torch.tensor([2.0, 4.0, 8.0])  # longer steps tried after a damped full step
 _MAX_DAMPING = 1e8  # relative to the median curvature: beyond it a rejected step ends the solve
 
@@ -254,11 +253,6 @@ def newton(problem, p, xi, lo, hi, tol: float, max_iters: int, method: str = "au
         step, at_lo, at_hi, lam_used, _, used = box_qp(h, gf, l, u, at_lo, at_hi, damping=lam)
         damped[run] |= lam_used > 0
         rounds[run] += used
-        # no step longer than MAX_STEP in any variable: where the model is poor (far from a
-        # solution, indefinite), a long step lands in another basin or a near-singular region
-        # (scaling keeps it feasible and a descent direction)
-        longest = step.abs().amax(1)
-        step = step * torch.where(longest > MAX_STEP, MAX_STEP / longest, torch.ones_like(longest))[:, None]
         predicted = -((gf * step).sum(1) + 0.5 * (step * h.matvec(step)).sum(1))
         length = step.abs().amax(1)
         step = step.reshape(x.shape)

@@ -147,7 +147,7 @@ class DenseSymmetric:
         """``free (B, n)`` bool or None (all free); ``damping (B,)``: use exactly this damping;
         ``start (B,)``: the least damping to try first (more where it fails)."""
         a = self.matrix
-        b, n = a.shape[0], a.shape[-1]
+        n = a.shape[-1]
         if free is not None:
             f = free.to(a.dtype)
             a = f[:, :, None] * a * f[:, None, :] + torch.diag_embed(1.0 - f)
