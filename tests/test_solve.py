@@ -318,12 +318,9 @@ def paper_size(panda):
     return out
 
 
-PAPER_SIZE_CASES = [pytest.param("final-position", 1, marks=pytest.mark.xfail(
-    strict=True, reason="projected Newton crawls on this instance: joint 4 near its upper bound at the "
-    "last way-points, the eps-active variables take the unscaled step -grad against a smoothness "
-    "Hessian diagonal of ~1e6, the line search accepts alpha ~1e-6, and after 100 iterations the "
-    "status is max_iters (projected gradient ~0.1-0.5) at a cost above SLSQP's"))
-    if (name, i) == ("final-position", 1) else (name, i) for name in NAMES for i in range(3)]
+# (final-position 1 is the instance on which the former projected Newton crawled: joint 4 near its
+# upper bound at the last way-points; the box-QP steps converge there in 89 iterations)
+PAPER_SIZE_CASES = [(name, i) for name in NAMES for i in range(3)]
 
 
 @pytest.mark.slow
