@@ -537,6 +537,23 @@ def test_polish(priors, name):
     torch.testing.assert_close(polished.eta_history, plain.eta_history, rtol=0, atol=0, equal_nan=True)
 
 
+@pytest.mark.parametrize("name", NAMES)
+def test_polish_converge_is_the_exact_re_solve(priors, name):
+    """Predictor (bound-aware Algorithm 1) then corrector (Newton to convergence): the result is
+    an optimum of the perturbed problem that a warm re-solve from the prior also finds, by our
+    Newton or by IPOPT (the problems are not convex: on one final-position case the two re-solves
+    end in different local optima, 0.935 and 1.134, and the adaptation in IPOPT's)."""
+    pytest.importorskip("casadi")
+    pr = priors[name]
+    pt = perturb(name, pr.p, 0.1, seed=6)
+    res = adapt(pr.problem, pr.xi, pr.p, pt, bounds="active", linear_solver="damped", polish="converge")
+    assert res.polish.status == ["converged"] * B, res.polish.status
+    assert float(res.polish.projected_gradient.max()) <= 1e-8
+    newton, ipopt = solve(pr.problem, pt, pr.xi), solve(pr.problem, pt, pr.xi, method="ipopt")
+    same = lambda ref: (res.cost - ref.cost).abs() <= 1e-8 * ref.cost.abs()
+    assert bool((same(newton) | same(ipopt)).all()), (res.cost, newton.cost, ipopt.cost)
+
+
 # -- argument checks ---------------------------------------------------------------------------
 
 def _bad_cases():
@@ -564,6 +581,7 @@ def _bad_cases():
         "etas negative": (lambda xi, p, pt: dict(etas=(0.5, -0.1)), "etas"),
         "etas nan": (lambda xi, p, pt: dict(etas=(0.5, float("nan"))), "etas"),
         "polish negative": (lambda xi, p, pt: dict(polish=-1), "polish"),
+        "polish unknown word": (lambda xi, p, pt: dict(polish="forever"), "polish"),
     }
 
 

@@ -20,6 +20,7 @@ from .solve import solve
 
 PAPER_ETAS = tuple(round(0.05 * k, 2) for k in range(1, 21))  # 0.05, 0.10, ..., 1.00
 SELECT = ("min-cost", "max-eta")
+POLISH_CAP = 100  # Newton steps at most for polish="converge" (the solver's default cap)
 STOP_REASONS = ("no_decrease", "reached", "max_iters", "nonfinite", "singular")
 
 
@@ -63,9 +64,10 @@ def _check(problem, xi_prior, p_prior, p_target, etas, max_iters, select, bounds
     etas = tuple(float(e) for e in etas)
     if not etas or any(not (e > 0 and math.isfinite(e)) for e in etas):
         raise ValueError(f"etas: expected positive finite step scales, got {etas!r}")
-    for name, v in (("max_iters", max_iters), ("polish", polish)):
-        if not (isinstance(v, int) and not isinstance(v, bool) and v >= 0):
-            raise ValueError(f"{name}: expected an int >= 0, got {v!r}")
+    if not (isinstance(max_iters, int) and not isinstance(max_iters, bool) and max_iters >= 0):
+        raise ValueError(f"max_iters: expected an int >= 0, got {max_iters!r}")
+    if polish != "converge" and not (isinstance(polish, int) and not isinstance(polish, bool) and polish >= 0):
+        raise ValueError(f"polish: expected an int >= 0 or 'converge', got {polish!r}")
     if not (isinstance(tol, (int, float)) and math.isfinite(tol) and tol >= 0):
         raise ValueError(f"tol: expected a finite number >= 0, got {tol!r}")
     return etas
@@ -73,13 +75,16 @@ def _check(problem, xi_prior, p_prior, p_target, etas, max_iters, select, bounds
 
 def adapt(problem, xi_prior: torch.Tensor, p_prior: torch.Tensor, p_target: torch.Tensor,
           etas=PAPER_ETAS, max_iters: int = 30, select: str = "min-cost", bounds: str = "ignore",
-          polish: int = 0, tol: float = 1e-6, hessian: str = "auto",
+          polish: int | str = 0, tol: float = 1e-6, hessian: str = "auto",
           linear_solver: str = "lu") -> AdaptResult:
     """Adapt ``xi_prior (B, T, d)``, optimal for ``p_prior (B, m)``, to ``p_target (B, m)``.
 
     ``select="min-cost"`` takes the candidate of least cost (the authors' code), ``"max-eta"`` the
     largest eta that lowers the cost (the paper's text). ``bounds="ignore"`` uses the full Hessian
-    (the paper), ``"active"`` holds active variables fixed (ours). ``polish=k`` adds k projected
+    (the paper), ``"active"`` holds active variables fixed (ours). ``polish="converge"`` adds
+    Newton steps of :func:`solve` until each problem converges (at most ``POLISH_CAP``; the
+    per-problem status is in ``result.polish.status``): predictor, then corrector, our exact
+    adaptation. ``polish=k`` adds k projected
     Newton steps on the perturbed problem at the end (ours; 0 is the paper's algorithm).
     A problem stops when no candidate lowers ``f(xi_k, p_target)`` (``no_decrease``, keeping
     ``xi_k``), when ``|p_target - p_k|_inf <= tol`` (``reached``), after ``max_iters`` steps, on
@@ -169,7 +174,8 @@ def adapt(problem, xi_prior: torch.Tensor, p_prior: torch.Tensor, p_target: torc
                 reason[i] = "reached"
         polish_res = None
         if polish:
-            polish_res = solve(problem, p_target, xi, max_iters=polish, hessian=hessian)
+            cap = POLISH_CAP if polish == "converge" else polish
+            polish_res = solve(problem, p_target, xi, max_iters=cap, hessian=hessian)
             better = polish_res.cost <= f_k
             xi = torch.where(better.reshape(-1, *[1] * (xi.dim() - 1)), polish_res.xi, xi)
             f_k = torch.where(better, polish_res.cost, f_k)
