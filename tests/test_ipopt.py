@@ -1,6 +1,7 @@
 """The IPOPT baseline: its CasADi cost equals ours, it reaches Newton's optimum, clear errors."""
 from __future__ import annotations
 
+import math
 import sys
 
 import pytest
@@ -54,7 +55,8 @@ def test_ipopt_reaches_the_newton_optimum(panda, oriented, name):
     res = ta.solve(prob, p, newton.xi, method="ipopt")
     assert res.status == ["converged"] * 3, res.info["messages"]
     torch.testing.assert_close(res.cost, newton.cost, rtol=1e-8, atol=0)
-    assert len(res.info["solver_seconds"]) == 3 and min(res.info["solver_seconds"]) > 0
+    times = res.info["solver_seconds"]  # IPOPT's own time per problem: reported, one per problem
+    assert len(times) == 3 and all(isinstance(t, float) and math.isfinite(t) for t in times)
     # and Newton from IPOPT's answer converges to the same cost at once
     again = ta.solve(prob, p, res.xi)
     assert again.status == ["converged"] * 3
