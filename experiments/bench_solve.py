@@ -26,14 +26,7 @@ def band_batch(bench: str, band: str, robot, n: int, seed: int = 0, folder="resu
     """A saved data set of ``n`` perturbations in ``band`` over 6 priors: problem, xi_prior, p_prior, p_target."""
     ds = datasets.load_or_generate(Path(folder) / f"{bench}-{band}-{n}-s{seed}.npz", bench, robot, seed, 6, n,
                                    (band,), 50, "paper", progress=print)
-    return _inputs(ds, band, robot)
-
-
-def _inputs(ds, band, robot):
-    d = ds.bands[band]
-    prior = torch.as_tensor(d["prior"])
-    as_t = lambda a: torch.as_tensor(a, dtype=robot.dtype)
-    return ds.problem(robot, d["prior"]), as_t(ds.xi_prior)[prior], as_t(ds.p_prior)[prior], as_t(d["p_target"])
+    return ds.inputs(band, robot)
 
 
 def _one_at_a_time(problem, p, xi, **kw):
@@ -61,19 +54,19 @@ def run(data: Path, bands, slsqp: int, limit: int | None = None) -> tuple[list, 
     for bench in datasets.BENCHMARKS:
         ds = datasets.load(Path(data) / f"{bench}.npz")
         for band in bands:
-            prob, xi_prior, _, p_target = _inputs(ds, band, robot)
+            prob, xi_prior, _, p_target = ds.inputs(band, robot)
             if limit:
                 idx = torch.arange(min(limit, xi_prior.shape[0]))
                 prob, xi_prior, p_target = prob.take(idx), xi_prior[idx], p_target[idx]
             n = xi_prior.shape[0]
             ta.solve(prob.take(torch.tensor([0])), p_target[:1], xi_prior[:1], method="ipopt")  # build once
-            ip, ip_s = _one_at_a_time(prob, p_target, xi_prior, method="ipopt")
-            ip_s = [r.info["solver_seconds"][0] for r in ip]  # IPOPT's own call
+            ip = ta.solve(prob, p_target, xi_prior, method="ipopt")  # one problem at a time inside
+            ip_s = ip.info["solver_seconds"]  # IPOPT's own call, per problem
             nw1, nw1_s = _one_at_a_time(prob, p_target, xi_prior)
             t0 = time.perf_counter()
             nwb = ta.solve(prob, p_target, xi_prior)
             tb = time.perf_counter() - t0
-            ip_cost, nw_cost = _cat(ip, "cost"), nwb.cost
+            ip_cost, nw_cost = ip.cost, nwb.cost
             best = torch.minimum(ip_cost, torch.minimum(nw_cost, _cat(nw1, "cost")))
             ip_ok = (ip_cost - best) <= 1e-8 * best.abs()  # an interior point: judged on its cost
             nw1_ok = _good(_cat(nw1, "cost"), _cat(nw1, "projected_gradient"), best)
@@ -86,7 +79,7 @@ def run(data: Path, bands, slsqp: int, limit: int | None = None) -> tuple[list, 
             ip_med, nw1_med = statistics.median(ip_s), statistics.median(nw1_s)
             it30 = int((_cat(nw1, "iterations") <= 30).sum())
             rows.append([bench, band, n,
-                         f"{ip_med * 1e3:.1f}", f"{statistics.median(r.iterations.item() for r in ip):.0f}",
+                         f"{ip_med * 1e3:.1f}", f"{float(ip.iterations.double().median()):.0f}",
                          f"{int(ip_ok.sum())}/{n}",
                          f"{nw1_med * 1e3:.1f}", f"{statistics.median(r.iterations.item() for r in nw1):.0f}",
                          f"{int(nw1_ok.sum())}/{n}", f"{it30}/{n}",

@@ -80,6 +80,15 @@ class Dataset:
             h.update(np.ascontiguousarray(self.bands[name]["p_target"]).tobytes())
         return h.hexdigest()[:16]
 
+    def inputs(self, band: str, robot):
+        """One band as tensors on the robot's dtype and device: ``(problem, xi_prior (N, T, d),
+        p_prior (N, m), p_target (N, m))``, each perturbation beside its prior."""
+        d = self.bands[band]
+        prior = torch.as_tensor(d["prior"])
+        as_t = lambda a: torch.as_tensor(a, dtype=robot.dtype, device=robot.device)
+        return self.problem(robot, d["prior"]), as_t(self.xi_prior)[prior], as_t(self.p_prior)[prior], \
+            as_t(d["p_target"])
+
     def problem(self, robot, index=None):
         """The benchmark's problem for priors ``index`` (default: all) with batched context."""
         ctx = {k: torch.as_tensor(v if index is None else v[index], dtype=robot.dtype, device=robot.device)

@@ -9,7 +9,7 @@ import torch
 
 from torch_argmin.orientation import roll_pitch_yaw
 from torch_argmin.solve import solve
-from torch_argmin.trajectory import PAPER_PITCH, PAPER_ROLL
+from torch_argmin.trajectory import PAPER_PITCH, PAPER_ROLL, Orientation
 
 
 class OrientationIK:
@@ -39,13 +39,11 @@ class OrientationIK:
         in closed form from the analytic kinematics. IK is a least-squares problem with a small
         residual at its solution, where Gauss-Newton converges fast and never needs damping."""
         exp = self.robot.fk_second_order(q)
-        a, b, c = exp.rotation[:, 2].unbind(-1)
-        s2 = (b * b + c * c).clamp(min=1e-300)
-        er = torch.atan2(b, c) - self.roll
-        ep = -torch.atan2(a, torch.sqrt(s2)) - self.pitch
+        one = torch.ones((), dtype=q.dtype, device=q.device)
+        er, ep, d_roll, d_pitch = Orientation(one, self.roll, self.pitch).slopes(exp.rotation)
         ju = exp.drotation[:, 2]  # (B, 3, d): derivatives of the rotation's last row
-        j_roll = (c / s2)[:, None] * ju[:, 1] - (b / s2)[:, None] * ju[:, 2]
-        j_pitch = -(1.0 / torch.sqrt(s2))[:, None] * ju[:, 0]
+        j_roll = (d_roll[:, :, None] * ju).sum(1)
+        j_pitch = (d_pitch[:, :, None] * ju).sum(1)
         r = q - self.q_ref
         cost = er * er + ep * ep + self.w_r * r.square().sum(-1)
         grad = 2.0 * (er[:, None] * j_roll + ep[:, None] * j_pitch) + 2.0 * self.w_r * r

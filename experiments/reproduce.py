@@ -60,17 +60,10 @@ def _atomic_write(path: Path, write) -> None:
         raise
 
 
-def _band_inputs(ds, band, robot):
-    d = ds.bands[band]
-    prior = torch.as_tensor(d["prior"])
-    problem = ds.problem(robot, d["prior"])
-    as_t = lambda a: torch.as_tensor(a, dtype=robot.dtype, device=robot.device)
-    return problem, as_t(ds.xi_prior)[prior], as_t(ds.p_prior)[prior], as_t(d["p_target"])
-
 
 def run_band(ds, band, robot, latency_samples: int) -> dict:
     """Every method on one band as one batch; returns arrays for the run file."""
-    problem, xi_prior, p_prior, p_target = _band_inputs(ds, band, robot)
+    problem, xi_prior, p_prior, p_target = ds.inputs(band, robot)
     n = xi_prior.shape[0]
     out = {"key": np.array(ds.key()), "run_version": np.array(RUN_VERSION), "n": np.array(n)}
     res = ta.solve(problem, p_target, xi_prior)  # the exact reference: warm-started Newton
@@ -78,16 +71,9 @@ def run_band(ds, band, robot, latency_samples: int) -> dict:
                 "newton/iterations": res.iterations.numpy(), "newton/status": np.array(res.status),
                 "newton/cost": res.cost.numpy()})
     if ipopt_available():  # the peer a user would pick: IPOPT, warm, one problem at a time
-        costs, its, secs, status = [], [], [], []
-        for i in range(n):
-            idx = torch.tensor([i])
-            r = ta.solve(problem.take(idx), p_target[idx], xi_prior[idx], method="ipopt")
-            costs.append(float(r.cost[0]))
-            its.append(int(r.iterations[0]))
-            secs.append(r.info["solver_seconds"][0])
-            status.append(r.status[0])
-        out.update({"ipopt/cost": np.array(costs), "ipopt/iterations": np.array(its),
-                    "ipopt/seconds_each": np.array(secs), "ipopt/status": np.array(status)})
+        r = ta.solve(problem, p_target, xi_prior, method="ipopt")
+        out.update({"ipopt/cost": r.cost.numpy(), "ipopt/iterations": r.iterations.numpy(),
+                    "ipopt/seconds_each": np.array(r.info["solver_seconds"]), "ipopt/status": np.array(r.status)})
     for name, opts in METHODS.items():
         a = ta.adapt(problem, xi_prior, p_prior, p_target, **opts)
         out.update({f"{name}/xi": a.xi.numpy(), f"{name}/seconds": np.array(a.seconds),
@@ -104,7 +90,7 @@ def run_band(ds, band, robot, latency_samples: int) -> dict:
 
 
 def run_slsqp(ds, band, robot, index: int) -> dict:
-    problem, xi_prior, _, p_target = _band_inputs(ds, band, robot)
+    problem, xi_prior, _, p_target = ds.inputs(band, robot)
     idx = torch.tensor([index])
     r = ta.solve(problem.take(idx), p_target[idx], xi_prior[idx], method="slsqp", max_iters=600)
     return {"index": index, "seconds": r.seconds, "iterations": int(r.iterations[0]), "status": r.status[0],

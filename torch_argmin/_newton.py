@@ -130,33 +130,29 @@ def box_qp(h, g, l, u, at_lo=None, at_hi=None, rounds: int = QP_ROUNDS, damping=
     return d_out, at_lo, at_hi, used_damping, exact, used
 
 
-def _extrapolate(problem, x, p, f, d, lo, hi, method, rows, x1, f1, g1, h1):
-    """For ``rows`` whose full (damped) step the model predicted well: try ``alpha`` = 2, 4, 8
-    in one batched cost call and move the rows where a longer step is lower (in place)."""
-    k = EXTRAPOLATE.numel()
-    alpha = EXTRAPOLATE.to(x)
+def _score(problem, x, p, d, rows, alpha, lo, hi):
+    """Candidates ``clip(x + alpha d)`` of ``rows`` for every ``alpha (K,)`` and their costs, in
+    one batched cost call: ``(R, K, *S)`` and ``(R, K)``."""
+    k = alpha.numel()
     shape = (1, k) + (1,) * (x.dim() - 1)
     cand = clip(x[rows, None] + alpha.reshape(shape) * d[rows, None], lo, hi)
     rep = rows.repeat_interleave(k)
     fc = take(problem, rep).cost(cand.reshape(-1, *x.shape[1:]), p[rep]).reshape(-1, k)
-    fc = torch.where(torch.isfinite(fc), fc, torch.full_like(fc, float("inf")))
-    best = fc.argmin(1)
-    lower = fc.gather(1, best[:, None]).squeeze(1) < f1[rows]
-    if not bool(lower.any()):
-        return
-    sel = torch.nonzero(lower).flatten()
-    idx = rows[sel]
-    x2 = cand[sel, best[sel]]
-    f2, g2, h2 = D.evaluate(take(problem, idx), x2, p[idx], method)
-    x1[idx], f1[idx], g1[idx] = x2, f2, g2
+    return cand, fc
+
+
+def _move(problem, p, method, idx, x_to, x1, f1, g1, h1):
+    """Evaluate rows ``idx`` at ``x_to`` and write them into the state ``x1, f1, g1, h1``."""
+    f2, g2, h2 = D.evaluate(take(problem, idx), x_to, p[idx], method)
+    x1[idx], f1[idx], g1[idx] = x_to, f2, g2
     h1.assign(idx, h2)
 
 
-def _line_search(problem, x, p, f, g, d, lo, hi, method, longer=None, predicted=None):
+def _line_search(problem, x, p, f, g, d, lo, hi, method, longer, predicted):
     """Armijo search on ``x + alpha d``. Returns accepted ``(R,)`` bool, full ``(R,)`` bool (the
     whole step was taken), and for the accepted rows in their order the new x, cost, gradient
-    and Hessian. ``longer (R,)``: rows whose step was damped; where the full step lowered the
-    cost by at least 3/4 of ``predicted (R,)``, longer steps are tried too."""
+    and Hessian. ``longer (R,)``: rows whose step was damped; where their full step lowered the
+    cost by at least 3/4 of ``predicted (R,)``, 2x, 4x and 8x longer steps are tried too."""
     b = x.shape[0]
     dev, dt = x.device, x.dtype
     slope = (g * d).flatten(1).sum(1)
@@ -165,35 +161,28 @@ def _line_search(problem, x, p, f, g, d, lo, hi, method, longer=None, predicted=
     f1, g1, h1 = D.evaluate(problem, x1, p, method)
     ok = torch.isfinite(f1) & (f1 <= f + ARMIJO * slope + slack)
     full = ok.clone()
-    if longer is not None:  # damped steps the model predicted well: a longer one may be lower
-        good = (f - f1) >= 0.75 * predicted if predicted is not None else torch.ones_like(ok)
-        rows = torch.nonzero(ok & longer & good).flatten()
-        if rows.numel():
-            _extrapolate(problem, x, p, f, d, lo, hi, method, rows, x1, f1, g1, h1)
-    if bool(ok.all()):
-        return ok, full, x1, f1, g1, h1
+    rows = torch.nonzero(ok & longer & ((f - f1) >= 0.75 * predicted)).flatten()
+    if rows.numel():  # damped steps the model predicted well: a longer one may be lower
+        cand, fc = _score(problem, x, p, d, rows, EXTRAPOLATE.to(x), lo, hi)
+        fc = torch.where(torch.isfinite(fc), fc, torch.full_like(fc, float("inf")))
+        best = fc.argmin(1)
+        lower = torch.nonzero(fc.gather(1, best[:, None]).squeeze(1) < f1[rows]).flatten()
+        if lower.numel():
+            _move(problem, p, method, rows[lower], cand[lower, best[lower]], x1, f1, g1, h1)
     rej = torch.nonzero(~ok).flatten()
     # two stages of halvings, each scored in one batched cost call: 1/2 .. 1/8, then the rest
     for first_k, last_k in ((1, 3), (4, HALVINGS)):
         if rej.numel() == 0:
             break
         alpha = 0.5 ** torch.arange(first_k, last_k + 1, dtype=dt, device=dev)  # (K,)
-        k = alpha.numel()
-        shape = (1, k) + (1,) * (x.dim() - 1)
-        cand = clip(x[rej, None] + alpha.reshape(shape) * d[rej, None], lo, hi)  # (R, K, *S)
-        rep = rej.repeat_interleave(k)
-        fc = take(problem, rep).cost(cand.reshape(-1, *x.shape[1:]), p[rep]).reshape(-1, k)
+        cand, fc = _score(problem, x, p, d, rej, alpha, lo, hi)
         passes = torch.isfinite(fc) & (fc <= f[rej, None] + ARMIJO * alpha * slope[rej, None] + slack[rej, None])
         found = passes.any(1)
         if bool(found.any()):
-            rows = torch.nonzero(found).flatten()
-            first = passes[rows].to(torch.int8).argmax(1)  # the largest alpha that passes
-            idx = rej[rows]
-            x2 = cand[rows, first]
-            f2, g2, h2 = D.evaluate(take(problem, idx), x2, p[idx], method)
-            x1[idx], f1[idx], g1[idx] = x2, f2, g2
-            h1.assign(idx, h2)
-            ok[idx] = True
+            hit = torch.nonzero(found).flatten()
+            first = passes[hit].to(torch.int8).argmax(1)  # the largest alpha that passes
+            _move(problem, p, method, rej[hit], cand[hit, first], x1, f1, g1, h1)
+            ok[rej[hit]] = True
         rej = rej[~found]
     acc = torch.nonzero(ok).flatten()
     if acc.numel() == b:
@@ -228,7 +217,8 @@ def newton(problem, p, xi, lo, hi, tol: float, max_iters: int, method: str = "au
         # the cost beyond round-off, with a projected gradient within 10x that floor, has
         # converged as far as its dtype allows (float32 on weights up to 1e4)
         # (the median curvature: a near-singular orientation can make single entries huge)
-        floor = eps * h.diagonal().abs().median(1).values * (1.0 + _flat(x).abs().amax(1))
+        curvature = h.diagonal().abs().median(1).values
+        floor = eps * curvature * (1.0 + _flat(x).abs().amax(1))
         bad = ~(torch.isfinite(f) & torch.isfinite(_flat(g)).all(1))
         stalled = (f_prev - f) <= 10 * eps * (1.0 + f.abs())
         done = ((pg <= tol) | (stalled & (pg <= 10 * floor))) & ~bad
@@ -244,6 +234,7 @@ def newton(problem, p, xi, lo, hi, tol: float, max_iters: int, method: str = "au
             run, prob = run[rows], take(prob, rows)
             x, pr, f, g, h, f_prev, floor, pg = x[rows], pr[rows], f[rows], g[rows], h.take(rows), \
                 f_prev[rows], floor[rows], pg[rows]
+            curvature = curvature[rows]
             lam = lam[rows]
             if at_lo is not None:
                 at_lo, at_hi = at_lo[rows], at_hi[rows]
@@ -261,7 +252,7 @@ def newton(problem, p, xi, lo, hi, tol: float, max_iters: int, method: str = "au
                                                             longer=lam_used > 0, predicted=predicted)
         # Levenberg-Marquardt control of the damping: relax it after a step that the quadratic
         # model predicted well, raise it after a poor or shortened one
-        scale = 1.0 + h.diagonal().abs().median(1).values
+        scale = 1.0 + curvature
         grow = torch.minimum(torch.maximum(4.0 * lam_used, 1e-5 * scale), 1e3 * scale)
         ratio = torch.zeros_like(f)
         ratio[torch.nonzero(ok).flatten()] = (f[ok] - f_new) / predicted[ok].clamp(min=1e-300)

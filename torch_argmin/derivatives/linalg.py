@@ -235,10 +235,7 @@ class BlockBanded:
 
     def to_dense(self) -> torch.Tensor:
         T, d = self.T, self.d
-        q = torch.zeros(T, T, dtype=self.blocks.dtype, device=self.blocks.device)
-        for k in range(self.W):
-            diag = self.band[k:, k]
-            q = q + torch.diag(diag, -k) + (torch.diag(diag, k) if k else 0)
+        q = self.q
         eye = torch.eye(d, dtype=q.dtype, device=q.device)
         dense = torch.kron(q, eye).expand(self.B, self.n, self.n).clone()
         for t in range(T):
@@ -263,14 +260,12 @@ class BlockBanded:
         super-blocks of ``g`` way-points (``g >= W - 1``, so only neighbouring super-blocks couple):
         diagonal ``(b, S, g d, g d)`` and sub-diagonal ``(b, S, g d, g d)`` (block (s, s-1); s = 0 is
         zero). ``T`` is padded with identity way-points to ``S g``."""
-        T, d, W, g = self.T, self.d, self.W, self.group
+        T, d, g = self.T, self.d, self.group
         dt, dev = self.blocks.dtype, self.blocks.device
         S = -(-T // g)
         tp = S * g
         q = torch.zeros(tp, tp, dtype=dt, device=dev)  # the scalar T x T band, padded: small
-        for k in range(W):
-            diag = self.band[k:, k]
-            q[:T, :T] += torch.diag(diag, -k) + (torch.diag(diag, k) if k else 0)
+        q[:T, :T] = self.q
         blocks = torch.zeros(idx.numel(), tp, d, d, dtype=dt, device=dev)
         blocks[:, :T] = self.blocks[idx]
         f = torch.zeros(idx.numel(), tp, d, dtype=dt, device=dev)
@@ -383,25 +378,31 @@ class BlockBanded:
         abn = ab.numpy()
         scale = 1.0 + ab[:, 0].abs().amax(1)
 
+        plain = {}  # undamped factors already computed, by problem
+
         def attempt(idx, lam):
             ok = torch.zeros(idx.numel(), dtype=torch.bool)
             out = np.empty((idx.numel(),) + abn.shape[1:])
             lam_np = lam.detach().to("cpu", torch.float64).numpy()
             for k, i in enumerate(idx.tolist()):
-                a = abn[i]
-                if lam_np[k]:
-                    a = a.copy()
-                    a[0] += lam_np[k]
-                out[k], info = lapack.dpbtrf(a, lower=1)
+                if lam_np[k] == 0 and i in plain:
+                    out[k], info = plain[i]
+                else:
+                    a = abn[i]
+                    if lam_np[k]:
+                        a = a.copy()
+                        a[0] += lam_np[k]
+                    out[k], info = lapack.dpbtrf(a, lower=1)
                 ok[k] = info == 0
             return torch.from_numpy(out), ok
 
         dev = self.blocks.device
         if damping is None and (start is None or not bool(start.any())):
-            # the common case first: plain Cholesky of every problem, no bookkeeping
-            first = [lapack.dpbtrf(abn[i], lower=1) for i in range(self.B)]
-            if all(info == 0 for _, info in first):
-                return self._lapack_factor(np.stack([c for c, _ in first]),
+            # the common case first: plain Cholesky of every problem, no bookkeeping (where some
+            # fail, the damped retry below reuses these factors)
+            plain.update((i, lapack.dpbtrf(abn[i], lower=1)) for i in range(self.B))
+            if all(info == 0 for _, info in plain.values()):
+                return self._lapack_factor(np.stack([plain[i][0] for i in range(self.B)]),
                                            torch.zeros(self.B, dtype=self.blocks.dtype, device=dev),
                                            np.ones(self.B, dtype=bool), free)
         guess = lambda idx: self._damping_guess(idx.to(dev)).to("cpu", torch.float64)

@@ -121,6 +121,26 @@ class Orientation:
         rpy = roll_pitch_yaw(rotation)
         return self.rho * (self._roll_error(rpy[..., 0]).square() + (rpy[..., 1] - self.pitch).square())
 
+    def _angles(self, rotation: torch.Tensor):
+        """The last row ``(a, b, c)`` of ``rotation (..., 3, 3)``, ``1 / s^2`` (0 at ``s = 0``),
+        the roll and pitch errors and their first derivatives in ``u``: ``p_a = d pitch / d a``,
+        ``r_b, r_c = d roll / d b, d c`` (see :meth:`derivatives`)."""
+        a, b, c = rotation[..., 2, :].unbind(-1)
+        s2 = b * b + c * c
+        ok = s2 > 0
+        inv = torch.where(ok, 1.0 / torch.where(ok, s2, torch.ones_like(s2)), torch.zeros_like(s2))
+        s = torch.sqrt(s2)
+        er = self._roll_error(torch.atan2(b, c) * ok)
+        ep = -torch.atan2(a, s) - self.pitch
+        return a, b, c, inv, er, ep, -s * inv, c * inv, -b * inv
+
+    def slopes(self, rotation: torch.Tensor):
+        """Roll and pitch errors ``(...)`` and their gradients in the rotation's last row
+        ``(..., 3)``: what a Gauss-Newton model of this term needs."""
+        a, _, _, _, er, ep, p_a, r_b, r_c = self._angles(rotation)
+        zero = torch.zeros_like(a)
+        return er, ep, torch.stack((zero, r_b, r_c), -1), torch.stack((p_a, zero, zero), -1)
+
     def derivatives(self, rotation: torch.Tensor):
         """Closed-form value and derivatives in the rotation's last row ``u = (R31, R32, R33)``.
 
@@ -131,16 +151,8 @@ class Orientation:
         of :meth:`per_waypoint`). At the singularity ``s = 0`` the derivatives are set to zero,
         as :func:`roll_pitch_yaw` sets its roll gradient there.
         """
-        a, b, c = rotation[..., 2, :].unbind(-1)
-        s2 = b * b + c * c
-        ok = s2 > 0
-        inv = torch.where(ok, 1.0 / torch.where(ok, s2, torch.ones_like(s2)), torch.zeros_like(s2))  # 1/s^2, 0 at s = 0
-        s = torch.sqrt(s2)
-        er = self._roll_error(torch.atan2(b, c) * ok)
-        ep = -torch.atan2(a, s) - self.pitch
+        a, b, c, inv, er, ep, p_a, r_b, r_c = self._angles(rotation)
         value = self.rho * (er * er + ep * ep)
-        p_a = -s * inv  # d pitch / d R31 = -1/s
-        r_b, r_c = c * inv, -b * inv  # d roll / d R32, d R33
         er_inv2 = er * inv * inv
         bc = 2.0 * b * c * er_inv2
         two = 2.0 * self.rho
