@@ -16,6 +16,12 @@ import torch
 
 from ._chain import SerialChainData
 
+# From this many configurations on (with frames: the second), the planar layout is faster
+# (measured on one CPU thread: 2.7x at 1000, 5.7x at 9000, 8x at 180 000; the 4x4-product layout
+# wins below ~300, where the count of tensor operations is what costs time).
+PLANAR_FROM = 320
+PLANAR_FRAMES_FROM = 384
+
 
 def _z_to(a: np.ndarray) -> np.ndarray:
     """A rotation whose third column is the unit vector ``a``."""
@@ -77,6 +83,10 @@ class FastKinematics:
         ii = torch.arange(self.dof, device=device)
         self.upper_mask = ((ii[:, None] <= ii[None, :]) & self.rev_bool[:, None]).to(dtype)
         self.offdiag_mask = (ii[:, None] != ii[None, :]).to(dtype)
+        # [k_j | u_j (| w_j)] transposed, (dof, 4 or 5, 3): the planar kernel's constant factors
+        cols = [self.k, self.u[..., None]] + ([self.w[..., None]] if self.has_prismatic else [])
+        self.kuw_t = torch.cat(cols, dim=-1).transpose(1, 2).contiguous()
+        self.k_t = self.k.transpose(1, 2).contiguous()
         return self
 
     def forward(self, q: torch.Tensor, frames: bool = False):
@@ -85,10 +95,13 @@ class FastKinematics:
         With ``frames=True`` also returns the world joint axes ``(N, dof, 3)`` and joint origins
         ``(N, dof, 3)`` that the geometric Jacobian needs.
 
-        Every joint's local transform ``[[K_j Rz(q_j), u_j + w_j q_j], [0, 1]]`` is built for all
-        joints at once; the chain is then one 4x4 product per joint (few, larger tensor
-        operations: at small batches their count is what costs time).
+        Two layouts of the same product, chosen by size (they agree to rounding): below
+        ``PLANAR_FROM`` configurations, one batched 4x4 product per joint (fewest tensor
+        operations: at small batches their count is what costs time); from there on, the planar
+        form (:meth:`_forward_planar`), whose operations run on long contiguous rows.
         """
+        if q.shape[0] >= (PLANAR_FRAMES_FROM if frames else PLANAR_FROM):
+            return self._forward_planar(q, frames)
         n = q.shape[0]
         qr = q * self.rev_float if self.has_prismatic else q
         c, s = torch.cos(qr), torch.sin(qr)
@@ -109,6 +122,59 @@ class FastKinematics:
             axes = torch.matmul(gs[..., :3, :3], self.e[..., None]).squeeze(-1)
             return pos, rot_end, axes, gs[..., :3, 3]
         return pos, rot_end
+
+    def _forward_planar(self, q: torch.Tensor, frames: bool):
+        """:meth:`forward` with the configurations along the last axis: ``R (3, 3, N)``, ``t (3, N)``.
+
+        Per joint, ``R_{j-1} [k_j | u_j | w_j]`` is one matrix product with a constant (a large
+        GEMM over all N), then the two columns mixed by ``cos q_j``, ``sin q_j``:
+        ``R_j = R_{j-1} k_j Rz(q_j)``, ``t_j = t_{j-1} + R_{j-1} (u_j + w_j q_j)``.
+        """
+        qt = q.transpose(0, 1)  # (dof, N)
+        qr = qt * self.rev_float[:, None] if self.has_prismatic else qt
+        c, s = torch.cos(qr), torch.sin(qr)
+        rot = t = None
+        axes, origins = [], []
+        for j in range(self.dof):
+            if rot is None:  # the root frame is the identity
+                a = self.kuw_t[j].transpose(0, 1)[:, :, None].expand(3, self.kuw_t.shape[1], q.shape[0])
+                t = a[:, 3]
+            else:
+                a = torch.matmul(self.kuw_t[j], rot)  # (3, 4 or 5, N)
+                t = t + a[:, 3]
+            if self.has_prismatic:
+                t = t + a[:, 4] * qt[j]
+            a0, a1 = a[:, 0], a[:, 1]
+            rot = torch.stack((a0 * c[j] + a1 * s[j], a1 * c[j] - a0 * s[j], a[:, 2]), dim=1)
+            if frames:
+                axes.append(rot)
+                origins.append(t)
+        pos = (t + torch.einsum("ikn,k->in", rot, self.tail[:3, 3])).transpose(0, 1)
+        rot_end = torch.matmul(self.tail[:3, :3].transpose(0, 1), rot).permute(2, 0, 1)
+        if frames:
+            axes = torch.einsum("jikn,jk->nji", torch.stack(axes), self.e)
+            return pos, rot_end, axes, torch.stack(origins).permute(2, 0, 1)
+        return pos, rot_end
+
+
+    def last_row(self, q: torch.Tensor) -> torch.Tensor:
+        """The last row of the end link's rotation (the root frame's z axis seen from the end
+        link): ``q (N, dof)`` -> ``(N, 3)``, at a fraction of :meth:`forward`'s cost.
+
+        ``u_j = u_{j-1} k_j Rz(q_j)`` needs one row per joint and no translation, in the planar
+        layout ``u (3, N)``. Differentiable, like :meth:`forward`."""
+        qt = q.transpose(0, 1)
+        qr = qt * self.rev_float[:, None] if self.has_prismatic else qt
+        c, s = torch.cos(qr), torch.sin(qr)
+        row = None
+        for j in range(self.dof):
+            if row is None:  # the root frame's z row times k_0
+                a = self.k[0][2][:, None].expand(3, q.shape[0])
+            else:
+                a = torch.matmul(self.k_t[j], row)  # (3, N): (u k_j)^T = k_j^T u^T
+            row = torch.stack((a[0] * c[j] + a[1] * s[j], a[1] * c[j] - a[0] * s[j], a[2]))
+        return torch.matmul(self.tail[:3, :3].transpose(0, 1), row).transpose(0, 1)
+
 
 def _linear_columns(pos, axes, origins, rev):
     """``dx/dq_j`` for every joint: ``z_j x (x - o_j)`` (revolute) or ``z_j`` (prismatic), ``(N, dof, 3)``."""

@@ -127,6 +127,13 @@ class Robot:
             raise ValueError(f"backend: expected 'fast' or 'pk', got {backend!r}")
         return Pose(pos.reshape(*lead, 3), rot.reshape(*lead, 3, 3))
 
+    def rotation_last_row(self, q: torch.Tensor) -> torch.Tensor:
+        """``fk(q).rotation[..., 2, :]`` (what roll and pitch depend on): ``q (..., dof)`` ->
+        ``(..., 3)``, a few times cheaper than :meth:`fk`. Differentiable."""
+        q = self._check_q(q)
+        row = self._fast.last_row(q.reshape(-1, self.dof))
+        return row.reshape(*q.shape[:-1], 3)
+
     def jacobian(self, q: torch.Tensor) -> torch.Tensor:
         """Geometric Jacobian of ``ee_link`` in the root frame: ``q (..., dof)`` -> ``(..., 6, dof)``.
 

@@ -215,9 +215,14 @@ def test_cross_jvp_and_rmatmul(cases, name):
     cd = derivatives.cross_hessian(prob, xi, p, method="dense")
     c = cd.to_dense()
     want = (c @ dp[..., None])[..., 0]
-    jvp = derivatives.cross_jvp(prob, xi, p, dp)
+    jvp = derivatives.cross_jvp(prob, xi, p, dp)  # closed form (the targets' tangents)
     assert jvp.shape == (B_SMALL, n)
     assert rel(jvp, want) < 1e-10
+    assert rel(derivatives.cross_jvp(prob, xi, p, dp, method="dense"), want) < 1e-12  # autograd
+    grad, hess, cdp = derivatives.linearisation(prob, xi, p, dp)
+    torch.testing.assert_close(cdp, jvp, rtol=1e-13, atol=1e-12)
+    torch.testing.assert_close(grad, derivatives.gradient(prob, xi, p), rtol=1e-10, atol=1e-8)
+    torch.testing.assert_close(hess.to_dense(), derivatives.hessian(prob, xi, p).to_dense(), rtol=1e-10, atol=1e-8)
     assert rel(cs.matmul(dp), want) < 1e-10
     assert rel(cd.matmul(dp), want) < 1e-12
     want_t = (c.transpose(1, 2) @ u[..., None])[..., 0]

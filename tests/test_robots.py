@@ -556,3 +556,67 @@ def test_empty_batch_and_non_contiguous_input(panda):
     expanded = q[:1].expand(4, 7)
     torch.testing.assert_close(panda.fk(expanded).position, panda.fk(q[:1]).position.expand(4, 3),
                                atol=0, rtol=0)
+
+
+def _both_layouts(kin, q, frames):
+    """The kernel's two layouts on the same ``q``: (4x4-product outputs, planar outputs)."""
+    from robots import _fk
+
+    small = _fk.FastKinematics.forward.__get__(kin)
+    saved = _fk.PLANAR_FROM, _fk.PLANAR_FRAMES_FROM
+    try:
+        _fk.PLANAR_FROM = _fk.PLANAR_FRAMES_FROM = 10 ** 12
+        product = small(q, frames)
+        _fk.PLANAR_FROM = _fk.PLANAR_FRAMES_FROM = 0
+        planar = small(q, frames)
+    finally:
+        _fk.PLANAR_FROM, _fk.PLANAR_FRAMES_FROM = saved
+    return product, planar
+
+
+def _prismatic_chain():
+    """A made-up 4-joint chain with a prismatic joint in the middle (the registry has none)."""
+    from robots._chain import ChainJoint, SerialChainData
+
+    rng = np.random.default_rng(5)
+    joints = []
+    for i, kind in enumerate(("revolute", "prismatic", "revolute", "revolute")):
+        off = np.eye(4)
+        a = rng.normal(size=3)
+        c, s = math.cos(a[0]), math.sin(a[0])
+        off[:3, :3] = np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]]) @ np.array([[1, 0, 0], [0, 0, -1], [0, 1, 0]])
+        off[:3, 3] = rng.normal(size=3) * 0.2
+        axis = rng.normal(size=3)
+        joints.append(ChainJoint(f"j{i}", kind, off, axis / np.linalg.norm(axis), -1.0, 1.0))
+    tail = np.eye(4)
+    tail[:3, 3] = (0.0, 0.0, 0.1)
+    return SerialChainData("base", "tool", tuple(joints), tail)
+
+
+@pytest.mark.parametrize("name", robots.available() + ["prismatic"])
+@pytest.mark.parametrize("frames", [False, True])
+def test_planar_layout_equals_product_layout(all_robots, name, frames):
+    # Large batches take the planar layout: the same pose, frames and derivatives to rounding.
+    from robots._fk import FastKinematics
+
+    kin = FastKinematics(_prismatic_chain()) if name == "prismatic" else all_robots[name]._fast
+    q = torch.rand(500, kin.dof, dtype=F64, generator=torch.Generator().manual_seed(3)) * 4 - 2
+    q.requires_grad_(True)
+    product, planar = _both_layouts(kin, q, frames)
+    assert len(product) == len(planar) == (4 if frames else 2)
+    for a, b in zip(product, planar):
+        assert a.shape == b.shape
+        torch.testing.assert_close(b, a, atol=1e-14, rtol=0)
+    w = [torch.randn(a.shape, dtype=F64, generator=torch.Generator().manual_seed(4)) for a in product]
+    g_product = torch.autograd.grad(sum((a * wi).sum() for a, wi in zip(product, w)), q)[0]
+    g_planar = torch.autograd.grad(sum((b * wi).sum() for b, wi in zip(planar, w)), q)[0]
+    torch.testing.assert_close(g_planar, g_product, atol=1e-12, rtol=0)
+
+
+def test_fast_matches_pk_values_large_batch(panda):
+    # 2000 configurations run the planar layout; pytorch-kinematics is the reference.
+    q = random_q(panda, 2000, seed=8)
+    fast, ref = panda.fk(q), panda.fk(q, backend="pk")
+    assert (fast.position - ref.position).abs().max().item() < 1e-7
+    assert (fast.rotation - ref.rotation).abs().max().item() < 1e-9
+    torch.testing.assert_close(panda.jacobian(q)[:7], panda.jacobian(q[:7]), atol=1e-14, rtol=0)

@@ -16,6 +16,7 @@ import torch
 
 import robots
 from torch_argmin.trajectory import FinalConfiguration, FinalPosition, ViaPoint
+from torch_argmin import roll_pitch_yaw
 
 F64 = torch.float64
 F32 = torch.float32
@@ -562,3 +563,37 @@ def test_gradient_wrt_targets(panda):
     torch.testing.assert_close(g_pitch, (-2 * rho_o * (pitches - PAPER_PITCH_RAD)).sum(), rtol=1e-10, atol=1e-9)
     x_last = panda.fk(xi[:, -1]).position
     torch.testing.assert_close(g_goal, -2 * rho_x * (x_last - ctx["x_goal"]), rtol=1e-12, atol=1e-12)
+
+
+@pytest.mark.parametrize("kind", KINDS)
+def test_light_waypoint_cost_equals_full_pose(panda, kind):
+    # The cost reads only the rotations' last rows and the positions of the position terms'
+    # way-points; the same terms from the full pose at every way-point agree, gradient included.
+    xi, p, ctx = make_data(panda, kind, 5, seed=21)
+    prob = build(kind, panda, ctx=ctx)
+    x = xi.clone().requires_grad_(True)
+    light = prob.waypoint_terms(x, p)
+    pose = panda.fk(x)
+    full = prob.pose_terms(pose.position, pose.rotation, p)
+    assert list(light) == list(full)
+    for name in full:
+        torch.testing.assert_close(light[name], full[name], rtol=1e-14, atol=1e-14)
+    g_light = torch.autograd.grad(sum(light.values()).sum(), x)[0]
+    g_full = torch.autograd.grad(sum(full.values()).sum(), x)[0]
+    torch.testing.assert_close(g_light, g_full, rtol=1e-12, atol=1e-12)
+
+
+def test_overridden_pose_terms_get_the_full_pose(panda):
+    # A subclass with its own pose terms sees every way-point's full pose.
+    class YawToo(FinalConfiguration):
+        def pose_terms(self, pos, rot, p):
+            out = super().pose_terms(pos, rot, p)
+            out["yaw"] = roll_pitch_yaw(rot)[..., 2].square().sum(-1)
+            return out
+
+    xi, p, _ = make_data(panda, "A", 3, seed=22)
+    prob = YawToo(panda, T=T_SMALL)
+    terms = prob.terms(xi, p)
+    want = roll_pitch_yaw(panda.fk(xi).rotation)[..., 2].square().sum(-1)
+    torch.testing.assert_close(terms["yaw"], want, rtol=0, atol=0)
+    torch.testing.assert_close(prob.cost(xi, p), sum(terms.values()), rtol=1e-14, atol=0)

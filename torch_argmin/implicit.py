@@ -18,12 +18,13 @@ BOUNDS = ("active", "ignore")
 
 
 def free_mask(problem, xi: torch.Tensor, p: torch.Tensor, bounds: str = "active",
-              tol: float = 1e-9) -> torch.Tensor | None:
-    """``(B, n)`` bool of free variables, or None (all free) for ``bounds="ignore"``."""
+              tol: float = 1e-9, gradient: torch.Tensor | None = None) -> torch.Tensor | None:
+    """``(B, n)`` bool of free variables, or None (all free) for ``bounds="ignore"``.
+    ``gradient``: ``grad_xi f`` at ``(xi, p)`` where the caller has it already."""
     _checks.choice("bounds", bounds, BOUNDS)
     if bounds == "ignore":
         return None
-    g = D.gradient(problem, xi, p)
+    g = D.gradient(problem, xi, p) if gradient is None else gradient
     lo, hi = box(problem, xi)
     return ~D.active_set(xi, g, lo, hi, tol).reshape(xi.shape[0], -1)
 
@@ -33,13 +34,17 @@ def factor(problem, xi, p, bounds="active", hessian="auto", warn: bool = True):
     damped problems."""
     free = free_mask(problem, xi, p, bounds)
     fac = D.hessian(problem, xi, p, method=hessian).factor(free)
+    _warn_damped(fac, warn, stacklevel=4)
+    return fac
+
+
+def _warn_damped(fac, warn: bool, stacklevel: int = 4) -> None:
     if warn and bool(fac.damped.any()):
         idx = torch.nonzero(fac.damped).flatten().tolist()
         warnings.warn(f"the Hessian is not positive definite for problems {idx[:10]}"
                       f"{'...' if len(idx) > 10 else ''}: a damped solve was used (damping "
                       f"{fac.damping[fac.damped].max().item():.3g}); is xi a local minimum?",
-                      RuntimeWarning, stacklevel=3)
-    return fac
+                      RuntimeWarning, stacklevel=stacklevel)
 
 
 def sensitivity(problem, xi: torch.Tensor, p: torch.Tensor, bounds: str = "active",
@@ -70,12 +75,13 @@ def direction(problem, xi: torch.Tensor, p: torch.Tensor, dp: torch.Tensor, boun
     an indefinite ``H`` is used as it is); ``"damped"``: Cholesky, damped where ``H`` is not
     positive definite (ours)."""
     _checks.choice("linear_solver", linear_solver, LINEAR_SOLVERS)
-    rhs = D.cross_jvp(problem, xi, p, dp)
+    grad, hess, rhs = D.linearisation(problem, xi, p, dp, method=hessian)
+    free = free_mask(problem, xi, p, bounds, gradient=grad)
     if linear_solver == "lu":
-        free = free_mask(problem, xi, p, bounds)
-        x, singular = D.hessian(problem, xi, p, method=hessian).solve_lu(rhs, free)
+        x, singular = hess.solve_lu(rhs, free)
         return -x, torch.zeros(xi.shape[0], dtype=xi.dtype, device=xi.device), singular.to(xi.device)
-    fac = factor(problem, xi, p, bounds, hessian, warn=warn)
+    fac = hess.factor(free)
+    _warn_damped(fac, warn)
     return -fac.solve(rhs), fac.damping, ~fac.ok
 
 

@@ -4,6 +4,18 @@ from __future__ import annotations
 import torch
 
 
+def roll_pitch(row: torch.Tensor):
+    """Roll and pitch from a rotation's last row ``(R31, R32, R33)``: ``(..., 3)`` -> two ``(...)``
+    (what :func:`roll_pitch_yaw` computes for them; they depend on nothing else)."""
+    r31, r32, r33 = row.unbind(-1)
+    c2 = r32 * r32 + r33 * r33
+    ok = c2 > 0
+    cos_pitch = torch.where(ok, torch.sqrt(torch.where(ok, c2, torch.ones_like(c2))), torch.zeros_like(c2))
+    pitch = -torch.atan2(r31, cos_pitch)
+    roll = torch.where(ok, torch.atan2(torch.where(ok, r32, torch.zeros_like(r32)),
+                                       torch.where(ok, r33, torch.ones_like(r33))), torch.zeros_like(r32))
+    return roll, pitch
+
 
 def roll_pitch_yaw(rotation: torch.Tensor) -> torch.Tensor:
     """``rotation (..., 3, 3)`` -> ``(..., 3)`` angles (roll, pitch, yaw) in radians.
@@ -16,14 +28,8 @@ def roll_pitch_yaw(rotation: torch.Tensor) -> torch.Tensor:
     if not isinstance(rotation, torch.Tensor) or rotation.ndim < 2 or rotation.shape[-2:] != (3, 3):
         shape = tuple(rotation.shape) if isinstance(rotation, torch.Tensor) else type(rotation).__name__
         raise ValueError(f"rotation: expected a tensor of shape (..., 3, 3), got {shape}")
-    r11, r21, r31 = rotation[..., 0, 0], rotation[..., 1, 0], rotation[..., 2, 0]
-    r32, r33 = rotation[..., 2, 1], rotation[..., 2, 2]
-    c2 = r32 * r32 + r33 * r33
-    ok = c2 > 0
-    cos_pitch = torch.where(ok, torch.sqrt(torch.where(ok, c2, torch.ones_like(c2))), torch.zeros_like(c2))
-    pitch = -torch.atan2(r31, cos_pitch)
-    roll = torch.where(ok, torch.atan2(torch.where(ok, r32, torch.zeros_like(r32)),
-                                       torch.where(ok, r33, torch.ones_like(r33))), torch.zeros_like(r32))
+    r11, r21 = rotation[..., 0, 0], rotation[..., 1, 0]
+    roll, pitch = roll_pitch(rotation[..., 2, :])
     y2 = r11 * r11 + r21 * r21
     oky = y2 > 0
     yaw = torch.where(oky, torch.atan2(torch.where(oky, r21, torch.zeros_like(r21)),

@@ -49,8 +49,14 @@ def gradient(problem, xi: torch.Tensor, p: torch.Tensor) -> torch.Tensor:
 
 def hessian(problem, xi: torch.Tensor, p: torch.Tensor, method: str = "auto"):
     """``d2f/dxi2`` at ``xi (B, T, d)``: a :class:`BlockBanded` (structured) or
-    :class:`DenseSymmetric` ``(B, n, n)``; both have ``matvec``, ``factor``, ``to_dense``."""
+    :class:`DenseSymmetric` ``(B, n, n)``; both have ``matvec``, ``factor``, ``to_dense``.
+
+    A trajectory problem with closed-form derivatives gets its blocks from them (one kinematics
+    pass, no autograd; equal to the autograd blocks to rounding)."""
     if _use_structured(problem, method):
+        if _structured.closed_form(problem):
+            h = _structured.evaluate(problem, xi.detach(), p.detach())[2]
+            return BlockBanded(h.band, 0.5 * (h.blocks + h.blocks.transpose(-1, -2)), h.q)
         return _structured.hessian(problem, xi, p)
     return DenseSymmetric(_dense.hessian(problem, xi, p))
 
@@ -77,9 +83,26 @@ def cross_hessian(problem, xi: torch.Tensor, p: torch.Tensor, method: str = "aut
     return DenseCross(_dense.cross_hessian(problem, xi, p))
 
 
-def cross_jvp(problem, xi: torch.Tensor, p: torch.Tensor, dp: torch.Tensor) -> torch.Tensor:
-    """``C dp`` (flat ``(B, n)``) without forming ``C``."""
+def cross_jvp(problem, xi: torch.Tensor, p: torch.Tensor, dp: torch.Tensor, method: str = "auto") -> torch.Tensor:
+    """``C dp`` (flat ``(B, n)``) without forming ``C`` (in closed form for trajectory problems
+    that have it, else by autograd)."""
+    if _use_structured(problem, method) and _structured.closed_form(problem):
+        return _structured.cross_jvp(problem, xi.detach(), p.detach(), dp.detach()).reshape(xi.shape[0], -1)
     return _dense.cross_jvp(problem, xi, p, dp).reshape(xi.shape[0], -1)
+
+
+def linearisation(problem, xi: torch.Tensor, p: torch.Tensor, dp: torch.Tensor, method: str = "auto"):
+    """Gradient (shape of ``xi``), Hessian (as :func:`hessian`) and ``C dp`` (flat ``(B, n)``) at
+    once: what a predictor step ``H delta = -C dp`` needs (one kinematics pass for trajectory
+    problems with closed-form derivatives)."""
+    if _use_structured(problem, method) and _structured.closed_form(problem):
+        xi, p = xi.detach(), p.detach()
+        exp = problem.robot.fk_second_order(xi)
+        _, grad, hess = _structured.evaluate(problem, xi, p, exp)
+        cdp = _structured.cross_jvp(problem, xi, p, dp.detach(), exp)
+        return grad, hess, cdp.reshape(xi.shape[0], -1)
+    _, grad, hess = evaluate(problem, xi, p, method)
+    return grad, hess, cross_jvp(problem, xi, p, dp, method)
 
 
 def active_set(xi: torch.Tensor, grad: torch.Tensor, lower: torch.Tensor, upper: torch.Tensor,
@@ -99,5 +122,5 @@ def projected_gradient(xi, grad, lower, upper) -> torch.Tensor:
     return xi - clip(xi - grad, lower, upper)
 
 
-__all__ = ["evaluate", "gradient", "hessian", "cross_hessian", "cross_jvp", "active_set", "projected_gradient",
+__all__ = ["evaluate", "linearisation", "gradient", "hessian", "cross_hessian", "cross_jvp", "active_set", "projected_gradient",
            "BlockBanded", "DenseSymmetric", "BlockSparseCross", "DenseCross", "Factor"]

@@ -293,30 +293,42 @@ class BlockBanded:
         return dia, sub.reshape(-1, S, g * d, g * d)
 
     def solve_lu(self, rhs: torch.Tensor, free: torch.Tensor | None = None):
-        """``A x = rhs`` by LU with partial pivoting, no damping (indefinite is fine), as the
-        paper's authors solve: LAPACK's banded LU (``gbsv``) on the CPU, a dense LU elsewhere.
+        """``A x = rhs`` exactly, no damping (indefinite is fine), as the paper's authors solve
+        (by LU): on the CPU, LAPACK's banded Cholesky (``pbtrf``, half the work) for each problem
+        where the undamped matrix is positive definite, else banded LU with partial pivoting
+        (``gbsv``) -- the same solution to rounding; a dense LU elsewhere.
         ``rhs (B, n)`` -> x ``(B, n)`` and singular ``(B,)`` bool (x = 0 there)."""
         if self.blocks.device.type != "cpu":
             return DenseSymmetric(self.to_dense()).solve_lu(rhs, free)
-        from scipy.linalg import LinAlgError, solve_banded
+        from scipy.linalg import lapack
 
-        low = self.lapack_band(free).numpy()  # (kd + 1, n) per problem, lower storage
+        low = self.lapack_band(free).numpy()  # (B, kd + 1, n) per problem, lower storage
         kd, n = low.shape[1] - 1, self.n
         r = rhs.detach().to("cpu", torch.float64).numpy()
         if free is not None:
             r = r * free.reshape(self.B, n).to("cpu", torch.float64).numpy()
         out = np.zeros_like(r)
         singular = np.zeros(self.B, dtype=bool)
-        full = np.zeros((2 * kd + 1, n))
+        indefinite = []
         for i in range(self.B):
-            full[:] = 0.0
-            for k in range(kd + 1):  # general band storage: full[kd + i - j, j] = A[i, j]
-                full[kd + k, :n - k] = low[i, k, :n - k]
-                full[kd - k, k:] = low[i, k, :n - k]
-            try:
-                out[i] = solve_banded((kd, kd), full, r[i], check_finite=False)
-            except (LinAlgError, ValueError):
-                singular[i] = True
+            chol, info = lapack.dpbtrf(low[i], lower=1)
+            if info == 0:
+                out[i], _ = lapack.dpbtrs(chol, r[i], lower=1)
+            else:
+                indefinite.append(i)
+        if indefinite:
+            # general band storage for gbsv (kd rows of workspace on top): full[2kd + i - j, j] = A[i, j]
+            sub = low[indefinite]
+            full = np.zeros((len(indefinite), 3 * kd + 1, n))
+            for k in range(kd + 1):
+                full[:, 2 * kd + k, :n - k] = sub[:, k, :n - k]
+                full[:, 2 * kd - k, k:] = sub[:, k, :n - k]
+            for row, i in enumerate(indefinite):
+                _, _, x, info = lapack.dgbsv(kd, kd, full[row], r[i])
+                if info == 0:
+                    out[i] = x
+                else:
+                    singular[i] = True
         bad = singular | ~np.isfinite(out).all(1)
         out[bad] = 0.0
         return torch.from_numpy(out).to(dtype=self.blocks.dtype, device=rhs.device), torch.from_numpy(bad)

@@ -18,19 +18,41 @@ from .linalg import BlockBanded, dense_band
 
 def closed_form(problem) -> bool:
     """Whether the problem and its robot give closed-form derivatives (``joint_derivatives``,
-    ``pose_derivatives``, ``robot.fk_second_order``): one kinematics pass, no autograd."""
-    return (supports(problem) and hasattr(problem, "pose_derivatives")
-            and hasattr(problem, "joint_derivatives") and hasattr(problem.robot, "fk_second_order"))
+    ``pose_derivatives``, ``target_tangents``, ``robot.fk_second_order``): one kinematics pass,
+    no autograd."""
+    return (supports(problem) and all(hasattr(problem, a) for a in
+                                      ("pose_derivatives", "joint_derivatives", "target_tangents"))
+            and hasattr(problem.robot, "fk_second_order"))
 
 
-def evaluate(problem, xi: torch.Tensor, p: torch.Tensor):
+def cross_jvp(problem, xi: torch.Tensor, p: torch.Tensor, dp: torch.Tensor, expansion=None) -> torch.Tensor:
+    """``C dp`` in closed form, ``(B, T, d)`` (see :func:`closed_form`): the targets of the terms
+    that see ``p`` move by ``problem.target_tangents(dp)``; a joint anchor ``rho |q_t - y|^2``
+    contributes ``-2 rho dy`` at its way-point, a position term ``rho |x(q_t) - y|^2`` contributes
+    ``-2 rho J_x(q_t)^T dy``. ``expansion``: ``robot.fk_second_order(xi)`` where the caller has it."""
+    anchors, positions = problem.target_tangents(dp)
+    out = torch.zeros_like(xi)
+    for term, dy in anchors:
+        out[:, term.waypoint] -= 2.0 * term.rho * dy
+    if positions:
+        ways = [term.waypoint % problem.T for term, _ in positions]
+        if expansion is None:
+            jac = problem.robot.jacobian(xi[:, ways])[..., :3, :]  # (B, k, 3, d)
+        else:
+            jac = expansion.dposition[:, ways]
+        for k, (term, dy) in enumerate(positions):
+            out[:, ways[k]] -= 2.0 * term.rho * (jac[:, k] * dy[..., None]).sum(-2)
+    return out
+
+
+def evaluate(problem, xi: torch.Tensor, p: torch.Tensor, expansion=None):
     """Cost ``(B,)``, gradient ``(B, T, d)`` and Hessian (:class:`BlockBanded`) of a trajectory
     problem in one kinematics pass, from closed-form derivatives (see :func:`closed_form`).
 
     gradient = joint gradient + ``J_x^T g_x + dR^T g_R``; blocks = ``sum_k g_k d2 pose_k``
     (analytic second-order kinematics) + ``c_t J_x^T J_x`` + ``J_u^T H_u J_u`` with ``u`` the
-    rotation's last row."""
-    exp = problem.robot.fk_second_order(xi)
+    rotation's last row. ``expansion``: ``robot.fk_second_order(xi)`` where the caller has it."""
+    exp = problem.robot.fk_second_order(xi) if expansion is None else expansion
     pd = problem.pose_derivatives(exp.position, exp.rotation, p)
     jv, jg = problem.joint_derivatives(xi, p)
     cost = jv + pd.value

@@ -172,27 +172,57 @@ class TrajectoryProblem:
         """Quadratic terms, name -> ``(B,)``."""
         raise NotImplementedError
 
+    def position_terms(self, p) -> list:
+        """The position terms and their targets, ``[(Position, target (B|1, 3))]`` (the paper's
+        problems); with the orientation term ``self._orient`` they make up the way-point terms."""
+        raise NotImplementedError
+
     def pose_terms(self, position, rotation, p) -> dict[str, torch.Tensor]:
         """Way-point terms as functions of every way-point's end-effector pose, name -> ``(B,)``.
 
         ``position (B, T, 3)``, ``rotation (B, T, 3, 3)``; each term is a sum over way-points of a
-        function of one way-point's pose (so the Hessian in ``xi`` is block diagonal).
+        function of one way-point's pose (so the Hessian in ``xi`` is block diagonal). The
+        default: the orientation term at every way-point, then :meth:`position_terms`. A subclass
+        may override it (its cost then takes the full kinematics at every way-point).
         """
-        raise NotImplementedError
+        out = {"orientation": self._orient.per_waypoint(rotation).sum(-1)}
+        for term, target in self.position_terms(p):
+            out[term.name] = term.value(position, target)
+        return out
 
     def waypoint_terms(self, xi, p) -> dict[str, torch.Tensor]:
-        """Way-point terms, name -> ``(B,)``: :meth:`pose_terms` at the FK of ``xi``."""
-        pose = self.robot.fk(xi)
-        return self.pose_terms(pose.position, pose.rotation, p)
+        """Way-point terms, name -> ``(B,)``: :meth:`pose_terms` at the FK of ``xi``.
 
-    def _pose_derivatives(self, position, rotation, positions) -> PoseDerivatives:
-        """Orientation at every way-point plus ``positions``: ``[(Position term, target (B|1, 3))]``."""
+        With the default :meth:`pose_terms`, only what the terms read is computed: the
+        rotation's last row at every way-point (roll and pitch depend on nothing else) and the
+        position at the way-points of the position terms (one or two), a few times cheaper than
+        the full pose at every way-point; the values are the same to rounding."""
+        if type(self).pose_terms is not TrajectoryProblem.pose_terms or not hasattr(self.robot, "rotation_last_row"):
+            pose = self.robot.fk(xi)
+            return self.pose_terms(pose.position, pose.rotation, p)
+        out = {"orientation": self._orient.per_waypoint_row(self.robot.rotation_last_row(xi)).sum(-1)}
+        terms = self.position_terms(p)
+        if terms:
+            ways = [term.waypoint % self.T for term, _ in terms]
+            pos = self.robot.fk(xi[:, ways]).position  # (B, len(terms), 3)
+            for k, (term, target) in enumerate(terms):
+                out[term.name] = term.value_at(pos[:, k], target)
+        return out
+
+    def target_tangents(self, dp) -> tuple[list, list]:
+        """How the terms' targets move when ``p`` moves by ``dp (B, m)`` (they are linear in ``p``):
+        ``([(JointAnchor, d target (B, d))], [(Position, d target (B, 3))])``, the terms that see
+        ``p``. What the closed-form cross-Hessian product ``C dp`` needs."""
+        raise NotImplementedError
+
+    def pose_derivatives(self, position, rotation, p) -> PoseDerivatives:
+        """The orientation at every way-point plus :meth:`position_terms`, in closed form."""
         value, g_row, h_row = self._orient.derivatives(rotation)
         value = value.sum(-1)
         b, T = rotation.shape[0], rotation.shape[1]
         g_pos = torch.zeros_like(position).expand(b, T, 3).clone()
         curv = torch.zeros(b, T, dtype=position.dtype, device=position.device)
-        for term, target in positions:
+        for term, target in self.position_terms(p):
             v, g, c = term.derivatives(position, target)
             value = value + v
             g_pos[:, term.waypoint] += g
@@ -288,15 +318,16 @@ class FinalConfiguration(TrajectoryProblem):
         return {"smoothness": self._smooth.value(xi), "start": self._start.value(xi, p[:, :d]),
                 "goal": self._goal.value(xi, p[:, d:])}
 
-    def pose_terms(self, pos, rot, p):
-        return {"orientation": self._orient.per_waypoint(rot).sum(-1)}
+    def position_terms(self, p):
+        return []
+
+    def target_tangents(self, dp):
+        d = self.dof
+        return [(self._start, dp[:, :d]), (self._goal, dp[:, d:])], []
 
     def joint_derivatives(self, xi, p):
         d = self.dof
         return self._joint_derivatives(xi, [(self._start, p[:, :d]), (self._goal, p[:, d:])])
-
-    def pose_derivatives(self, position, rotation, p):
-        return self._pose_derivatives(position, rotation, [])
 
     def band(self):
         return self._smooth.band(self.T) + self._start.band(self.T) + self._goal.band(self.T)
@@ -340,16 +371,14 @@ class ViaPoint(TrajectoryProblem):
     def joint_terms(self, xi, p):
         return {"smoothness": self._smooth.value(xi), "start": self._start.value(xi, self.context["q_start"])}
 
-    def pose_terms(self, pos, rot, p):
-        return {"orientation": self._orient.per_waypoint(rot).sum(-1),
-                "goal": self._goal.value(pos, self.context["x_goal"]), "via": self._via.value(pos, p)}
+    def position_terms(self, p):
+        return [(self._goal, self.context["x_goal"]), (self._via, p)]
+
+    def target_tangents(self, dp):
+        return [], [(self._via, dp)]
 
     def joint_derivatives(self, xi, p):
         return self._joint_derivatives(xi, [(self._start, self.context["q_start"])])
-
-    def pose_derivatives(self, position, rotation, p):
-        return self._pose_derivatives(position, rotation, [(self._goal, self.context["x_goal"]),
-                                                           (self._via, p)])
 
     def band(self):
         return self._smooth.band(self.T) + self._start.band(self.T)
@@ -387,16 +416,14 @@ class FinalPosition(TrajectoryProblem):
     def joint_terms(self, xi, p):
         return {"smoothness": self._smooth.value(xi)}
 
-    def pose_terms(self, pos, rot, p):
-        return {"orientation": self._orient.per_waypoint(rot).sum(-1),
-                "goal": self._goal.value(pos, p), "start": self._first.value(pos, self.context["x_start"])}
+    def position_terms(self, p):
+        return [(self._goal, p), (self._first, self.context["x_start"])]
+
+    def target_tangents(self, dp):
+        return [], [(self._goal, dp)]
 
     def joint_derivatives(self, xi, p):
         return self._joint_derivatives(xi, [])
-
-    def pose_derivatives(self, position, rotation, p):
-        return self._pose_derivatives(position, rotation, [(self._goal, p),
-                                                           (self._first, self.context["x_start"])])
 
     def band(self):
         return self._smooth.band(self.T)

@@ -13,7 +13,7 @@ import math
 
 import torch
 
-from ..orientation import roll_pitch_yaw
+from ..orientation import roll_pitch
 
 BANDS = 4  # third differences couple four consecutive way-points
 
@@ -118,8 +118,14 @@ class Orientation:
 
     def per_waypoint(self, rotation: torch.Tensor) -> torch.Tensor:
         """``rotation (B, T, 3, 3)`` -> ``(B, T)``."""
-        rpy = roll_pitch_yaw(rotation)
-        return self.rho * (self._roll_error(rpy[..., 0]).square() + (rpy[..., 1] - self.pitch).square())
+        return self.per_waypoint_row(rotation[..., 2, :])
+
+    def per_waypoint_row(self, row: torch.Tensor) -> torch.Tensor:
+        """The same from the rotations' last rows ``(R31, R32, R33)``: ``(B, T, 3)`` -> ``(B, T)``
+        (roll and pitch depend on nothing else; the formulas and guards of
+        :func:`~torch_argmin.roll_pitch_yaw`)."""
+        roll, pitch = roll_pitch(row)
+        return self.rho * (self._roll_error(roll).square() + (pitch - self.pitch).square())
 
     def _angles(self, rotation: torch.Tensor):
         """The last row ``(a, b, c)`` of ``rotation (..., 3, 3)``, ``1 / s^2`` (0 at ``s = 0``),
@@ -174,6 +180,10 @@ class Position:
     def value(self, position: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
         """``position (B, T, 3)`` of every way-point, ``target (B, 3)`` -> ``(B,)``."""
         return self.rho * (position[:, self.waypoint] - target).square().sum(-1)
+
+    def value_at(self, position: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+        """The same from the way-point's own position ``(B, 3)``."""
+        return self.rho * (position - target).square().sum(-1)
 
     def derivatives(self, position: torch.Tensor, target: torch.Tensor):
         """Value ``(B,)``, gradient in the way-point's position ``(B, 3)`` and its (isotropic)
