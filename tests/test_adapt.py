@@ -9,6 +9,8 @@ slightly (final configuration, ``p = (q_0, q_m)``).
 """
 from __future__ import annotations
 
+import copy
+
 import math
 from dataclasses import dataclass
 
@@ -336,6 +338,48 @@ def test_max_eta_ignores_eta_order(priors):
     a = adapt(pr.problem, pr.xi, pr.p, pt, max_iters=1, select="max-eta")
     b = adapt(pr.problem, pr.xi, pr.p, pt, max_iters=1, select="max-eta", etas=PAPER_ETAS[::-1])
     assert a.eta_history.tolist() == b.eta_history.tolist()
+
+
+def test_max_eta_scores_few_candidates(priors):
+    # max-eta tries the etas from the largest down, only where no larger one lowered the cost:
+    # the same steps as scoring the whole grid, for a fraction of the candidates.
+    pr = priors["via-point"]
+    pt = perturb("via-point", pr.p, 0.05)
+    rows = []
+    cost = type(pr.problem).cost
+
+    class Counting(type(pr.problem)):
+        def cost(self, xi, p):
+            rows.append(xi.shape[0])
+            return cost(self, xi, p)
+
+    counting = copy.copy(pr.problem)
+    counting.__class__ = Counting
+    res = adapt(counting, pr.xi, pr.p, pt, select="max-eta", max_iters=3)
+    lazy = sum(rows[1:])  # rows[0]: the priors' costs
+    # line searches: the accepted steps and the one that found no decrease
+    searches = int(res.iterations.sum()) + sum(r == "no_decrease" for r in res.stop_reason)
+    rows.clear()
+    grid = adapt(counting, pr.xi, pr.p, pt, select="min-cost", max_iters=3)
+    grid_searches = int(grid.iterations.sum()) + sum(r == "no_decrease" for r in grid.stop_reason)
+    assert sum(rows[1:]) == len(ETAS) * grid_searches
+    assert lazy < len(ETAS) * searches
+    # where the largest eta lowers every cost, one candidate per problem is scored
+    rows.clear()
+    one = adapt(counting, pr.xi, pr.p, pt, select="max-eta", max_iters=1)
+    assert bool((one.eta_history[:, 0] == 1.0).all())
+    assert rows[1:] == [B]
+    # the same choice as the largest lowering eta of the full grid, step by step
+    x, p_k = pr.xi.clone(), pr.p.clone()
+    for it in range(int(res.iterations.max())):
+        live = res.iterations > it
+        delta = dense_direction(pr.problem, x, p_k, pt - p_k)
+        costs, cand = candidate_costs(pr.problem, x, delta, pt)
+        lower = costs < pr.problem.cost(x, pt)[:, None]
+        want = torch.where(lower, torch.arange(len(ETAS)), -1).amax(1)
+        assert res.eta_history[live, it].tolist() == ETAS[want[live]].tolist()
+        x = torch.where(live[:, None, None], cand[torch.arange(B), want], x)
+        p_k = pr.problem.achieved(x)
 
 
 # -- bounds ------------------------------------------------------------------------------------

@@ -73,6 +73,51 @@ def _check(problem, xi_prior, p_prior, p_target, etas, max_iters, select, bounds
     return etas
 
 
+def _scores(prob, x, delta, lo, hi, eta, p_t):
+    """Candidates ``clip(x + eta delta)`` ``(R, K, T, d)`` for every eta ``(K,)`` of every running
+    problem, and their costs ``(R, K)``, in one batched cost call."""
+    r, k = x.shape[0], eta.numel()
+    cand = clip(x[:, None] + eta.reshape(1, k, *[1] * (x.dim() - 1)) * delta[:, None], lo, hi)
+    rep = torch.arange(r, device=x.device).repeat_interleave(k)
+    fc = take(prob, rep).cost(cand.reshape(-1, *x.shape[1:]), p_t[rep]).reshape(r, k)
+    return cand, fc
+
+
+def _line_search(prob, x, delta, lo, hi, eta, f_cur, p_t, select):
+    """One step of every running problem: the selected candidate ``(R, T, d)``, its cost and eta
+    ``(R,)``, and whether it lowers the cost ``(R,)``.
+
+    ``"min-cost"`` scores every eta at once (the authors' code). ``"max-eta"`` wants the largest
+    eta that lowers the cost: it tries the etas from the largest down in stages of 1, 2, 4, ...
+    etas, only for the problems still searching, so that the common case (the largest eta
+    lowers the cost) costs one candidate per problem instead of all of them (same choice)."""
+    if select == "min-cost":
+        cand, fc = _scores(prob, x, delta, lo, hi, eta, p_t)
+        best = torch.where(torch.isfinite(fc), fc, torch.full_like(fc, float("inf"))).argmin(1)
+        rows = torch.arange(x.shape[0], device=x.device)
+        f_best = fc[rows, best]
+        return cand[rows, best], f_best, eta[best], torch.isfinite(f_best) & (f_best < f_cur)
+    order = torch.argsort(eta, descending=True, stable=True)
+    new, f_new = x.clone(), f_cur.clone()
+    e_new = torch.full_like(f_cur, float("nan"))
+    ok = torch.zeros_like(f_cur, dtype=torch.bool)
+    searching = torch.arange(x.shape[0], device=x.device)
+    start, size = 0, 1
+    while start < order.numel() and searching.numel():
+        etas = eta[order[start:start + size]]
+        cand, fc = _scores(take(prob, searching), x[searching], delta[searching], lo, hi, etas, p_t[searching])
+        lower = torch.isfinite(fc) & (fc < f_cur[searching, None])
+        hit = lower.any(1)
+        first = lower.to(torch.int8).argmax(1)  # the largest eta of this stage that lowers the cost
+        rows = torch.nonzero(hit).flatten()
+        done = searching[rows]
+        new[done], f_new[done] = cand[rows, first[rows]], fc[rows, first[rows]]
+        e_new[done], ok[done] = etas[first[rows]], True
+        searching = searching[~hit]
+        start, size = start + size, 2 * size
+    return new, f_new, e_new, ok
+
+
 def adapt(problem, xi_prior: torch.Tensor, p_prior: torch.Tensor, p_target: torch.Tensor,
           etas=PAPER_ETAS, max_iters: int = 30, select: str = "min-cost", bounds: str = "ignore",
           polish: int | str = 0, tol: float = 1e-6, hessian: str = "auto",
@@ -101,7 +146,6 @@ def adapt(problem, xi_prior: torch.Tensor, p_prior: torch.Tensor, p_target: torc
     b = xi_prior.shape[0]
     lo, hi = box(problem, xi_prior)
     eta = torch.tensor(etas, dtype=dt, device=dev)
-    k_eta = eta.numel()
     with torch.no_grad():
         xi_prior, p_prior, p_target = xi_prior.detach(), p_prior.detach(), p_target.detach()
         xi = clip(xi_prior, lo, hi)
@@ -136,19 +180,7 @@ def adapt(problem, xi_prior: torch.Tensor, p_prior: torch.Tensor, p_target: torc
                                                           linear_solver=linear_solver)
             damped[run] |= damping > 0
             delta = delta.reshape(x.shape)
-            # all candidates of all running problems, scored in one batched call
-            cand = x[:, None] + eta.reshape(1, k_eta, *[1] * (x.dim() - 1)) * delta[:, None]
-            cand = clip(cand, lo, hi)
-            rep = torch.arange(run.numel(), device=dev).repeat_interleave(k_eta)
-            fc = take(prob, rep).cost(cand.reshape(-1, *x.shape[1:]), p_target[run][rep])
-            fc = fc.reshape(run.numel(), k_eta)
-            f_cur = f_k[run]
-            lower = torch.isfinite(fc) & (fc < f_cur[:, None])
-            if select == "min-cost":
-                best = torch.where(torch.isfinite(fc), fc, torch.full_like(fc, float("inf"))).argmin(1)
-            else:  # the largest eta (by value) that lowers the cost
-                best = torch.where(lower, eta.expand_as(fc), torch.full_like(fc, -math.inf)).argmax(1)
-            ok = lower.gather(1, best[:, None]).squeeze(1)
+            new, f_new, e_new, ok = _line_search(prob, x, delta, lo, hi, eta, f_k[run], p_target[run], select)
             nonfinite = ~torch.isfinite(delta.flatten(1)).all(1) & ~singular
             ok &= ~nonfinite & ~singular
             for i in run[nonfinite].tolist():
@@ -159,14 +191,12 @@ def adapt(problem, xi_prior: torch.Tensor, p_prior: torch.Tensor, p_target: torc
                 reason[i] = "no_decrease"
             acc = run[ok]
             if acc.numel():
-                rows = torch.nonzero(ok).flatten()
-                new = cand[rows, best[rows]]
-                xi[acc] = new
-                f_k[acc] = fc[rows, best[rows]]
-                eta_hist[acc, it] = eta[best[rows]]
+                xi[acc] = new[ok]
+                f_k[acc] = f_new[ok]
+                eta_hist[acc, it] = e_new[ok]
                 cost_hist[acc, it + 1] = f_k[acc]
                 iters[acc] += 1
-                p_k[acc] = take(problem, acc).achieved(new)
+                p_k[acc] = take(problem, acc).achieved(new[ok])
             run = acc
         # a problem whose last allowed step reached the target has "reached", not "max_iters"
         for i in run.tolist():
