@@ -1,6 +1,8 @@
 """Argument checks at the public boundary. Each raises ValueError("name: expected ..., got ...")."""
 from __future__ import annotations
 
+import math
+
 import torch
 
 
@@ -80,3 +82,85 @@ def problem_check(problem, xi, p, names) -> None:
 def choice(name: str, value, options) -> None:
     if value not in options:
         raise ValueError(f"{name}: expected one of {list(options)}, got {value!r}")
+
+
+# -- options shared by solve, adapt and ArgminLayer ---------------------------------------------
+HESSIANS = ("auto", "structured", "dense")
+
+
+def count(name: str, value, minimum: int = 0) -> int:
+    """An int (not a bool) >= ``minimum``."""
+    if not (isinstance(value, int) and not isinstance(value, bool) and value >= minimum):
+        raise ValueError(f"{name}: expected an int >= {minimum}, got {value!r}")
+    return value
+
+
+def tolerance(name: str, value) -> float:
+    """A finite real number >= 0 (not a bool)."""
+    if not (isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
+            and value >= 0):
+        raise ValueError(f"{name}: expected a finite number >= 0, got {value!r}")
+    return float(value)
+
+
+def step_scales(name: str, values) -> tuple:
+    """A non-empty sequence of positive finite numbers (one number is not a sequence)."""
+    if isinstance(values, (str, bytes)) or not hasattr(values, "__iter__"):
+        raise ValueError(f"{name}: expected a sequence of positive step scales, e.g. (0.5, 1.0), got {values!r}")
+    out = []
+    for v in values:
+        v = v.item() if isinstance(v, torch.Tensor) and v.numel() == 1 else v
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not (math.isfinite(v) and v > 0):
+            raise ValueError(f"{name}: expected positive finite step scales, got {values!r}")
+        out.append(float(v))
+    if not out:
+        raise ValueError(f"{name}: expected at least one step scale, got an empty sequence")
+    return tuple(out)
+
+
+# -- the problem contract -----------------------------------------------------------------------
+def contract(problem, xi: torch.Tensor | None, p: torch.Tensor | None, names=("xi", "p"),
+             achieved: bool = False) -> None:
+    """Validate ``problem`` against what every entry point needs of it, with the caller's names.
+
+    A problem provides ``cost(xi (B, *S), p (B, m)) -> (B,)`` and ``lower``/``upper``
+    broadcastable to ``S`` with ``lower <= upper`` (no NaN); ``adapt`` also needs
+    ``achieved(xi) -> (B, m)``. Optional: ``check``, ``take``, ``tensors``, ``initial_guess``.
+    The inputs are checked by :func:`problem_check`; for a
+    problem without its own ``check`` the cost's shape is checked on the inputs.
+    """
+    missing = [a for a in ("cost", "lower", "upper") if not hasattr(problem, a)]
+    if missing or not callable(getattr(problem, "cost", None)):
+        raise ValueError("problem: expected an object with cost(xi, p) -> (B,), lower and upper, "
+                         f"got a {type(problem).__name__} without {missing or ['a callable cost']}")
+    if achieved and not callable(getattr(problem, "achieved", None)):
+        raise ValueError("problem: adapt needs achieved(xi) -> p (the parameter a trajectory achieves), "
+                         f"got a {type(problem).__name__} without it")
+    problem_check(problem, xi, p, names)
+    if xi is None:
+        return
+    shape = tuple(xi.shape[1:])
+    for attr in ("lower", "upper"):
+        try:
+            b = torch.as_tensor(getattr(problem, attr))
+        except (TypeError, ValueError, RuntimeError):
+            raise ValueError(f"problem.{attr}: expected a number or a tensor, got "
+                             f"{type(getattr(problem, attr)).__name__}") from None
+        try:
+            ok = torch.broadcast_shapes(b.shape, shape) == torch.Size(shape)
+        except RuntimeError:
+            ok = False
+        if not ok:
+            raise ValueError(f"problem.{attr}: expected a shape that broadcasts to {shape} (that of {names[0]} "
+                             f"without its batch dimension), got {tuple(b.shape)}")
+        if torch.isnan(b).any():
+            raise ValueError(f"problem.{attr}: expected no NaN")
+    lo, hi = torch.as_tensor(problem.lower), torch.as_tensor(problem.upper)
+    if bool((lo.to(hi.device) > hi).any()):
+        raise ValueError("problem: expected lower <= upper everywhere, got lower > upper")
+    if p is not None and not hasattr(problem, "check"):
+        with torch.no_grad():
+            f = problem.cost(xi.detach(), p.detach())
+        if not isinstance(f, torch.Tensor) or tuple(f.shape) != (xi.shape[0],):
+            raise ValueError(f"problem.cost: expected a tensor of shape ({xi.shape[0]},) (one cost per "
+                             f"problem of the batch), got {_shape(f)}")

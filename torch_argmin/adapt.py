@@ -7,7 +7,6 @@ selected one, and roll forward ``p_{k+1} = achieved(xi_{k+1})`` (docs/design.md,
 """
 from __future__ import annotations
 
-import math
 import time
 from dataclasses import dataclass, field
 
@@ -53,23 +52,22 @@ class AdaptResult:
 def _check(problem, xi_prior, p_prior, p_target, etas, max_iters, select, bounds, polish, tol, hessian):
     _checks.choice("select", select, SELECT)
     _checks.choice("bounds", bounds, implicit.BOUNDS)
-    _checks.choice("hessian", hessian, ("auto", "structured", "dense"))
+    _checks.choice("hessian", hessian, _checks.HESSIANS)
+    etas = _checks.step_scales("etas", etas)
+    _checks.count("max_iters", max_iters)
+    if polish != "converge":
+        try:
+            _checks.count("polish", polish)
+        except ValueError:
+            raise ValueError(f"polish: expected an int >= 0 or 'converge', got {polish!r}") from None
+    _checks.tolerance("tol", tol)
     _checks.tensor("xi_prior", xi_prior)
-    _checks.problem_check(problem, xi_prior, p_prior, ("xi_prior", "p_prior"))
+    _checks.contract(problem, xi_prior, p_prior, ("xi_prior", "p_prior"), achieved=True)
     for name, t in (("p_prior", p_prior), ("p_target", p_target)):
         _checks.tensor(name, t, ndim=2, dtype=xi_prior.dtype, device=xi_prior.device)
     if p_target.shape != p_prior.shape:
         raise ValueError(f"p_target: expected shape {tuple(p_prior.shape)} (that of p_prior), "
                          f"got {tuple(p_target.shape)}")
-    etas = tuple(float(e) for e in etas)
-    if not etas or any(not (e > 0 and math.isfinite(e)) for e in etas):
-        raise ValueError(f"etas: expected positive finite step scales, got {etas!r}")
-    if not (isinstance(max_iters, int) and not isinstance(max_iters, bool) and max_iters >= 0):
-        raise ValueError(f"max_iters: expected an int >= 0, got {max_iters!r}")
-    if polish != "converge" and not (isinstance(polish, int) and not isinstance(polish, bool) and polish >= 0):
-        raise ValueError(f"polish: expected an int >= 0 or 'converge', got {polish!r}")
-    if not (isinstance(tol, (int, float)) and math.isfinite(tol) and tol >= 0):
-        raise ValueError(f"tol: expected a finite number >= 0, got {tol!r}")
     return etas
 
 

@@ -7,8 +7,8 @@ import torch
 from torch import nn
 from torch.autograd.function import once_differentiable
 
-from . import implicit
-from .solve import SolveResult, solve
+from . import _checks, implicit
+from .solve import METHODS, SolveResult, solve
 
 
 class _Argmin(torch.autograd.Function):
@@ -64,8 +64,13 @@ class ArgminLayer(nn.Module):
 
     def __init__(self, problem, bounds: str = "active", hessian: str = "auto", **solver_options):
         super().__init__()
-        if bounds not in implicit.BOUNDS:
-            raise ValueError(f"bounds: expected one of {list(implicit.BOUNDS)}, got {bounds!r}")
+        _checks.choice("bounds", bounds, implicit.BOUNDS)
+        _checks.choice("hessian", hessian, _checks.HESSIANS)
+        _solver_options(solver_options)
+        missing = [a for a in ("cost", "lower", "upper") if not hasattr(problem, a)]
+        if missing:
+            raise ValueError(f"problem: expected an object with cost(xi, p) -> (B,), lower and upper, "
+                             f"got a {type(problem).__name__} without {missing}")
         self.problem = problem
         self.bounds = bounds
         self.hessian = hessian
@@ -86,6 +91,23 @@ class ArgminLayer(nn.Module):
     def forward(self, p: torch.Tensor, xi0: torch.Tensor | None = None) -> torch.Tensor:
         """``p (B, m)``, optional start ``xi0 (B, T, d)`` -> ``xi* (B, T, d)``."""
         return _Argmin.apply(self, p, xi0, *self._grad_tensors)
+
+
+def _solver_options(opts: dict) -> None:
+    """The options :func:`torch_argmin.solve` takes, checked as it checks them (at construction)."""
+    known = ("method", "tol", "max_iters", "options")
+    unknown = sorted(set(opts) - set(known))
+    if unknown:
+        raise ValueError(f"solver_options: expected some of {list(known)} (options of torch_argmin.solve), "
+                         f"got {unknown}")
+    if "method" in opts:
+        _checks.choice("method", opts["method"], METHODS)
+    if opts.get("tol") is not None:
+        _checks.tolerance("tol", opts["tol"])
+    if opts.get("max_iters") is not None:
+        _checks.count("max_iters", opts["max_iters"])
+    if opts.get("options") is not None and not isinstance(opts["options"], dict):
+        raise ValueError(f"options: expected a dict of solver options, got {type(opts['options']).__name__}")
 
 
 def sensitivity(problem, xi: torch.Tensor, p: torch.Tensor, bounds: str = "active",

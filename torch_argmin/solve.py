@@ -68,7 +68,7 @@ def check_inputs(problem, p, xi0):
     _checks.tensor("xi0", xi0, finite=False)
     if xi0.shape[:1] != p.shape[:1]:
         raise ValueError(f"xi0: expected batch size {p.shape[0]} (that of p), got {tuple(xi0.shape)}")
-    _checks.problem_check(problem, xi0, p if not hasattr(problem, "check") else None, ("xi0", "p"))
+    _checks.contract(problem, xi0, p if not hasattr(problem, "check") else None, ("xi0", "p"))
     return xi0
 
 
@@ -89,16 +89,18 @@ def solve(problem, p: torch.Tensor, xi0: torch.Tensor | None = None, method: str
     the projected gradient reached. ``max_iters``: default 100 (Newton), 3000 (IPOPT), 600 (SciPy).
     """
     _checks.choice("method", method, METHODS)
-    _checks.choice("hessian", hessian, ("auto", "structured", "dense"))
+    _checks.choice("hessian", hessian, _checks.HESSIANS)
+    if tol is not None:
+        _checks.tolerance("tol", tol)
+    if max_iters is not None:
+        _checks.count("max_iters", max_iters)
+    if options is not None and not isinstance(options, dict):
+        raise ValueError(f"options: expected a dict of solver options, got {type(options).__name__}")
     xi0 = check_inputs(problem, p, xi0)
     if tol is None:
         tol = default_tol(xi0.dtype)
     if max_iters is None:
         max_iters = {"newton": 100, "ipopt": 3000}.get(method, 600)
-    if not (isinstance(max_iters, int) and not isinstance(max_iters, bool) and max_iters >= 0):
-        raise ValueError(f"max_iters: expected an int >= 0, got {max_iters!r}")
-    if not (isinstance(tol, (int, float)) and tol == tol and tol >= 0):
-        raise ValueError(f"tol: expected a number >= 0, got {tol!r}")
     t0 = time.perf_counter()
     with torch.no_grad():
         p = p.detach()

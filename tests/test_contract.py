@@ -1,0 +1,142 @@
+"""The problem contract and the option checks, the same at every entry point.
+
+A user-written problem provides ``cost(xi, p) -> (B,)`` and ``lower``/``upper`` broadcastable to
+``xi`` without its batch dimension, ``lower <= upper``; ``adapt`` also needs ``achieved``. Every
+violation, and every bad option, is a ``ValueError`` naming the argument before any work starts.
+"""
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+
+from torch_argmin import ArgminLayer, adapt, solve
+
+F64 = torch.float64
+
+
+class Quadratic:
+    """``f = 0.5 |xi - p|^2`` over ``xi (B, 1, 2)`` in ``[0, 1]^2``; ``achieved(xi) = xi``."""
+
+    def __init__(self, lower=0.0, upper=1.0, shape=None, achieved=True):
+        self.lower = torch.as_tensor(lower, dtype=F64)
+        self.upper = torch.as_tensor(upper, dtype=F64)
+        self.shape = shape
+        if achieved:
+            self.achieved = lambda xi: xi.reshape(xi.shape[0], -1)
+
+    def cost(self, xi, p):
+        f = 0.5 * (xi.reshape(xi.shape[0], -1) - p).square().sum(-1)
+        return f if self.shape is None else self.shape(f)
+
+
+def _inputs(b=3):
+    g = torch.Generator().manual_seed(0)
+    xi = torch.rand(b, 1, 2, generator=g, dtype=F64)
+    return xi, torch.rand(b, 2, generator=g, dtype=F64)
+
+
+def _solve(problem, **kw):
+    xi, p = _inputs()
+    return solve(problem, p, xi, **kw)
+
+
+def _adapt(problem, **kw):
+    xi, p = _inputs()
+    return adapt(problem, xi, p, p + 0.1, **kw)
+
+
+def _layer(problem, **kw):
+    xi, p = _inputs()
+    return ArgminLayer(problem, **kw)(p, xi)
+
+
+ENTRIES = {"solve": _solve, "adapt": _adapt, "layer": _layer}
+
+
+class NoCost:
+    lower, upper = 0.0, 1.0
+
+
+BAD_PROBLEMS = {
+    "no cost": (NoCost(), "problem: expected an object with cost"),
+    "inverted box": (Quadratic(lower=1.0, upper=0.0), "lower <= upper"),
+    "inverted box per variable": (Quadratic(lower=torch.tensor([[0.0, 2.0]]), upper=1.0), "lower <= upper"),
+    "lower of a wrong shape": (Quadratic(lower=torch.zeros(3)), r"problem.lower: expected a shape that broadcasts"),
+    "upper of a wrong shape": (Quadratic(upper=torch.ones(2, 2, 2)), r"problem.upper: expected a shape that broadcasts"),
+    "NaN in the box": (Quadratic(upper=float("nan")), r"problem.upper: expected no NaN"),
+    "scalar cost": (Quadratic(shape=lambda f: f.sum()), r"problem.cost: expected a tensor of shape \(3,\)"),
+    "column cost": (Quadratic(shape=lambda f: f[:, None]), r"problem.cost: expected a tensor of shape \(3,\)"),
+    "cost as a float": (Quadratic(shape=lambda f: float(f.sum())), r"problem.cost: expected a tensor of shape"),
+}
+
+
+@pytest.mark.parametrize("entry", list(ENTRIES))
+@pytest.mark.parametrize("case", list(BAD_PROBLEMS))
+def test_bad_problem_is_rejected_at_every_entry(entry, case):
+    problem, match = BAD_PROBLEMS[case]
+    with pytest.raises(ValueError, match=match):
+        ENTRIES[entry](problem)
+
+
+def test_adapt_needs_achieved_before_any_work():
+    calls = []
+    problem = Quadratic(achieved=False)
+    cost = problem.cost
+    problem.cost = lambda xi, p: calls.append(1) or cost(xi, p)
+    with pytest.raises(ValueError, match="adapt needs achieved"):
+        _adapt(problem)
+    assert not calls  # found before the first cost evaluation
+
+
+def test_good_problem_runs_everywhere():
+    for entry in ENTRIES.values():
+        entry(Quadratic())
+    res = _solve(Quadratic(lower=torch.zeros(1, 2), upper=torch.ones(2)))
+    assert bool(res.converged.all())
+
+
+BAD_OPTIONS = [  # (entry, options, message)
+    *[(e, dict(tol=v), "tol: expected a finite number >= 0") for e in ("solve", "adapt", "layer")
+      for v in (math.inf, -1.0, True, "1e-6", math.nan)],
+    *[(e, dict(max_iters=v), "max_iters: expected an int >= 0") for e in ("solve", "adapt", "layer")
+      for v in (1.5, True, -1, "10")],
+    *[(e, dict(hessian="sparse"), "hessian: expected one of") for e in ("solve", "adapt", "layer")],
+    ("solve", dict(method="bfgs"), "method: expected one of"),
+    ("layer", dict(method="bfgs"), "method: expected one of"),
+    ("solve", dict(options=[("tol", 1)]), "options: expected a dict"),
+    ("layer", dict(options="tol"), "options: expected a dict"),
+    ("layer", dict(bounds="all"), "bounds: expected one of"),
+    ("layer", dict(max_iter=5), r"solver_options: expected some of"),
+    ("adapt", dict(etas=0.5), "etas: expected a sequence"),
+    ("adapt", dict(etas="0.5"), "etas: expected a sequence"),
+    ("adapt", dict(etas=()), "etas: expected at least one"),
+    ("adapt", dict(etas=(0.0, 1.0)), "etas: expected positive finite"),
+    ("adapt", dict(etas=(math.nan,)), "etas: expected positive finite"),
+    ("adapt", dict(etas=(True,)), "etas: expected positive finite"),
+    ("adapt", dict(polish=True), "polish: expected an int >= 0 or 'converge'"),
+    ("adapt", dict(polish=-1), "polish: expected an int >= 0 or 'converge'"),
+    ("adapt", dict(polish="always"), "polish: expected an int >= 0 or 'converge'"),
+    ("adapt", dict(select="best"), "select: expected one of"),
+    ("adapt", dict(bounds="all"), "bounds: expected one of"),
+    ("adapt", dict(linear_solver="qr"), "linear_solver: expected one of"),
+]
+
+
+@pytest.mark.parametrize("entry,options,match", BAD_OPTIONS,
+                         ids=[f"{e}-{next(iter(o))}={o[next(iter(o))]!r}" for e, o, _ in BAD_OPTIONS])
+def test_bad_option(entry, options, match):
+    with pytest.raises(ValueError, match=match):
+        ENTRIES[entry](Quadratic(), **options)
+
+
+@pytest.mark.parametrize("options", [dict(tol=math.inf), dict(method="bfgs"), dict(max_iters=-1), dict(bounds="x")])
+def test_layer_options_are_checked_at_construction(options):
+    with pytest.raises(ValueError):
+        ArgminLayer(Quadratic(), **options)  # no forward needed
+
+
+def test_etas_as_a_tensor_are_accepted():
+    res = _adapt(Quadratic(), etas=torch.tensor([0.5, 1.0], dtype=F64))
+    assert res.eta_history.shape[0] == 3
