@@ -89,8 +89,7 @@ class Robot:
         """A copy of this robot with another dtype and/or device."""
         dtype = self.dtype if dtype is None else dtype
         device = self.device if device is None else device
-        if not (isinstance(dtype, torch.dtype) and dtype.is_floating_point):
-            raise ValueError(f"dtype: expected a floating torch dtype, got {dtype!r}")
+        _check_dtype(dtype)
         return Robot(self.name, self.urdf_path, self._chain, dtype, device)
 
     # -- validation -------------------------------------------------------------------------
@@ -194,6 +193,12 @@ class Robot:
         return self._pk
 
 
+def _check_dtype(dtype) -> None:
+    if dtype not in (torch.float32, torch.float64):
+        raise ValueError(f"dtype: expected torch.float64 (the reference) or torch.float32, got {dtype!r} "
+                         "(half precision is too coarse for the solvers' factorisations)")
+
+
 def load(name: str = "panda", ee_link: str | None = None, dtype=torch.float64,
          device="cpu") -> Robot:
     """Load a robot of example-robot-data by name (see :func:`available`).
@@ -202,8 +207,7 @@ def load(name: str = "panda", ee_link: str | None = None, dtype=torch.float64,
     root may be chosen. Joint names and limits are read with yourdfpy in float64.
     """
     spec = _registry.spec(name)
-    if not (isinstance(dtype, torch.dtype) and dtype.is_floating_point):
-        raise ValueError(f"dtype: expected a floating torch dtype, got {dtype!r}")
+    _check_dtype(dtype)
     path = _registry.urdf_path(name)
     urdf = load_urdf(path)
     chain = serial_chain(urdf, spec.root_link, spec.ee_link if ee_link is None else ee_link)

@@ -140,3 +140,49 @@ def test_layer_options_are_checked_at_construction(options):
 def test_etas_as_a_tensor_are_accepted():
     res = _adapt(Quadratic(), etas=torch.tensor([0.5, 1.0], dtype=F64))
     assert res.eta_history.shape[0] == 3
+
+
+# -- edge batches and dtypes ----------------------------------------------------------------------
+
+@pytest.fixture(scope="module")
+def panda():
+    import robots
+
+    return robots.load("panda")
+
+
+def test_empty_batch_everywhere(panda):
+    from torch_argmin import FinalConfiguration, sensitivity
+
+    prob = FinalConfiguration(panda, T=8)
+    xi = torch.zeros(0, 8, 7, dtype=F64)
+    p = torch.zeros(0, 14, dtype=F64, requires_grad=True)
+    res = solve(prob, p, xi)
+    assert res.xi.shape == (0, 8, 7) and res.cost.shape == (0,) and res.status == []
+    assert res.active.shape == (0, 8, 7) and res.converged.dtype == torch.bool
+    assert adapt(prob, xi, p.detach(), p.detach()).xi.shape == (0, 8, 7)
+    assert sensitivity(prob, xi, p.detach()).shape == (0, 56, 14)
+    out = ArgminLayer(prob)(p, xi)
+    out.sum().backward()
+    assert out.shape == (0, 8, 7) and p.grad.shape == (0, 14)
+
+
+@pytest.mark.parametrize("dtype", [torch.float16, torch.bfloat16, torch.int64, "float64"])
+def test_robot_dtype_must_be_float32_or_float64(panda, dtype):
+    import robots
+
+    with pytest.raises(ValueError, match="dtype: expected torch.float64"):
+        robots.load("panda", dtype=dtype)
+    with pytest.raises(ValueError, match="dtype: expected torch.float64"):
+        panda.to(dtype=dtype)
+
+
+@pytest.mark.parametrize("where", [(2, 1), (2, 2), (2, 0), (0, 0), (1, 0), (0, 1)])
+def test_roll_pitch_yaw_keeps_nan(where):
+    from torch_argmin import roll_pitch_yaw
+
+    r = torch.eye(3, dtype=F64).repeat(2, 1, 1)
+    r[0, where[0], where[1]] = float("nan")
+    out = roll_pitch_yaw(r)
+    assert bool(torch.isnan(out[0]).all())
+    assert bool(torch.isfinite(out[1]).all())

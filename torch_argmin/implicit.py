@@ -6,6 +6,7 @@ generic in the problem: it only needs ``cost`` and the derivatives of :mod:`torc
 """
 from __future__ import annotations
 
+import math
 import warnings
 
 import torch
@@ -56,6 +57,8 @@ def sensitivity(problem, xi: torch.Tensor, p: torch.Tensor, bounds: str = "activ
     """
     _checks.choice("bounds", bounds, BOUNDS)
     _checks.problem_check(problem, xi, p, ("xi", "p"))
+    if xi.shape[0] == 0:  # an empty batch
+        return torch.zeros(0, math.prod(xi.shape[1:]), p.shape[1], dtype=xi.dtype, device=xi.device)
     with torch.no_grad():
         xi, p = xi.detach(), p.detach()
         fac = factor(problem, xi, p, bounds, hessian)
@@ -88,5 +91,7 @@ def direction(problem, xi: torch.Tensor, p: torch.Tensor, dp: torch.Tensor, boun
 def vjp(problem, xi: torch.Tensor, p: torch.Tensor, v: torch.Tensor, bounds: str = "active",
         hessian: str = "auto") -> torch.Tensor:
     """``u = -H_FF^{-1} v_F`` (``u_A = 0``), so that ``v^T d xi*/d theta = d/d theta <grad_xi f, u>``."""
+    if xi.shape[0] == 0:  # an empty batch
+        return torch.zeros_like(v).reshape(xi.shape)
     fac = factor(problem, xi, p, bounds, hessian)
     return -fac.solve(v.reshape(xi.shape[0], -1)).reshape(xi.shape)

@@ -14,7 +14,8 @@ def roll_pitch(row: torch.Tensor):
     pitch = -torch.atan2(r31, cos_pitch)
     roll = torch.where(ok, torch.atan2(torch.where(ok, r32, torch.zeros_like(r32)),
                                        torch.where(ok, r33, torch.ones_like(r33))), torch.zeros_like(r32))
-    return roll, pitch
+    nan = torch.isnan(row).any(-1)  # NaN in, NaN out (the guards above would hide it)
+    return torch.where(nan, torch.nan, roll), torch.where(nan, torch.nan, pitch)
 
 
 def roll_pitch_yaw(rotation: torch.Tensor) -> torch.Tensor:
@@ -23,7 +24,8 @@ def roll_pitch_yaw(rotation: torch.Tensor) -> torch.Tensor:
     roll = atan2(R32, R33), pitch = -asin(R31), yaw = atan2(R21, R11) (1-based indices), the
     convention of the paper. Pitch is computed as ``-atan2(R31, sqrt(R32^2 + R33^2))`` (the same
     value for a rotation matrix), so neither the value nor the gradient is NaN near |R31| = 1; at
-    the exact singularity roll and yaw are set to 0 with a zero gradient.
+    the exact singularity roll and yaw are set to 0 with a zero gradient. A matrix with a NaN
+    gives NaN angles.
     """
     if not isinstance(rotation, torch.Tensor) or rotation.ndim < 2 or rotation.shape[-2:] != (3, 3):
         shape = tuple(rotation.shape) if isinstance(rotation, torch.Tensor) else type(rotation).__name__
@@ -34,4 +36,5 @@ def roll_pitch_yaw(rotation: torch.Tensor) -> torch.Tensor:
     oky = y2 > 0
     yaw = torch.where(oky, torch.atan2(torch.where(oky, r21, torch.zeros_like(r21)),
                                        torch.where(oky, r11, torch.ones_like(r11))), torch.zeros_like(r21))
-    return torch.stack((roll, pitch, yaw), dim=-1)
+    out = torch.stack((roll, pitch, yaw), dim=-1)
+    return torch.where(torch.isnan(rotation).flatten(-2).any(-1, keepdim=True), torch.nan, out)

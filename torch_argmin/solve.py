@@ -102,6 +102,8 @@ def solve(problem, p: torch.Tensor, xi0: torch.Tensor | None = None, method: str
     if max_iters is None:
         max_iters = {"newton": 100, "ipopt": 3000}.get(method, 600)
     t0 = time.perf_counter()
+    if xi0.shape[0] == 0:  # an empty batch: an empty result, every field with its shape
+        return _empty(xi0)
     with torch.no_grad():
         p = p.detach()
         lo, hi = box(problem, xi0)
@@ -116,6 +118,14 @@ def solve(problem, p: torch.Tensor, xi0: torch.Tensor | None = None, method: str
     res.clipped_start = clipped
     res.seconds = time.perf_counter() - t0
     return res
+
+
+def _empty(xi0: torch.Tensor) -> SolveResult:
+    none = torch.zeros(0, dtype=torch.bool, device=xi0.device)
+    return SolveResult(xi0.detach().clone(), torch.zeros(0, dtype=xi0.dtype, device=xi0.device),
+                       torch.zeros(0, dtype=torch.long, device=xi0.device), none, [],
+                       torch.zeros(0, dtype=xi0.dtype, device=xi0.device),
+                       torch.zeros_like(xi0, dtype=torch.bool), none.clone(), none.clone())
 
 
 def _finish(problem, p, xi, lo, hi, iterations, status, damped):
