@@ -357,3 +357,66 @@ def test_non_converged_problems_warn_with_indices(panda, configs, panda_cases):
     with warnings.catch_warnings():
         warnings.simplefilter("error", RuntimeWarning)
         ArgminLayer(prob)(p, res.xi)
+
+
+# -- the generic implicit backward, and the layer's hygiene ----------------------------------------
+
+def _case():
+    import robots
+    from tests._helpers import build, oriented_configurations
+
+    robot = robots.load("panda")
+    q = oriented_configurations(robot, 4, seed=11)
+    prob, p, xi0 = build("via-point", robot, q[:2], q[2:], 8)
+    return prob, p, xi0
+
+
+def test_implicit_grad_on_a_solution_from_elsewhere_equals_the_layer():
+    # the backward attached to IPOPT's solution (or any converged one) is the layer's
+    import torch_argmin as ta
+
+    prob, p, xi0 = _case()
+    v = torch.randn(2, 8, 7, dtype=torch.float64, generator=torch.Generator().manual_seed(1))
+    p1 = p.clone().requires_grad_(True)
+    (ta.ArgminLayer(prob)(p1, xi0) * v).sum().backward()
+    sol = ta.solve(prob, p, xi0, method="ipopt")
+    assert bool(sol.converged.all())
+    p2 = p.clone().requires_grad_(True)
+    xi = ta.implicit_grad(prob, sol.xi, p2)
+    torch.testing.assert_close(xi, sol.xi, rtol=0, atol=0)
+    (xi * v).sum().backward()
+    torch.testing.assert_close(p2.grad, p1.grad, rtol=1e-5, atol=1e-8)
+
+
+def test_layer_backward_uses_what_forward_saw():
+    # changing the module's options or problem after forward does not change the gradient
+    import torch_argmin as ta
+
+    prob, p, xi0 = _case()
+    layer = ta.ArgminLayer(prob)
+    p1 = p.clone().requires_grad_(True)
+    out1 = layer(p1, xi0)
+    layer.bounds, layer.problem = "ignore", None
+    out1.sum().backward()
+    p2 = p.clone().requires_grad_(True)
+    ta.ArgminLayer(prob)(p2, xi0).sum().backward()
+    torch.testing.assert_close(p1.grad, p2.grad, rtol=0, atol=0)
+
+
+def test_layer_return_info_and_to():
+    import torch_argmin as ta
+
+    prob, p, xi0 = _case()
+    layer = ta.ArgminLayer(prob)
+    xi, info = layer(p, xi0, return_info=True)
+    assert isinstance(info, ta.SolveResult) and info is layer.last_result
+    torch.testing.assert_close(xi, info.xi, rtol=0, atol=0)
+    with pytest.raises(ValueError, match="return_info"):
+        layer(p, xi0, return_info=1)
+    layer32 = layer.to(torch.float32)
+    assert layer32.problem.dtype == torch.float32 and layer32.problem.robot.dtype == torch.float32
+    assert layer32.problem.lower.dtype == torch.float32
+    out = layer32(p.float(), xi0.float())
+    assert out.dtype == torch.float32
+    torch.testing.assert_close(out.double(), xi, rtol=0, atol=2e-3)
+    assert prob.dtype == torch.float64  # the original problem is untouched

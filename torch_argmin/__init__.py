@@ -1,17 +1,19 @@
 """torch_argmin: differentiate through the solutions of bound-constrained problems.
 
-Public API: :func:`solve` (batched projected Newton; SciPy baselines), :func:`sensitivity`
+Public API: :func:`solve` (batched Newton; IPOPT and SciPy baselines), :func:`sensitivity`
 (``d xi*/d p``), :class:`ArgminLayer` (an ``nn.Module`` with an implicit backward pass),
+:func:`implicit_grad` (that backward attached to a solution computed anywhere),
 :func:`adapt` (the paper's Algorithm 1, batched), the trajectory problems in
-:mod:`torch_argmin.trajectory`, derivatives in :mod:`torch_argmin.derivatives`.
+:mod:`torch_argmin.trajectory`, derivatives in :mod:`torch_argmin.derivatives`, modes and statuses in
+:mod:`torch_argmin.modes`.
 """
-from . import derivatives, trajectory
+from . import derivatives, modes, trajectory
 from .adapt import PAPER_ETAS, AdaptResult, adapt
-from .layer import ArgminLayer, sensitivity
+from .layer import ArgminLayer, implicit_grad, sensitivity
 from .orientation import roll_pitch_yaw
 from .solve import SolveResult, solve
 from .trajectory import FinalConfiguration, FinalPosition, ViaPoint
 
-__all__ = ["solve", "SolveResult", "sensitivity", "ArgminLayer", "adapt", "AdaptResult", "PAPER_ETAS",
+__all__ = ["solve", "SolveResult", "sensitivity", "ArgminLayer", "implicit_grad", "modes", "adapt", "AdaptResult", "PAPER_ETAS",
            "roll_pitch_yaw", "FinalConfiguration", "ViaPoint", "FinalPosition", "derivatives",
            "trajectory"]

@@ -5,6 +5,8 @@ import math
 
 import torch
 
+from . import modes
+
 
 def _shape(x) -> str:
     return str(tuple(x.shape)) if isinstance(x, torch.Tensor) else type(x).__name__
@@ -85,7 +87,7 @@ def choice(name: str, value, options) -> None:
 
 
 # -- options shared by solve, adapt and ArgminLayer ---------------------------------------------
-HESSIANS = ("auto", "structured", "dense")
+HESSIANS = modes.HESSIANS
 
 
 def count(name: str, value, minimum: int = 0) -> int:

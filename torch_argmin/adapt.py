@@ -12,15 +12,15 @@ from dataclasses import dataclass, field
 
 import torch
 
-from . import _checks
+from . import _checks, modes
 from . import implicit
 from ._problem import box, clip, take
 from .solve import solve
 
 PAPER_ETAS = tuple(round(0.05 * k, 2) for k in range(1, 21))  # 0.05, 0.10, ..., 1.00
-SELECT = ("min-cost", "max-eta")
+SELECT = modes.SELECT
 POLISH_CAP = 100  # Newton steps at most for polish="converge" (the solver's default cap)
-STOP_REASONS = ("no_decrease", "reached", "max_iters", "nonfinite", "singular")
+STOP_REASONS = modes.STOP_REASONS
 
 
 @dataclass
@@ -39,7 +39,7 @@ class AdaptResult:
     p_reached: torch.Tensor
     cost: torch.Tensor
     iterations: torch.Tensor
-    stop_reason: list
+    stop_reason: list[modes.StopReason]
     eta_history: torch.Tensor
     cost_history: torch.Tensor
     clipped_prior: torch.Tensor
@@ -117,9 +117,9 @@ def _line_search(prob, x, delta, lo, hi, eta, f_cur, p_t, select):
 
 
 def adapt(problem, xi_prior: torch.Tensor, p_prior: torch.Tensor, p_target: torch.Tensor,
-          etas=PAPER_ETAS, max_iters: int = 30, select: str = "min-cost", bounds: str = "ignore",
-          polish: int | str = 0, tol: float = 1e-6, hessian: str = "auto",
-          linear_solver: str = "lu") -> AdaptResult:
+          etas=PAPER_ETAS, max_iters: int = 30, select: modes.Select = "min-cost",
+          bounds: modes.Bounds = "ignore", polish: int | str = 0, tol: float = 1e-6,
+          hessian: modes.Hessian = "auto", linear_solver: modes.LinearSolver = "lu") -> AdaptResult:
     """Adapt ``xi_prior (B, T, d)``, optimal for ``p_prior (B, m)``, to ``p_target (B, m)``.
 
     ``select="min-cost"`` takes the candidate of least cost (the authors' code), ``"max-eta"`` the

@@ -11,11 +11,11 @@ import warnings
 
 import torch
 
-from . import _checks
+from . import _checks, modes
 from . import derivatives as D
 from ._problem import box
 
-BOUNDS = ("active", "ignore")
+BOUNDS = modes.BOUNDS
 
 
 def free_mask(problem, xi: torch.Tensor, p: torch.Tensor, bounds: str = "active",
@@ -66,7 +66,7 @@ def sensitivity(problem, xi: torch.Tensor, p: torch.Tensor, bounds: str = "activ
         return -fac.solve(c)
 
 
-LINEAR_SOLVERS = ("lu", "damped")
+LINEAR_SOLVERS = modes.LINEAR_SOLVERS
 
 
 def direction(problem, xi: torch.Tensor, p: torch.Tensor, dp: torch.Tensor, bounds: str = "ignore",

@@ -1,96 +1,83 @@
-"""``ArgminLayer``: the solution of a bound-constrained problem as a differentiable torch layer."""
+"""``ArgminLayer``: the solution of a bound-constrained problem as a differentiable torch layer.
+
+The layer is :func:`torch_argmin.solve` followed by :func:`implicit_grad`, which attaches the
+implicit-function gradient to a solution computed anywhere (by ``solve``, ``adapt`` or IPOPT):
+the backward pass is written once and knows nothing of the solver.
+"""
 from __future__ import annotations
 
+import copy
 import warnings
 
 import torch
 from torch import nn
 from torch.autograd.function import once_differentiable
 
-from . import _checks, implicit
+from . import _checks, implicit, modes
 from .solve import METHODS, SolveResult, solve
 
 
-class _Argmin(torch.autograd.Function):
+def _grad_tensors(problem) -> list:
+    """The tensors of ``problem.tensors()`` that require grad, each once."""
+    if not hasattr(problem, "tensors"):
+        return []
+    seen, out = set(), []
+    for t in problem.tensors().values():
+        if isinstance(t, torch.Tensor) and t.requires_grad and id(t) not in seen:
+            seen.add(id(t))
+            out.append(t)
+    return out
+
+
+class _ImplicitGrad(torch.autograd.Function):
     @staticmethod
-    def forward(ctx, layer, p, xi0, *tensors):
-        res = solve(layer.problem, p, xi0, **layer.solver_options)  # validates; builds no graph
-        layer.last_result = res
-        if not bool(res.converged.all()):
-            bad = torch.nonzero(~res.converged).flatten().tolist()
-            warnings.warn(f"ArgminLayer: problems {bad[:10]}{'...' if len(bad) > 10 else ''} did not "
-                          f"converge ({sorted(set(res.status[i] for i in bad))}); their gradients are "
-                          "computed at the returned point", RuntimeWarning, stacklevel=3)
-        ctx.layer = layer
-        ctx.tensors = tensors  # exactly those given to apply: one gradient each
-        ctx.save_for_backward(res.xi, p.detach())
-        return res.xi.clone()
+    def forward(ctx, problem, bounds, hessian, xi, p, *tensors):
+        # the problem and the options as they are now: the backward never reads a live object
+        ctx.problem, ctx.bounds, ctx.hessian = problem, bounds, hessian
+        ctx.n_tensors = len(tensors)
+        ctx.save_for_backward(xi.detach(), p.detach(), *tensors)
+        return xi.detach().clone()
 
     @staticmethod
     @once_differentiable
     def backward(ctx, grad_xi):
-        layer = ctx.layer
-        xi, p = ctx.saved_tensors
-        problem = layer.problem
-        u = implicit.vjp(problem, xi, p, grad_xi, layer.bounds, layer.hessian)
-        tensors = ctx.tensors
-        want_p = ctx.needs_input_grad[1]
+        xi, p, *tensors = ctx.saved_tensors
+        problem = ctx.problem
+        u = implicit.vjp(problem, xi, p, grad_xi, ctx.bounds, ctx.hessian)
+        want_p = ctx.needs_input_grad[4]
         with torch.enable_grad():
             x = xi.detach().requires_grad_(True)
             pp = p.detach().requires_grad_(want_p)
             (g,) = torch.autograd.grad(problem.cost(x, pp).sum(), x, create_graph=True)
             inputs = ([pp] if want_p else []) + list(tensors)
-            grads = torch.autograd.grad((g * u).sum(), inputs, allow_unused=True,
-                                        materialize_grads=True) if inputs else []
-        grads = list(grads)
+            grads = list(torch.autograd.grad((g * u).sum(), inputs, allow_unused=True,
+                                             materialize_grads=True)) if inputs else []
         grad_p = grads.pop(0) if want_p else None
-        return (None, grad_p, None, *grads)
+        return (None, None, None, None, grad_p, *grads)
 
 
-class ArgminLayer(nn.Module):
-    """``xi*(p) = argmin_xi f(xi, p)`` s.t. ``lower <= xi <= upper``, differentiable.
+def implicit_grad(problem, xi: torch.Tensor, p: torch.Tensor, bounds: modes.Bounds = "active",
+                  hessian: modes.Hessian = "auto") -> torch.Tensor:
+    """``xi (B, T, d)``, a solution of ``problem`` at ``p (B, m)`` computed anywhere, as a tensor
+    whose gradient flows to ``p`` and to the tensors of ``problem.tensors()`` that require grad,
+    by the implicit function theorem (no re-solve, no unrolled iterations).
 
-    ``forward(p (B, m), xi0 (B, T, d) | None) -> xi* (B, T, d)``. Gradients flow to ``p`` and to
-    every tensor of ``problem.tensors()`` that requires grad (cost weights, targets, context),
-    by the implicit function theorem: one Hessian solve on the free variables and one autograd call
-    (``bounds="active"``, the default; ``"ignore"`` uses the full Hessian as the paper does).
-    The solve itself builds no graph. A second-order backward raises an error.
-    The problem's tensors stay the caller's: to learn a cost weight, create it with
-    ``requires_grad=True`` (or as an ``nn.Parameter`` owned by your model) and give it to the
-    optimizer yourself; ``layer.parameters()`` does not list it.
-    ``solver_options`` go to :func:`torch_argmin.solve` (``method``, ``tol``, ``max_iters``, ...);
-    the last :class:`SolveResult` is kept in ``last_result``.
+    With ``u = -H_FF^{-1} v_F`` for an incoming gradient ``v`` (``u = 0`` on the active variables
+    with ``bounds="active"``; the full Hessian with ``"ignore"``), the gradient with respect to
+    any ``theta`` is ``d/d theta <grad_xi f(xi, p; theta), u>``. Only as exact as ``xi`` is a
+    solution: at a point that is not optimal (an unconverged solve, an approximate adaptation)
+    it is the gradient of the linearised optimality condition there. A second-order backward
+    raises an error.
     """
-
-    def __init__(self, problem, bounds: str = "active", hessian: str = "auto", **solver_options):
-        super().__init__()
-        _checks.choice("bounds", bounds, implicit.BOUNDS)
-        _checks.choice("hessian", hessian, _checks.HESSIANS)
-        _solver_options(solver_options)
-        missing = [a for a in ("cost", "lower", "upper") if not hasattr(problem, a)]
-        if missing:
-            raise ValueError(f"problem: expected an object with cost(xi, p) -> (B,), lower and upper, "
-                             f"got a {type(problem).__name__} without {missing}")
-        self.problem = problem
-        self.bounds = bounds
-        self.hessian = hessian
-        self.solver_options = dict(solver_options, hessian=hessian)
-        self.last_result: SolveResult | None = None
-
-    @property
-    def _grad_tensors(self):
-        if not hasattr(self.problem, "tensors"):
-            return []
-        seen, out = set(), []
-        for t in self.problem.tensors().values():
-            if isinstance(t, torch.Tensor) and t.requires_grad and id(t) not in seen:
-                seen.add(id(t))
-                out.append(t)
-        return out
-
-    def forward(self, p: torch.Tensor, xi0: torch.Tensor | None = None) -> torch.Tensor:
-        """``p (B, m)``, optional start ``xi0 (B, T, d)`` -> ``xi* (B, T, d)``."""
-        return _Argmin.apply(self, p, xi0, *self._grad_tensors)
+    _checks.choice("bounds", bounds, modes.BOUNDS)
+    _checks.choice("hessian", hessian, modes.HESSIANS)
+    _checks.tensor("xi", xi)
+    _checks.contract(problem, xi, p, ("xi", "p"))
+    try:  # a shallow copy: reassigning the caller's attributes later does not change the backward
+        snapshot = copy.copy(problem)
+    except Exception:  # noqa: BLE001 - an object that cannot be copied is used as it is
+        snapshot = problem
+    return _ImplicitGrad.apply(snapshot, bounds, hessian, xi, p, *_grad_tensors(problem))
 
 
 def _solver_options(opts: dict) -> None:
@@ -110,7 +97,66 @@ def _solver_options(opts: dict) -> None:
         raise ValueError(f"options: expected a dict of solver options, got {type(opts['options']).__name__}")
 
 
-def sensitivity(problem, xi: torch.Tensor, p: torch.Tensor, bounds: str = "active",
-                hessian: str = "auto") -> torch.Tensor:
+class ArgminLayer(nn.Module):
+    """``xi*(p) = argmin_xi f(xi, p)`` s.t. ``lower <= xi <= upper``, differentiable.
+
+    ``forward(p (B, m), xi0 (B, T, d) | None) -> xi* (B, T, d)`` (with ``return_info=True``:
+    ``(xi*, SolveResult)``). It is :func:`torch_argmin.solve` then :func:`implicit_grad`:
+    gradients flow to ``p`` and to every tensor of ``problem.tensors()`` that requires grad (cost
+    weights, targets, context), by the implicit function theorem: one Hessian solve on the free
+    variables and one autograd call (``bounds="active"``, the default; ``"ignore"`` uses the
+    full Hessian as the paper does). The solve itself builds no graph.
+    The problem's tensors stay the caller's: to learn a cost weight, create it with
+    ``requires_grad=True`` (or as an ``nn.Parameter`` owned by your model) and give it to the
+    optimizer yourself; ``layer.parameters()`` does not list it. ``layer.to(dtype/device)``
+    converts the problem (``problem.to``) as well.
+    ``solver_options`` go to :func:`torch_argmin.solve` (``method``, ``tol``, ``max_iters``,
+    ``options``) and are checked here, at construction; the last :class:`SolveResult` is kept in
+    ``last_result``.
+    """
+
+    def __init__(self, problem, bounds: modes.Bounds = "active", hessian: modes.Hessian = "auto",
+                 **solver_options):
+        super().__init__()
+        _checks.choice("bounds", bounds, modes.BOUNDS)
+        _checks.choice("hessian", hessian, modes.HESSIANS)
+        _solver_options(solver_options)
+        missing = [a for a in ("cost", "lower", "upper") if not hasattr(problem, a)]
+        if missing:
+            raise ValueError(f"problem: expected an object with cost(xi, p) -> (B,), lower and upper, "
+                             f"got a {type(problem).__name__} without {missing}")
+        self.problem = problem
+        self.bounds = bounds
+        self.hessian = hessian
+        self.solver_options = dict(solver_options, hessian=hessian)
+        self.last_result: SolveResult | None = None
+
+    def forward(self, p: torch.Tensor, xi0: torch.Tensor | None = None, return_info: bool = False):
+        """``p (B, m)``, optional start ``xi0 (B, T, d)`` -> ``xi* (B, T, d)``, and the
+        :class:`SolveResult` with ``return_info=True``."""
+        if not isinstance(return_info, bool):
+            raise ValueError(f"return_info: expected True or False, got {return_info!r}")
+        res = solve(self.problem, p, xi0, **self.solver_options)  # validates; builds no graph
+        self.last_result = res
+        if not bool(res.converged.all()):
+            bad = torch.nonzero(~res.converged).flatten().tolist()
+            warnings.warn(f"ArgminLayer: problems {bad[:10]}{'...' if len(bad) > 10 else ''} did not "
+                          f"converge ({sorted(set(res.status[i] for i in bad))}); their gradients are "
+                          "computed at the returned point", RuntimeWarning, stacklevel=2)
+        xi = implicit_grad(self.problem, res.xi, p, self.bounds, self.hessian)
+        return (xi, res) if return_info else xi
+
+    def _apply(self, fn, *args, **kwargs):
+        # nn.Module.to / .double() / .cuda() call _apply: convert the problem's tensors too
+        out = super()._apply(fn, *args, **kwargs)
+        if hasattr(self.problem, "to"):
+            probe = fn(torch.zeros((), dtype=getattr(self.problem, "dtype", torch.float64),
+                                   device=getattr(self.problem, "device", "cpu")))
+            self.problem = self.problem.to(dtype=probe.dtype, device=probe.device)
+        return out
+
+
+def sensitivity(problem, xi: torch.Tensor, p: torch.Tensor, bounds: modes.Bounds = "active",
+                hessian: modes.Hessian = "auto") -> torch.Tensor:
     """``d xi*/d p (B, T*d, m)`` at a solution ``xi (B, T, d)``; see :func:`implicit.sensitivity`."""
     return implicit.sensitivity(problem, xi, p, bounds, hessian)

@@ -12,13 +12,12 @@ from dataclasses import dataclass, field
 
 import torch
 
-from . import _checks
+from . import _checks, modes
 from . import derivatives as D
 from ._newton import newton
 from ._problem import box, clip, take
 
-METHODS = ("newton", "ipopt", "slsqp", "lbfgsb")
-STATUSES = ("converged", "max_iters", "line_search_failed", "nonfinite", "failed")
+METHODS, STATUSES = modes.METHODS, modes.STATUSES  # (re-exported here for older imports)
 
 
 @dataclass
@@ -36,7 +35,7 @@ class SolveResult:
     cost: torch.Tensor
     iterations: torch.Tensor
     converged: torch.Tensor
-    status: list
+    status: list[modes.Status]
     projected_gradient: torch.Tensor
     active: torch.Tensor
     clipped_start: torch.Tensor
@@ -72,8 +71,8 @@ def check_inputs(problem, p, xi0):
     return xi0
 
 
-def solve(problem, p: torch.Tensor, xi0: torch.Tensor | None = None, method: str = "newton",
-          tol: float | None = None, max_iters: int | None = None, hessian: str = "auto",
+def solve(problem, p: torch.Tensor, xi0: torch.Tensor | None = None, method: modes.Method = "newton",
+          tol: float | None = None, max_iters: int | None = None, hessian: modes.Hessian = "auto",
           options: dict | None = None) -> SolveResult:
     """Minimise ``problem.cost(xi, p)`` within ``problem.lower/upper`` for every problem of the batch.
 

@@ -9,13 +9,14 @@ from dataclasses import dataclass
 
 import torch
 
+from .. import modes
 from .._problem import clip
 from . import dense as _dense
 from . import structured as _structured
 from .linalg import BlockBanded, DenseSymmetric, Factor
 from .structured import BlockSparseCross
 
-_METHODS = ("auto", "structured", "dense")
+_METHODS = modes.HESSIANS
 
 
 @dataclass

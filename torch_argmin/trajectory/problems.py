@@ -140,6 +140,28 @@ class TrajectoryProblem:
         new._build_terms()
         return new
 
+    def to(self, dtype=None, device=None) -> "TrajectoryProblem":
+        """A copy on another dtype and/or device: the robot (``robot.to``), weights, targets,
+        context and bounds converted (a weight that requires grad is converted too, so the copy's
+        weight is no longer the caller's leaf unless dtype and device are unchanged)."""
+        dtype = self.dtype if dtype is None else dtype
+        device = self.device if device is None else torch.device(device)
+        if dtype == self.dtype and device == self.device:
+            return self
+        if not hasattr(self.robot, "to"):
+            raise ValueError(f"dtype/device: the robot {type(self.robot).__name__} has no to(dtype, device)")
+        new = copy.copy(self)
+        new.robot = self.robot.to(dtype=dtype, device=device)
+        new.dtype, new.device = new.robot.dtype, new.robot.device
+        conv = lambda t: t.to(dtype=new.dtype, device=new.device)
+        new.weights = {k: conv(v) for k, v in self.weights.items()}
+        new.roll, new.pitch = conv(self.roll), conv(self.pitch)
+        new.lower, new.upper = conv(self.lower), conv(self.upper)
+        new.context = {k: conv(v) for k, v in self.context.items()}
+        new.__dict__.pop("_band_cache", None)
+        new._build_terms()
+        return new
+
     def tensors(self) -> dict[str, torch.Tensor]:
         """Every tensor the cost depends on besides ``xi`` and ``p``: weights, targets, context."""
         out = {f"weight:{k}": v for k, v in self.weights.items()}

@@ -1,0 +1,35 @@
+"""Every mode and status of the library, named once: a ``Literal`` type for annotations and the
+tuple of its values (``get_args``) that the argument checks use.
+
+=================  =====================================================================
+``Method``         solver of :func:`torch_argmin.solve`
+``Hessian``        how second derivatives are computed (``auto``: structured where it can)
+``Bounds``         ``active``: active variables held fixed (ours); ``ignore``: the paper
+``Select``         Algorithm 1's candidate rule: least cost (authors' code) / largest eta
+``LinearSolver``   Algorithm 1's direction solve: undamped exact (authors') / damped
+``Status``         per-problem result of :func:`torch_argmin.solve`
+``StopReason``     per-problem result of :func:`torch_argmin.adapt`
+=================  =====================================================================
+"""
+from __future__ import annotations
+
+from typing import Literal, get_args
+
+Method = Literal["newton", "ipopt", "slsqp", "lbfgsb"]
+Hessian = Literal["auto", "structured", "dense"]
+Bounds = Literal["active", "ignore"]
+Select = Literal["min-cost", "max-eta"]
+LinearSolver = Literal["lu", "damped"]
+Status = Literal["converged", "max_iters", "line_search_failed", "nonfinite", "failed"]
+StopReason = Literal["no_decrease", "reached", "max_iters", "nonfinite", "singular"]
+
+METHODS: tuple = get_args(Method)
+HESSIANS: tuple = get_args(Hessian)
+BOUNDS: tuple = get_args(Bounds)
+SELECT: tuple = get_args(Select)
+LINEAR_SOLVERS: tuple = get_args(LinearSolver)
+STATUSES: tuple = get_args(Status)
+STOP_REASONS: tuple = get_args(StopReason)
+
+__all__ = ["Method", "Hessian", "Bounds", "Select", "LinearSolver", "Status", "StopReason", "METHODS",
+           "HESSIANS", "BOUNDS", "SELECT", "LINEAR_SOLVERS", "STATUSES", "STOP_REASONS"]
