@@ -186,3 +186,23 @@ def test_roll_pitch_yaw_keeps_nan(where):
     out = roll_pitch_yaw(r)
     assert bool(torch.isnan(out[0]).all())
     assert bool(torch.isfinite(out[1]).all())
+
+
+# -- the written contracts --------------------------------------------------------------------------
+
+def test_protocols_describe_the_objects(panda):
+    from torch_argmin import FinalConfiguration, FinalPosition, ViaPoint
+    from torch_argmin import protocols as P
+
+    q = torch.zeros(1, 7, dtype=F64)
+    x = panda.fk(q).position
+    for prob in (FinalConfiguration(panda, T=8), ViaPoint(panda, q_start=q, x_goal=x, mid=4, T=8),
+                 FinalPosition(panda, x_start=x, T=8)):
+        assert isinstance(prob, P.ClosedFormProblem) and isinstance(prob, P.AdaptableProblem)
+        assert P.is_closed_form(prob) and P.is_adaptable(prob) and P.has_own_check(prob)
+    assert isinstance(panda, P.SecondOrderRobot)
+    user = Quadratic()
+    assert isinstance(user, P.Problem) and P.is_problem(user) and not P.is_structured(user)
+    assert not isinstance(Quadratic(achieved=False), P.AdaptableProblem)
+    assert P.missing_problem_members(NoCost()) == ["cost"]
+    assert not isinstance(NoCost(), P.Problem)

@@ -5,15 +5,15 @@ Public API: :func:`solve` (batched Newton; IPOPT and SciPy baselines), :func:`se
 :func:`implicit_grad` (that backward attached to a solution computed anywhere),
 :func:`adapt` (the paper's Algorithm 1, batched), the trajectory problems in
 :mod:`torch_argmin.trajectory`, derivatives in :mod:`torch_argmin.derivatives`, modes and statuses in
-:mod:`torch_argmin.modes`.
+:mod:`torch_argmin.modes`, what a problem and a robot must provide in :mod:`torch_argmin.protocols`.
 """
-from . import derivatives, modes, trajectory
+from . import derivatives, modes, protocols, trajectory
 from .adapt import PAPER_ETAS, AdaptResult, adapt
 from .layer import ArgminLayer, implicit_grad, sensitivity
 from .orientation import roll_pitch_yaw
 from .solve import SolveResult, solve
 from .trajectory import FinalConfiguration, FinalPosition, ViaPoint
 
-__all__ = ["solve", "SolveResult", "sensitivity", "ArgminLayer", "implicit_grad", "modes", "adapt", "AdaptResult", "PAPER_ETAS",
+__all__ = ["solve", "SolveResult", "sensitivity", "ArgminLayer", "implicit_grad", "modes", "protocols", "adapt", "AdaptResult", "PAPER_ETAS",
            "roll_pitch_yaw", "FinalConfiguration", "ViaPoint", "FinalPosition", "derivatives",
            "trajectory"]

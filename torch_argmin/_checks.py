@@ -6,6 +6,7 @@ import math
 import torch
 
 from . import modes
+from . import protocols as P
 
 
 def _shape(x) -> str:
@@ -52,7 +53,7 @@ def problem_check(problem, xi, p, names) -> None:
     """``problem.check(xi, p)`` with the caller's argument names where the problem supports it;
     for a problem without ``check``, the generic checks: tensors, finite, one dtype and device,
     ``p`` 2-D, equal batch sizes."""
-    if not hasattr(problem, "check"):
+    if not P.has_own_check(problem):
         nx, np_ = names
         ref = None
         for name, t in ((nx, xi), (np_, p)):
@@ -131,11 +132,11 @@ def contract(problem, xi: torch.Tensor | None, p: torch.Tensor | None, names=("x
     The inputs are checked by :func:`problem_check`; for a
     problem without its own ``check`` the cost's shape is checked on the inputs.
     """
-    missing = [a for a in ("cost", "lower", "upper") if not hasattr(problem, a)]
-    if missing or not callable(getattr(problem, "cost", None)):
+    missing = P.missing_problem_members(problem)
+    if missing:
         raise ValueError("problem: expected an object with cost(xi, p) -> (B,), lower and upper, "
-                         f"got a {type(problem).__name__} without {missing or ['a callable cost']}")
-    if achieved and not callable(getattr(problem, "achieved", None)):
+                         f"got a {type(problem).__name__} without {missing}")
+    if achieved and not P.is_adaptable(problem):
         raise ValueError("problem: adapt needs achieved(xi) -> p (the parameter a trajectory achieves), "
                          f"got a {type(problem).__name__} without it")
     problem_check(problem, xi, p, names)
@@ -160,7 +161,7 @@ def contract(problem, xi: torch.Tensor | None, p: torch.Tensor | None, names=("x
     lo, hi = torch.as_tensor(problem.lower), torch.as_tensor(problem.upper)
     if bool((lo.to(hi.device) > hi).any()):
         raise ValueError("problem: expected lower <= upper everywhere, got lower > upper")
-    if p is not None and not hasattr(problem, "check"):
+    if p is not None and not P.has_own_check(problem):
         with torch.no_grad():
             f = problem.cost(xi.detach(), p.detach())
         if not isinstance(f, torch.Tensor) or tuple(f.shape) != (xi.shape[0],):

@@ -3,6 +3,8 @@ from __future__ import annotations
 
 import torch
 
+from . import protocols as P
+
 
 def box(problem, like: torch.Tensor):
     """``(lower, upper)`` of ``problem`` as tensors with the dtype and device of ``like``."""
@@ -19,4 +21,4 @@ def clip(x: torch.Tensor, lo: torch.Tensor, hi: torch.Tensor) -> torch.Tensor:
 def take(problem, index: torch.Tensor):
     """The problems ``index`` of a batch: ``problem.take(index)`` where the problem batches its
     context, else the problem itself (its cost broadcasts over any batch)."""
-    return problem.take(index) if hasattr(problem, "take") else problem
+    return problem.take(index) if P.can_take(problem) else problem

@@ -14,19 +14,8 @@ from torch import nn
 from torch.autograd.function import once_differentiable
 
 from . import _checks, implicit, modes
+from . import protocols as P
 from .solve import METHODS, SolveResult, solve
-
-
-def _grad_tensors(problem) -> list:
-    """The tensors of ``problem.tensors()`` that require grad, each once."""
-    if not hasattr(problem, "tensors"):
-        return []
-    seen, out = set(), []
-    for t in problem.tensors().values():
-        if isinstance(t, torch.Tensor) and t.requires_grad and id(t) not in seen:
-            seen.add(id(t))
-            out.append(t)
-    return out
 
 
 class _ImplicitGrad(torch.autograd.Function):
@@ -77,7 +66,7 @@ def implicit_grad(problem, xi: torch.Tensor, p: torch.Tensor, bounds: modes.Boun
         snapshot = copy.copy(problem)
     except Exception:  # noqa: BLE001 - an object that cannot be copied is used as it is
         snapshot = problem
-    return _ImplicitGrad.apply(snapshot, bounds, hessian, xi, p, *_grad_tensors(problem))
+    return _ImplicitGrad.apply(snapshot, bounds, hessian, xi, p, *P.grad_tensors(problem))
 
 
 def _solver_options(opts: dict) -> None:
@@ -121,7 +110,7 @@ class ArgminLayer(nn.Module):
         _checks.choice("bounds", bounds, modes.BOUNDS)
         _checks.choice("hessian", hessian, modes.HESSIANS)
         _solver_options(solver_options)
-        missing = [a for a in ("cost", "lower", "upper") if not hasattr(problem, a)]
+        missing = P.missing_problem_members(problem)
         if missing:
             raise ValueError(f"problem: expected an object with cost(xi, p) -> (B,), lower and upper, "
                              f"got a {type(problem).__name__} without {missing}")

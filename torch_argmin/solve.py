@@ -13,6 +13,7 @@ from dataclasses import dataclass, field
 import torch
 
 from . import _checks, modes
+from . import protocols as P
 from . import derivatives as D
 from ._newton import newton
 from ._problem import box, clip, take
@@ -56,18 +57,18 @@ def default_tol(dtype) -> float:
 
 def check_inputs(problem, p, xi0):
     """Validate ``p (B, m)`` and ``xi0 (B, T, d)`` (or None: ``problem.initial_guess``)."""
-    if hasattr(problem, "check"):
+    if P.has_own_check(problem):
         problem.check(None, p)
     else:
         _checks.tensor("p", p, ndim=2)
     if xi0 is None:
-        if not hasattr(problem, "initial_guess"):
+        if not callable(getattr(problem, "initial_guess", None)):
             raise ValueError("xi0: expected a start (the problem has no initial_guess)")
         xi0 = problem.initial_guess(p)
     _checks.tensor("xi0", xi0, finite=False)
     if xi0.shape[:1] != p.shape[:1]:
         raise ValueError(f"xi0: expected batch size {p.shape[0]} (that of p), got {tuple(xi0.shape)}")
-    _checks.contract(problem, xi0, p if not hasattr(problem, "check") else None, ("xi0", "p"))
+    _checks.contract(problem, xi0, p if not P.has_own_check(problem) else None, ("xi0", "p"))
     return xi0
 
 

@@ -10,6 +10,7 @@ from dataclasses import dataclass
 import torch
 
 from .. import modes
+from .. import protocols as P
 from .._problem import clip
 from . import dense as _dense
 from . import structured as _structured
@@ -69,7 +70,7 @@ def evaluate(problem, xi: torch.Tensor, p: torch.Tensor, method: str = "auto"):
     (:func:`torch_argmin.derivatives.structured.evaluate`); a problem with its own
     ``derivatives(xi, p) -> (cost (B,), gradient (B, *S), hessian (B, n, n))`` uses those (with
     ``method`` "auto"); other problems get autograd."""
-    if method == "auto" and hasattr(problem, "derivatives"):
+    if method == "auto" and P.has_dense_derivatives(problem):
         cost, grad, hess = problem.derivatives(xi, p)
         return cost, grad, DenseSymmetric(hess)
     if _use_structured(problem, method) and _structured.closed_form(problem):

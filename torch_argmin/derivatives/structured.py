@@ -11,6 +11,7 @@ from dataclasses import dataclass
 
 import torch
 
+from .. import protocols as P
 from .dense import batched_vjp
 from .dense import cross_hessian as _dense_cross_hessian
 from .linalg import BlockBanded, dense_band
@@ -20,9 +21,7 @@ def closed_form(problem) -> bool:
     """Whether the problem and its robot give closed-form derivatives (``joint_derivatives``,
     ``pose_derivatives``, ``target_tangents``, ``robot.fk_second_order``): one kinematics pass,
     no autograd."""
-    return (supports(problem) and all(hasattr(problem, a) for a in
-                                      ("pose_derivatives", "joint_derivatives", "target_tangents"))
-            and hasattr(problem.robot, "fk_second_order"))
+    return P.is_closed_form(problem)
 
 
 def cross_jvp(problem, xi: torch.Tensor, p: torch.Tensor, dp: torch.Tensor, expansion=None) -> torch.Tensor:
@@ -80,7 +79,7 @@ def _band(problem):
 
 def supports(problem) -> bool:
     """Whether ``problem`` exposes the trajectory structure (``band``, ``waypoint_cost``)."""
-    return all(hasattr(problem, a) for a in ("band", "waypoint_cost", "joint_cost", "T", "dof"))
+    return P.is_structured(problem)
 
 
 def _pose_blocks(problem, xi, p):
@@ -117,7 +116,7 @@ def waypoint_blocks(problem, xi: torch.Tensor, p: torch.Tensor, kinematics: str 
     """
     if kinematics not in ("auto", "analytic", "autograd"):
         raise ValueError(f"kinematics: expected 'auto', 'analytic' or 'autograd', got {kinematics!r}")
-    analytic_ok = hasattr(problem.robot, "fk_second_order") and hasattr(problem, "pose_cost")
+    analytic_ok = P.has_second_order_robot(problem) and hasattr(problem, "pose_cost")
     if kinematics == "analytic" or (kinematics == "auto" and analytic_ok):
         blocks = _pose_blocks(problem, xi, p)
         return 0.5 * (blocks + blocks.transpose(-1, -2))

@@ -1,0 +1,155 @@
+"""What the library needs of a problem and of a robot, written down once.
+
+The classes are ``typing.Protocol`` s (for annotations and ``isinstance`` checks); the functions
+below are the one place where the library asks what an object provides (cheap attribute tests:
+they run on every solver iteration). Anything with the members of :class:`Problem` works with
+``solve``, ``sensitivity``, ``implicit_grad`` and ``ArgminLayer``; ``adapt`` also needs
+:class:`AdaptableProblem`; the structured (block-banded) derivatives need
+:class:`StructuredProblem`, and the closed-form one-pass derivatives :class:`ClosedFormProblem`
+on a :class:`SecondOrderRobot`.
+"""
+from __future__ import annotations
+
+from typing import Any, Protocol, runtime_checkable
+
+import torch
+
+
+@runtime_checkable
+class Problem(Protocol):
+    """``cost(xi (B, *S), p (B, m)) -> (B,)``, problems in a batch independent; ``lower``/``upper``
+    broadcastable to ``S`` (numbers or tensors, ``lower <= upper``).
+
+    Optional members: ``check(xi, p, names=...)`` (validate inputs, return B), ``take(index)``
+    (a sub-batch of a problem whose context has a batch dimension), ``tensors()`` (name -> every
+    tensor the cost depends on besides ``xi`` and ``p``: those that require grad get gradients),
+    ``initial_guess(p) -> xi0``, ``derivatives(xi, p) -> (cost, gradient, dense Hessian)``."""
+
+    lower: Any
+    upper: Any
+
+    def cost(self, xi: torch.Tensor, p: torch.Tensor) -> torch.Tensor: ...
+
+
+@runtime_checkable
+class AdaptableProblem(Problem, Protocol):
+    """A :class:`Problem` whose trajectories achieve a parameter: ``achieved(xi) -> (B, m)``
+    (Algorithm 1's forward roll)."""
+
+    def achieved(self, xi: torch.Tensor) -> torch.Tensor: ...
+
+
+@runtime_checkable
+class Robot(Protocol):
+    """``fk(q (..., dof)) -> Pose(position (..., 3), rotation (..., 3, 3))``, ``dof``, ``lower``,
+    ``upper`` (``(dof,)``), ``dtype``, ``device``."""
+
+    dof: int
+    lower: torch.Tensor
+    upper: torch.Tensor
+
+    def fk(self, q: torch.Tensor) -> Any: ...
+
+
+@runtime_checkable
+class SecondOrderRobot(Robot, Protocol):
+    """A :class:`Robot` with analytic derivatives: ``fk_second_order(q)`` (pose, Jacobians and
+    contracted second derivatives) and ``jacobian(q)``."""
+
+    def fk_second_order(self, q: torch.Tensor) -> Any: ...
+
+    def jacobian(self, q: torch.Tensor) -> torch.Tensor: ...
+
+
+@runtime_checkable
+class StructuredProblem(Problem, Protocol):
+    """A trajectory problem over ``xi (B, T, d)``: ``cost = joint_cost + waypoint_cost``, the
+    joint terms quadratic with Hessian ``kron(Q, I_d)`` (``band() -> (T, 4)``, the lower band of
+    ``Q``), the way-point terms a sum of functions of one way-point's pose (``pose_cost(position,
+    rotation, p)``); ``T``, ``dof``, ``robot``, ``dtype``, ``device``."""
+
+    T: int
+    dof: int
+    robot: Any
+
+    def band(self) -> torch.Tensor: ...
+
+    def joint_cost(self, xi: torch.Tensor, p: torch.Tensor) -> torch.Tensor: ...
+
+    def waypoint_cost(self, xi: torch.Tensor, p: torch.Tensor) -> torch.Tensor: ...
+
+
+@runtime_checkable
+class ClosedFormProblem(StructuredProblem, Protocol):
+    """A :class:`StructuredProblem` with closed-form derivatives: ``joint_derivatives(xi, p) ->
+    (value, gradient)``, ``pose_derivatives(position, rotation, p) -> PoseDerivatives`` and
+    ``target_tangents(dp)`` (how the targets move with ``p``, for ``C dp``)."""
+
+    def joint_derivatives(self, xi: torch.Tensor, p: torch.Tensor) -> Any: ...
+
+    def pose_derivatives(self, position: torch.Tensor, rotation: torch.Tensor, p: torch.Tensor) -> Any: ...
+
+    def target_tangents(self, dp: torch.Tensor) -> Any: ...
+
+
+def _has(obj, names) -> bool:
+    return all(hasattr(obj, n) for n in names)
+
+
+def is_problem(obj) -> bool:
+    return _has(obj, ("cost", "lower", "upper")) and callable(getattr(obj, "cost", None))
+
+
+def missing_problem_members(obj) -> list:
+    """The members of :class:`Problem` that ``obj`` lacks (``cost`` also when it is not callable)."""
+    out = [a for a in ("cost", "lower", "upper") if not hasattr(obj, a)]
+    if "cost" not in out and not callable(obj.cost):
+        out.append("a callable cost")
+    return out
+
+
+def is_adaptable(obj) -> bool:
+    return callable(getattr(obj, "achieved", None))
+
+
+def is_structured(obj) -> bool:
+    return _has(obj, ("band", "waypoint_cost", "joint_cost", "T", "dof"))
+
+
+def has_second_order_robot(obj) -> bool:
+    return hasattr(getattr(obj, "robot", None), "fk_second_order")
+
+
+def is_closed_form(obj) -> bool:
+    return (is_structured(obj) and _has(obj, ("pose_derivatives", "joint_derivatives", "target_tangents"))
+            and has_second_order_robot(obj))
+
+
+def has_own_check(obj) -> bool:
+    return callable(getattr(obj, "check", None))
+
+
+def has_dense_derivatives(obj) -> bool:
+    return callable(getattr(obj, "derivatives", None))
+
+
+def can_take(obj) -> bool:
+    return callable(getattr(obj, "take", None))
+
+
+def grad_tensors(obj) -> list:
+    """The tensors of ``obj.tensors()`` that require grad, each once (none without ``tensors``)."""
+    if not callable(getattr(obj, "tensors", None)):
+        return []
+    seen, out = set(), []
+    for t in obj.tensors().values():
+        if isinstance(t, torch.Tensor) and t.requires_grad and id(t) not in seen:
+            seen.add(id(t))
+            out.append(t)
+    return out
+
+
+__all__ = ["Problem", "AdaptableProblem", "Robot", "SecondOrderRobot", "StructuredProblem",
+           "ClosedFormProblem", "is_problem", "missing_problem_members", "is_adaptable", "is_structured",
+           "is_closed_form", "has_second_order_robot", "has_own_check", "has_dense_derivatives",
+           "can_take", "grad_tensors"]
