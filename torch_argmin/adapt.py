@@ -140,73 +140,105 @@ def adapt(problem, xi_prior: torch.Tensor, p_prior: torch.Tensor, p_target: torc
     etas = _check(problem, xi_prior, p_prior, p_target, etas, max_iters, select, bounds, polish, tol, hessian)
     _checks.choice("linear_solver", linear_solver, implicit.LINEAR_SOLVERS)
     t0 = time.perf_counter()
-    dev, dt = xi_prior.device, xi_prior.dtype
-    b = xi_prior.shape[0]
     lo, hi = box(problem, xi_prior)
-    eta = torch.tensor(etas, dtype=dt, device=dev)
+    eta = torch.tensor(etas, dtype=xi_prior.dtype, device=xi_prior.device)
     with torch.no_grad():
-        xi_prior, p_prior, p_target = xi_prior.detach(), p_prior.detach(), p_target.detach()
-        xi = clip(xi_prior, lo, hi)
-        clipped = (xi != xi_prior).flatten(1).any(1)
-        p_k = p_prior.clone()
-        f_k = problem.cost(xi, p_target)
-        eta_hist = torch.full((b, max_iters), float("nan"), dtype=dt, device=dev)
-        cost_hist = torch.full((b, max_iters + 1), float("nan"), dtype=dt, device=dev)
-        cost_hist[:, 0] = f_k
-        iters = torch.zeros(b, dtype=torch.long, device=dev)
-        damped = torch.zeros(b, dtype=torch.bool, device=dev)
-        reason = ["max_iters"] * b
-        run = torch.arange(b, device=dev)
-        bad0 = ~torch.isfinite(f_k)
-        for i in run[bad0].tolist():
-            reason[i] = "nonfinite"
-        run = run[~bad0]
+        p_target = p_target.detach()
+        st, run = _start(problem, xi_prior.detach(), p_prior.detach(), p_target, lo, hi, max_iters)
         for it in range(max_iters):
+            run = _stop_reached(st, run, p_target, tol)
             if run.numel() == 0:
                 break
-            dp = p_target[run] - p_k[run]
-            reached = dp.abs().amax(1) <= tol
-            for i in run[reached].tolist():
-                reason[i] = "reached"
-            run = run[~reached]
-            if run.numel() == 0:
-                break
-            dp = dp[~reached]
-            prob = take(problem, run)
-            x = xi[run]
-            delta, damping, singular = implicit.direction(prob, x, p_k[run], dp, bounds, hessian,
-                                                          linear_solver=linear_solver)
-            damped[run] |= damping > 0
-            delta = delta.reshape(x.shape)
-            new, f_new, e_new, ok = _line_search(prob, x, delta, lo, hi, eta, f_k[run], p_target[run], select)
-            nonfinite = ~torch.isfinite(delta.flatten(1)).all(1) & ~singular
-            ok &= ~nonfinite & ~singular
-            for i in run[nonfinite].tolist():
-                reason[i] = "nonfinite"
-            for i in run[singular].tolist():
-                reason[i] = "singular"
-            for i in run[~ok & ~nonfinite & ~singular].tolist():
-                reason[i] = "no_decrease"
-            acc = run[ok]
-            if acc.numel():
-                xi[acc] = new[ok]
-                f_k[acc] = f_new[ok]
-                eta_hist[acc, it] = e_new[ok]
-                cost_hist[acc, it + 1] = f_k[acc]
-                iters[acc] += 1
-                p_k[acc] = take(problem, acc).achieved(new[ok])
-            run = acc
+            run = _step(st, problem, run, it, p_target, lo, hi, eta, select, bounds, hessian, linear_solver)
         # a problem whose last allowed step reached the target has "reached", not "max_iters"
-        for i in run.tolist():
-            if float((p_target[i] - p_k[i]).abs().max()) <= tol:
-                reason[i] = "reached"
-        polish_res = None
-        if polish:
-            cap = POLISH_CAP if polish == "converge" else polish
-            polish_res = solve(problem, p_target, xi, max_iters=cap, hessian=hessian)
-            better = polish_res.cost <= f_k
-            xi = torch.where(better.reshape(-1, *[1] * (xi.dim() - 1)), polish_res.xi, xi)
-            f_k = torch.where(better, polish_res.cost, f_k)
-        p_reached = problem.achieved(xi)
-    return AdaptResult(xi, p_reached, f_k, iters, reason, eta_hist, cost_hist, clipped, damped,
-                       polish_res, time.perf_counter() - t0)
+        _stop_reached(st, run, p_target, tol)
+        polish_res = _polish(st, problem, p_target, polish, hessian) if polish else None
+        p_reached = problem.achieved(st.xi)
+    return AdaptResult(st.xi, p_reached, st.f, st.iters, st.reason, st.eta_hist, st.cost_hist, st.clipped,
+                       st.damped, polish_res, time.perf_counter() - t0)
+
+
+@dataclass
+class _State:
+    """Algorithm 1's state, per problem of the whole batch: xi (B, T, d), p (B, m) achieved,
+    f (B,) = f(xi, p_target), histories, counters, stop reasons."""
+
+    xi: torch.Tensor
+    p: torch.Tensor
+    f: torch.Tensor
+    eta_hist: torch.Tensor
+    cost_hist: torch.Tensor
+    iters: torch.Tensor
+    damped: torch.Tensor
+    clipped: torch.Tensor
+    reason: list
+
+
+def _start(problem, xi_prior, p_prior, p_target, lo, hi, max_iters):
+    """The priors clipped into the bounds and scored on the perturbed problem; returns the state
+    and the problems that run (those with a finite cost)."""
+    b, dev, dt = xi_prior.shape[0], xi_prior.device, xi_prior.dtype
+    xi = clip(xi_prior, lo, hi)
+    f = problem.cost(xi, p_target)
+    st = _State(xi, p_prior.clone(), f,
+                torch.full((b, max_iters), float("nan"), dtype=dt, device=dev),
+                torch.full((b, max_iters + 1), float("nan"), dtype=dt, device=dev),
+                torch.zeros(b, dtype=torch.long, device=dev), torch.zeros(b, dtype=torch.bool, device=dev),
+                (xi != xi_prior).flatten(1).any(1), ["max_iters"] * b)
+    st.cost_hist[:, 0] = f
+    run = torch.arange(b, device=dev)
+    bad = ~torch.isfinite(f)
+    for i in run[bad].tolist():
+        st.reason[i] = "nonfinite"
+    return st, run[~bad]
+
+
+def _stop_reached(st: _State, run, p_target, tol):
+    """Mark the running problems whose achieved parameter is within ``tol`` of the target as
+    ``reached``; returns the others."""
+    if run.numel() == 0:
+        return run
+    reached = (p_target[run] - st.p[run]).abs().amax(1) <= tol
+    for i in run[reached].tolist():
+        st.reason[i] = "reached"
+    return run[~reached]
+
+
+def _step(st: _State, problem, run, it, p_target, lo, hi, eta, select, bounds, hessian, linear_solver):
+    """One iteration of Algorithm 1 for the problems ``run``: direction, line search, forward
+    roll. Returns the problems that took a step (the others have their stop reason)."""
+    prob = take(problem, run)
+    x = st.xi[run]
+    delta, damping, singular = implicit.direction(prob, x, st.p[run], p_target[run] - st.p[run], bounds,
+                                                  hessian, linear_solver=linear_solver)
+    st.damped[run] |= damping > 0
+    delta = delta.reshape(x.shape)
+    new, f_new, e_new, ok = _line_search(prob, x, delta, lo, hi, eta, st.f[run], p_target[run], select)
+    nonfinite = ~torch.isfinite(delta.flatten(1)).all(1) & ~singular
+    ok &= ~nonfinite & ~singular
+    for i in run[nonfinite].tolist():
+        st.reason[i] = "nonfinite"
+    for i in run[singular].tolist():
+        st.reason[i] = "singular"
+    for i in run[~ok & ~nonfinite & ~singular].tolist():
+        st.reason[i] = "no_decrease"
+    acc = run[ok]
+    if acc.numel():
+        st.xi[acc] = new[ok]
+        st.f[acc] = f_new[ok]
+        st.eta_hist[acc, it] = e_new[ok]
+        st.cost_hist[acc, it + 1] = st.f[acc]
+        st.iters[acc] += 1
+        st.p[acc] = take(problem, acc).achieved(new[ok])
+    return acc
+
+
+def _polish(st: _State, problem, p_target, polish, hessian):
+    """Newton steps of :func:`solve` from the adapted trajectories (``polish`` steps at most, or
+    until convergence); a problem keeps the lower of the two costs."""
+    cap = POLISH_CAP if polish == "converge" else polish
+    res = solve(problem, p_target, st.xi, max_iters=cap, hessian=hessian)
+    better = res.cost <= st.f
+    st.xi = torch.where(better.reshape(-1, *[1] * (st.xi.dim() - 1)), res.xi, st.xi)
+    st.f = torch.where(better, res.cost, st.f)
+    return res
