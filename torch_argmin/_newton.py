@@ -190,6 +190,47 @@ def _line_search(problem, x, p, f, g, d, lo, hi, method, longer, predicted):
     return ok, full, x1[acc], f1[acc], g1[acc], h1.take(acc)
 
 
+def _convergence(x, f, g, h, f_prev, lo, hi, tol, eps):
+    """The convergence test of every running problem: projected gradient ``pg (R,)``, median
+    curvature ``(R,)``, round-off floor of ``pg`` ``(R,)``, non-finite ``bad (R,)`` and ``done (R,)``.
+
+    A problem whose last step no longer lowered the cost beyond round-off, with a projected
+    gradient within 10x the round-off floor ``eps * curvature * (1 + max |x|)``, has converged as
+    far as its dtype allows (float32 on weights up to 1e4); the median curvature, because a
+    near-singular orientation can make single entries huge."""
+    pg = _flat(D.projected_gradient(x, g, lo, hi)).abs().amax(1)
+    curvature = h.diagonal().abs().median(1).values
+    floor = eps * curvature * (1.0 + _flat(x).abs().amax(1))
+    bad = ~(torch.isfinite(f) & torch.isfinite(_flat(g)).all(1))
+    stalled = (f_prev - f) <= 10 * eps * (1.0 + f.abs())
+    done = ((pg <= tol) | (stalled & (pg <= 10 * floor))) & ~bad
+    return pg, curvature, floor, bad, done
+
+
+def _next_damping(lam_used, ok, full, f, f_new, predicted, curvature, length, x):
+    """Levenberg-Marquardt control of the damping: the next step's least damping ``(R,)`` and
+    which rejected steps are retried ``(R,)``.
+
+    Relaxed after a full step the quadratic model predicted well (to a third, as IPOPT's inertia
+    correction does: where H is still indefinite that is usually enough, and where it is not the
+    factorisation raises it), raised after a poor or shortened one; a positive definite,
+    undamped step that the line search shortened stays undamped (in a long flat valley those
+    steps make the most progress). A rejected step is retried with 100x the damping (a shorter,
+    more gradient-like step) unless it was already negligible or the damping is exhausted."""
+    scale = 1.0 + curvature
+    grow = torch.minimum(torch.maximum(4.0 * lam_used, 1e-5 * scale), 1e3 * scale)
+    ratio = torch.zeros_like(f)
+    ratio[torch.nonzero(ok).flatten()] = (f[ok] - f_new) / predicted[ok].clamp(min=1e-300)
+    lam = torch.where(full & (ratio > 0.75), lam_used / 3.0,
+                      torch.where(full & (ratio > 0.25), 0.5 * lam_used,
+                                  torch.where(ok & ~full & (lam_used == 0), lam_used, grow)))
+    lam = torch.where(lam < 1e-8 * scale, torch.zeros_like(lam), lam)
+    negligible = length <= 1e-12 * (1.0 + _flat(x).abs().amax(1))
+    retry = ~ok & ~negligible & (lam_used < _MAX_DAMPING * scale)
+    lam = torch.where(ok, lam, torch.maximum(100.0 * lam_used, 1e-3 * scale))
+    return lam, retry
+
+
 def newton(problem, p, xi, lo, hi, tol: float, max_iters: int, method: str = "auto") -> NewtonOutput:
     """Minimise every problem of the batch from ``xi (B, *S)`` (inside ``[lo, hi]``)."""
     b = xi.shape[0]
@@ -212,16 +253,7 @@ def newton(problem, p, xi, lo, hi, tol: float, max_iters: int, method: str = "au
     for it in range(max_iters + 1):
         f_all[run], g_all[run], xi[run] = f, g, x
         # -- convergence test -------------------------------------------------------------------
-        pg = _flat(D.projected_gradient(x, g, lo, hi)).abs().amax(1)
-        # round-off floor of the projected gradient: a problem whose last step no longer lowered
-        # the cost beyond round-off, with a projected gradient within 10x that floor, has
-        # converged as far as its dtype allows (float32 on weights up to 1e4)
-        # (the median curvature: a near-singular orientation can make single entries huge)
-        curvature = h.diagonal().abs().median(1).values
-        floor = eps * curvature * (1.0 + _flat(x).abs().amax(1))
-        bad = ~(torch.isfinite(f) & torch.isfinite(_flat(g)).all(1))
-        stalled = (f_prev - f) <= 10 * eps * (1.0 + f.abs())
-        done = ((pg <= tol) | (stalled & (pg <= 10 * floor))) & ~bad
+        pg, curvature, floor, bad, done = _convergence(x, f, g, h, f_prev, lo, hi, tol, eps)
         for i in run[bad].tolist():
             status[i] = "nonfinite"
         for i in run[done].tolist():
@@ -250,26 +282,8 @@ def newton(problem, p, xi, lo, hi, tol: float, max_iters: int, method: str = "au
         # -- line search -------------------------------------------------------------------------------
         ok, full, x_new, f_new, g_new, h_new = _line_search(prob, x, pr, f, g, step, lo, hi, method,
                                                             longer=lam_used > 0, predicted=predicted)
-        # Levenberg-Marquardt control of the damping: relax it after a step that the quadratic
-        # model predicted well, raise it after a poor or shortened one
-        scale = 1.0 + curvature
-        grow = torch.minimum(torch.maximum(4.0 * lam_used, 1e-5 * scale), 1e3 * scale)
-        ratio = torch.zeros_like(f)
-        ratio[torch.nonzero(ok).flatten()] = (f[ok] - f_new) / predicted[ok].clamp(min=1e-300)
-        # (a positive definite, undamped step that the line search shortened stays undamped: in
-        # a long flat valley those steps make the most progress)
-        # (after a step the model predicted well the next one starts from a third of its
-        # damping, as IPOPT's inertia correction does: where H is still indefinite that is
-        # usually enough, and where it is not the factorisation raises it)
-        lam = torch.where(full & (ratio > 0.75), lam_used / 3.0,
-                          torch.where(full & (ratio > 0.25), 0.5 * lam_used,
-                                      torch.where(ok & ~full & (lam_used == 0), lam_used, grow)))
-        lam = torch.where(lam < 1e-8 * scale, torch.zeros_like(lam), lam)
-        # a rejected step is retried with far more damping (a shorter, more gradient-like step)
-        # unless it was already negligible or the damping is exhausted
-        negligible = length <= 1e-12 * (1.0 + _flat(x).abs().amax(1))
-        retry = ~ok & ~negligible & (lam_used < _MAX_DAMPING * scale)
-        lam = torch.where(ok, lam, torch.maximum(100.0 * lam_used, 1e-3 * scale))
+        # -- the next step's damping ---------------------------------------------------------------
+        lam, retry = _next_damping(lam_used, ok, full, f, f_new, predicted, curvature, length, x)
         for j in torch.nonzero(~ok & ~retry).flatten().tolist():
             status[int(run[j])] = "converged" if float(pg[j]) <= 10 * float(floor[j]) else "line_search_failed"
         acc = torch.nonzero(ok).flatten()
