@@ -15,13 +15,13 @@ import torch
 
 from .. import _checks
 from .._problem import clip
-from .terms import BANDS, JointAnchor, Orientation, Position, Smoothness, degrees
+from .terms import BAND_WIDTH, JointAnchor, Orientation, Position, Smoothness, radians_from_degrees
 
 # The authors' published settings (docs/design.md, section 4).
 PAPER_T = 50
 PAPER_SMOOTHNESS = dict(rho_v=100.0, rho_a=1000.0, rho_j=10000.0)
-PAPER_ROLL = degrees(-87.2)
-PAPER_PITCH = degrees(-41.0)
+PAPER_ROLL = radians_from_degrees(-87.2)
+PAPER_PITCH = radians_from_degrees(-41.0)
 # The authors' joint bounds for the Franka Panda, degrees (the URDF's limits differ a little).
 PAPER_PANDA_LOWER_DEG = (-165.0, -100.0, -165.0, -165.0, -165.0, -1.0, -165.0)
 PAPER_PANDA_UPPER_DEG = (165.0, 101.0, 165.0, 1.0, 165.0, 214.0, 165.0)
@@ -454,4 +454,4 @@ class FinalPosition(TrajectoryProblem):
         return self.robot.fk(xi[:, -1]).position
 
 
-__all__ = ["TrajectoryProblem", "PoseDerivatives", "FinalConfiguration", "ViaPoint", "FinalPosition", "BANDS"]
+__all__ = ["TrajectoryProblem", "PoseDerivatives", "FinalConfiguration", "ViaPoint", "FinalPosition", "BAND_WIDTH"]

@@ -15,7 +15,7 @@ import torch
 
 from ..orientation import roll_pitch
 
-BANDS = 4  # third differences couple four consecutive way-points
+BAND_WIDTH = 4  # diagonals of the joint terms' band: third differences couple four way-points
 
 
 def _diff(xi: torch.Tensor, order: int) -> torch.Tensor:
@@ -41,8 +41,8 @@ def _difference_gram(T: int, order: int) -> torch.Tensor:
 
 def _lower_band(q: torch.Tensor) -> torch.Tensor:
     T = q.shape[0]
-    band = torch.zeros(T, BANDS, dtype=q.dtype)
-    for k in range(BANDS):
+    band = torch.zeros(T, BAND_WIDTH, dtype=q.dtype)
+    for k in range(BAND_WIDTH):
         band[k:, k] = torch.diagonal(q, -k)
     return band
 
@@ -95,7 +95,7 @@ class JointAnchor:
         return self.rho * r.square().sum(-1), 2.0 * self.rho * r
 
     def band(self, T: int) -> torch.Tensor:
-        band = torch.zeros(T, BANDS, dtype=torch.float64)
+        band = torch.zeros(T, BAND_WIDTH, dtype=torch.float64)
         band[self.waypoint % T, 0] = 2.0 * float(self.rho.detach())
         return band
 
@@ -192,5 +192,5 @@ class Position:
         return self.rho * r.square().sum(-1), 2.0 * self.rho * r, 2.0 * self.rho
 
 
-def degrees(x: float) -> float:
+def radians_from_degrees(x: float) -> float:
     return x * math.pi / 180.0
