@@ -7,21 +7,29 @@ import torch
 
 import robots
 
+from . import _cli
 from ._timing import median_time, table
 
 
+def parser() -> argparse.ArgumentParser:
+    """The command line of ``python -m experiments bench-fk``."""
+    ap = argparse.ArgumentParser(prog="python -m experiments bench-fk", description=__doc__)
+    ap.add_argument("--robot", default="panda", choices=robots.available(), help="robot to time (default panda)")
+    ap.add_argument("--sizes", type=_cli.int_list(1), default=[50, 9000, 180000],
+                    help="comma-separated batch sizes, each >= 1 (default 50,9000,180000)")
+    ap.add_argument("--repeats", type=_cli.positive_int, default=5,
+                    help="timed calls per measurement (the median is reported), >= 1 (default 5)")
+    return ap
+
+
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m experiments bench-fk")
-    ap.add_argument("--robot", default="panda", choices=robots.available())
-    ap.add_argument("--sizes", default="50,9000,180000")
-    ap.add_argument("--repeats", type=int, default=5)
-    args = ap.parse_args(argv)
+    args = parser().parse_args(argv)
     torch.manual_seed(0)
     rows = []
     for dtype in (torch.float64, torch.float32):
         robot = robots.load(args.robot, dtype=dtype)
         robot.pk_chain  # build outside the timings
-        for n in (int(s) for s in args.sizes.split(",")):
+        for n in args.sizes:
             q = robot.lower + (robot.upper - robot.lower) * torch.rand(n, robot.dof, dtype=dtype)
             t_pk = median_time(lambda: robot.fk(q, backend="pk"), args.repeats)
             t_fast = median_time(lambda: robot.fk(q), args.repeats)

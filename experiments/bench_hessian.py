@@ -9,16 +9,24 @@ import torch
 import robots
 from torch_argmin import derivatives
 
+from . import _cli
 from ._problems import BENCHMARKS, make_problem
 from ._timing import median_time, table
 
 
+def parser() -> argparse.ArgumentParser:
+    """The command line of ``python -m experiments bench-hessian``."""
+    ap = argparse.ArgumentParser(prog="python -m experiments bench-hessian", description=__doc__)
+    ap.add_argument("--batch", type=_cli.positive_int, default=180, help="problems per benchmark, >= 1 (default 180)")
+    ap.add_argument("--dense-chunk", type=_cli.positive_int, default=12,
+                    help="problems per dense Hessian call, >= 1 (default 12)")
+    ap.add_argument("--repeats", type=_cli.positive_int, default=3,
+                    help="timed calls of the structured path (the median is reported), >= 1 (default 3)")
+    return ap
+
+
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m experiments bench-hessian")
-    ap.add_argument("--batch", type=int, default=180)
-    ap.add_argument("--dense-chunk", type=int, default=12, help="problems per dense Hessian call")
-    ap.add_argument("--repeats", type=int, default=3)
-    args = ap.parse_args(argv)
+    args = parser().parse_args(argv)
     robot = robots.load("panda")
     rows = []
     for name in BENCHMARKS:

@@ -18,14 +18,17 @@ import torch
 import robots
 import torch_argmin as ta
 
-from . import datasets
+from . import _cli, datasets
+from ._files import FileError
 from ._timing import table
 
 
 def band_batch(bench: str, band: str, robot, n: int, seed: int = 0, folder="results/bench"):
-    """A saved data set of ``n`` perturbations in ``band`` over 6 priors: problem, xi_prior, p_prior, p_target."""
+    """A saved data set of ``n`` perturbations in ``band`` over 6 priors: problem, xi_prior, p_prior, p_target.
+
+    The file is only a cache: one that cannot be read is drawn again, with a warning naming it."""
     ds = datasets.load_or_generate(Path(folder) / f"{bench}-{band}-{n}-s{seed}.npz", bench, robot, seed, 6, n,
-                                   (band,), 50, "paper", progress=print)
+                                   (band,), 50, "paper", progress=print, cache=True)
     return ds.inputs(band, robot)
 
 
@@ -52,8 +55,12 @@ def run(data: Path, bands, slsqp: int, limit: int | None = None) -> tuple[list, 
     robot = robots.load("panda")
     rows, ratio_rows = [], []
     for bench in datasets.BENCHMARKS:
-        ds = datasets.load(Path(data) / f"{bench}.npz")
+        path = Path(data) / f"{bench}.npz"
+        ds = datasets.load(path)
         for band in bands:
+            if band not in ds.bands:
+                raise FileError(f"{path}: has no {band!r} band (it has {sorted(ds.bands)}); choose --bands "
+                                "among those, or add the band with `python -m experiments reproduce`")
             prob, xi_prior, _, p_target = ds.inputs(band, robot)
             if limit:
                 idx = torch.arange(min(limit, xi_prior.shape[0]))
@@ -90,18 +97,30 @@ def run(data: Path, bands, slsqp: int, limit: int | None = None) -> tuple[list, 
     return rows, ratio_rows
 
 
-def main(argv=None) -> int:
+def parser() -> argparse.ArgumentParser:
+    """The command line of ``python -m experiments bench-solve``."""
     ap = argparse.ArgumentParser(prog="python -m experiments bench-solve",
                                  description="Warm re-solves: IPOPT vs Newton (B=1 and batched) vs SLSQP.")
-    ap.add_argument("--data", type=Path, default=Path("results/full/data"),
-                    help="folder with the reproduction's data sets (<benchmark>.npz)")
+    ap.add_argument("--data", type=_cli.path, default=Path("results/full/data"),
+                    help="folder with the reproduction's data sets, one <benchmark>.npz per benchmark "
+                         "(default results/full/data)")
     ap.add_argument("--bands", nargs="+", default=["medium", "xlarge"], choices=list(datasets.BANDS),
-                    help="bands to re-solve")
-    ap.add_argument("--slsqp", type=int, default=2, help="SLSQP re-solves per band (one problem each)")
-    ap.add_argument("--limit", type=int, default=None, help="use only the first N perturbations of a band")
+                    help="bands to re-solve (default: medium xlarge)")
+    ap.add_argument("--slsqp", type=_cli.nonnegative_int, default=2,
+                    help="SLSQP re-solves per band (one problem each), >= 0 (default 2)")
+    ap.add_argument("--limit", type=_cli.positive_int, default=None,
+                    help="use only the first N perturbations of a band, >= 1 (default: all)")
+    return ap
+
+
+def main(argv=None) -> int:
+    ap = parser()
     args = ap.parse_args(argv)
-    if args.slsqp < 0 or (args.limit is not None and args.limit < 1):
-        ap.error("--slsqp must be >= 0 and --limit >= 1")
+    args.bands = list(dict.fromkeys(args.bands))  # a band given twice is re-solved once
+    missing = [f"{b}.npz" for b in datasets.BENCHMARKS if not (args.data / f"{b}.npz").is_file()]
+    if missing:
+        ap.error(f"--data: {args.data} lacks {missing}; expected a folder with the data sets of a reproduction "
+                 "(`python -m experiments reproduce --out DIR` writes them to DIR/data)")
     rows, ratios = run(args.data, args.bands, args.slsqp, args.limit)
     print(f"Warm re-solves from the prior, Panda, T=50, float64, {torch.get_num_threads()} torch thread(s). "
           "IPOPT: its own call time, median over the band; Newton B=1: median over the band; batched: one call "

@@ -18,7 +18,8 @@ import torch
 
 import robots
 
-from . import datasets
+from . import _cli, datasets
+from ._files import atomic_write
 from ._timing import table
 
 
@@ -66,21 +67,29 @@ def markdown(all_stats: dict) -> str:
     return "\n".join(lines) + "\n"
 
 
-def main(argv=None) -> int:
+def parser() -> argparse.ArgumentParser:
+    """The command line of ``python -m experiments dataset-stats``."""
     ap = argparse.ArgumentParser(prog="python -m experiments dataset-stats", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--out", type=Path, default=Path("results/full"),
-                    help="a reproduction's output folder (its data sets are in OUT/data)")
+    ap.add_argument("--out", type=_cli.path, default=Path("results/full"),
+                    help="a reproduction's output folder: its data sets are read from OUT/data, the "
+                         "statistics written to OUT (default results/full)")
+    return ap
+
+
+def main(argv=None) -> int:
+    ap = parser()
     args = ap.parse_args(argv)
+    _cli.check_output_folder(ap, args.out, "--out")
     files = [args.out / "data" / f"{b}.npz" for b in datasets.BENCHMARKS]
-    found = [f for f in files if f.exists()]
+    found = [f for f in files if f.is_file()]
     if not found:
         ap.error(f"--out: no data sets in {args.out / 'data'} (run `python -m experiments reproduce` first)")
     robot = robots.load("panda")
     all_stats = {f.stem: stats(datasets.load(f), robot) for f in found}
     text = markdown(all_stats)
     print(text)
-    (args.out / "dataset_stats.md").write_text(text)
-    (args.out / "dataset_stats.json").write_text(json.dumps(all_stats, indent=1))
+    atomic_write(args.out / "dataset_stats.md", lambda fh: fh.write(text.encode()))
+    atomic_write(args.out / "dataset_stats.json", lambda fh: fh.write(json.dumps(all_stats, indent=1).encode()))
     print(f"written: {args.out / 'dataset_stats.md'}, {args.out / 'dataset_stats.json'}")
     return 0

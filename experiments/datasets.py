@@ -23,8 +23,6 @@ from __future__ import annotations
 
 import hashlib
 import json
-import os
-import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -35,6 +33,7 @@ from torch_argmin import solve
 from torch_argmin.trajectory import FinalConfiguration, FinalPosition, ViaPoint
 
 from . import ik
+from ._files import FileError, UnreadableFile, atomic_write, fault_point, read_npz, warn
 
 FORMAT_VERSION = 2  # 2: planner-like tasks (continuation IK, prior filters)
 BENCHMARKS = ("final-configuration", "via-point", "final-position")
@@ -71,13 +70,25 @@ class Dataset:
     direction: str = "random"  # how (B), (C) targets move: "random" or "authors"
 
     def key(self) -> str:
-        """A digest of the content: results computed on other data are never mixed in."""
-        h = hashlib.sha256()
-        for a in (self.xi_prior, self.p_prior, *self.context.values()):
-            h.update(np.ascontiguousarray(a).tobytes())
-        for name in sorted(self.bands):
+        """A digest of the priors and their problems (what every band shares): bands added to the
+        data set later leave it unchanged. With :meth:`band_key`, results computed on other data
+        are never mixed in."""
+        h = hashlib.sha256(f"{self.benchmark}|T={self.T}|bounds={self.bounds}".encode())
+        for name in sorted(self.context):
             h.update(name.encode())
-            h.update(np.ascontiguousarray(self.bands[name]["p_target"]).tobytes())
+            h.update(np.ascontiguousarray(self.context[name]).tobytes())
+        for a in (self.xi_prior, self.p_prior):
+            h.update(np.ascontiguousarray(a).tobytes())
+        return h.hexdigest()[:16]
+
+    def band_key(self, band: str) -> str:
+        """A digest of one band's perturbations on these priors: what a result of the band (a run
+        file, an SLSQP sample) was computed from. Other bands, added or not, leave it unchanged."""
+        if band not in self.bands:
+            raise KeyError(f"band: expected one of the data set's bands {sorted(self.bands)}, got {band!r}")
+        h = hashlib.sha256(f"{self.key()}|{band}".encode())
+        for name in ("prior", "p_target"):
+            h.update(np.ascontiguousarray(self.bands[band][name]).tobytes())
         return h.hexdigest()[:16]
 
     def inputs(self, band: str, robot):
@@ -314,7 +325,7 @@ def _configuration_targets(robot, q_start, q_goal, prior, length, gen, lo, hi, b
 
 
 def save(ds: Dataset, path: Path) -> None:
-    """Write ``ds`` as a versioned ``.npz`` atomically."""
+    """Write ``ds`` as a versioned ``.npz`` atomically (fsynced, the mode of a new file)."""
     arrays = {"format_version": np.array(FORMAT_VERSION), "seed": np.array(ds.seed), "T": np.array(ds.T),
               "benchmark": np.array(ds.benchmark), "bounds": np.array(ds.bounds),
               "xi_prior": ds.xi_prior, "p_prior": ds.p_prior, "q_start": ds.q_start, "q_goal": ds.q_goal,
@@ -325,39 +336,64 @@ def save(ds: Dataset, path: Path) -> None:
     for band, d in ds.bands.items():
         for k, v in d.items():
             arrays[f"band/{band}/{k}"] = v
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".npz.tmp")
-    with os.fdopen(fd, "wb") as fh:
-        np.savez(fh, **arrays)
-    os.replace(tmp, path)
+    fault_point("dataset")
+    atomic_write(Path(path), lambda fh: np.savez(fh, **arrays))
+
+
+_FIELDS = ("seed", "T", "benchmark", "bounds", "xi_prior", "p_prior", "q_start", "q_goal", "bands", "direction")
+_BAND_FIELDS = ("prior", "p_target", "displacement")
+_REGENERATE = "delete it to regenerate it (or choose another --out)"
 
 
 def load(path: Path) -> Dataset:
-    with np.load(path, allow_pickle=False) as z:
-        version = int(z["format_version"])
-        if version != FORMAT_VERSION:
-            raise ValueError(f"{path}: data set format version {version}, expected {FORMAT_VERSION}: it was "
-                             "made by an older task generator; delete it (or choose another --out) to "
-                             "regenerate it")
+    """The data set saved at ``path``; a file that is not one (truncated, foreign, of another
+    format version) raises a :class:`~experiments._files.FileError` naming it."""
+    z = read_npz(path, ("format_version",), advice=_REGENERATE)
+    version = int(z["format_version"])
+    if version != FORMAT_VERSION:
+        raise FileError(f"{path}: data set format version {version}, expected {FORMAT_VERSION}: it was "
+                        f"made by an older task generator; {_REGENERATE}")
+    try:
         bands = json.loads(str(z["bands"]))
-        ctx = {k.split("/", 1)[1]: z[k] for k in z.files if k.startswith("context/")}
-        out_bands = {b: {k: z[f"band/{b}/{k}"] for k in ("prior", "p_target", "displacement")} for b in bands}
-        rejected = json.loads(str(z["rejected"])) if "rejected" in z.files else {}
-        return Dataset(str(z["benchmark"]), int(z["seed"]), int(z["T"]), str(z["bounds"]), z["xi_prior"],
-                       z["p_prior"], z["q_start"], z["q_goal"], ctx, out_bands, rejected, str(z["direction"]))
+    except (KeyError, ValueError):
+        bands = None
+    missing = [k for k in _FIELDS if k not in z]
+    if isinstance(bands, list):
+        missing += [f"band/{b}/{k}" for b in bands for k in _BAND_FIELDS if f"band/{b}/{k}" not in z]
+    if missing or not isinstance(bands, list):
+        raise UnreadableFile(path, f"not a data set of this version (missing or unreadable: "
+                                   f"{missing or ['bands']})", _REGENERATE)
+    ctx = {k.split("/", 1)[1]: z[k] for k in z if k.startswith("context/")}
+    out_bands = {b: {k: z[f"band/{b}/{k}"] for k in _BAND_FIELDS} for b in bands}
+    rejected = json.loads(str(z["rejected"])) if "rejected" in z else {}
+    return Dataset(str(z["benchmark"]), int(z["seed"]), int(z["T"]), str(z["bounds"]), z["xi_prior"],
+                   z["p_prior"], z["q_start"], z["q_goal"], ctx, out_bands, rejected, str(z["direction"]))
+
+
+def _load_cache(path: Path):
+    """The data set at ``path``, or None (with a warning naming the file) when it cannot be read
+    or is of another format version."""
+    try:
+        return load(path)
+    except UnreadableFile as err:
+        warn(f"{err.path}: {err.reason}; it is only a cache: drawing it again")
+    except FileError as err:
+        warn(f"{err}; it is only a cache: drawing it again")
+    return None
 
 
 def load_or_generate(path: Path, benchmark, robot, seed, priors, per_band, bands, T, bounds,
-                     progress=None, direction: str = "random") -> Dataset:
+                     progress=None, direction: str = "random", cache: bool = False) -> Dataset:
     """Reuse the saved data set when it has this version, seed and size; else refuse to mix.
 
     A file that exists but was made with other settings raises, naming the difference: delete it
-    or choose another output folder.
+    or choose another output folder. A file that cannot be read (truncated, foreign) raises too,
+    naming it, unless ``cache`` (a benchmark's private copy): then it is drawn again, with a
+    warning.
     """
     path = Path(path)
-    if path.exists():
-        ds = load(path)
+    ds = (_load_cache(path) if cache else load(path)) if path.exists() else None
+    if ds is not None:
         want = dict(benchmark=benchmark, seed=seed, T=T, bounds=bounds, priors=priors, direction=direction)
         got = dict(benchmark=ds.benchmark, seed=ds.seed, T=ds.T, bounds=ds.bounds, priors=ds.xi_prior.shape[0],
                    direction=ds.direction)
@@ -366,8 +402,8 @@ def load_or_generate(path: Path, benchmark, robot, seed, priors, per_band, bands
         if want != got or wrong:
             diff = {k: (got[k], want[k]) for k in want if got[k] != want[k]}
             diff.update({f"per_band[{b}]": (n, per_band) for b, n in wrong.items()})
-            raise ValueError(f"{path} holds a data set made with other settings (saved, asked): {diff}. "
-                             "Use another --out folder or delete the file.")
+            raise FileError(f"{path} holds a data set made with other settings (saved, asked): {diff}. "
+                            "Use another --out folder or delete the file.")
         missing = [b for b in bands if b not in ds.bands]
         if not missing:
             return ds
@@ -375,12 +411,11 @@ def load_or_generate(path: Path, benchmark, robot, seed, priors, per_band, bands
         # order (a seed gives the same draws), and use it only if the saved bands come out equal.
         union = tuple(b for b in BANDS if b in ds.bands or b in bands)
         full = generate(benchmark, robot, seed, priors, per_band, union, T, bounds, progress, direction)
-        same = np.array_equal(full.xi_prior, ds.xi_prior) and all(
-            np.array_equal(full.bands[b]["p_target"], ds.bands[b]["p_target"]) for b in ds.bands)
+        same = all(full.band_key(b) == ds.band_key(b) for b in ds.bands)
         if not same:
-            raise ValueError(f"{path} holds bands {sorted(ds.bands)}; adding {missing} with seed {seed} would "
-                             "not reproduce the saved ones (they were drawn in another band order). "
-                             "Use another --out folder.")
+            raise FileError(f"{path} holds bands {sorted(ds.bands)}; adding {missing} with seed {seed} would "
+                            "not reproduce the saved ones (they were drawn in another band order). "
+                            "Use another --out folder.")
         save(full, path)
         return full
     ds = generate(benchmark, robot, seed, priors, per_band, bands, T, bounds, progress, direction)

@@ -8,12 +8,20 @@ import torch
 
 import robots
 
+from . import _cli
+
+
+def parser() -> argparse.ArgumentParser:
+    """The command line of ``python -m experiments demo``."""
+    ap = argparse.ArgumentParser(prog="python -m experiments demo", description=__doc__)
+    ap.add_argument("--robot", default="panda", choices=robots.available(), help="robot to load (default panda)")
+    ap.add_argument("--batch", type=_cli.positive_int, default=9000,
+                    help="configurations in the FK batch, >= 1 (default 9000)")
+    return ap
+
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m experiments demo")
-    ap.add_argument("--robot", default="panda", choices=robots.available())
-    ap.add_argument("--batch", type=int, default=9000)
-    args = ap.parse_args(argv)
+    args = parser().parse_args(argv)
     t0 = time.perf_counter()
     robot = robots.load(args.robot)
     t_load = time.perf_counter() - t0
@@ -25,6 +33,6 @@ def main(argv=None) -> int:
     pose = robot.fk(q)
     t_fk = time.perf_counter() - t0
     print(f"FK of {args.batch} configurations: {t_fk * 1e3:.1f} ms")
-    for i in range(3):
+    for i in range(min(3, args.batch)):
         print(f"  q={[round(v, 3) for v in q[i].tolist()]} -> x={[round(v, 4) for v in pose.position[i].tolist()]}")
     return 0

@@ -18,6 +18,7 @@ from torch import nn
 import robots
 import torch_argmin as ta
 
+from . import _cli
 from .ik import orient
 
 
@@ -98,14 +99,25 @@ def train(T: int = 50, mid: int = 25, probe: int = 40, batch: int = 16, steps: i
     return LearnResult(losses, losses[0], min(losses[-5:]), time.perf_counter() - t0)
 
 
-def main(argv=None) -> int:
+def parser() -> argparse.ArgumentParser:
+    """The command line of ``python -m experiments learn``."""
     ap = argparse.ArgumentParser(prog="python -m experiments learn", description=__doc__)
-    ap.add_argument("--T", type=int, default=50)
-    ap.add_argument("--mid", type=int, default=25)
-    ap.add_argument("--probe", type=int, default=40)
-    ap.add_argument("--batch", type=int, default=16)
-    ap.add_argument("--steps", type=int, default=150)
+    ap.add_argument("--T", type=_cli.int_range(4), default=50, help="way-points per trajectory, >= 4 (default 50)")
+    ap.add_argument("--mid", type=_cli.nonnegative_int, default=25,
+                    help="way-point of the via term, in [0, T) (default 25)")
+    ap.add_argument("--probe", type=_cli.nonnegative_int, default=40,
+                    help="way-point whose end effector the loss measures, in [0, T) (default 40)")
+    ap.add_argument("--batch", type=_cli.positive_int, default=16, help="tasks per training step, >= 1 (default 16)")
+    ap.add_argument("--steps", type=_cli.positive_int, default=150, help="training steps, >= 1 (default 150)")
+    return ap
+
+
+def main(argv=None) -> int:
+    ap = parser()
     args = ap.parse_args(argv)
+    for flag, value in (("--mid", args.mid), ("--probe", args.probe)):
+        if value >= args.T:
+            ap.error(f"{flag}: expected a way-point index in [0, {args.T}) (--T {args.T}), got {value}")
     r = train(args.T, args.mid, args.probe, args.batch, args.steps)
     print(f"loss {r.first:.3e} -> {r.last:.3e} m^2: fell {r.drop:.0f}x in {len(r.losses)} steps, {r.seconds:.0f} s")
     return 0 if r.drop >= 10 else 1

@@ -10,7 +10,8 @@ import numpy as np
 import torch
 
 from . import datasets, metrics
-from .reproduce import METHODS, PAPER, _atomic_write, _load_run, _read_jsonl
+from ._files import atomic_write, fault_point
+from .reproduce import METHODS, PAPER, _load_run, _read_jsonl
 
 REFERENCE = "newton"
 FIG_METHODS = ("alg1-paper", "alg1-active-polish1")
@@ -24,8 +25,10 @@ def _collect(out: Path, robot, benchmarks, bands):
         if not dpath.exists():
             continue
         ds = datasets.load(dpath)
-        key = ds.key()
         for band in bands:
+            if band not in ds.bands:
+                continue
+            key = ds.band_key(band)  # run files and SLSQP samples are keyed per band
             run = _load_run(out / "runs" / f"{bench}-{band}.npz", key)
             if run is None:
                 continue
@@ -257,9 +260,10 @@ def build(out: Path, robot, benchmarks, bands, figures: bool = True) -> list:
     summary["settings"] = settings
     md = markdown(summary, settings)
     paths = [out / "summary.md", out / "summary.json", out / "per_perturbation.csv"]
-    _atomic_write(paths[0], lambda fh: fh.write(md.encode()))
-    _atomic_write(paths[1], lambda fh: fh.write(json.dumps(summary, indent=1).encode()))
-    _atomic_write(paths[2], lambda fh: fh.write(per_perturbation_csv(found).encode()))
+    atomic_write(paths[0], lambda fh: fh.write(md.encode()))
+    fault_point("report")
+    atomic_write(paths[1], lambda fh: fh.write(json.dumps(summary, indent=1).encode()))
+    atomic_write(paths[2], lambda fh: fh.write(per_perturbation_csv(found).encode()))
     if figures and found:
         from . import figures as figs
 

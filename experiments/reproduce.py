@@ -1,9 +1,10 @@
 """``python -m experiments reproduce``: the paper's three benchmarks end to end (docs/design.md, section 4).
 
 Data sets are generated from a seed and saved; every (benchmark, band) batch is run once and its
-results written atomically, so a rerun after a kill continues where it stopped. SLSQP samples are
-appended one line at a time. The summary, the per-perturbation CSV and the figures are rebuilt
-from what is on disk at the end of every run.
+results written atomically, so a rerun after a kill continues where it stopped. Results are keyed
+by their band's data, so a band added to a folder later leaves the finished bands valid. SLSQP
+samples are appended one line at a time (a sample written twice counts once). The summary, the
+per-perturbation CSV and the figures are rebuilt from what is on disk at the end of every run.
 """
 from __future__ import annotations
 
@@ -11,7 +12,6 @@ import argparse
 import json
 import os
 import sys
-import tempfile
 import time
 from pathlib import Path
 
@@ -22,7 +22,8 @@ from tqdm import tqdm
 import robots
 import torch_argmin as ta
 
-from . import datasets
+from . import _cli, datasets
+from ._files import UnreadableFile, atomic_write, fault_point, read_npz, remove_stale_temporaries, warn
 
 METHODS = {  # name -> adapt() options; "alg1-paper" is the paper's algorithm as the authors ran it
     "alg1-paper": dict(select="min-cost", bounds="ignore", polish=0, linear_solver="lu"),
@@ -45,27 +46,12 @@ def ipopt_available() -> bool:
     return importlib.util.find_spec("casadi") is not None
 
 
-def _atomic_write(path: Path, write) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            write(fh)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-
-
-
 def run_band(ds, band, robot, latency_samples: int) -> dict:
     """Every method on one band as one batch; returns arrays for the run file."""
     problem, xi_prior, p_prior, p_target = ds.inputs(band, robot)
     n = xi_prior.shape[0]
-    out = {"key": np.array(ds.key()), "run_version": np.array(RUN_VERSION), "n": np.array(n)}
+    out = {"key": np.array(ds.key()), "band_key": np.array(ds.band_key(band)), "run_version": np.array(RUN_VERSION),
+           "n": np.array(n)}
     res = ta.solve(problem, p_target, xi_prior)  # the exact reference: warm-started Newton
     out.update({"newton/xi": res.xi.numpy(), "newton/seconds": np.array(res.seconds),
                 "newton/iterations": res.iterations.numpy(), "newton/status": np.array(res.status),
@@ -94,21 +80,25 @@ def run_slsqp(ds, band, robot, index: int) -> dict:
     idx = torch.tensor([index])
     r = ta.solve(problem.take(idx), p_target[idx], xi_prior[idx], method="slsqp", max_iters=600)
     return {"index": index, "seconds": r.seconds, "iterations": int(r.iterations[0]), "status": r.status[0],
-            "cost": float(r.cost[0]), "xi": r.xi[0].reshape(-1).tolist(), "key": ds.key()}
+            "cost": float(r.cost[0]), "xi": r.xi[0].reshape(-1).tolist(), "key": ds.key(),
+            "band_key": ds.band_key(band)}
 
 
 def _read_jsonl(path: Path, key: str) -> list:
+    """The SLSQP samples in ``path`` computed on the band whose :meth:`~datasets.Dataset.band_key`
+    is ``key``, by index, one per index: rows are keyed by (band key, index) and the last one
+    written wins, so a sample repeated (by a rerun, or by two runs into one folder) counts once."""
     if not path.exists():
         return []
-    rows = []
-    for line in path.read_text().splitlines():
+    rows = {}
+    for line in path.read_text(errors="replace").splitlines():
         try:
             row = json.loads(line)
         except json.JSONDecodeError:  # a line cut by a kill: ignore it, it is redone
             continue
-        if row.get("key") == key:
-            rows.append(row)
-    return rows
+        if isinstance(row, dict) and row.get("band_key") == key and isinstance(row.get("index"), int):
+            rows[row["index"]] = row
+    return [rows[i] for i in sorted(rows)]
 
 
 def _append_jsonl(path: Path, row: dict) -> None:
@@ -121,49 +111,124 @@ def _append_jsonl(path: Path, row: dict) -> None:
         os.fsync(fh.fileno())
 
 
+_RUN_FIELDS = ("xi", "seconds", "iterations", "stop", "cost", "latency")  # per method, see run_band
+_REQUIRED = ("n", *(f"newton/{f}" for f in ("xi", "seconds", "iterations", "status", "cost")))
+
+
 def _load_run(path: Path, key: str):
+    """The arrays of the run file ``path`` if it holds this RUN_VERSION's results of every method
+    on the band whose :meth:`~datasets.Dataset.band_key` is ``key``; else None, and it is
+    recomputed. A run file is only a cache: one that cannot be read (truncated, foreign) is
+    recomputed too, with a warning naming it."""
     if not path.exists():
         return None
-    with np.load(path, allow_pickle=False) as z:
-        if str(z["key"]) != key or int(z["run_version"]) != RUN_VERSION:
-            return None
-        return {k: z[k] for k in z.files}
+    try:
+        z = read_npz(path, ("run_version",))
+    except UnreadableFile as err:
+        warn(f"{err.path}: {err.reason}; it is only a cache: recomputing it")
+        return None
+    if int(z["run_version"]) != RUN_VERSION or str(z.get("band_key")) != key:
+        return None  # an older version, or other data: recomputed
+    if any(k not in z for k in _REQUIRED) or any(f"{m}/{f}" not in z for m in METHODS for f in _RUN_FIELDS):
+        return None  # made before a method was added: recomputed
+    return z
 
 
-def parse(argv):
+# sizes a run uses unless a flag gives them: a full run, and --quick (flags given explicitly win)
+FULL = dict(priors=6, per_band=180, slsqp_sample=2, latency_samples=5)
+QUICK = dict(priors=2, per_band=6, slsqp_sample=1, latency_samples=3)
+
+
+def parser() -> argparse.ArgumentParser:
+    """The command line of ``python -m experiments reproduce``."""
     ap = argparse.ArgumentParser(prog="python -m experiments reproduce", description=__doc__)
-    ap.add_argument("--benchmark", default=",".join(datasets.BENCHMARKS))
-    ap.add_argument("--bands", default=",".join(datasets.BANDS))
-    ap.add_argument("--priors", type=int, default=6)
-    ap.add_argument("--per-band", type=int, default=180)
-    ap.add_argument("--slsqp-sample", type=int, default=2, help="SLSQP re-solves per band")
-    ap.add_argument("--slsqp-bands", default=None, help="bands that get SLSQP samples (default: all)")
-    ap.add_argument("--latency-samples", type=int, default=5, help="B=1 adaptations timed per band")
-    ap.add_argument("--T", type=int, default=50)
+    ap.add_argument("--benchmark", type=_cli.names(datasets.BENCHMARKS, "benchmark"),
+                    default=list(datasets.BENCHMARKS),
+                    help=f"comma-separated benchmarks to run (default: all of {', '.join(datasets.BENCHMARKS)})")
+    ap.add_argument("--bands", type=_cli.names(datasets.BANDS, "band"), default=list(datasets.BANDS),
+                    help="comma-separated bands of end-effector displacement (default: all of "
+                         f"{', '.join(datasets.BANDS)}); they are drawn in this order whatever the order given, so "
+                         "bands can be added to an output folder later")
+    ap.add_argument("--priors", type=_cli.positive_int, default=None,
+                    help=f"prior trajectories per benchmark, >= 1 (default {FULL['priors']}; {QUICK['priors']} "
+                         "with --quick)")
+    ap.add_argument("--per-band", type=_cli.positive_int, default=None,
+                    help=f"perturbations per band, >= 1 (default {FULL['per_band']}; {QUICK['per_band']} with --quick)")
+    ap.add_argument("--slsqp-sample", type=_cli.nonnegative_int, default=None,
+                    help=f"SLSQP re-solves per band, >= 0 (default {FULL['slsqp_sample']}; {QUICK['slsqp_sample']} "
+                         "with --quick)")
+    ap.add_argument("--slsqp-bands", type=_cli.names(datasets.BANDS, "band"), default=None,
+                    help="comma-separated bands, among --bands, that get SLSQP samples (default: all of --bands; "
+                         "with --quick: medium, or the first of --bands without it)")
+    ap.add_argument("--latency-samples", type=_cli.nonnegative_int, default=None,
+                    help=f"adaptations timed one at a time (B=1) per band and method, >= 0 (default "
+                         f"{FULL['latency_samples']}; {QUICK['latency_samples']} with --quick)")
+    ap.add_argument("--T", type=_cli.int_range(4), default=50,
+                    help="way-points per trajectory, >= 4 (default 50)")
     ap.add_argument("--direction", default="random", choices=list(datasets.DIRECTIONS),
                     help="how the via point / final position targets move: a random direction (ours) or "
                          "each coordinate by a uniform amount in the band, towards +x+y+z (the authors')")
-    ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--out", default=None, help="output folder (default results/full, results/quick)")
+    ap.add_argument("--seed", type=_cli.seed, default=0,
+                    help=f"seed of the data sets, in [0, {_cli.SEED_MAX}] (default 0)")
+    ap.add_argument("--out", type=_cli.path, default=None,
+                    help="output folder (default results/full; results/quick with --quick); a folder that "
+                         "already holds results is continued")
     ap.add_argument("--quick", action="store_true",
-                    help="2 priors x 6 perturbations per band, SLSQP on 1 per benchmark")
-    ap.add_argument("--no-figures", action="store_true")
+                    help=f"a small run: {QUICK['priors']} priors x {QUICK['per_band']} perturbations per band, "
+                         f"{QUICK['latency_samples']} timed adaptations, SLSQP on {QUICK['slsqp_sample']} "
+                         "perturbation of the medium band, into results/quick; the sizes given explicitly "
+                         "(--priors, --per-band, --slsqp-sample, --slsqp-bands, --latency-samples, --out) "
+                         "win over these")
+    ap.add_argument("--no-figures", action="store_true", help="write the summaries and the CSV, but no figures")
+    return ap
+
+
+def parse(argv):
+    """The parsed command line, with the sizes filled in; an unusable value ends it (exit 2)."""
+    ap = parser()
     args = ap.parse_args(argv)
-    if args.quick:
-        args.priors, args.per_band, args.slsqp_sample = 2, 6, 1
-        args.latency_samples = min(args.latency_samples, 3)
-        args.slsqp_bands = args.slsqp_bands or "medium"
-    args.out = Path(args.out or ("results/quick" if args.quick else "results/full"))
-    args.benchmark = [b for b in args.benchmark.split(",") if b]
-    args.bands = [b for b in args.bands.split(",") if b]
-    for b in args.benchmark:
-        if b not in datasets.BENCHMARKS:
-            ap.error(f"--benchmark: expected some of {list(datasets.BENCHMARKS)}, got {b!r}")
-    for b in args.bands:
-        if b not in datasets.BANDS:
-            ap.error(f"--bands: expected some of {list(datasets.BANDS)}, got {b!r}")
-    args.slsqp_bands = args.bands if args.slsqp_bands is None else args.slsqp_bands.split(",")
+    for name, value in (QUICK if args.quick else FULL).items():
+        if getattr(args, name) is None:  # not given: the default of the run's size
+            setattr(args, name, value)
+    args.bands = [b for b in datasets.BANDS if b in args.bands]  # the order the data are drawn in
+    if args.slsqp_bands is None:
+        args.slsqp_bands = (["medium"] if "medium" in args.bands else args.bands[:1]) if args.quick else args.bands
+    extra = [b for b in args.slsqp_bands if b not in args.bands]
+    if extra:
+        ap.error(f"--slsqp-bands: expected bands among --bands {args.bands}, got {extra[0]!r}")
+    args.out = args.out or Path("results/quick" if args.quick else "results/full")
+    _cli.check_output_folder(ap, args.out, "--out")
     return args
+
+
+def _run_band(out: Path, ds, bench: str, band: str, robot, args) -> None:
+    """One band of one benchmark: its run file (kept if valid) and its missing SLSQP samples."""
+    key = ds.band_key(band)
+    path = out / "runs" / f"{bench}-{band}.npz"
+    if _load_run(path, key) is None:
+        arrays = run_band(ds, band, robot, args.latency_samples)
+        fault_point("band")
+        atomic_write(path, lambda fh: np.savez(fh, **arrays))
+    if band in args.slsqp_bands and args.slsqp_sample > 0:
+        jl = out / "runs" / f"{bench}-{band}-slsqp.jsonl"
+        done = {r["index"] for r in _read_jsonl(jl, key)}
+        want = [i for i in range(min(args.slsqp_sample, args.per_band)) if i not in done]
+        for i in tqdm(want, desc=f"{bench}/{band} SLSQP", unit="solve", leave=False):
+            _append_jsonl(jl, run_slsqp(ds, band, robot, i))
+            fault_point("slsqp")
+
+
+def _compute(args, robot) -> None:
+    """Every data set, band and SLSQP sample that is not yet on disk."""
+    out = args.out
+    for folder in (out, out / "data", out / "runs"):
+        remove_stale_temporaries(folder)  # left by a run that was killed while it wrote
+    for bench in args.benchmark:
+        ds = datasets.load_or_generate(out / "data" / f"{bench}.npz", bench, robot, args.seed,
+                                       args.priors, args.per_band, args.bands, args.T, "paper",
+                                       progress=lambda m: tqdm.write(m), direction=args.direction)
+        for band in tqdm(args.bands, desc=f"{bench}", unit="band"):
+            _run_band(out, ds, bench, band, robot, args)
 
 
 def main(argv=None) -> int:
@@ -176,29 +241,19 @@ def main(argv=None) -> int:
         print("note: CasADi is not installed, so there are no IPOPT re-solves in this run "
               "(pip install -e '.[baselines]')")
     try:
-        for bench in args.benchmark:
-            ds = datasets.load_or_generate(out / "data" / f"{bench}.npz", bench, robot, args.seed,
-                                           args.priors, args.per_band, args.bands, args.T, "paper",
-                                           progress=lambda m: tqdm.write(m), direction=args.direction)
-            key = ds.key()
-            for band in tqdm(args.bands, desc=f"{bench}", unit="band"):
-                path = out / "runs" / f"{bench}-{band}.npz"
-                if _load_run(path, key) is None:
-                    arrays = run_band(ds, band, robot, args.latency_samples)
-                    _atomic_write(path, lambda fh: np.savez(fh, **arrays))
-                if band in args.slsqp_bands and args.slsqp_sample > 0:
-                    jl = out / "runs" / f"{bench}-{band}-slsqp.jsonl"
-                    done = {r["index"] for r in _read_jsonl(jl, key)}
-                    want = [i for i in range(min(args.slsqp_sample, args.per_band)) if i not in done]
-                    for i in tqdm(want, desc=f"{bench}/{band} SLSQP", unit="solve", leave=False):
-                        _append_jsonl(jl, run_slsqp(ds, band, robot, i))
+        _compute(args, robot)
     except KeyboardInterrupt:
         print("\ninterrupted: every finished batch is saved; run the same command again to continue",
               file=sys.stderr)
         return 130
     from . import report
 
-    written = report.build(out, robot, args.benchmark, args.bands, figures=not args.no_figures)
+    try:
+        written = report.build(out, robot, args.benchmark, args.bands, figures=not args.no_figures)
+    except KeyboardInterrupt:
+        print("interrupted while writing the report: every result is saved; run the same command again "
+              "to write it", file=sys.stderr)
+        return 130
     print(f"done in {time.perf_counter() - t_start:.0f} s")
     for p in written:
         print(f"  {p}")

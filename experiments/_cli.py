@@ -1,0 +1,107 @@
+"""Argument checks shared by the ``python -m experiments`` commands.
+
+The ``type=`` helpers raise :class:`argparse.ArgumentTypeError`, so that a bad value ends the
+command at parse time with ``error: argument --flag: expected ..., got ...`` and exit code 2.
+"""
+from __future__ import annotations
+
+import argparse
+import os
+import tempfile
+from pathlib import Path
+
+SEED_MAX = 2 ** 32 - 1
+
+
+def int_range(lo: int, hi: int | None = None):
+    """An argparse type: an integer in ``[lo, hi]`` (no upper limit when ``hi`` is None)."""
+    expected = f"an integer >= {lo}" if hi is None else f"an integer in [{lo}, {hi}]"
+
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected {expected}, got {text!r}") from None
+        if value < lo or (hi is not None and value > hi):
+            raise argparse.ArgumentTypeError(f"expected {expected}, got {text!r}")
+        return value
+
+    return parse
+
+
+positive_int = int_range(1)
+nonnegative_int = int_range(0)
+seed = int_range(0, SEED_MAX)
+
+
+def path(text: str) -> Path:
+    """An argparse type: a non-empty path (``--out ""`` would otherwise mean the current folder)."""
+    if not text.strip():
+        raise argparse.ArgumentTypeError(f"expected a path, got {text!r}")
+    return Path(text)
+
+
+def names(choices, what: str = "name"):
+    """An argparse type: a non-empty comma-separated list of some of ``choices``, each at most once
+    (empty items, as in ``small,``, are skipped)."""
+    choices = list(choices)
+
+    def parse(text: str) -> list:
+        items = [s.strip() for s in text.split(",") if s.strip()]
+        if not items:
+            raise argparse.ArgumentTypeError(f"expected a comma-separated list of {what}s from {choices}, "
+                                             f"got {text!r} (an empty list)")
+        unknown = [s for s in items if s not in choices]
+        if unknown:
+            raise argparse.ArgumentTypeError(f"expected a {what} from {choices}, got {unknown[0]!r}")
+        twice = sorted({s for s in items if items.count(s) > 1})
+        if twice:
+            raise argparse.ArgumentTypeError(f"expected each {what} at most once, got {twice[0]!r} twice")
+        return items
+
+    return parse
+
+
+def int_list(lo: int = 1):
+    """An argparse type: a non-empty comma-separated list of integers >= ``lo``."""
+    one = int_range(lo)
+
+    def parse(text: str) -> list:
+        items = [s.strip() for s in text.split(",") if s.strip()]
+        if not items:
+            raise argparse.ArgumentTypeError(f"expected a comma-separated list of integers >= {lo}, "
+                                             f"got {text!r} (an empty list)")
+        return [one(s) for s in items]
+
+    return parse
+
+
+def folder_problem(path: Path) -> str | None:
+    """Why files cannot be written in the folder ``path``, or None when they can.
+
+    The folder, or the nearest folder above it that exists (it is created when files are
+    written), must be a folder in which a file can be created: this is tried, not guessed from
+    permission bits (which do not bind root, nor show a read-only file system).
+    """
+    path = Path(path)
+    if path.exists() and not path.is_dir():
+        return f"{path} exists and is not a folder"
+    probe = path
+    while not probe.exists() and probe != probe.parent:
+        probe = probe.parent
+    if not probe.is_dir():
+        return f"{probe} is not a folder, so {path} cannot be created"
+    try:
+        fd, tmp = tempfile.mkstemp(dir=probe, prefix=".write-check.", suffix=".tmp")
+    except OSError as err:
+        return f"files cannot be created in {probe} ({err.strerror or err})"
+    os.close(fd)
+    os.unlink(tmp)
+    return None
+
+
+def check_output_folder(ap: argparse.ArgumentParser, path: Path, flag: str = "--out") -> None:
+    """End the command with an argparse error naming ``flag`` when ``path`` cannot take its output."""
+    problem = folder_problem(path)
+    if problem:
+        ap.error(f"{flag}: {problem}; expected a folder that can be written (or a path where one can be made)")
