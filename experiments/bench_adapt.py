@@ -1,65 +1,219 @@
-"""``python -m experiments bench-adapt``: Algorithm 1 latency and throughput vs re-solves, in one run."""
+"""``python -m experiments bench-adapt``: adaptation against exact re-solves, in one run.
+
+On the reproduction's data sets (``--data``, one ``.npz`` per benchmark), every band: IPOPT
+(CasADi, exact Hessian, warm from the prior, one problem at a time), our Newton re-solve, the
+faithful Algorithm 1 and each variant of ours (``reproduce.METHODS``), at B=1 (each of a sample of
+perturbations alone) and as one batch of the whole band. The reference of the cost gap and of the
+paper's three shares is the best re-solve (the lower cost of Newton and IPOPT). Prints the table,
+the targets side by side, and draws one figure per benchmark: time against cost gap.
+"""
 from __future__ import annotations
 
 import argparse
+import statistics
+import time
+from pathlib import Path
 
+import numpy as np
 import torch
 
 import robots
 import torch_argmin as ta
 
-from . import datasets
-from ._timing import median_time, table
-from .bench_solve import band_batch
+from . import _cli, datasets, metrics
+from ._timing import table
+from .reproduce import METHODS, ipopt_available
 
-VARIANTS = {"paper": dict(select="min-cost", bounds="ignore", polish=0),
-            "active+polish1": dict(select="min-cost", bounds="active", polish=1)}
+FAITHFUL = "alg1-paper"
+EXACT = "alg1-exact"
+SHARES = ("orientation_gap", "residual_ratio", "smoothness_gap")
+
+
+def _b1_times(fn, n: int, sample: int) -> list[float]:
+    """Seconds of ``fn(i)`` for each of the first ``sample`` problems alone, after one warm-up."""
+    fn(0)
+    out = []
+    for i in range(min(sample, n)):
+        t0 = time.perf_counter()
+        fn(i)
+        out.append(time.perf_counter() - t0)
+    return out
+
+
+def _row(name, b1, batch_s, n, cost, best, shares):
+    gap = ((cost - best) / best.abs()).clamp(min=0.0).numpy()
+    return dict(method=name, b1_ms=1e3 * statistics.median(b1), batch_s=batch_s,
+                per_ms=1e3 * batch_s / n, gap_median=float(np.median(gap)),
+                within_1e6=float(np.mean(gap <= 1e-6)), **shares)
+
+
+def bench_band(bench: str, ds, band: str, robot, sample: int) -> list[dict]:
+    """One row per method on one band (see the module docstring)."""
+    prob, xi_prior, p_prior, p_target = ds.inputs(band, robot)
+    n = xi_prior.shape[0]
+    one = lambda i: torch.tensor([i])
+    rows = []
+    t0 = time.perf_counter()
+    newton = ta.solve(prob, p_target, xi_prior)
+    newton_s = time.perf_counter() - t0
+    best, ref = newton.cost.clone(), newton.xi.clone()
+    ipopt = None
+    if ipopt_available():
+        ta.solve(prob.take(one(0)), p_target[:1], xi_prior[:1], method="ipopt")  # build the NLP once
+        ipopt = ta.solve(prob, p_target, xi_prior, method="ipopt")
+        better = ipopt.cost < best
+        best = torch.where(better, ipopt.cost, best)
+        ref[better] = ipopt.xi[better]
+
+    def shares(xi):
+        m = metrics.within(metrics.compare(bench, robot, xi, ref, p_target))
+        return {k: float(np.mean(m[k])) for k in SHARES}
+
+    if ipopt is not None:
+        secs = ipopt.info["solver_seconds"]
+        rows.append(_row("IPOPT re-solve", secs, float(sum(secs)), n, ipopt.cost, best, shares(ipopt.xi)))
+        rows[-1]["batch_s"] = float("nan")  # one problem at a time: no batched form
+        rows[-1]["per_ms"] = 1e3 * statistics.median(secs)
+    b1 = _b1_times(lambda i: ta.solve(prob.take(one(i)), p_target[one(i)], xi_prior[one(i)]), n, sample)
+    rows.append(_row("Newton re-solve", b1, newton_s, n, newton.cost, best, shares(newton.xi)))
+    for name, opts in METHODS.items():
+        b1 = _b1_times(lambda i: ta.adapt(prob.take(one(i)), xi_prior[one(i)], p_prior[one(i)],
+                                          p_target[one(i)], **opts), n, sample)
+        a = ta.adapt(prob, xi_prior, p_prior, p_target, **opts)
+        rows.append(_row(name, b1, a.seconds, n, a.cost, best, shares(a.xi)))
+    for r in rows:
+        r.update(benchmark=bench, band=band, n=n)
+    return rows
+
+
+def targets(rows: list[dict]) -> list[list]:
+    """The issue's targets per (benchmark, band), measured in this run."""
+    out = []
+    cells = sorted({(r["benchmark"], r["band"]) for r in rows}, key=lambda c: (list(datasets.BENCHMARKS).index(c[0]), list(datasets.BANDS).index(c[1])))
+    for bench, band in cells:
+        by = {r["method"]: r for r in rows if r["benchmark"] == bench and r["band"] == band}
+        ip = by.get("IPOPT re-solve")
+        ip_ms = ip["b1_ms"] if ip else float("nan")
+        f, e = by[FAITHFUL], by[EXACT]
+        out.append([bench, band, f"{ip_ms:.1f}",
+                    f"{f['b1_ms']:.1f} ({f['b1_ms'] / ip_ms * 3:.2f})", f"{f['batch_s']:.2f}",
+                    f"{100 * e['within_1e6']:.1f}", f"{e['b1_ms']:.1f} ({e['b1_ms'] / ip_ms:.2f})",
+                    f"{e['per_ms']:.2f} ({e['per_ms'] / ip_ms * 5:.2f})"])
+    return out
+
+
+def fastest_passing(rows: list[dict], band: str = "medium") -> list[list]:
+    """Our variants (not the faithful one) by B=1 time, with whether they keep orientation gap
+    < 0.1 rad in >= 99 % and residual ratio < 1.2 in >= 97 % on every benchmark of ``band``."""
+    out = []
+    for name in METHODS:
+        if name == FAITHFUL:
+            continue
+        rs = [r for r in rows if r["method"] == name and r["band"] == band]
+        if not rs:
+            continue
+        ok = all(r["orientation_gap"] >= 0.99 and r["residual_ratio"] >= 0.97 for r in rs)
+        out.append([name, " / ".join(f"{r['b1_ms']:.1f}" for r in rs), " / ".join(f"{r['per_ms']:.2f}" for r in rs),
+                    " / ".join(f"{100 * r['orientation_gap']:.1f}" for r in rs),
+                    " / ".join(f"{100 * r['residual_ratio']:.1f}" for r in rs), "yes" if ok else "no",
+                    max(r["b1_ms"] for r in rs)])
+    out.sort(key=lambda r: (r[5] != "yes", r[6]))
+    return [r[:6] for r in out]
+
+
+def figure(rows: list[dict], bench: str, band: str, path: Path) -> Path:
+    """Time per problem against the median cost gap, one point per method (B=1 filled, batched
+    per problem hollow), log axes."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6.4, 4.4))
+    floor = 1e-12
+    rs = [r for r in rows if r["benchmark"] == bench and r["band"] == band]
+    for k, r in enumerate(rs):
+        color = f"C{k % 10}"
+        g = max(r["gap_median"], floor)
+        ax.scatter([r["b1_ms"]], [g], color=color, marker="o", label=r["method"], zorder=3)
+        if np.isfinite(r["batch_s"]):
+            ax.scatter([r["per_ms"]], [g], facecolors="none", edgecolors=color, marker="s", zorder=3)
+            ax.plot([r["per_ms"], r["b1_ms"]], [g, g], color=color, lw=0.8, alpha=0.5)
+    ax.set_xscale("log")
+    ax.set_yscale("log")
+    ax.set_xlabel("ms per problem (filled: one at a time; hollow: the band as one batch)")
+    ax.set_ylabel(f"median relative cost gap to the best re-solve (floor {floor:g})")
+    ax.set_title(f"{bench}, {band} band: time vs cost gap")
+    ax.grid(True, which="both", alpha=0.3)
+    ax.legend(fontsize=7, loc="best")
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=150)
+    plt.close(fig)
+    return path
+
+
+def parser() -> argparse.ArgumentParser:
+    """The command line of ``python -m experiments bench-adapt``."""
+    ap = argparse.ArgumentParser(prog="python -m experiments bench-adapt", description=__doc__.split("\n\n")[0])
+    ap.add_argument("--data", type=_cli.path, default=Path("results/full/data"),
+                    help="folder with the reproduction's data sets, one <benchmark>.npz per benchmark "
+                         "(default results/full/data)")
+    ap.add_argument("--bands", type=_cli.names(datasets.BANDS, "band"), default=list(datasets.BANDS),
+                    help="comma-separated bands to run (default: all)")
+    ap.add_argument("--benchmark", type=_cli.names(datasets.BENCHMARKS, "benchmark"),
+                    default=list(datasets.BENCHMARKS), help="comma-separated benchmarks to run (default: all)")
+    ap.add_argument("--sample", type=_cli.positive_int, default=20,
+                    help="perturbations timed one at a time per band, >= 1 (default 20)")
+    ap.add_argument("--figures", type=_cli.path, default=Path("results/bench"),
+                    help="folder for the figures adapt-<benchmark>.png (default results/bench)")
+    ap.add_argument("--figure-band", default="medium", choices=list(datasets.BANDS),
+                    help="band the figures show (default medium; drawn only when it is among --bands)")
+    return ap
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m experiments bench-adapt")
-    ap.add_argument("--batch", type=int, default=180)
-    ap.add_argument("--band", default="medium", choices=list(datasets.BANDS))
-    ap.add_argument("--slsqp", type=int, default=2)
-    ap.add_argument("--repeats", type=int, default=5)
-    ap.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's)")
-    ap.add_argument("--profile", action="store_true", help="print where the batched time goes")
+    ap = parser()
     args = ap.parse_args(argv)
-    if args.threads:
-        torch.set_num_threads(args.threads)
+    args.bands = [b for b in datasets.BANDS if b in args.bands]  # the standard order
+    args.benchmark = [b for b in datasets.BENCHMARKS if b in args.benchmark]
+    missing = [f"{b}.npz" for b in args.benchmark if not (args.data / f"{b}.npz").is_file()]
+    if missing:
+        ap.error(f"--data: {args.data} lacks {missing}; expected a folder with the data sets of a reproduction "
+                 "(`python -m experiments reproduce --out DIR` writes them to DIR/data)")
+    problem = _cli.folder_problem(args.figures) if args.figure_band in args.bands else None
+    if problem:
+        ap.error(f"--figures: {problem}")
     robot = robots.load("panda")
     rows = []
-    for bench in datasets.BENCHMARKS:
-        prob, xi_prior, p_prior, p_target = band_batch(bench, args.band, robot, args.batch)
-        newton = ta.solve(prob, p_target, xi_prior)
-        slsqp = [ta.solve(prob.take(torch.tensor([i])), p_target[i:i + 1], xi_prior[i:i + 1], method="slsqp",
-                          max_iters=600).seconds for i in range(args.slsqp)]
-        t_slsqp = sum(slsqp) / max(len(slsqp), 1)
-        for name, opts in VARIANTS.items():
-            one = torch.tensor([0])
-            t1 = median_time(lambda: ta.adapt(prob.take(one), xi_prior[one], p_prior[one], p_target[one], **opts),
-                             args.repeats)
-            res = ta.adapt(prob, xi_prior, p_prior, p_target, **opts)
-            if args.profile and name == "paper":
-                import cProfile
-                import pstats
-
-                pr = cProfile.Profile()
-                pr.enable()
-                ta.adapt(prob, xi_prior, p_prior, p_target, **opts)
-                pr.disable()
-                print(f"--- {bench}: where the batched adaptation's time goes")
-                pstats.Stats(pr).sort_stats("tottime").print_stats(12)
-            tb = res.seconds
-            per = tb / args.batch
-            rows.append([bench, name, f"{t1 * 1e3:.1f}", f"{tb:.2f}", f"{per * 1e3:.2f}",
-                         f"{float(res.iterations.double().mean()):.1f}", f"{newton.seconds:.2f}",
-                         f"{t_slsqp:.1f}", f"{t_slsqp / t1:.0f}x", f"{t_slsqp / per:.0f}x",
-                         f"{newton.seconds / tb:.1f}x"])
-    print(f"Algorithm 1 on {args.batch} {args.band}-band perturbations (6 priors), Panda, T=50, float64, "
-          f"{torch.get_num_threads()} torch threads. B=1: median of {args.repeats} after a warm-up; "
-          f"SLSQP: mean of {args.slsqp} warm re-solves (maxiter 600)")
-    print(table(["benchmark", "variant", "B=1 ms", f"B={args.batch} s", "ms/adaptation", "mean iters",
-                 f"Newton re-solve B={args.batch} s", "SLSQP s/problem", "SLSQP / B=1", "SLSQP / batched",
-                 "Newton / batched adapt"], rows))
+    for bench in args.benchmark:
+        ds = datasets.load(args.data / f"{bench}.npz")
+        for band in args.bands:
+            rows += bench_band(bench, ds, band, robot, args.sample)
+    print(f"Adaptation vs exact re-solves, Panda, T=50, float64, {torch.get_num_threads()} torch thread(s). "
+          f"B=1: median over the first {args.sample} perturbations of a band, each alone (IPOPT: its own call "
+          "time, median over the band); batched: the whole band in one call. Gap: relative cost above the best "
+          "re-solve (Newton or IPOPT), which is also the reference of the paper's shares (orientation gap < 0.1 rad, "
+          "residual ratio < 1.2, smoothness gap < 0.05).")
+    print(table(["benchmark", "band", "method", "B=1 ms", "batched s", "batched ms/problem", "median gap",
+                 "gap <= 1e-6 %", "orient. %", "residual %", "smooth. %"],
+                [[r["benchmark"], r["band"], r["method"], f"{r['b1_ms']:.1f}",
+                  "-" if not np.isfinite(r["batch_s"]) else f"{r['batch_s']:.2f}", f"{r['per_ms']:.2f}",
+                  f"{r['gap_median']:.1e}", f"{100 * r['within_1e6']:.1f}", f"{100 * r['orientation_gap']:.1f}",
+                  f"{100 * r['residual_ratio']:.1f}", f"{100 * r['smoothness_gap']:.1f}"] for r in rows]))
+    print()
+    print("Targets (ratio to the target in brackets: <= 1 meets it): faithful B=1 <= IPOPT median / 3, "
+          "faithful batch <= 0.25 s; exact (alg1-exact): gap <= 1e-6 in >= 99 %, B=1 <= IPOPT median, "
+          "batched per problem <= IPOPT median / 5.")
+    print(table(["benchmark", "band", "IPOPT median ms", "faithful B=1 ms", "faithful batch s",
+                 "exact gap <= 1e-6 %", "exact B=1 ms", "exact batched ms/problem"], targets(rows)))
+    if "medium" in args.bands:
+        print()
+        print("Our variants on the medium band (values per benchmark, " + " / ".join(args.benchmark)
+              + "): the fastest that keeps orientation >= 99 % and residual >= 97 % on every benchmark first.")
+        print(table(["variant", "B=1 ms", "batched ms/problem", "orient. %", "residual %", "passes"],
+                    fastest_passing(rows)))
+    if args.figure_band in args.bands:
+        for bench in args.benchmark:
+            print(f"figure: {figure(rows, bench, args.figure_band, args.figures / f'adapt-{bench}.png')}")
     return 0

@@ -15,8 +15,10 @@ from . import datasets, metrics  # noqa: E402
 LABELS = {"orientation_gap": "orientation gap (rad)", "residual_ratio": "task residual ratio (-)",
           "smoothness_gap": "smoothness gap (rad)"}
 NAMES = {"alg1-paper": "Alg. 1 (paper)", "alg1-damped": "Alg. 1, damped Cholesky", "alg1-active": "Alg. 1, bound-aware",
-         "alg1-active-polish1": "Alg. 1, bound-aware + 1 Newton step"}
-COLORS = {"alg1-paper": "tab:blue", "alg1-damped": "tab:purple", "alg1-active": "tab:orange", "alg1-active-polish1": "tab:green"}
+         "alg1-active-polish1": "Alg. 1, bound-aware + 1 Newton step",
+         "alg1-active-maxeta": "Alg. 1, bound-aware, largest lowering eta", "alg1-exact": "exact adaptation"}
+COLORS = {"alg1-paper": "tab:blue", "alg1-damped": "tab:purple", "alg1-active": "tab:orange",
+          "alg1-active-polish1": "tab:green", "alg1-active-maxeta": "tab:brown", "alg1-exact": "tab:red"}
 
 
 def _hist(path: Path, bench: str, band: str, entry: dict, methods) -> Path:

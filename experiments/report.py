@@ -15,6 +15,7 @@ from .reproduce import METHODS, PAPER, _load_run, _read_jsonl
 
 REFERENCE = "newton"
 FIG_METHODS = ("alg1-paper", "alg1-active-polish1")
+TABLE1_METHODS = ("alg1-paper", "alg1-exact")  # the faithful algorithm, and our exact adaptation beside it
 
 
 def _collect(out: Path, robot, benchmarks, bands):
@@ -150,28 +151,38 @@ def markdown(summary: dict, settings: dict) -> str:
              "authors' code ((A) largest joint difference, (B) largest coordinate difference, (C) as ours); "
              "smoothness gap ours (difference of the velocity norms) / the authors' code (of the squared "
              "norms). Paper: JAX on an RTX 2080 GPU, one perturbation at a time, against SLSQP.", "",
-             "| benchmark | SLSQP re-solve s (n) | IPOPT re-solve s, median (n) | Newton re-solve s/problem (batched) | "
-             "Alg. 1 s, B=1 | Alg. 1 s/adaptation, batched | speed-up vs SLSQP, B=1 / batched | "
+             "Each benchmark has two rows: the paper's algorithm, and our exact adaptation (alg1-exact: the "
+             "bound-aware predictor, then Newton steps until each problem converges) beside it.", "",
+             "| benchmark | method | SLSQP re-solve s (n) | IPOPT re-solve s, median (n) | Newton re-solve s/problem (batched) | "
+             "adaptation s, B=1 | adaptation s each, batched | speed-up vs SLSQP, B=1 / batched | "
              "speed-up vs IPOPT, B=1 / batched | orientation gap < 0.1 | "
              "residual ratio < 1.2, ours / authors' | smoothness gap < 0.05, ours / authors' | "
              "paper: SLSQP s / Alg. 1 s / orient. / resid. |",
-             "|---|---|---|---|---|---|---|---|---|---|---|---|"]
+             "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for bench, t in summary["table1"].items():
-        m = t["methods"]["alg1-paper"]
         p = t["paper"]
-        lines.append(
-            f"| {bench} | {_f(t['slsqp_s'])} ({t['slsqp_n']}) | {_f(t.get('ipopt_s_median'))} ({t.get('ipopt_n', 0)}) | "
-            f"{_f(t['newton_s_per_problem'])} | {_f(m['latency_s'])} | {_f(m['batched_s_per_adaptation'])} | "
-            f"{_f(m.get('speedup_latency'), '{:.0f}')}x / {_f(m.get('speedup_batched'), '{:.0f}')}x | "
-            f"{_ratio(t.get('ipopt_s_median'), m['latency_s'])} / "
-            f"{_ratio(t.get('ipopt_s_median'), m['batched_s_per_adaptation'])} | "
-            f"{_f(m['orientation_gap'], '{:.1f}')} % | {_both(m, 'residual_ratio')} | "
-            f"{_both(m, 'smoothness_gap')} | {p['slsqp_s']} / {p['alg1_s']} / {p['orientation']} % / "
-            f"{p['residual']} % |")
+        for name in TABLE1_METHODS:
+            m = t["methods"].get(name)
+            if m is None:
+                continue
+            lines.append(
+                f"| {bench} | {name} | {_f(t['slsqp_s'])} ({t['slsqp_n']}) | "
+                f"{_f(t.get('ipopt_s_median'))} ({t.get('ipopt_n', 0)}) | "
+                f"{_f(t['newton_s_per_problem'])} | {_f(m['latency_s'])} | {_f(m['batched_s_per_adaptation'])} | "
+                f"{_f(m.get('speedup_latency'), '{:.0f}')}x / {_f(m.get('speedup_batched'), '{:.0f}')}x | "
+                f"{_ratio(t.get('ipopt_s_median'), m['latency_s'])} / "
+                f"{_ratio(t.get('ipopt_s_median'), m['batched_s_per_adaptation'])} | "
+                f"{_f(m['orientation_gap'], '{:.1f}')} % | {_both(m, 'residual_ratio')} | "
+                f"{_both(m, 'smoothness_gap')} | "
+                + (f"{p['slsqp_s']} / {p['alg1_s']} / {p['orientation']} % / {p['residual']} % |"
+                   if name == "alg1-paper" else "- |"))
     lines += ["", "## Our variants beside the paper's algorithm (medium band)", "",
               "alg1-damped: the paper's algorithm with a damped Cholesky where H is indefinite; "
               "alg1-active: bound-aware directions (active variables held); "
-              "alg1-active-polish1: the same plus one Newton step.", "",
+              "alg1-active-polish1: the same plus one Newton step; "
+              "alg1-active-maxeta: bound-aware, the largest eta that lowers the cost (tried from the largest "
+              "down: fewer candidates scored); alg1-exact: bound-aware, then Newton steps until each problem "
+              "converges.", "",
               "| benchmark | method | s, B=1 | s/adaptation, batched | orientation gap < 0.1 | "
               "residual ratio < 1.2, ours / authors' | smoothness gap < 0.05, ours / authors' |",
               "|---|---|---|---|---|---|---|"]

@@ -30,13 +30,17 @@ METHODS = {  # name -> adapt() options; "alg1-paper" is the paper's algorithm as
     "alg1-damped": dict(select="min-cost", bounds="ignore", polish=0, linear_solver="damped"),
     "alg1-active": dict(select="min-cost", bounds="active", polish=0, linear_solver="damped"),
     "alg1-active-polish1": dict(select="min-cost", bounds="active", polish=1, linear_solver="damped"),
+    # ours, faster line search: the largest eta that lowers the cost, tried from the largest down
+    "alg1-active-maxeta": dict(select="max-eta", bounds="active", polish=0, linear_solver="damped"),
+    # our exact adaptation: the bound-aware predictor, then Newton steps until each problem converges
+    "alg1-exact": dict(select="min-cost", bounds="active", polish="converge", linear_solver="damped"),
 }
 PAPER = {  # Table I of the paper (JAX on an RTX 2080, one perturbation at a time)
     "final-configuration": dict(slsqp_s=43.91, alg1_s=0.039, orientation=100.0, residual=97.05),
     "via-point": dict(slsqp_s=53.05, alg1_s=0.09, orientation=100.0, residual=62.50),
     "final-position": dict(slsqp_s=35.91, alg1_s=0.18, orientation=69.41, residual=82.94),
 }
-RUN_VERSION = 2  # 2: Newton with box-QP steps as the reference, IPOPT re-solves
+RUN_VERSION = 3  # 2: Newton with box-QP steps as the reference, IPOPT re-solves; 3: + alg1-active-maxeta, alg1-exact
 
 
 def ipopt_available() -> bool:

@@ -67,6 +67,10 @@ BAD = [
     ("solve-slsqp", ["bench-solve", "--slsqp", "-1"], r"argument --slsqp: expected an integer >= 0"),
     ("solve-limit", ["bench-solve", "--limit", "0"], r"argument --limit: expected an integer >= 1"),
     ("solve-no-data", ["bench-solve", "--data", "{empty}"], r"--data: .* lacks \['final-configuration.npz'"),
+    ("adapt-sample", ["bench-adapt", "--sample", "0"], r"argument --sample: expected an integer >= 1"),
+    ("adapt-bands", ["bench-adapt", "--bands", ","], r"argument --bands: expected a comma-separated list"),
+    ("adapt-benchmark", ["bench-adapt", "--benchmark", "nope"], r"argument --benchmark: expected a benchmark"),
+    ("adapt-no-data", ["bench-adapt", "--data", "{empty}"], r"--data: .* lacks \['final-configuration.npz'"),
     ("stats-out-file", ["dataset-stats", "--out", "{file}"], r"--out: .*file.txt exists and is not a folder"),
     ("stats-no-data", ["dataset-stats", "--out", "{empty}"], r"--out: no data sets in"),
 ]
@@ -199,7 +203,7 @@ def test_quick_writes_to_results_quick_by_default(tmp_path, monkeypatch):
 def _parser(command):
     module = importlib.import_module(COMMANDS[command][0])
     if not hasattr(module, "parser"):
-        pytest.skip(f"{command} has no parser() (bench-adapt is being rewritten separately)")
+        pytest.fail(f"{command} has no parser()")
     return module.parser()
 
 

@@ -33,7 +33,8 @@ BENCH = "final-position"
 # The tiny reproduction of test 3; every run in this module derives from it.
 RUN_ARGS = ["--benchmark", BENCH, "--bands", "small,medium", "--priors", "1", "--per-band", "2",
             "--slsqp-sample", "1", "--slsqp-bands", "small", "--latency-samples", "1", "--T", str(T_SMALL)]
-METHODS = ("alg1-paper", "alg1-damped", "alg1-active", "alg1-active-polish1")
+METHODS = tuple(reproduce.METHODS)  # the registry the runner, report and benches share
+assert {"alg1-paper", "alg1-exact"} <= set(METHODS)
 # Fields of summary.json and of the run files that are wall times: they differ from run to run.
 TIMING_KEYS = {"seconds", "batched_s_per_adaptation", "latency_s", "speedup_latency", "speedup_batched",
                "slsqp_s", "newton_s_per_problem", "ipopt_ms_median", "ipopt_s_median"}
@@ -651,3 +652,21 @@ def test_rerun_with_another_seed_refuses_to_mix(reference_run, tmp_path):
         reproduce.main(_args(out, "--no-figures", "--seed", "1"))
     after = {p.relative_to(out): p.read_bytes() for p in out.rglob("*") if p.is_file()}
     assert after == before  # nothing written, nothing mixed
+
+
+def test_bench_adapt_table_and_figure(reference_run, tmp_path, capsys):
+    # The bench on the tiny run's data: every method of the registry beside IPOPT and Newton,
+    # the targets table, the variants table and a figure.
+    from experiments import bench_adapt
+
+    assert bench_adapt.main(["--data", str(reference_run / "data"), "--benchmark", BENCH, "--bands", "medium",
+                             "--sample", "1", "--figures", str(tmp_path)]) == 0
+    out = capsys.readouterr().out
+    for name in ("IPOPT re-solve", "Newton re-solve", *METHODS):
+        assert f"| {BENCH} | medium | {name} " in out, name
+    assert "faithful B=1 ms" in out and "exact gap <= 1e-6 %" in out and "| passes" in out
+    fig = tmp_path / f"adapt-{BENCH}.png"
+    assert fig.read_bytes()[:8] == PNG_MAGIC
+    # the exact adaptation reaches the best re-solve on these two problems
+    row = [line for line in out.splitlines() if line.startswith(f"| {BENCH} | medium | alg1-exact ")][0]
+    assert row.split("|")[8].strip() == "100.0"
