@@ -7,9 +7,9 @@ from __future__ import annotations
 
 import torch
 
-from torch_argmin.trajectory import FinalConfiguration, FinalPosition, ViaPoint
+from . import registry
 
-BENCHMARKS = ("final-configuration", "via-point", "final-position")
+BENCHMARKS = registry.BENCHMARKS
 
 
 def random_configurations(robot, n: int, generator: torch.Generator | None = None, spread: float = 0.35):
@@ -35,19 +35,7 @@ def make_problem(name: str, robot, batch: int, seed: int = 0, T: int = 50, orien
 
         q01, _ = _orient(robot, torch.cat((q0, q1)), tol=1e-6, max_iters=60)
         q0, q1 = q01[:batch], q01[batch:]
+    prob, p, line, _ = registry.task_problem(name, robot, q0, q1, T, **kwargs)
     if name == "final-configuration":
-        prob = FinalConfiguration(robot, T=T, **kwargs)
-        p = torch.cat((q0, q1), -1)
         return prob, p, prob.initial_guess(p)
-    x0, x1 = robot.fk(q0).position, robot.fk(q1).position
-    s = torch.linspace(0, 1, T, dtype=robot.dtype, device=robot.device)[None, :, None]
-    line = q0[:, None] + s * (q1 - q0)[:, None]
-    if name == "via-point":
-        mid = kwargs.pop("mid", T // 2)
-        prob = ViaPoint(robot, q_start=q0, x_goal=x1, mid=mid, T=T, **kwargs)
-        p = robot.fk(line[:, mid]).position
-        return prob, p, line
-    if name == "final-position":
-        prob = FinalPosition(robot, x_start=x0, T=T, **kwargs)
-        return prob, x1, line
-    raise ValueError(f"benchmark: expected one of {list(BENCHMARKS)}, got {name!r}")
+    return prob, p, line

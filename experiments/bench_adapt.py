@@ -2,7 +2,7 @@
 
 On the reproduction's data sets (``--data``, one ``.npz`` per benchmark), every band: IPOPT
 (CasADi, exact Hessian, warm from the prior, one problem at a time), our Newton re-solve, the
-faithful Algorithm 1 and each variant of ours (``reproduce.METHODS``), at B=1 (each of a sample of
+faithful Algorithm 1 and each variant of ours (``registry.METHODS``), at B=1 (each of a sample of
 perturbations alone) and as one batch of the whole band. The reference of the cost gap and of the
 paper's three shares is the best re-solve (the lower cost of Newton and IPOPT). Prints the table,
 the targets side by side, and draws one figure per benchmark: time against cost gap.
@@ -22,10 +22,8 @@ import torch_argmin as ta
 
 from . import _cli, datasets, metrics
 from ._timing import table
-from .reproduce import METHODS, ipopt_available
+from .registry import EXACT, FAITHFUL, METHODS, ipopt_available
 
-FAITHFUL = "alg1-paper"
-EXACT = "alg1-exact"
 SHARES = ("orientation_gap", "residual_ratio", "smoothness_gap")
 
 

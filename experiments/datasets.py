@@ -30,13 +30,13 @@ import numpy as np
 import torch
 
 from torch_argmin import solve
-from torch_argmin.trajectory import FinalConfiguration, FinalPosition, ViaPoint
+from torch_argmin.trajectory import FinalConfiguration
 
-from . import ik
+from . import ik, registry
 from ._files import FileError, UnreadableFile, atomic_write, fault_point, read_npz, warn
 
 FORMAT_VERSION = 2  # 2: planner-like tasks (continuation IK, prior filters)
-BENCHMARKS = ("final-configuration", "via-point", "final-position")
+BENCHMARKS = registry.BENCHMARKS
 BANDS = {"small": (0.0, 0.10), "medium": (0.10, 0.20), "large": (0.20, 0.30), "xlarge": (0.30, 0.40)}
 _SEPARATION = (0.50, 1.20)  # metres between the start and goal end effectors of a prior
 MARGIN = 15.0 * 3.141592653589793 / 180.0  # starts this far inside the problem's bounds (rad)
@@ -104,17 +104,7 @@ class Dataset:
         """The benchmark's problem for priors ``index`` (default: all) with batched context."""
         ctx = {k: torch.as_tensor(v if index is None else v[index], dtype=robot.dtype, device=robot.device)
                for k, v in self.context.items()}
-        return build_problem(self.benchmark, robot, self.T, self.bounds, ctx)
-
-
-def build_problem(benchmark, robot, T, bounds, ctx):
-    if benchmark == "final-configuration":
-        return FinalConfiguration(robot, T=T, bounds=bounds)
-    if benchmark == "via-point":
-        return ViaPoint(robot, q_start=ctx["q_start"], x_goal=ctx["x_goal"], mid=T // 2, T=T, bounds=bounds)
-    if benchmark == "final-position":
-        return FinalPosition(robot, x_start=ctx["x_start"], T=T, bounds=bounds)
-    raise ValueError(f"benchmark: expected one of {list(BENCHMARKS)}, got {benchmark!r}")
+        return registry.context_problem(self.benchmark, robot, self.T, self.bounds, ctx)
 
 
 def _unit_vectors(n, gen, dtype):
@@ -200,18 +190,7 @@ def _draw_endpoints(robot, n, gen, lo, hi, max_rounds=30):
 
 
 def _prior_problem(benchmark, robot, T, bounds, qs, qg):
-    s = torch.linspace(0, 1, T, dtype=qs.dtype)[None, :, None]
-    line = qs[:, None] + s * (qg - qs)[:, None]
-    if benchmark == "final-configuration":
-        ctx = {}
-        p = torch.cat((qs, qg), 1)
-    elif benchmark == "via-point":
-        ctx = {"q_start": qs, "x_goal": robot.fk(qg).position}
-        p = robot.fk(line[:, T // 2]).position
-    else:
-        ctx = {"x_start": robot.fk(qs).position}
-        p = robot.fk(qg).position
-    return build_problem(benchmark, robot, T, bounds, ctx), p, line, ctx
+    return registry.task_problem(benchmark, robot, qs, qg, T, bounds)
 
 
 def prior_quality(robot, xi: torch.Tensor, lo, hi):
@@ -225,8 +204,7 @@ def generate(benchmark: str, robot, seed: int = 0, priors: int = 6, per_band: in
              bands=tuple(BANDS), T: int = 50, bounds: str = "paper", progress=None,
              direction: str = "random") -> Dataset:
     """Draw a data set; deterministic for a seed (and the same torch build)."""
-    if benchmark not in BENCHMARKS:
-        raise ValueError(f"benchmark: expected one of {list(BENCHMARKS)}, got {benchmark!r}")
+    registry.check_benchmark(benchmark)
     if direction not in DIRECTIONS:
         raise ValueError(f"direction: expected one of {list(DIRECTIONS)}, got {direction!r}")
     gen = torch.Generator().manual_seed(seed * 1000 + BENCHMARKS.index(benchmark))

@@ -18,7 +18,7 @@ from torch import nn
 import robots
 import torch_argmin as ta
 
-from . import _cli
+from . import _cli, registry
 from .ik import orient
 
 
@@ -40,11 +40,7 @@ def _setup(robot, T: int, mid: int, probe: int, batch: int, seed: int):
     q = mid_range + 0.25 * (robot.upper - robot.lower) * (torch.rand(2, robot.dof, generator=g, dtype=robot.dtype) - 0.5)
     q, _ = orient(robot, q, tol=1e-8)
     q_start, q_goal = q[:1], q[1:]
-    s = torch.linspace(0, 1, T, dtype=robot.dtype)[None, :, None]
-    line = q_start[:, None] + s * (q_goal - q_start)[:, None]
-    x_goal = robot.fk(q_goal).position
-    prob = ta.ViaPoint(robot, q_start=q_start, x_goal=x_goal, mid=mid, T=T)
-    p_nom = robot.fk(line[:, mid]).position
+    prob, p_nom, line, _ = registry.task_problem("via-point", robot, q_start, q_goal, T, mid=mid)
     prior = ta.solve(prob, p_nom, line)
     # desired probe points: where the optimal trajectory's probe way-point goes for via points moved
     # by up to 8 cm, so that every task is achievable

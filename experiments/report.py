@@ -11,11 +11,12 @@ import torch
 
 from . import datasets, metrics
 from ._files import atomic_write, fault_point
-from .reproduce import METHODS, PAPER, _load_run, _read_jsonl
+from ._runs import _load_run, _read_jsonl
+from .registry import EXACT, FAITHFUL, METHODS, PAPER
 
 REFERENCE = "newton"
 FIG_METHODS = ("alg1-paper", "alg1-active-polish1")
-TABLE1_METHODS = ("alg1-paper", "alg1-exact")  # the faithful algorithm, and our exact adaptation beside it
+TABLE1_METHODS = (FAITHFUL, EXACT)  # the faithful algorithm, and our exact adaptation beside it
 
 
 def _collect(out: Path, robot, benchmarks, bands):

@@ -9,8 +9,6 @@ per-perturbation CSV and the figures are rebuilt from what is on disk at the end
 from __future__ import annotations
 
 import argparse
-import json
-import os
 import sys
 import time
 from pathlib import Path
@@ -23,31 +21,10 @@ import robots
 import torch_argmin as ta
 
 from . import _cli, datasets
-from ._files import UnreadableFile, atomic_write, fault_point, read_npz, remove_stale_temporaries, warn
+from ._files import atomic_write, fault_point, remove_stale_temporaries
+from ._runs import RUN_VERSION, _append_jsonl, _load_run, _read_jsonl
+from .registry import METHODS, ipopt_available
 
-METHODS = {  # name -> adapt() options; "alg1-paper" is the paper's algorithm as the authors ran it
-    "alg1-paper": dict(select="min-cost", bounds="ignore", polish=0, linear_solver="lu"),
-    "alg1-damped": dict(select="min-cost", bounds="ignore", polish=0, linear_solver="damped"),
-    "alg1-active": dict(select="min-cost", bounds="active", polish=0, linear_solver="damped"),
-    "alg1-active-polish1": dict(select="min-cost", bounds="active", polish=1, linear_solver="damped"),
-    # ours, faster line search: the largest eta that lowers the cost, tried from the largest down
-    "alg1-active-maxeta": dict(select="max-eta", bounds="active", polish=0, linear_solver="damped"),
-    # our exact adaptation: the bound-aware predictor, then Newton steps until each problem converges
-    "alg1-exact": dict(select="min-cost", bounds="active", polish="converge", linear_solver="damped"),
-}
-PAPER = {  # Table I of the paper (JAX on an RTX 2080, one perturbation at a time)
-    "final-configuration": dict(slsqp_s=43.91, alg1_s=0.039, orientation=100.0, residual=97.05),
-    "via-point": dict(slsqp_s=53.05, alg1_s=0.09, orientation=100.0, residual=62.50),
-    "final-position": dict(slsqp_s=35.91, alg1_s=0.18, orientation=69.41, residual=82.94),
-}
-RUN_VERSION = 3  # 2: Newton with box-QP steps as the reference, IPOPT re-solves; 3: + alg1-active-maxeta, alg1-exact
-
-
-def ipopt_available() -> bool:
-    """Whether CasADi (the ``baselines`` extra) is installed for the IPOPT re-solves."""
-    import importlib.util
-
-    return importlib.util.find_spec("casadi") is not None
 
 
 def run_band(ds, band, robot, latency_samples: int) -> dict:
@@ -86,56 +63,6 @@ def run_slsqp(ds, band, robot, index: int) -> dict:
     return {"index": index, "seconds": r.seconds, "iterations": int(r.iterations[0]), "status": r.status[0],
             "cost": float(r.cost[0]), "xi": r.xi[0].reshape(-1).tolist(), "key": ds.key(),
             "band_key": ds.band_key(band)}
-
-
-def _read_jsonl(path: Path, key: str) -> list:
-    """The SLSQP samples in ``path`` computed on the band whose :meth:`~datasets.Dataset.band_key`
-    is ``key``, by index, one per index: rows are keyed by (band key, index) and the last one
-    written wins, so a sample repeated (by a rerun, or by two runs into one folder) counts once."""
-    if not path.exists():
-        return []
-    rows = {}
-    for line in path.read_text(errors="replace").splitlines():
-        try:
-            row = json.loads(line)
-        except json.JSONDecodeError:  # a line cut by a kill: ignore it, it is redone
-            continue
-        if isinstance(row, dict) and row.get("band_key") == key and isinstance(row.get("index"), int):
-            rows[row["index"]] = row
-    return [rows[i] for i in sorted(rows)]
-
-
-def _append_jsonl(path: Path, row: dict) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    cut = path.exists() and path.stat().st_size > 0 and not path.read_bytes().endswith(b"\n")
-    with open(path, "a") as fh:
-        # a kill may have cut the last line: end it, so that this row stands on a line of its own
-        fh.write(("\n" if cut else "") + json.dumps(row) + "\n")
-        fh.flush()
-        os.fsync(fh.fileno())
-
-
-_RUN_FIELDS = ("xi", "seconds", "iterations", "stop", "cost", "latency")  # per method, see run_band
-_REQUIRED = ("n", *(f"newton/{f}" for f in ("xi", "seconds", "iterations", "status", "cost")))
-
-
-def _load_run(path: Path, key: str):
-    """The arrays of the run file ``path`` if it holds this RUN_VERSION's results of every method
-    on the band whose :meth:`~datasets.Dataset.band_key` is ``key``; else None, and it is
-    recomputed. A run file is only a cache: one that cannot be read (truncated, foreign) is
-    recomputed too, with a warning naming it."""
-    if not path.exists():
-        return None
-    try:
-        z = read_npz(path, ("run_version",))
-    except UnreadableFile as err:
-        warn(f"{err.path}: {err.reason}; it is only a cache: recomputing it")
-        return None
-    if int(z["run_version"]) != RUN_VERSION or str(z.get("band_key")) != key:
-        return None  # an older version, or other data: recomputed
-    if any(k not in z for k in _REQUIRED) or any(f"{m}/{f}" not in z for m in METHODS for f in _RUN_FIELDS):
-        return None  # made before a method was added: recomputed
-    return z
 
 
 # sizes a run uses unless a flag gives them: a full run, and --quick (flags given explicitly win)

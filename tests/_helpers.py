@@ -3,8 +3,8 @@ from __future__ import annotations
 
 import torch
 
+from experiments import registry
 from experiments.ik import orient
-from torch_argmin import FinalConfiguration, FinalPosition, ViaPoint
 from torch_argmin.orientation import roll_pitch_yaw
 from torch_argmin.trajectory import PAPER_PITCH as PITCH_D
 from torch_argmin.trajectory import PAPER_ROLL as ROLL_D
@@ -27,13 +27,7 @@ def oriented_configurations(robot, n, seed, spread=0.5, pool=4000, window=0.6):
 
 def build(name, robot, q0, q1, T, **kwargs):
     """``(problem, p, xi0)`` of benchmark ``name`` between start ``q0 (B, d)`` and goal ``q1 (B, d)``
-    (in the robot's dtype); ``xi0`` is the straight line in joint space (clipped by the solver)."""
-    s = torch.linspace(0.0, 1.0, T, dtype=q0.dtype)[None, :, None]
-    line = q0[:, None] + s * (q1 - q0)[:, None]
-    if name == "final-configuration":
-        return FinalConfiguration(robot, T=T, **kwargs), torch.cat((q0, q1), -1), line
-    if name == "via-point":
-        mid = T // 2
-        prob = ViaPoint(robot, q_start=q0, x_goal=robot.fk(q1).position, mid=mid, T=T, **kwargs)
-        return prob, robot.fk(line[:, mid]).position + 0.03, line
-    return FinalPosition(robot, x_start=robot.fk(q0).position, T=T, **kwargs), robot.fk(q1).position, line
+    (in the robot's dtype), as the experiments' registry builds it; the via point is moved 3 cm
+    off the straight line, whose way-points are ``xi0`` (clipped by the solver)."""
+    prob, p, line, _ = registry.task_problem(name, robot, q0, q1, T, **kwargs)
+    return prob, (p + 0.03 if name == "via-point" else p), line

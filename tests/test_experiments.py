@@ -23,7 +23,7 @@ import pytest
 import torch
 
 import torch_argmin as ta
-from experiments import datasets, metrics, reproduce
+from experiments import datasets, metrics, registry, reproduce
 
 F64 = torch.float64
 T_SMALL = 8
@@ -33,7 +33,7 @@ BENCH = "final-position"
 # The tiny reproduction of test 3; every run in this module derives from it.
 RUN_ARGS = ["--benchmark", BENCH, "--bands", "small,medium", "--priors", "1", "--per-band", "2",
             "--slsqp-sample", "1", "--slsqp-bands", "small", "--latency-samples", "1", "--T", str(T_SMALL)]
-METHODS = tuple(reproduce.METHODS)  # the registry the runner, report and benches share
+METHODS = tuple(registry.METHODS)  # the registry the runner, report and benches share
 assert {"alg1-paper", "alg1-exact"} <= set(METHODS)
 # Fields of summary.json and of the run files that are wall times: they differ from run to run.
 TIMING_KEYS = {"seconds", "batched_s_per_adaptation", "latency_s", "speedup_latency", "speedup_batched",
@@ -496,7 +496,7 @@ def test_reproduce_writes_every_file(reference_run):
     assert list(s["table1"]) == [BENCH]
     assert set(t1["methods"]) == set(METHODS)
     assert t1["n"] == 4 and t1["slsqp_n"] == 1 and t1["slsqp_s"] > 0
-    assert t1["paper"] == reproduce.PAPER[BENCH]
+    assert t1["paper"] == registry.PAPER[BENCH]
     for m in METHODS:
         row = t1["methods"][m]
         for k in metrics.THRESHOLDS:
