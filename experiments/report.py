@@ -140,10 +140,9 @@ def _f(x, fmt="{:.3g}"):
     return "-" if x is None or (isinstance(x, float) and np.isnan(x)) else fmt.format(x)
 
 
-def markdown(summary: dict, settings: dict) -> str:
-    lines = ["# torch_argmin: reproduction of the paper's benchmarks", "",
-             f"Settings: {json.dumps(settings)}", "",
-             "## Table I analog", "",
+def _table1(summary: dict) -> list:
+    """The Table I analog: the faithful algorithm and the exact adaptation per benchmark."""
+    lines = ["## Table I analog", "",
              "Times on this machine (2-core CPU, float64; times over all bands). Alg. 1 = the paper's "
              "algorithm as the authors ran it (min-cost selection, bounds ignored, the full Hessian solved by "
              "LU without damping, no polish). Shares are of the medium band (10-20 cm), as the paper's "
@@ -177,25 +176,35 @@ def markdown(summary: dict, settings: dict) -> str:
                 f"{_both(m, 'smoothness_gap')} | "
                 + (f"{p['slsqp_s']} / {p['alg1_s']} / {p['orientation']} % / {p['residual']} % |"
                    if name == "alg1-paper" else "- |"))
-    lines += ["", "## Our variants beside the paper's algorithm (medium band)", "",
-              "alg1-damped: the paper's algorithm with a damped Cholesky where H is indefinite; "
-              "alg1-active: bound-aware directions (active variables held); "
-              "alg1-active-polish1: the same plus one Newton step; "
-              "alg1-active-maxeta: bound-aware, the largest eta that lowers the cost (tried from the largest "
-              "down: fewer candidates scored); alg1-exact: bound-aware, then Newton steps until each problem "
-              "converges.", "",
-              "| benchmark | method | s, B=1 | s/adaptation, batched | orientation gap < 0.1 | "
-              "residual ratio < 1.2, ours / authors' | smoothness gap < 0.05, ours / authors' |",
-              "|---|---|---|---|---|---|---|"]
+    return lines
+
+
+def _variants(summary: dict) -> list:
+    """Our variants beside the paper's algorithm, medium band."""
+    lines = ["## Our variants beside the paper's algorithm (medium band)", "",
+             "alg1-damped: the paper's algorithm with a damped Cholesky where H is indefinite; "
+             "alg1-active: bound-aware directions (active variables held); "
+             "alg1-active-polish1: the same plus one Newton step; "
+             "alg1-active-maxeta: bound-aware, the largest eta that lowers the cost (tried from the largest "
+             "down: fewer candidates scored); alg1-exact: bound-aware, then Newton steps until each problem "
+             "converges.", "",
+             "| benchmark | method | s, B=1 | s/adaptation, batched | orientation gap < 0.1 | "
+             "residual ratio < 1.2, ours / authors' | smoothness gap < 0.05, ours / authors' |",
+             "|---|---|---|---|---|---|---|"]
     for bench, t in summary["table1"].items():
         for name, m in t["methods"].items():
             lines.append(f"| {bench} | {name} | {_f(m['latency_s'])} | {_f(m['batched_s_per_adaptation'])} | "
                          f"{_f(m['orientation_gap'], '{:.1f}')} % | {_both(m, 'residual_ratio')} | "
                          f"{_both(m, 'smoothness_gap')} |")
-    lines += ["", "## Per band (against the Newton re-solve)", "",
-              "| benchmark | band | method | n | orientation gap < 0.1 | residual ratio < 1.2, ours / authors' | "
-              "smoothness gap < 0.05, ours / authors' | orientation gap quartiles | residual ratio quartiles | "
-              "smoothness gap quartiles | stop reasons |", "|---|---|---|---|---|---|---|---|---|---|---|"]
+    return lines
+
+
+def _per_band(summary: dict) -> list:
+    """Every band and method against the Newton re-solve."""
+    lines = ["## Per band (against the Newton re-solve)", "",
+             "| benchmark | band | method | n | orientation gap < 0.1 | residual ratio < 1.2, ours / authors' | "
+             "smoothness gap < 0.05, ours / authors' | orientation gap quartiles | residual ratio quartiles | "
+             "smoothness gap quartiles | stop reasons |", "|---|---|---|---|---|---|---|---|---|---|---|"]
     q = lambda v: " / ".join(f"{x:.3g}" for x in v)
     for bench, per_band in summary["bands"].items():
         for band, per_m in per_band.items():
@@ -205,28 +214,46 @@ def markdown(summary: dict, settings: dict) -> str:
                              f"{_both(m, 'residual_ratio')} | {_both(m, 'smoothness_gap')} | "
                              f"{q(qq['orientation_gap'])} | {q(qq['residual_ratio'])} | "
                              f"{q(qq['smoothness_gap'])} | {m['stop']} |")
-    lines += ["", "## Against SLSQP on its sample", "",
-              "| benchmark | method | n | orientation gap < 0.1 | residual ratio < 1.2 | smoothness gap < 0.05 |",
-              "|---|---|---|---|---|---|"]
+    return lines
+
+
+def _vs_slsqp(summary: dict) -> list:
+    """The methods against SLSQP on its sample."""
+    lines = ["## Against SLSQP on its sample", "",
+             "| benchmark | method | n | orientation gap < 0.1 | residual ratio < 1.2 | smoothness gap < 0.05 |",
+             "|---|---|---|---|---|---|"]
     for bench, per_m in summary["vs_slsqp"].items():
         for name, m in per_m.items():
             lines.append(f"| {bench} | {name} | {m['n']} | {m['orientation_gap']:.1f} % | "
                          f"{m['residual_ratio']:.1f} % | {m['smoothness_gap']:.1f} % |")
-    lines += ["", "## Newton re-solves (the reference) beside IPOPT", "",
-              "Newton: one batched call per band. IPOPT (CasADi, exact Hessian, warm start): one problem "
-              "at a time, its own solver time. 'at best': cost within 1e-8 (relative) of the lower of the "
-              "two; 'Newton worse': Newton ended at a higher cost than IPOPT (another local optimum, or "
-              "not converged).", "",
-              "| benchmark | band | Newton converged | Newton s (batch) | Newton median iterations | "
-              "IPOPT ms, median | IPOPT median iterations | Newton at best | IPOPT at best | Newton worse |",
-              "|---|---|---|---|---|---|---|---|---|---|"]
+    return lines
+
+
+def _newton_vs_ipopt(summary: dict) -> list:
+    """The Newton re-solves (the reference) beside IPOPT."""
+    lines = ["## Newton re-solves (the reference) beside IPOPT", "",
+             "Newton: one batched call per band. IPOPT (CasADi, exact Hessian, warm start): one problem "
+             "at a time, its own solver time. 'at best': cost within 1e-8 (relative) of the lower of the "
+             "two; 'Newton worse': Newton ended at a higher cost than IPOPT (another local optimum, or "
+             "not converged).", "",
+             "| benchmark | band | Newton converged | Newton s (batch) | Newton median iterations | "
+             "IPOPT ms, median | IPOPT median iterations | Newton at best | IPOPT at best | Newton worse |",
+             "|---|---|---|---|---|---|---|---|---|---|"]
     for bench, per_band in summary["newton"].items():
         for band, r in per_band.items():
             lines.append(f"| {bench} | {band} | {r['converged']}/{r['n']} | {r['seconds']:.2f} | "
                          f"{r['iterations_median']:.0f} | {_f(r.get('ipopt_ms_median'), '{:.1f}')} | "
                          f"{_f(r.get('ipopt_iterations_median'), '{:.0f}')} | {r.get('newton_at_best', '-')} | "
                          f"{r.get('ipopt_at_best', '-')} | {r.get('newton_worse', '-')} |")
-    return "\n".join(lines) + "\n"
+    return lines
+
+
+def markdown(summary: dict, settings: dict) -> str:
+    """The Markdown summary: settings, then each section."""
+    lines = ["# torch_argmin: reproduction of the paper's benchmarks", "", f"Settings: {json.dumps(settings)}", ""]
+    for section in (_table1, _variants, _per_band, _vs_slsqp, _newton_vs_ipopt):
+        lines += section(summary) + [""]
+    return "\n".join(lines[:-1]) + "\n"
 
 
 def per_perturbation_csv(found: dict) -> str:
