@@ -204,6 +204,43 @@ def dense_band(band: torch.Tensor) -> torch.Tensor:
     return q
 
 
+def _block_tridiagonal_cholesky(dia: torch.Tensor, sub: torch.Tensor):
+    """Cholesky of a batch of block-tridiagonal matrices: diagonal blocks ``dia (B, S, g, g)``,
+    sub-diagonal blocks ``sub (B, S, g, g)`` (``sub[:, s]`` couples super-blocks s and s-1).
+    Returns the diagonal factors ``L(s, s)``, the off-diagonal ``L(s, s-1)`` (zero at s = 0), and
+    ``ok (B,)``; where a problem's factorisation fails, its remaining factors are identities."""
+    b, S, gd = dia.shape[0], dia.shape[1], dia.shape[2]
+    eye = torch.eye(gd, dtype=dia.dtype, device=dia.device)
+    ok = torch.ones(b, dtype=torch.bool, device=dia.device)
+    ls, offs = [], []
+    off = None  # L(s, s-1)
+    for s in range(S):
+        a = dia[:, s] if off is None else dia[:, s] - off @ off.transpose(1, 2)
+        l, info = torch.linalg.cholesky_ex(a)
+        ok &= info == 0
+        l = torch.where(ok[:, None, None], l, eye)  # failed problems are redone
+        ls.append(l)
+        offs.append(torch.zeros_like(l) if off is None else off)
+        if s + 1 < S:  # L(s+1, s) = E(s+1) L(s, s)^-T
+            off = torch.linalg.solve_triangular(l, sub[:, s + 1].transpose(1, 2), upper=False).transpose(1, 2)
+    return torch.stack(ls, 1), torch.stack(offs, 1), ok
+
+
+def _block_tridiagonal_solve(ldiag: torch.Tensor, loff: torch.Tensor, r: torch.Tensor) -> torch.Tensor:
+    """``L L^T x = r`` with the factors of :func:`_block_tridiagonal_cholesky`; ``r (B, S, g, k)``:
+    forward substitution over the super-blocks, then backward."""
+    S = ldiag.shape[1]
+    ys = []
+    for s in range(S):
+        v = r[:, s] if s == 0 else r[:, s] - loff[:, s] @ ys[-1]
+        ys.append(torch.linalg.solve_triangular(ldiag[:, s], v, upper=False))
+    xs = [None] * S
+    for s in range(S - 1, -1, -1):
+        v = ys[s] if s == S - 1 else ys[s] - loff[:, s + 1].transpose(1, 2) @ xs[s + 1]
+        xs[s] = torch.linalg.solve_triangular(ldiag[:, s].transpose(1, 2), v, upper=True)
+    return torch.stack(xs, 1)
+
+
 class BlockBanded:
     """``kron(Q, I_d) + blockdiag(D_1 .. D_T)`` for ``T`` way-points of ``d`` variables.
 
@@ -475,22 +512,8 @@ class BlockBanded:
             dia = base_dia[idx] if not everyone else base_dia.clone()
             dia.diagonal(dim1=-2, dim2=-1).add_(lam[:, None, None])
             sub = base_sub if everyone else base_sub[idx]
-            b, S = dia.shape[0], dia.shape[1]
-            eye = torch.eye(gd, dtype=dt, device=dev)
-            ok = torch.ones(b, dtype=torch.bool, device=dev)
-            ls, offs = [], []
-            off = None  # L(s, s-1)
-            for s in range(S):
-                a = dia[:, s] if off is None else dia[:, s] - off @ off.transpose(1, 2)
-                l, info = torch.linalg.cholesky_ex(a)
-                ok &= info == 0
-                l = torch.where(ok[:, None, None], l, eye)  # failed problems are redone
-                ls.append(l)
-                offs.append(torch.zeros_like(l) if off is None else off)
-                if s + 1 < S:  # L(s+1, s) = E(s+1) L(s, s)^-T
-                    off = torch.linalg.solve_triangular(l, sub[:, s + 1].transpose(1, 2),
-                                                        upper=False).transpose(1, 2)
-            return (torch.stack(ls, 1), torch.stack(offs, 1)), ok
+            ldiag, loff, ok = _block_tridiagonal_cholesky(dia, sub)
+            return (ldiag, loff), ok
 
         damping, ok, pieces = _damped_retry(scale, attempt, self._damping_guess, fixed=damping, start=start)
         if len(pieces) == 1:
@@ -511,16 +534,8 @@ class BlockBanded:
             r = torch.zeros(self.B, tp, d, k_rhs, dtype=dt, device=dev)
             r[:, :T] = rhs.reshape(self.B, T, d, k_rhs) if mask is None else \
                 rhs.reshape(self.B, T, d, k_rhs) * mask[..., None]
-            r = r.reshape(self.B, S, gd, k_rhs)
-            ys = []
-            for s in range(S):
-                v = r[:, s] if s == 0 else r[:, s] - loff[:, s] @ ys[-1]
-                ys.append(torch.linalg.solve_triangular(ldiag[:, s], v, upper=False))
-            xs = [None] * S
-            for s in range(S - 1, -1, -1):
-                v = ys[s] if s == S - 1 else ys[s] - loff[:, s + 1].transpose(1, 2) @ xs[s + 1]
-                xs[s] = torch.linalg.solve_triangular(ldiag[:, s].transpose(1, 2), v, upper=True)
-            out = torch.stack(xs, 1).reshape(self.B, tp, d, k_rhs)[:, :T]
+            x = _block_tridiagonal_solve(ldiag, loff, r.reshape(self.B, S, gd, k_rhs))
+            out = x.reshape(self.B, tp, d, k_rhs)[:, :T]
             out = torch.where(ok[:, None, None, None], out, torch.zeros_like(out))
             if mask is not None:
                 out = out * mask[..., None]
