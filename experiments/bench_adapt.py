@@ -163,8 +163,8 @@ def parser() -> argparse.ArgumentParser:
                     default=list(datasets.BENCHMARKS), help="comma-separated benchmarks to run (default: all)")
     ap.add_argument("--sample", type=_cli.positive_int, default=20,
                     help="perturbations timed one at a time per band, >= 1 (default 20)")
-    ap.add_argument("--figures", type=_cli.path, default=Path("results/bench"),
-                    help="folder for the figures adapt-<benchmark>.png (default results/bench)")
+    ap.add_argument("--figures", type=_cli.path, default=Path("results/full/figures"),
+                    help="folder for the figures time-vs-gap-<benchmark>.png (default results/full/figures)")
     ap.add_argument("--figure-band", default="medium", choices=list(datasets.BANDS),
                     help="band the figures show (default medium; drawn only when it is among --bands)")
     return ap
@@ -213,5 +213,5 @@ def main(argv=None) -> int:
                     fastest_passing(rows)))
     if args.figure_band in args.bands:
         for bench in args.benchmark:
-            print(f"figure: {figure(rows, bench, args.figure_band, args.figures / f'adapt-{bench}.png')}")
+            print(f"figure: {figure(rows, bench, args.figure_band, args.figures / f'time-vs-gap-{bench}.png')}")
     return 0

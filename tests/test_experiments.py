@@ -665,7 +665,7 @@ def test_bench_adapt_table_and_figure(reference_run, tmp_path, capsys):
     for name in ("IPOPT re-solve", "Newton re-solve", *METHODS):
         assert f"| {BENCH} | medium | {name} " in out, name
     assert "faithful B=1 ms" in out and "exact gap <= 1e-6 %" in out and "| passes" in out
-    fig = tmp_path / f"adapt-{BENCH}.png"
+    fig = tmp_path / f"time-vs-gap-{BENCH}.png"
     assert fig.read_bytes()[:8] == PNG_MAGIC
     # the exact adaptation reaches the best re-solve on these two problems
     row = [line for line in out.splitlines() if line.startswith(f"| {BENCH} | medium | alg1-exact ")][0]
