@@ -41,16 +41,21 @@ def path(text: str) -> Path:
     return Path(text)
 
 
+def _items(text: str, what: str) -> list:
+    """The non-empty items of a comma-separated list; an empty list is an error."""
+    items = [s.strip() for s in text.split(",") if s.strip()]
+    if not items:
+        raise argparse.ArgumentTypeError(f"expected a comma-separated list of {what}, got {text!r} (an empty list)")
+    return items
+
+
 def names(choices, what: str = "name"):
     """An argparse type: a non-empty comma-separated list of some of ``choices``, each at most once
     (empty items, as in ``small,``, are skipped)."""
     choices = list(choices)
 
     def parse(text: str) -> list:
-        items = [s.strip() for s in text.split(",") if s.strip()]
-        if not items:
-            raise argparse.ArgumentTypeError(f"expected a comma-separated list of {what}s from {choices}, "
-                                             f"got {text!r} (an empty list)")
+        items = _items(text, f"{what}s from {choices}")
         unknown = [s for s in items if s not in choices]
         if unknown:
             raise argparse.ArgumentTypeError(f"expected a {what} from {choices}, got {unknown[0]!r}")
@@ -67,11 +72,7 @@ def int_list(lo: int = 1):
     one = int_range(lo)
 
     def parse(text: str) -> list:
-        items = [s.strip() for s in text.split(",") if s.strip()]
-        if not items:
-            raise argparse.ArgumentTypeError(f"expected a comma-separated list of integers >= {lo}, "
-                                             f"got {text!r} (an empty list)")
-        return [one(s) for s in items]
+        return [one(s) for s in _items(text, f"integers >= {lo}")]
 
     return parse
 

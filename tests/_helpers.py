@@ -31,3 +31,17 @@ def build(name, robot, q0, q1, T, **kwargs):
     off the straight line, whose way-points are ``xi0`` (clipped by the solver)."""
     prob, p, line, _ = registry.task_problem(name, robot, q0, q1, T, **kwargs)
     return prob, (p + 0.03 if name == "via-point" else p), line
+
+
+# Fields of summary.json and of the run files that are wall times: they differ from run to run.
+TIMING_KEYS = {"seconds", "batched_s_per_adaptation", "latency_s", "speedup_latency", "speedup_batched",
+               "slsqp_s", "newton_s_per_problem", "ipopt_ms_median", "ipopt_s_median"}
+
+
+def without_timing(obj):
+    """A summary (nested dicts and lists) without its wall-time fields, for comparing two runs."""
+    if isinstance(obj, dict):
+        return {k: without_timing(v) for k, v in obj.items() if k not in TIMING_KEYS}
+    if isinstance(obj, list):
+        return [without_timing(v) for v in obj]
+    return obj

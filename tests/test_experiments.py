@@ -23,6 +23,7 @@ import pytest
 import torch
 
 import torch_argmin as ta
+from _helpers import without_timing
 from experiments import datasets, metrics, registry, reproduce
 
 F64 = torch.float64
@@ -35,9 +36,6 @@ RUN_ARGS = ["--benchmark", BENCH, "--bands", "small,medium", "--priors", "1", "-
             "--slsqp-sample", "1", "--slsqp-bands", "small", "--latency-samples", "1", "--T", str(T_SMALL)]
 METHODS = tuple(registry.METHODS)  # the registry the runner, report and benches share
 assert {"alg1-paper", "alg1-exact"} <= set(METHODS)
-# Fields of summary.json and of the run files that are wall times: they differ from run to run.
-TIMING_KEYS = {"seconds", "batched_s_per_adaptation", "latency_s", "speedup_latency", "speedup_batched",
-               "slsqp_s", "newton_s_per_problem", "ipopt_ms_median", "ipopt_s_median"}
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 
 
@@ -65,12 +63,7 @@ def _copy(src, dst):
 # ------------------------------------------------------------------------------------------------
 # helpers to compare two output folders
 # ------------------------------------------------------------------------------------------------
-def _without_timing(obj):
-    if isinstance(obj, dict):
-        return {k: _without_timing(v) for k, v in obj.items() if k not in TIMING_KEYS}
-    if isinstance(obj, list):
-        return [_without_timing(v) for v in obj]
-    return obj
+_without_timing = without_timing
 
 
 def _summary(out):

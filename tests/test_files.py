@@ -30,6 +30,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from _helpers import without_timing
 from experiments import _files, datasets, reproduce
 from experiments._files import FileError, FileWarning
 
@@ -37,9 +38,7 @@ REPO = Path(__file__).resolve().parents[1]
 BENCH = "final-position"
 TINY = ["--benchmark", BENCH, "--priors", "1", "--per-band", "2", "--slsqp-sample", "1",
         "--latency-samples", "0", "--T", "8", "--no-figures"]
-# fields of summary.json and columns of per_perturbation.csv that are wall times
-TIMING_KEYS = {"seconds", "batched_s_per_adaptation", "latency_s", "speedup_latency", "speedup_batched",
-               "slsqp_s", "newton_s_per_problem", "ipopt_ms_median", "ipopt_s_median"}
+# columns of per_perturbation.csv that are wall times (the summary's: _helpers.TIMING_KEYS)
 TIMING_COLUMNS = {"batch_seconds_per_item"}
 DAMAGE = ("truncated", "empty", "corrupted", "text", "npy", "foreign-npz")
 
@@ -100,12 +99,7 @@ def _damage(path: Path, kind: str) -> None:
         raise ValueError(f"kind: expected one of {DAMAGE}, got {kind!r}")
 
 
-def _without_timing(obj):
-    if isinstance(obj, dict):
-        return {k: _without_timing(v) for k, v in obj.items() if k not in TIMING_KEYS}
-    if isinstance(obj, list):
-        return [_without_timing(v) for v in obj]
-    return obj
+_without_timing = without_timing
 
 
 def _summary(out):
