@@ -163,4 +163,8 @@ def fault_point(name: str) -> None:
     _fault_hits[name] = _fault_hits.get(name, 0) + 1
     if _fault_hits[name] == int(nth or 1):
         sig = getattr(signal, "SIG" + os.environ.get(FAULT_SIGNAL_ENV, "KILL").upper().removeprefix("SIG"))
+        if sig == signal.SIGINT:
+            # a process started in the background by a shell without job control ignores SIGINT
+            # (and Python then installs no KeyboardInterrupt handler): restore Ctrl-C's handler
+            signal.signal(signal.SIGINT, signal.default_int_handler)
         os.kill(os.getpid(), sig)

@@ -363,7 +363,6 @@ def test_non_converged_problems_warn_with_indices(panda, configs, panda_cases):
 
 def _case():
     import robots
-    from tests._helpers import build, oriented_configurations
 
     robot = robots.load("panda")
     q = oriented_configurations(robot, 4, seed=11)
