@@ -21,6 +21,7 @@ COMMANDS = {
     "bench-solve": ("experiments.bench_solve", "warm re-solves: IPOPT vs Newton vs SciPy SLSQP"),
     "bench-adapt": ("experiments.bench_adapt", "Algorithm 1 latency and throughput vs re-solves"),
     "learn": ("experiments.learn", "train a network through ArgminLayer"),
+    "learn-weights": ("experiments.learn_weights", "recover hidden cost weights from demonstrations through ArgminLayer"),
     "reproduce": ("experiments.reproduce", "the paper's three benchmarks, metrics, table, figures"),
     "dataset-stats": ("experiments.dataset_stats", "how planner-like the saved data sets are"),
 }
