@@ -68,12 +68,14 @@ class Dataset:
     bands: dict  # band -> {"prior": (N,), "p_target": (N, m), "displacement": (N,)}
     rejected: dict = None  # priors the generator drew again, by reason
     direction: str = "random"  # how (B), (C) targets move: "random" or "authors"
+    robot: str = "panda"  # the arm (registry name)
 
     def key(self) -> str:
         """A digest of the priors and their problems (what every band shares): bands added to the
         data set later leave it unchanged. With :meth:`band_key`, results computed on other data
         are never mixed in."""
-        h = hashlib.sha256(f"{self.benchmark}|T={self.T}|bounds={self.bounds}".encode())
+        arm = "" if self.robot == "panda" else f"|robot={self.robot}"  # (Panda keys as before)
+        h = hashlib.sha256(f"{self.benchmark}|T={self.T}|bounds={self.bounds}{arm}".encode())
         for name in sorted(self.context):
             h.update(name.encode())
             h.update(np.ascontiguousarray(self.context[name]).tobytes())
@@ -121,10 +123,10 @@ def problem_box(robot, T, bounds):
 def orientation_error(robot, q: torch.Tensor) -> torch.Tensor:
     """``max(|roll - roll_d|, |pitch - pitch_d|)`` of ``q (..., d)``: ``(...)`` (rad)."""
     from torch_argmin.orientation import roll_pitch_yaw
-    from torch_argmin.trajectory import PAPER_PITCH, PAPER_ROLL
 
     rpy = roll_pitch_yaw(robot.fk(q).rotation)
-    return torch.maximum((rpy[..., 0] - PAPER_ROLL).abs(), (rpy[..., 1] - PAPER_PITCH).abs())
+    roll_d, pitch_d = registry.orientation(robot)
+    return torch.maximum((rpy[..., 0] - roll_d).abs(), (rpy[..., 1] - pitch_d).abs())
 
 
 def _shoulder(robot, q):
@@ -257,7 +259,7 @@ def generate(benchmark: str, robot, seed: int = 0, priors: int = 6, per_band: in
     if progress:
         progress(f"{benchmark}: priors rejected by the filters: {rejected}")
     return Dataset(benchmark, seed, T, bounds, xi_prior.numpy(), p_prior.numpy(), q_start.numpy(),
-                   q_goal.numpy(), context, out_bands, rejected, direction)
+                   q_goal.numpy(), context, out_bands, rejected, direction, robot.name)
 
 
 def _configuration_targets(robot, q_start, q_goal, prior, length, gen, lo, hi, box_lo, box_hi,
@@ -308,7 +310,7 @@ def save(ds: Dataset, path: Path) -> None:
               "benchmark": np.array(ds.benchmark), "bounds": np.array(ds.bounds),
               "xi_prior": ds.xi_prior, "p_prior": ds.p_prior, "q_start": ds.q_start, "q_goal": ds.q_goal,
               "bands": np.array(json.dumps(sorted(ds.bands))), "rejected": np.array(json.dumps(ds.rejected or {})),
-              "direction": np.array(ds.direction)}
+              "direction": np.array(ds.direction), "robot": np.array(ds.robot)}
     for k, v in ds.context.items():
         arrays[f"context/{k}"] = v
     for band, d in ds.bands.items():
@@ -345,7 +347,8 @@ def load(path: Path) -> Dataset:
     out_bands = {b: {k: z[f"band/{b}/{k}"] for k in _BAND_FIELDS} for b in bands}
     rejected = json.loads(str(z["rejected"])) if "rejected" in z else {}
     return Dataset(str(z["benchmark"]), int(z["seed"]), int(z["T"]), str(z["bounds"]), z["xi_prior"],
-                   z["p_prior"], z["q_start"], z["q_goal"], ctx, out_bands, rejected, str(z["direction"]))
+                   z["p_prior"], z["q_start"], z["q_goal"], ctx, out_bands, rejected, str(z["direction"]),
+                   str(z["robot"]) if "robot" in z else "panda")
 
 
 def _load_cache(path: Path):
@@ -372,9 +375,10 @@ def load_or_generate(path: Path, benchmark, robot, seed, priors, per_band, bands
     path = Path(path)
     ds = (_load_cache(path) if cache else load(path)) if path.exists() else None
     if ds is not None:
-        want = dict(benchmark=benchmark, seed=seed, T=T, bounds=bounds, priors=priors, direction=direction)
+        want = dict(benchmark=benchmark, seed=seed, T=T, bounds=bounds, priors=priors, direction=direction,
+                    robot=robot.name)
         got = dict(benchmark=ds.benchmark, seed=ds.seed, T=ds.T, bounds=ds.bounds, priors=ds.xi_prior.shape[0],
-                   direction=ds.direction)
+                   direction=ds.direction, robot=ds.robot)
         sizes = {b: int(d["prior"].shape[0]) for b, d in ds.bands.items()}
         wrong = {b: n for b, n in sizes.items() if b in bands and n != per_band}
         if want != got or wrong:

@@ -9,20 +9,27 @@ import torch
 
 from torch_argmin.orientation import roll_pitch_yaw
 from torch_argmin.solve import solve
-from torch_argmin.trajectory import PAPER_PITCH, PAPER_ROLL, Orientation
+from torch_argmin.trajectory import Orientation
+
+from . import registry
 
 
 class OrientationIK:
     """``f(q, p) = (roll - roll_d)^2 + (pitch - pitch_d)^2 + w_x |x(q) - p|^2 + w_r |q - q_ref|^2``.
+
+    The targets ``roll_d``, ``pitch_d`` default to the arm's task orientation
+    (:func:`experiments.registry.orientation`: the paper's for the Panda).
 
     ``q (B, d)`` within the robot's limits, ``p (B, 3)``: a target position (ignored when
     ``w_x = 0``); ``q_ref (B, d)``: the configuration to stay close to.
     """
 
     def __init__(self, robot, q_ref: torch.Tensor, w_x: float = 0.0, w_r: float = 1e-3,
-                 roll: float = PAPER_ROLL, pitch: float = PAPER_PITCH, lower=None, upper=None):
+                 roll: float | None = None, pitch: float | None = None, lower=None, upper=None):
         self.robot, self.q_ref, self.w_x, self.w_r = robot, q_ref, w_x, w_r
-        self.roll, self.pitch = roll, pitch
+        roll_d, pitch_d = registry.orientation(robot) if roll is None or pitch is None else (roll, pitch)
+        self.roll = roll_d if roll is None else roll
+        self.pitch = pitch_d if pitch is None else pitch
         self.lower = robot.lower if lower is None else lower
         self.upper = robot.upper if upper is None else upper
 
@@ -69,7 +76,7 @@ class OrientationIK:
 
 def orient(robot, q: torch.Tensor, x_target: torch.Tensor | None = None, w_x: float = 100.0,
            w_r: float = 1e-3, tol: float = 1e-10, max_iters: int = 100, lower=None, upper=None):
-    """Move ``q (B, d)`` onto the paper's target roll/pitch (and ``x_target (B, 3)`` if given),
+    """Move ``q (B, d)`` onto the arm's target roll/pitch (and ``x_target (B, 3)`` if given),
     moving the joints least (``w_r``), within ``lower``/``upper`` (default: the robot's limits).
 
     Returns ``(q (B, d), result)``; ``result.converged`` tells which succeeded.

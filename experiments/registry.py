@@ -8,7 +8,8 @@ from __future__ import annotations
 
 import torch
 
-from torch_argmin.trajectory import FinalConfiguration, FinalPosition, ViaPoint
+from torch_argmin.orientation import roll_pitch
+from torch_argmin.trajectory import PAPER_PITCH, PAPER_ROLL, FinalConfiguration, FinalPosition, ViaPoint
 
 BENCHMARKS = ("final-configuration", "via-point", "final-position")
 
@@ -32,6 +33,41 @@ PAPER = {  # Table I of the paper (JAX on an RTX 2080, one perturbation at a tim
 }
 
 
+# The task orientation of each arm: the roll/pitch its end link has at a reference configuration
+# (joint angles in rad, in the URDF's joint order). The Panda's is the paper's (roll -87.2 deg,
+# pitch -41 deg). For the other arms the reference configurations were chosen, once, as
+# comfortable configurations (inside the joint limits by 15 degrees, the end effector at 35-80 %
+# of the arm's reach and above the base) whose tool is tilted as in the paper's task; their
+# roll/pitch (the arm's target) differ from the paper's by up to 3.4 degrees.
+REFERENCE_CONFIGURATIONS = {
+    "ur3": (-0.90, -2.48, -0.82, 0.13, -2.30, -0.76),
+    "ur5": (-0.90, -2.48, -0.82, 0.13, -2.30, -0.76),
+    "ur10": (-1.18, -2.07, 1.38, -2.16, 0.20, -0.98),
+    "xarm7": (-0.94, 0.37, -1.39, 1.83, 2.48, -0.31, -1.30),
+    "kinova": (2.28, 2.33, 2.07, 1.11, 3.81, 1.15),
+    "z1": (-1.03, 1.16, -1.28, -0.62, 0.39, -1.25),
+}
+
+
+def orientation(robot) -> tuple:
+    """The task's target ``(roll, pitch)`` (rad) for ``robot``: the paper's for the Panda, else the
+    roll/pitch of its end link at :data:`REFERENCE_CONFIGURATIONS`."""
+    name = getattr(robot, "name", None)
+    if name == "panda":
+        return PAPER_ROLL, PAPER_PITCH
+    if name not in REFERENCE_CONFIGURATIONS:
+        raise ValueError(f"robot: expected one of {['panda', *REFERENCE_CONFIGURATIONS]} (an arm with a "
+                         f"reference configuration for its task orientation), got {name!r}")
+    q = torch.tensor(REFERENCE_CONFIGURATIONS[name], dtype=robot.dtype, device=robot.device)
+    roll, pitch = roll_pitch(robot.fk(q).rotation[2])
+    return float(roll), float(pitch)
+
+
+def bounds(robot) -> str:
+    """The joint bounds of the benchmarks: the paper's for the Panda, the URDF's otherwise."""
+    return "paper" if getattr(robot, "name", None) == "panda" else "urdf"
+
+
 def check_benchmark(benchmark: str) -> str:
     if benchmark not in BENCHMARKS:
         raise ValueError(f"benchmark: expected one of {list(BENCHMARKS)}, got {benchmark!r}")
@@ -43,6 +79,8 @@ def context_problem(benchmark: str, robot, T: int, bounds, context: dict, **kwar
     ``x_goal (B|1, 3)`` (via way-point ``T // 2`` unless ``mid`` is given), (C) ``x_start``.
     ``kwargs``: weights and other options of the problem class."""
     check_benchmark(benchmark)
+    if "roll" not in kwargs and "pitch" not in kwargs and getattr(robot, "name", None) in REFERENCE_CONFIGURATIONS:
+        kwargs["roll"], kwargs["pitch"] = orientation(robot)  # (the problems' default: the paper's)
     if benchmark == "final-configuration":
         return FinalConfiguration(robot, T=T, bounds=bounds, **kwargs)
     if benchmark == "via-point":

@@ -296,6 +296,8 @@ def build(out: Path, robot, benchmarks, bands, figures: bool = True) -> list:
         settings[bench] = {"priors": int(e["ds"].xi_prior.shape[0]), "T": e["ds"].T, "seed": e["ds"].seed,
                            "per_band": e["n"], "bands": list(per_band), "direction": e["ds"].direction,
                            "priors_rejected": e["ds"].rejected or {}}
+        if e["ds"].robot != "panda":  # (the paper's figures in the tables are the Panda's)
+            settings[bench]["robot"] = e["ds"].robot
     summary["settings"] = settings
     md = markdown(summary, settings)
     paths = [out / "summary.md", out / "summary.json", out / "per_perturbation.csv"]

@@ -20,7 +20,7 @@ from tqdm import tqdm
 import robots
 import torch_argmin as ta
 
-from . import _cli, datasets
+from . import _cli, datasets, registry
 from ._files import atomic_write, fault_point, remove_stale_temporaries
 from ._runs import RUN_VERSION, _append_jsonl, _load_run, _read_jsonl
 from .registry import METHODS, ipopt_available
@@ -94,6 +94,10 @@ def parser() -> argparse.ArgumentParser:
     ap.add_argument("--latency-samples", type=_cli.nonnegative_int, default=None,
                     help=f"adaptations timed one at a time (B=1) per band and method, >= 0 (default "
                          f"{FULL['latency_samples']}; {QUICK['latency_samples']} with --quick)")
+    ap.add_argument("--robot", default="panda", choices=["panda", *registry.REFERENCE_CONFIGURATIONS],
+                    help="the arm (default panda, the paper's: its bounds and target orientation; another arm "
+                         "gets its URDF's limits and the orientation of its reference configuration, see "
+                         "experiments/registry.py)")
     ap.add_argument("--T", type=_cli.int_range(4), default=50,
                     help="way-points per trajectory, >= 4 (default 50)")
     ap.add_argument("--direction", default="random", choices=list(datasets.DIRECTIONS),
@@ -102,8 +106,9 @@ def parser() -> argparse.ArgumentParser:
     ap.add_argument("--seed", type=_cli.seed, default=0,
                     help=f"seed of the data sets, in [0, {_cli.SEED_MAX}] (default 0)")
     ap.add_argument("--out", type=_cli.path, default=None,
-                    help="output folder (default results/full; results/quick with --quick); a folder that "
-                         "already holds results is continued")
+                    help="output folder (default results/full; results/quick with --quick; for another arm "
+                         "than the Panda results/full-<robot>, results/quick-<robot>); a folder that already "
+                         "holds results is continued")
     ap.add_argument("--quick", action="store_true",
                     help=f"a small run: {QUICK['priors']} priors x {QUICK['per_band']} perturbations per band, "
                          f"{QUICK['latency_samples']} timed adaptations, SLSQP on {QUICK['slsqp_sample']} "
@@ -127,7 +132,8 @@ def parse(argv):
     extra = [b for b in args.slsqp_bands if b not in args.bands]
     if extra:
         ap.error(f"--slsqp-bands: expected bands among --bands {args.bands}, got {extra[0]!r}")
-    args.out = args.out or Path("results/quick" if args.quick else "results/full")
+    arm = "" if args.robot == "panda" else f"-{args.robot}"
+    args.out = args.out or Path(("results/quick" if args.quick else "results/full") + arm)
     _cli.check_output_folder(ap, args.out, "--out")
     return args
 
@@ -156,7 +162,7 @@ def _compute(args, robot) -> None:
         remove_stale_temporaries(folder)  # left by a run that was killed while it wrote
     for bench in args.benchmark:
         ds = datasets.load_or_generate(out / "data" / f"{bench}.npz", bench, robot, args.seed,
-                                       args.priors, args.per_band, args.bands, args.T, "paper",
+                                       args.priors, args.per_band, args.bands, args.T, registry.bounds(robot),
                                        progress=lambda m: tqdm.write(m), direction=args.direction)
         for band in tqdm(args.bands, desc=f"{bench}", unit="band"):
             _run_band(out, ds, bench, band, robot, args)
@@ -165,9 +171,9 @@ def _compute(args, robot) -> None:
 def main(argv=None) -> int:
     args = parse(argv)
     out = args.out
-    robot = robots.load("panda")
+    robot = robots.load(args.robot)
     t_start = time.perf_counter()
-    print(f"torch_argmin reproduction -> {out.resolve()}")
+    print(f"torch_argmin reproduction ({args.robot}) -> {out.resolve()}")
     if not ipopt_available():
         print("note: CasADi is not installed, so there are no IPOPT re-solves in this run "
               "(pip install -e '.[baselines]')")

@@ -318,9 +318,11 @@ def paper_size(panda):
     return out
 
 
-# (final-position 1 is the instance on which the former projected Newton crawled: joint 4 near its
-# upper bound at the last way-points; the box-QP steps converge there in 89 iterations)
-PAPER_SIZE_CASES = [(name, i) for name in NAMES for i in range(3)]
+# One instance of each problem, and final-position 1: the instance on which the former projected
+# Newton crawled (joint 4 near its upper bound at the last way-points; the box-QP steps converge
+# there in 89 iterations). (Each case is a paper-size SLSQP solve of 10-20 s: four keep the slow
+# tests within CI's time.)
+PAPER_SIZE_CASES = [("final-configuration", 0), ("via-point", 2), ("final-position", 0), ("final-position", 1)]
 
 
 @pytest.mark.slow
