@@ -663,3 +663,25 @@ def test_bench_adapt_table_and_figure(reference_run, tmp_path, capsys):
     # the exact adaptation reaches the best re-solve on these two problems
     row = [line for line in out.splitlines() if line.startswith(f"| {BENCH} | medium | alg1-exact ")][0]
     assert row.split("|")[8].strip() == "100.0"
+
+
+def test_every_arm_has_a_documented_task_orientation():
+    # the Panda's is the paper's; each other arm's is its reference configuration's, a comfortable
+    # one (15 degrees inside the limits) whose tool is tilted as in the paper's task
+    import robots
+    from torch_argmin.trajectory import PAPER_PITCH, PAPER_ROLL
+
+    panda = robots.load("panda")
+    assert registry.orientation(panda) == (PAPER_ROLL, PAPER_PITCH) and registry.bounds(panda) == "paper"
+    for name, q in registry.REFERENCE_CONFIGURATIONS.items():
+        robot = robots.load(name)
+        q = torch.tensor(q, dtype=F64)
+        assert q.shape == (robot.dof,)
+        assert bool((q >= robot.lower + datasets.MARGIN).all() and (q <= robot.upper - datasets.MARGIN).all())
+        roll, pitch = registry.orientation(robot)
+        assert abs(roll - PAPER_ROLL) < math.radians(4) and abs(pitch - PAPER_PITCH) < math.radians(4), name
+        assert registry.bounds(robot) == "urdf"
+        prob = registry.context_problem("final-configuration", robot, 8, "urdf", {})
+        assert (float(prob.roll), float(prob.pitch)) == (roll, pitch)
+    with pytest.raises(ValueError, match="robot: expected one of"):
+        registry.orientation(type("Arm", (), {"name": "iiwa"})())
