@@ -3,7 +3,6 @@ failing cell that is retried and reported."""
 from __future__ import annotations
 
 import json
-import shutil
 
 import numpy as np
 import pytest
@@ -25,8 +24,9 @@ def local_store(tmp_path_factory):
     return store
 
 
-def _arrays(store, cell):
-    with np.load(store / "cells" / cell.name / "run.npz") as z:
+def _arrays(store, cell, name="run.npz"):
+    """A cell's arrays without the wall times."""
+    with np.load(store / "cells" / cell.name / name) as z:
         return {k: z[k] for k in z.files if not k.endswith(("seconds", "latency", "seconds_each"))}
 
 
@@ -46,10 +46,7 @@ def test_local_sweep_writes_every_cell_and_resumes(local_store):
 def test_ray_sweep_gives_the_local_results(local_store, tmp_path):
     ray = pytest.importorskip("ray")
     cells = _cells()
-    store = tmp_path / "ray"
-    for c in cells:  # the same data sets (drawn once, above): the cells' runs are computed again on Ray
-        (store / "cells" / c.name).mkdir(parents=True)
-        shutil.copy(local_store / "cells" / c.name / "data.npz", store / "cells" / c.name / "data.npz")
+    store = tmp_path / "ray"  # every cell computed again, data sets included, as Ray tasks
     ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
     try:
         results, failed = sweep.run(cells, store, "ray", log=lambda m: None)
@@ -57,10 +54,11 @@ def test_ray_sweep_gives_the_local_results(local_store, tmp_path):
         ray.shutdown()
     assert not failed and len(results) == 2
     for c in cells:
-        a, b = _arrays(local_store, c), _arrays(store, c)
-        assert sorted(a) == sorted(b)
-        for k in a:
-            np.testing.assert_array_equal(a[k], b[k], err_msg=f"{c.name}: {k}")
+        for name in ("data.npz", "run.npz"):
+            a, b = _arrays(local_store, c, name), _arrays(store, c, name)
+            assert sorted(a) == sorted(b)
+            for k in a:
+                np.testing.assert_array_equal(a[k], b[k], err_msg=f"{c.name}/{name}: {k}")
 
 
 def test_a_failing_cell_is_retried_and_reported(tmp_path):
