@@ -122,10 +122,9 @@ def fastest_passing(rows: list[dict], band: str = "medium") -> list[list]:
 def figure(rows: list[dict], bench: str, band: str, path: Path) -> Path:
     """Time per problem against the median cost gap, one point per method (B=1 filled, batched
     per problem hollow), log axes."""
-    import matplotlib
+    from . import figures  # (headless matplotlib)
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = figures.plt
 
     fig, ax = plt.subplots(figsize=(6.4, 4.4))
     floor = 1e-12
@@ -144,11 +143,7 @@ def figure(rows: list[dict], bench: str, band: str, path: Path) -> Path:
     ax.set_title(f"{bench}, {band} band: time vs cost gap")
     ax.grid(True, which="both", alpha=0.3)
     ax.legend(fontsize=7, loc="best")
-    fig.tight_layout()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=150)
-    plt.close(fig)
-    return path
+    return figures.save(fig, path)
 
 
 def parser() -> argparse.ArgumentParser:

@@ -21,6 +21,16 @@ COLORS = {"alg1-paper": "tab:blue", "alg1-damped": "tab:purple", "alg1-active": 
           "alg1-active-polish1": "tab:green", "alg1-active-maxeta": "tab:brown", "alg1-exact": "tab:red"}
 
 
+def save(fig, path: Path, dpi: int = 150) -> Path:
+    """Lay out ``fig``, write it to ``path`` (its folder made if needed) and close it."""
+    fig.tight_layout()
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=dpi)
+    plt.close(fig)
+    return path
+
+
 def _hist(path: Path, bench: str, band: str, entry: dict, methods) -> Path:
     fig, axes = plt.subplots(1, 3, figsize=(13, 3.8))
     for ax, (key, label) in zip(axes, LABELS.items()):
@@ -37,10 +47,7 @@ def _hist(path: Path, bench: str, band: str, entry: dict, methods) -> Path:
     axes[0].legend(fontsize=8)
     fig.suptitle(f"{bench}: {band} band ({datasets.BANDS[band][0] * 100:.0f}-{datasets.BANDS[band][1] * 100:.0f} cm), "
                  f"n = {entry['n']}, against the Newton re-solve")
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-    return path
+    return save(fig, path, dpi=120)
 
 
 def _quartiles(path: Path, bench: str, per_band: dict, methods) -> Path:
@@ -58,10 +65,7 @@ def _quartiles(path: Path, bench: str, per_band: dict, methods) -> Path:
         ax.set_ylabel(label)
     axes[0].legend(fontsize=8)
     fig.suptitle(f"{bench}: quartiles across bands (line: median, band: 25-75 %)")
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-    return path
+    return save(fig, path, dpi=120)
 
 
 def _paths3d(path: Path, bench: str, band: str, entry: dict, robot, index: int = 0) -> Path:
@@ -94,10 +98,7 @@ def _paths3d(path: Path, bench: str, band: str, entry: dict, robot, index: int =
     disp = ds.bands[band]["displacement"][index]
     ax.set_title(f"{bench}: end-effector paths, {band} band ({disp * 100:.1f} cm)")
     ax.legend(fontsize=7, loc="upper left")
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-    return path
+    return save(fig, path, dpi=120)
 
 
 def draw(folder: Path, robot, found: dict, methods) -> list:

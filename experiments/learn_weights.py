@@ -97,10 +97,9 @@ def learn(T: int = 20, demos: int = 8, steps: int = 150, lr: float = 0.15, seed:
 
 def figure(result: WeightsResult, path: Path) -> Path:
     """The weights (log scale, hidden ones dashed) and the trajectory loss per step."""
-    import matplotlib
+    from . import figures  # (headless matplotlib)
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = figures.plt
 
     fig, (a, b) = plt.subplots(1, 2, figsize=(10, 3.8))
     for i, k in enumerate(LEARNED):
@@ -115,11 +114,7 @@ def figure(result: WeightsResult, path: Path) -> Path:
     b.set_xlabel("step")
     b.set_ylabel("trajectory error, mean squared (rad^2)")
     fig.suptitle("Recovering hidden cost weights of the via-point problem through ArgminLayer")
-    fig.tight_layout()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=150)
-    plt.close(fig)
-    return path
+    return figures.save(fig, path)
 
 
 def parser() -> argparse.ArgumentParser:

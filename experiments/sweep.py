@@ -115,34 +115,49 @@ def _attempt(cell: Cell, store: str):
         return None, f"{type(err).__name__}: {err}\n{traceback.format_exc(limit=3)}"
 
 
+def _gather(todo, submit, finished, retries, log):
+    """Submit every cell, then take each as it finishes: keep it, run it again (up to ``retries``
+    times) or report it. ``submit(cell) -> handle``; ``finished(handles)`` yields ``(handle,
+    (summary, error))`` for handles that are done."""
+    results, failed = {}, {}
+    tries = {c: 0 for c in todo}
+    pending = {submit(c): c for c in todo}
+    while pending:
+        for handle, (summary, error) in finished(list(pending)):
+            cell = pending.pop(handle)
+            tries[cell] += 1
+            if summary is not None:
+                results[cell] = summary
+                log(f"done   {cell.name} ({summary['seconds']:.1f} s)")
+            elif tries[cell] <= retries:
+                log(f"retry  {cell.name}: {error.splitlines()[0]}")
+                pending[submit(cell)] = cell
+            else:
+                failed[cell] = error
+                log(f"FAILED {cell.name}: {error.splitlines()[0]}")
+    return results, failed
+
+
+def _lost(err) -> tuple:
+    """A worker or task that died: the cell failed with this error."""
+    return None, f"{type(err).__name__}: {err}"
+
+
 def _local(todo, store, workers, retries, log):
     import concurrent.futures as cf
     import multiprocessing as mp
 
-    results, failed = {}, {}
-    tries = {c: 0 for c in todo}
+    def finished(futures):
+        done, _ = cf.wait(futures, return_when=cf.FIRST_COMPLETED)
+        for fut in done:
+            try:
+                yield fut, fut.result()
+            except Exception as err:  # noqa: BLE001 - a worker that died
+                yield fut, _lost(err)
+
     with cf.ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn"),
                                 initializer=_set_threads) as pool:
-        pending = {pool.submit(_attempt, c, str(store)): c for c in todo}
-        while pending:
-            done, _ = cf.wait(pending, return_when=cf.FIRST_COMPLETED)
-            for fut in done:
-                cell = pending.pop(fut)
-                try:
-                    summary, error = fut.result()
-                except Exception as err:  # noqa: BLE001 - a worker that died
-                    summary, error = None, f"{type(err).__name__}: {err}"
-                tries[cell] += 1
-                if summary is not None:
-                    results[cell] = summary
-                    log(f"done   {cell.name} ({summary['seconds']:.1f} s)")
-                elif tries[cell] <= retries:
-                    log(f"retry  {cell.name}: {error.splitlines()[0]}")
-                    pending[pool.submit(_attempt, cell, str(store))] = cell
-                else:
-                    failed[cell] = error
-                    log(f"FAILED {cell.name}: {error.splitlines()[0]}")
-    return results, failed
+        return _gather(todo, lambda c: pool.submit(_attempt, c, str(store)), finished, retries, log)
 
 
 def _ray(todo, store, address, retries, log):
@@ -155,32 +170,20 @@ def _ray(todo, store, address, retries, log):
         ray.init(address=address, include_dashboard=False, log_to_driver=False) if address else \
             ray.init(num_cpus=os.cpu_count(), include_dashboard=False, log_to_driver=False)
     remote = ray.remote(num_cpus=1)(_attempt)
-    results, failed = {}, {}
-    tries = {c: 0 for c in todo}
+
+    def finished(refs):
+        ready, _ = ray.wait(refs, num_returns=1)
+        for ref in ready:
+            try:
+                yield ref, ray.get(ref)
+            except Exception as err:  # noqa: BLE001 - a task or worker lost
+                yield ref, _lost(err)
+
     try:
-        pending = {remote.remote(c, str(store)): c for c in todo}
-        while pending:
-            ready, _ = ray.wait(list(pending), num_returns=1)
-            for ref in ready:
-                cell = pending.pop(ref)
-                try:
-                    summary, error = ray.get(ref)
-                except Exception as err:  # noqa: BLE001 - a task or worker lost
-                    summary, error = None, f"{type(err).__name__}: {err}"
-                tries[cell] += 1
-                if summary is not None:
-                    results[cell] = summary
-                    log(f"done   {cell.name} ({summary['seconds']:.1f} s)")
-                elif tries[cell] <= retries:
-                    log(f"retry  {cell.name}: {error.splitlines()[0]}")
-                    pending[remote.remote(cell, str(store))] = cell
-                else:
-                    failed[cell] = error
-                    log(f"FAILED {cell.name}: {error.splitlines()[0]}")
+        return _gather(todo, lambda c: remote.remote(c, str(store)), finished, retries, log)
     finally:
         if started:
             ray.shutdown()
-    return results, failed
 
 
 def run(cells, store, executor: str = "local", workers: int | None = None, address: str | None = None,

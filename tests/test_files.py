@@ -217,7 +217,7 @@ def test_repeated_slsqp_rows_count_once_the_last_one_winning(base_run, tmp_path)
         fh.write(json.dumps(row) + "\n" + "3\n" + "{}\n" + "[1, 2]\n" + json.dumps(again) + "\n")
         fh.write(json.dumps(row)[:20])  # and a line cut by a kill
     rows = reproduce._read_jsonl(jl, row["band_key"])
-    assert [r["index"] for r in rows] == [0] and rows[0]["seconds"] == 123.0
+    assert rows == [again]  # one row for index 0: the last one written (it carries the marker 123.0)
     before = jl.read_bytes()
     assert reproduce.main(_tiny(out)) == 0
     assert jl.read_bytes() == before  # nothing redone: the sample is there
