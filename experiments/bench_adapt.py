@@ -85,7 +85,8 @@ def bench_band(bench: str, ds, band: str, robot, sample: int) -> list[dict]:
 
 
 def targets(rows: list[dict]) -> list[list]:
-    """The issue's targets per (benchmark, band), measured in this run."""
+    """Our speed and accuracy targets (printed with the table) per (benchmark, band), measured in
+    this run."""
     out = []
     cells = sorted({(r["benchmark"], r["band"]) for r in rows}, key=lambda c: (list(datasets.BENCHMARKS).index(c[0]), list(datasets.BANDS).index(c[1])))
     for bench, band in cells:
@@ -177,13 +178,13 @@ def main(argv=None) -> int:
     problem = _cli.folder_problem(args.figures) if args.figure_band in args.bands else None
     if problem:
         ap.error(f"--figures: {problem}")
-    robot = robots.load("panda")
     rows = []
     for bench in args.benchmark:
         ds = datasets.load(args.data / f"{bench}.npz")
+        robot = robots.load(ds.robot)  # the arm the data set was drawn for
         for band in args.bands:
             rows += bench_band(bench, ds, band, robot, args.sample)
-    print(f"Adaptation vs exact re-solves, Panda, T=50, float64, {torch.get_num_threads()} torch thread(s). "
+    print(f"Adaptation vs exact re-solves, {robot.name}, T={ds.T}, float64, {torch.get_num_threads()} torch thread(s). "
           f"B=1: median over the first {args.sample} perturbations of a band, each alone (IPOPT: its own call "
           "time, median over the band); batched: the whole band in one call. Gap: relative cost above the best "
           "re-solve (Newton or IPOPT), which is also the reference of the paper's shares (orientation gap < 0.1 rad, "

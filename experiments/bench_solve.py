@@ -52,11 +52,11 @@ def _good(res_cost, res_pg, best):
 
 
 def run(data: Path, bands, slsqp: int, limit: int | None = None) -> tuple[list, list]:
-    robot = robots.load("panda")
     rows, ratio_rows = [], []
     for bench in datasets.BENCHMARKS:
         path = Path(data) / f"{bench}.npz"
         ds = datasets.load(path)
+        robot = robots.load(ds.robot)  # the arm the data set was drawn for
         for band in bands:
             if band not in ds.bands:
                 raise FileError(f"{path}: has no {band!r} band (it has {sorted(ds.bands)}); choose --bands "
@@ -122,7 +122,7 @@ def main(argv=None) -> int:
         ap.error(f"--data: {args.data} lacks {missing}; expected a folder with the data sets of a reproduction "
                  "(`python -m experiments reproduce --out DIR` writes them to DIR/data)")
     rows, ratios = run(args.data, args.bands, args.slsqp, args.limit)
-    print(f"Warm re-solves from the prior, Panda, T=50, float64, {torch.get_num_threads()} torch thread(s). "
+    print(f"Warm re-solves from the prior (the data sets' arm and T), float64, {torch.get_num_threads()} torch thread(s). "
           "IPOPT: its own call time, median over the band; Newton B=1: median over the band; batched: one call "
           "for the whole band. ok = projected gradient <= 1e-8 and cost within 1e-8 of the best found (IPOPT, an "
           "interior-point method that stays off the bounds: its cost only).")

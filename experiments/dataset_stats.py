@@ -85,8 +85,8 @@ def main(argv=None) -> int:
     found = [f for f in files if f.is_file()]
     if not found:
         ap.error(f"--out: no data sets in {args.out / 'data'} (run `python -m experiments reproduce` first)")
-    robot = robots.load("panda")
-    all_stats = {f.stem: stats(datasets.load(f), robot) for f in found}
+    sets = {f.stem: datasets.load(f) for f in found}
+    all_stats = {name: stats(ds, robots.load(ds.robot)) for name, ds in sets.items()}
     text = markdown(all_stats)
     print(text)
     atomic_write(args.out / "dataset_stats.md", lambda fh: fh.write(text.encode()))

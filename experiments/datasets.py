@@ -96,6 +96,9 @@ class Dataset:
     def inputs(self, band: str, robot):
         """One band as tensors on the robot's dtype and device: ``(problem, xi_prior (N, T, d),
         p_prior (N, m), p_target (N, m))``, each perturbation beside its prior."""
+        if getattr(robot, "name", self.robot) != self.robot:
+            raise ValueError(f"robot: this data set was drawn for {self.robot!r}, got {robot.name!r} "
+                             f"(load it with robots.load({self.robot!r}))")
         d = self.bands[band]
         prior = torch.as_tensor(d["prior"])
         as_t = lambda a: torch.as_tensor(a, dtype=robot.dtype, device=robot.device)

@@ -11,6 +11,7 @@ import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
 from . import datasets, metrics  # noqa: E402
+from ._files import atomic_write  # noqa: E402
 
 LABELS = {"orientation_gap": "orientation gap (rad)", "residual_ratio": "task residual ratio (-)",
           "smoothness_gap": "smoothness gap (rad)"}
@@ -25,9 +26,10 @@ def save(fig, path: Path, dpi: int = 150) -> Path:
     """Lay out ``fig``, write it to ``path`` (its folder made if needed) and close it."""
     fig.tight_layout()
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=dpi)
-    plt.close(fig)
+    try:
+        atomic_write(path, lambda fh: fig.savefig(fh, format="png", dpi=dpi))  # whole or not at all
+    finally:
+        plt.close(fig)
     return path
 
 

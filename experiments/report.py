@@ -144,8 +144,9 @@ def _table1(summary: dict) -> list:
     """The Table I analog: the faithful algorithm and the exact adaptation per benchmark."""
     lines = ["## Table I analog", "",
              "Times on this machine (2-core CPU, float64; times over all bands). Alg. 1 = the paper's "
-             "algorithm as the authors ran it (min-cost selection, bounds ignored, the full Hessian solved by "
-             "LU without damping, no polish). Shares are of the medium band (10-20 cm), as the paper's "
+             "algorithm as the authors ran it (min-cost selection, bounds ignored, the full undamped Hessian "
+             "system solved exactly: banded Cholesky where it is positive definite, banded LU where not; no "
+             "polish). Shares are of the medium band (10-20 cm), as the paper's "
              "histograms, against the warm-started Newton re-solve (the exact reference); all bands are in "
              "the per-band table. Two definitions each: residual ratio ours (end-effector distance) / the "
              "authors' code ((A) largest joint difference, (B) largest coordinate difference, (C) as ours); "

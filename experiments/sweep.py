@@ -45,6 +45,12 @@ class Cell:
     def name(self) -> str:
         return f"{self.robot}-{self.benchmark}-{self.band}-s{self.seed}"
 
+    @property
+    def folder(self) -> str:
+        """The cell's folder in the store: its name and its settings' key (other sizes, another
+        folder)."""
+        return f"{self.name}-{self.key()[:8]}"
+
     def key(self) -> str:
         """A digest of every setting: a stored result of other settings is not reused."""
         return hashlib.sha256(json.dumps(asdict(self), sort_keys=True).encode()).hexdigest()[:16]
@@ -73,7 +79,7 @@ def run_cell(cell: Cell, store: str) -> dict:
 
     t0 = time.perf_counter()
     robot = robots.load(cell.robot)
-    folder = Path(store) / "cells" / cell.name
+    folder = Path(store) / "cells" / cell.folder
     ds = datasets.load_or_generate(folder / "data.npz", cell.benchmark, robot, cell.seed, cell.priors,
                                    cell.per_band, (cell.band,), cell.T, registry.bounds(robot))
     arrays = run_band(ds, cell.band, robot, cell.latency_samples)
@@ -99,7 +105,7 @@ def run_cell(cell: Cell, store: str) -> dict:
 
 
 def _stored(cell: Cell, store: Path):
-    path = store / "cells" / cell.name / "summary.json"
+    path = store / "cells" / cell.folder / "summary.json"
     try:
         s = json.loads(path.read_text())
     except (OSError, ValueError):
@@ -155,9 +161,22 @@ def _local(todo, store, workers, retries, log):
             except Exception as err:  # noqa: BLE001 - a worker that died
                 yield fut, _lost(err)
 
-    with cf.ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn"),
-                                initializer=_set_threads) as pool:
-        return _gather(todo, lambda c: pool.submit(_attempt, c, str(store)), finished, retries, log)
+    pools = []  # the current pool; a new one replaces a pool broken by a worker that died
+
+    def submit(cell):
+        if not pools:
+            pools.append(cf.ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn")))
+        try:
+            return pools[-1].submit(_attempt, cell, str(store))
+        except cf.process.BrokenProcessPool:
+            pools.pop().shutdown(wait=False, cancel_futures=True)
+            return submit(cell)
+
+    try:
+        return _gather(todo, submit, finished, retries, log)
+    finally:
+        for pool in pools:
+            pool.shutdown()
 
 
 def _ray(todo, store, address, retries, log):

@@ -202,7 +202,36 @@ def test_protocols_describe_the_objects(panda):
         assert P.is_closed_form(prob) and P.is_adaptable(prob) and P.has_own_check(prob)
     assert isinstance(panda, P.SecondOrderRobot)
     user = Quadratic()
-    assert isinstance(user, P.Problem) and P.is_problem(user) and not P.is_structured(user)
+    assert isinstance(user, P.Problem) and not P.missing_problem_members(user) and not P.is_structured(user)
     assert not isinstance(Quadratic(achieved=False), P.AdaptableProblem)
     assert P.missing_problem_members(NoCost()) == ["cost"]
     assert not isinstance(NoCost(), P.Problem)
+
+
+def test_a_subclass_that_redefines_a_term_gets_derivatives_of_its_own_cost(panda):
+    # the inherited closed form differentiates the old term: it is not used, autograd is
+    from torch_argmin import FinalConfiguration, derivatives
+    from torch_argmin import protocols as P
+
+    class Stronger(FinalConfiguration):
+        def pose_terms(self, pos, rot, p):
+            return {"orientation": 3.0 * super().pose_terms(pos, rot, p)["orientation"]}
+
+    prob = Stronger(panda, T=8)
+    assert P.is_closed_form(FinalConfiguration(panda, T=8)) and not P.is_closed_form(prob)
+    g = torch.Generator().manual_seed(2)
+    xi = 0.3 * torch.randn(2, 8, 7, dtype=F64, generator=g) + torch.tensor([0, 0, 0, -1.5, 0, 1.5, 0], dtype=F64)
+    p = xi[:, [0, -1]].reshape(2, 14)
+    cost, grad, _ = derivatives.evaluate(prob, xi, p)
+    x = xi.clone().requires_grad_(True)
+    want = torch.autograd.grad(prob.cost(x, p).sum(), x)[0]
+    torch.testing.assert_close(cost, prob.cost(xi, p), rtol=1e-12, atol=0)
+    torch.testing.assert_close(grad, want, rtol=1e-10, atol=1e-8)
+    # and the solver converges on it, from a planner-like start
+    from _helpers import build, oriented_configurations
+
+    q = oriented_configurations(panda, 4, seed=5)
+    _, p0, line = build("final-configuration", panda, q[:2], q[2:], 8)
+    res = solve(prob, p0, line)
+    assert bool(res.converged.all()), res.status
+    assert float(res.projected_gradient.max()) <= 1e-8

@@ -26,7 +26,7 @@ def local_store(tmp_path_factory):
 
 def _arrays(store, cell, name="run.npz"):
     """A cell's arrays without the wall times."""
-    with np.load(store / "cells" / cell.name / name) as z:
+    with np.load(store / "cells" / cell.folder / name) as z:
         return {k: z[k] for k in z.files if not k.endswith(("seconds", "latency", "seconds_each"))}
 
 
@@ -72,3 +72,25 @@ def test_a_failing_cell_is_retried_and_reported(tmp_path):
     md = (tmp_path / "sweep.md").read_text()
     assert "0 of 1 cells done, 1 failed" in md and "nope-via-point-small-s0" in md
     assert json.loads((tmp_path / "sweep.json").read_text())["failed"][0]["cell"]["robot"] == "nope"
+
+
+def _die(cell, store):
+    import os
+
+    os._exit(3)  # a worker that dies (out of memory, a crash)
+
+
+def test_a_dead_worker_is_retried_then_reported(tmp_path, monkeypatch):
+    # the pool it broke is replaced; the sweep still writes its summary
+    monkeypatch.setattr(sweep, "_attempt", _die)
+    cell = sweep.Cell("panda", "via-point", "small", 0, **TINY)
+    log = []
+    results, failed = sweep.run([cell], tmp_path, "local", workers=1, retries=1, log=log.append)
+    assert results == {} and list(failed) == [cell] and "BrokenProcessPool" in failed[cell]
+    assert any(m.startswith("retry") for m in log) and (tmp_path / "sweep.md").is_file()
+
+
+def test_other_sizes_are_another_cell():
+    a = sweep.Cell("ur5", "via-point", "small", 0, **TINY)
+    b = sweep.Cell("ur5", "via-point", "small", 0, **{**TINY, "per_band": 3})
+    assert a.name == b.name and a.folder != b.folder and a.key() != b.key()

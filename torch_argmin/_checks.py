@@ -122,6 +122,14 @@ def step_scales(name: str, values) -> tuple:
 
 
 # -- the problem contract -----------------------------------------------------------------------
+def members(problem) -> None:
+    """``problem`` has the members of :class:`~torch_argmin.protocols.Problem`."""
+    missing = P.missing_problem_members(problem)
+    if missing:
+        raise ValueError("problem: expected an object with cost(xi, p) -> (B,), lower and upper, "
+                         f"got a {type(problem).__name__} without {missing}")
+
+
 def contract(problem, xi: torch.Tensor | None, p: torch.Tensor | None, names=("xi", "p"),
              achieved: bool = False) -> None:
     """Validate ``problem`` against what every entry point needs of it, with the caller's names.
@@ -132,10 +140,7 @@ def contract(problem, xi: torch.Tensor | None, p: torch.Tensor | None, names=("x
     The inputs are checked by :func:`problem_check`; for a
     problem without its own ``check`` the cost's shape is checked on the inputs.
     """
-    missing = P.missing_problem_members(problem)
-    if missing:
-        raise ValueError("problem: expected an object with cost(xi, p) -> (B,), lower and upper, "
-                         f"got a {type(problem).__name__} without {missing}")
+    members(problem)
     if achieved and not P.is_adaptable(problem):
         raise ValueError("problem: adapt needs achieved(xi) -> p (the parameter a trajectory achieves), "
                          f"got a {type(problem).__name__} without it")

@@ -62,6 +62,11 @@ def implicit_grad(problem, xi: torch.Tensor, p: torch.Tensor, bounds: modes.Boun
     _checks.choice("hessian", hessian, modes.HESSIANS)
     _checks.tensor("xi", xi)
     _checks.contract(problem, xi, p, ("xi", "p"))
+    return _attach(problem, xi, p, bounds, hessian)
+
+
+def _attach(problem, xi, p, bounds, hessian):
+    """:func:`implicit_grad` on inputs already checked (the layer's, after ``solve``)."""
     try:  # a shallow copy: reassigning the caller's attributes later does not change the backward
         snapshot = copy.copy(problem)
     except Exception:  # noqa: BLE001 - an object that cannot be copied is used as it is
@@ -110,10 +115,7 @@ class ArgminLayer(nn.Module):
         _checks.choice("bounds", bounds, modes.BOUNDS)
         _checks.choice("hessian", hessian, modes.HESSIANS)
         _solver_options(solver_options)
-        missing = P.missing_problem_members(problem)
-        if missing:
-            raise ValueError(f"problem: expected an object with cost(xi, p) -> (B,), lower and upper, "
-                             f"got a {type(problem).__name__} without {missing}")
+        _checks.members(problem)
         self.problem = problem
         self.bounds = bounds
         self.hessian = hessian
@@ -131,8 +133,8 @@ class ArgminLayer(nn.Module):
             bad = torch.nonzero(~res.converged).flatten().tolist()
             warnings.warn(f"ArgminLayer: problems {bad[:10]}{'...' if len(bad) > 10 else ''} did not "
                           f"converge ({sorted(set(res.status[i] for i in bad))}); their gradients are "
-                          "computed at the returned point", RuntimeWarning, stacklevel=2)
-        xi = implicit_grad(self.problem, res.xi, p, self.bounds, self.hessian)
+                          "computed at the returned point", RuntimeWarning, stacklevel=3)
+        xi = _attach(self.problem, res.xi, p, self.bounds, self.hessian)  # solve checked the inputs
         return (xi, res) if return_info else xi
 
     def _apply(self, fn, *args, **kwargs):

@@ -96,10 +96,6 @@ def _has(obj, names) -> bool:
     return all(hasattr(obj, n) for n in names)
 
 
-def is_problem(obj) -> bool:
-    return _has(obj, ("cost", "lower", "upper")) and callable(getattr(obj, "cost", None))
-
-
 def missing_problem_members(obj) -> list:
     """The members of :class:`Problem` that ``obj`` lacks (``cost`` also when it is not callable)."""
     out = [a for a in ("cost", "lower", "upper") if not hasattr(obj, a)]
@@ -120,9 +116,26 @@ def has_second_order_robot(obj) -> bool:
     return hasattr(getattr(obj, "robot", None), "fk_second_order")
 
 
+def _defined_with(cls, terms: str, derivatives: str) -> bool:
+    """Whether the class that gives ``cls`` its ``terms`` also gives (or overrides) its
+    ``derivatives``: a subclass that redefines a cost term without its derivatives must not get
+    the inherited closed form of the old term."""
+    owner = next((c for c in cls.__mro__ if terms in vars(c)), None)
+    deriv = next((c for c in cls.__mro__ if derivatives in vars(c)), None)
+    return owner is None or (deriv is not None and issubclass(deriv, owner))
+
+
+_CLOSED_FORM_PAIRS = (("joint_terms", "joint_derivatives"), ("pose_terms", "pose_derivatives"),
+                      ("position_terms", "target_tangents"))
+
+
 def is_closed_form(obj) -> bool:
+    """Whether ``obj`` gives closed-form derivatives that match its cost: the members of
+    :class:`ClosedFormProblem` on a :class:`SecondOrderRobot`, each derivative defined with (or
+    after) the terms it differentiates (else the generic autograd path is used)."""
     return (is_structured(obj) and _has(obj, ("pose_derivatives", "joint_derivatives", "target_tangents"))
-            and has_second_order_robot(obj))
+            and has_second_order_robot(obj)
+            and all(_defined_with(type(obj), t, d) for t, d in _CLOSED_FORM_PAIRS))
 
 
 def has_own_check(obj) -> bool:
@@ -150,6 +163,6 @@ def grad_tensors(obj) -> list:
 
 
 __all__ = ["Problem", "AdaptableProblem", "Robot", "SecondOrderRobot", "StructuredProblem",
-           "ClosedFormProblem", "is_problem", "missing_problem_members", "is_adaptable", "is_structured",
+           "ClosedFormProblem", "missing_problem_members", "is_adaptable", "is_structured",
            "is_closed_form", "has_second_order_robot", "has_own_check", "has_dense_derivatives",
            "can_take", "grad_tensors"]
