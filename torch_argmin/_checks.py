@@ -70,13 +70,7 @@ def problem_check(problem, xi, p, names) -> None:
                     raise ValueError(f"{name}: expected batch size {ref.shape[0]} (that of {nx}), got {t.shape[0]}")
             ref = t
         return
-    import inspect
-
-    try:
-        takes_names = "names" in inspect.signature(problem.check).parameters
-    except (TypeError, ValueError):
-        takes_names = False
-    if takes_names:
+    if P.check_takes_names(problem):
         problem.check(xi, p, names=names)
     else:
         problem.check(xi, p)

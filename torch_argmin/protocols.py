@@ -142,6 +142,35 @@ def has_own_check(obj) -> bool:
     return callable(getattr(obj, "check", None))
 
 
+def check_takes_names(obj) -> bool:
+    """Whether ``obj.check`` accepts ``names=`` (the caller's argument names for its messages)."""
+    import inspect
+
+    try:
+        return "names" in inspect.signature(obj.check).parameters
+    except (TypeError, ValueError):
+        return False
+
+
+def has_initial_guess(obj) -> bool:
+    return callable(getattr(obj, "initial_guess", None))
+
+
+def has_pose_cost(obj) -> bool:
+    """A trajectory problem whose way-point terms are a function of the pose (``pose_cost``)."""
+    return callable(getattr(obj, "pose_cost", None))
+
+
+def can_convert(obj) -> bool:
+    """Whether ``obj`` has ``to(dtype=..., device=...)`` (a problem or a robot)."""
+    return callable(getattr(obj, "to", None))
+
+
+def has_last_row(robot) -> bool:
+    """A robot that gives the rotation's last row alone (``rotation_last_row``), cheaper than fk."""
+    return callable(getattr(robot, "rotation_last_row", None))
+
+
 def has_dense_derivatives(obj) -> bool:
     return callable(getattr(obj, "derivatives", None))
 
@@ -165,4 +194,5 @@ def grad_tensors(obj) -> list:
 __all__ = ["Problem", "AdaptableProblem", "Robot", "SecondOrderRobot", "StructuredProblem",
            "ClosedFormProblem", "missing_problem_members", "is_adaptable", "is_structured",
            "is_closed_form", "has_second_order_robot", "has_own_check", "has_dense_derivatives",
-           "can_take", "grad_tensors"]
+           "can_take", "grad_tensors", "check_takes_names", "has_initial_guess", "has_pose_cost",
+           "can_convert", "has_last_row"]

@@ -62,7 +62,7 @@ def check_inputs(problem, p, xi0):
     else:
         _checks.tensor("p", p, ndim=2)
     if xi0 is None:
-        if not callable(getattr(problem, "initial_guess", None)):
+        if not P.has_initial_guess(problem):
             raise ValueError("xi0: expected a start (the problem has no initial_guess)")
         xi0 = problem.initial_guess(p)
     _checks.tensor("xi0", xi0, finite=False)
