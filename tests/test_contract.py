@@ -199,7 +199,7 @@ def test_protocols_describe_the_objects(panda):
     for prob in (FinalConfiguration(panda, T=8), ViaPoint(panda, q_start=q, x_goal=x, mid=4, T=8),
                  FinalPosition(panda, x_start=x, T=8)):
         assert isinstance(prob, P.ClosedFormProblem) and isinstance(prob, P.AdaptableProblem)
-        assert P.is_closed_form(prob) and P.is_adaptable(prob) and P.has_own_check(prob)
+        assert P.is_closed_form(prob) and P.provides(prob, "achieved") and P.provides(prob, "check")
     assert isinstance(panda, P.SecondOrderRobot)
     user = Quadratic()
     assert isinstance(user, P.Problem) and not P.missing_problem_members(user) and not P.is_structured(user)

@@ -5,7 +5,6 @@ import math
 
 import torch
 
-from . import modes
 from . import protocols as P
 
 
@@ -53,7 +52,7 @@ def problem_check(problem, xi, p, names) -> None:
     """``problem.check(xi, p)`` with the caller's argument names where the problem supports it;
     for a problem without ``check``, the generic checks: tensors, finite, one dtype and device,
     ``p`` 2-D, equal batch sizes."""
-    if not P.has_own_check(problem):
+    if not P.provides(problem, "check"):
         nx, np_ = names
         ref = None
         for name, t in ((nx, xi), (np_, p)):
@@ -82,7 +81,6 @@ def choice(name: str, value, options) -> None:
 
 
 # -- options shared by solve, adapt and ArgminLayer ---------------------------------------------
-HESSIANS = modes.HESSIANS
 
 
 def count(name: str, value, minimum: int = 0) -> int:
@@ -135,7 +133,7 @@ def contract(problem, xi: torch.Tensor | None, p: torch.Tensor | None, names=("x
     problem without its own ``check`` the cost's shape is checked on the inputs.
     """
     members(problem)
-    if achieved and not P.is_adaptable(problem):
+    if achieved and not P.provides(problem, "achieved"):
         raise ValueError("problem: adapt needs achieved(xi) -> p (the parameter a trajectory achieves), "
                          f"got a {type(problem).__name__} without it")
     problem_check(problem, xi, p, names)
@@ -160,7 +158,7 @@ def contract(problem, xi: torch.Tensor | None, p: torch.Tensor | None, names=("x
     lo, hi = torch.as_tensor(problem.lower), torch.as_tensor(problem.upper)
     if bool((lo.to(hi.device) > hi).any()):
         raise ValueError("problem: expected lower <= upper everywhere, got lower > upper")
-    if p is not None and not P.has_own_check(problem):
+    if p is not None and not P.provides(problem, "check"):
         with torch.no_grad():
             f = problem.cost(xi.detach(), p.detach())
         if not isinstance(f, torch.Tensor) or tuple(f.shape) != (xi.shape[0],):

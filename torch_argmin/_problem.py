@@ -21,4 +21,4 @@ def clip(x: torch.Tensor, lo: torch.Tensor, hi: torch.Tensor) -> torch.Tensor:
 def take(problem, index: torch.Tensor):
     """The problems ``index`` of a batch: ``problem.take(index)`` where the problem batches its
     context, else the problem itself (its cost broadcasts over any batch)."""
-    return problem.take(index) if P.can_take(problem) else problem
+    return problem.take(index) if P.provides(problem, "take") else problem

@@ -52,7 +52,7 @@ class AdaptResult:
 def _check(problem, xi_prior, p_prior, p_target, etas, max_iters, select, bounds, polish, tol, hessian):
     _checks.choice("select", select, SELECT)
     _checks.choice("bounds", bounds, implicit.BOUNDS)
-    _checks.choice("hessian", hessian, _checks.HESSIANS)
+    _checks.choice("hessian", hessian, modes.HESSIANS)
     etas = _checks.step_scales("etas", etas)
     _checks.count("max_iters", max_iters)
     if polish != "converge":

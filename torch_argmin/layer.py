@@ -140,7 +140,7 @@ class ArgminLayer(nn.Module):
     def _apply(self, fn, *args, **kwargs):
         # nn.Module.to / .double() / .cuda() call _apply: convert the problem's tensors too
         out = super()._apply(fn, *args, **kwargs)
-        if P.can_convert(self.problem):
+        if P.provides(self.problem, "to"):
             probe = fn(torch.zeros((), dtype=getattr(self.problem, "dtype", torch.float64),
                                    device=getattr(self.problem, "device", "cpu")))
             self.problem = self.problem.to(dtype=probe.dtype, device=probe.device)

@@ -96,16 +96,19 @@ def _has(obj, names) -> bool:
     return all(hasattr(obj, n) for n in names)
 
 
+def provides(obj, name: str) -> bool:
+    """Whether ``obj`` has the method ``name``: an optional member of the contracts above
+    (``check``, ``take``, ``tensors``, ``initial_guess``, ``derivatives``, ``achieved``,
+    ``pose_cost``, ``to``; a robot's ``rotation_last_row``)."""
+    return callable(getattr(obj, name, None))
+
+
 def missing_problem_members(obj) -> list:
     """The members of :class:`Problem` that ``obj`` lacks (``cost`` also when it is not callable)."""
     out = [a for a in ("cost", "lower", "upper") if not hasattr(obj, a)]
     if "cost" not in out and not callable(obj.cost):
         out.append("a callable cost")
     return out
-
-
-def is_adaptable(obj) -> bool:
-    return callable(getattr(obj, "achieved", None))
 
 
 def is_structured(obj) -> bool:
@@ -138,9 +141,6 @@ def is_closed_form(obj) -> bool:
             and all(_defined_with(type(obj), t, d) for t, d in _CLOSED_FORM_PAIRS))
 
 
-def has_own_check(obj) -> bool:
-    return callable(getattr(obj, "check", None))
-
 
 def check_takes_names(obj) -> bool:
     """Whether ``obj.check`` accepts ``names=`` (the caller's argument names for its messages)."""
@@ -152,36 +152,15 @@ def check_takes_names(obj) -> bool:
         return False
 
 
-def has_initial_guess(obj) -> bool:
-    return callable(getattr(obj, "initial_guess", None))
 
 
-def has_pose_cost(obj) -> bool:
-    """A trajectory problem whose way-point terms are a function of the pose (``pose_cost``)."""
-    return callable(getattr(obj, "pose_cost", None))
 
 
-def can_convert(obj) -> bool:
-    """Whether ``obj`` has ``to(dtype=..., device=...)`` (a problem or a robot)."""
-    return callable(getattr(obj, "to", None))
-
-
-def has_last_row(robot) -> bool:
-    """A robot that gives the rotation's last row alone (``rotation_last_row``), cheaper than fk."""
-    return callable(getattr(robot, "rotation_last_row", None))
-
-
-def has_dense_derivatives(obj) -> bool:
-    return callable(getattr(obj, "derivatives", None))
-
-
-def can_take(obj) -> bool:
-    return callable(getattr(obj, "take", None))
 
 
 def grad_tensors(obj) -> list:
     """The tensors of ``obj.tensors()`` that require grad, each once (none without ``tensors``)."""
-    if not callable(getattr(obj, "tensors", None)):
+    if not provides(obj, "tensors"):
         return []
     seen, out = set(), []
     for t in obj.tensors().values():
@@ -192,7 +171,5 @@ def grad_tensors(obj) -> list:
 
 
 __all__ = ["Problem", "AdaptableProblem", "Robot", "SecondOrderRobot", "StructuredProblem",
-           "ClosedFormProblem", "missing_problem_members", "is_adaptable", "is_structured",
-           "is_closed_form", "has_second_order_robot", "has_own_check", "has_dense_derivatives",
-           "can_take", "grad_tensors", "check_takes_names", "has_initial_guess", "has_pose_cost",
-           "can_convert", "has_last_row"]
+           "ClosedFormProblem", "provides", "missing_problem_members", "is_structured",
+           "is_closed_form", "has_second_order_robot", "grad_tensors", "check_takes_names"]

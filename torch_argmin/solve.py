@@ -57,18 +57,18 @@ def default_tol(dtype) -> float:
 
 def check_inputs(problem, p, xi0):
     """Validate ``p (B, m)`` and ``xi0 (B, T, d)`` (or None: ``problem.initial_guess``)."""
-    if P.has_own_check(problem):
+    if P.provides(problem, "check"):
         problem.check(None, p)
     else:
         _checks.tensor("p", p, ndim=2)
     if xi0 is None:
-        if not P.has_initial_guess(problem):
+        if not P.provides(problem, "initial_guess"):
             raise ValueError("xi0: expected a start (the problem has no initial_guess)")
         xi0 = problem.initial_guess(p)
     _checks.tensor("xi0", xi0, finite=False)
     if xi0.shape[:1] != p.shape[:1]:
         raise ValueError(f"xi0: expected batch size {p.shape[0]} (that of p), got {tuple(xi0.shape)}")
-    _checks.contract(problem, xi0, p if not P.has_own_check(problem) else None, ("xi0", "p"))
+    _checks.contract(problem, xi0, p if not P.provides(problem, "check") else None, ("xi0", "p"))
     return xi0
 
 
@@ -89,7 +89,7 @@ def solve(problem, p: torch.Tensor, xi0: torch.Tensor | None = None, method: mod
     the projected gradient reached. ``max_iters``: default 100 (Newton), 3000 (IPOPT), 600 (SciPy).
     """
     _checks.choice("method", method, METHODS)
-    _checks.choice("hessian", hessian, _checks.HESSIANS)
+    _checks.choice("hessian", hessian, modes.HESSIANS)
     if tol is not None:
         _checks.tolerance("tol", tol)
     if max_iters is not None:
@@ -103,7 +103,9 @@ def solve(problem, p: torch.Tensor, xi0: torch.Tensor | None = None, method: mod
         max_iters = {"newton": 100, "ipopt": 3000}.get(method, 600)
     t0 = time.perf_counter()
     if xi0.shape[0] == 0:  # an empty batch: an empty result, every field with its shape
-        return _empty(xi0)
+        res = _empty(xi0)
+        res.seconds = time.perf_counter() - t0
+        return res
     with torch.no_grad():
         p = p.detach()
         lo, hi = box(problem, xi0)

@@ -70,7 +70,7 @@ def evaluate(problem, xi: torch.Tensor, p: torch.Tensor, method: str = "auto"):
     (:func:`torch_argmin.derivatives.structured.evaluate`); a problem with its own
     ``derivatives(xi, p) -> (cost (B,), gradient (B, *S), hessian (B, n, n))`` uses those (with
     ``method`` "auto"); other problems get autograd."""
-    if method == "auto" and P.has_dense_derivatives(problem):
+    if method == "auto" and P.provides(problem, "derivatives"):
         cost, grad, hess = problem.derivatives(xi, p)
         return cost, grad, DenseSymmetric(hess)
     if _use_structured(problem, method) and _structured.closed_form(problem):

@@ -116,7 +116,7 @@ def waypoint_blocks(problem, xi: torch.Tensor, p: torch.Tensor, kinematics: str 
     """
     if kinematics not in ("auto", "analytic", "autograd"):
         raise ValueError(f"kinematics: expected 'auto', 'analytic' or 'autograd', got {kinematics!r}")
-    analytic_ok = P.has_second_order_robot(problem) and P.has_pose_cost(problem)
+    analytic_ok = P.has_second_order_robot(problem) and P.provides(problem, "pose_cost")
     if kinematics == "analytic" or (kinematics == "auto" and analytic_ok):
         blocks = _pose_blocks(problem, xi, p)
         return 0.5 * (blocks + blocks.transpose(-1, -2))

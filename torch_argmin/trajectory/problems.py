@@ -149,7 +149,7 @@ class TrajectoryProblem:
         device = self.device if device is None else torch.device(device)
         if dtype == self.dtype and device == self.device:
             return self
-        if not P.can_convert(self.robot):
+        if not P.provides(self.robot, "to"):
             raise ValueError(f"dtype/device: the robot {type(self.robot).__name__} has no to(dtype, device)")
         new = copy.copy(self)
         new.robot = self.robot.to(dtype=dtype, device=device)
@@ -220,7 +220,7 @@ class TrajectoryProblem:
         rotation's last row at every way-point (roll and pitch depend on nothing else) and the
         position at the way-points of the position terms (one or two), a few times cheaper than
         the full pose at every way-point; the values are the same to rounding."""
-        if type(self).pose_terms is not TrajectoryProblem.pose_terms or not P.has_last_row(self.robot):
+        if type(self).pose_terms is not TrajectoryProblem.pose_terms or not P.provides(self.robot, "rotation_last_row"):
             pose = self.robot.fk(xi)
             return self.pose_terms(pose.position, pose.rotation, p)
         out = {"orientation": self._orient.per_waypoint_row(self.robot.rotation_last_row(xi)).sum(-1)}
