@@ -16,11 +16,13 @@ import torch
 
 from ._chain import SerialChainData
 
-# From this many configurations on (with frames: the second), the planar layout is faster
-# (measured on one CPU thread: 2.7x at 1000, 5.7x at 9000, 8x at 180 000; the 4x4-product layout
-# wins below ~300, where the count of tensor operations is what costs time).
-PLANAR_FROM = 320
+# From this many configurations on (with frames: the second; the rotation's last row: the third),
+# the planar layout is faster (measured on one CPU thread: the product layouts cost 145 / 237 /
+# 114 us at 50 configurations against 655 / 751 / 369 us planar; at 2000, 3.5 / 4.8 / 2.1 ms
+# against 1.1 / 1.7 / 0.6 ms: below the crossover the count of tensor operations is what costs time).
+PLANAR_FROM = 512
 PLANAR_FRAMES_FROM = 384
+PLANAR_ROW_FROM = 768
 
 
 def _z_to(a: np.ndarray) -> np.ndarray:
@@ -87,7 +89,32 @@ class FastKinematics:
         cols = [self.k, self.u[..., None]] + ([self.w[..., None]] if self.has_prismatic else [])
         self.kuw_t = torch.cat(cols, dim=-1).transpose(1, 2).contiguous()
         self.k_t = self.k.transpose(1, 2).contiguous()
+        # the joint transforms as G_j(q) = G0_j + Gc_j cos q_j + Gs_j sin q_j (+ Gq_j q_j for a
+        # prismatic joint), (dof, 4, 4) constants: k Rz(q) = k diag(0, 0, 1) + k diag(1, 1, 0) c
+        # + k [[0, -1, 0], [1, 0, 0], [0, 0, 0]] s
+        dof = self.dof
+        zc = torch.zeros(3, 3, dtype=dtype, device=device)
+        e0, ec, es = zc.clone(), zc.clone(), zc.clone()
+        e0[2, 2], ec[0, 0], ec[1, 1], es[0, 1], es[1, 0] = 1.0, 1.0, 1.0, -1.0, 1.0
+        rev = self.rev_float[:, None, None]
+        g0 = torch.zeros(dof, 4, 4, dtype=dtype, device=device)
+        g0[:, :3, :3] = rev * (self.k @ e0) + (1.0 - rev) * self.k  # a prismatic joint keeps k
+        g0[:, :3, 3], g0[:, 3, 3] = self.u, 1.0
+        gc = torch.zeros_like(g0)
+        gc[:, :3, :3] = rev * (self.k @ ec)
+        gs = torch.zeros_like(g0)
+        gs[:, :3, :3] = rev * (self.k @ es)
+        gq = torch.zeros_like(g0)
+        gq[:, :3, 3] = self.w
+        self.g0, self.gc, self.gs, self.gq = g0, gc, gs, gq
         return self
+
+    def _joint_transforms(self, q: torch.Tensor) -> torch.Tensor:
+        """``q (N, dof)`` -> every joint's transform ``G_j(q_j)`` ``(N, dof, 4, 4)``: three
+        elementwise operations on the constants (the small-batch layouts' first step)."""
+        c, s = torch.cos(q)[..., None, None], torch.sin(q)[..., None, None]
+        m = self.g0 + self.gc * c + self.gs * s
+        return m + self.gq * q[..., None, None] if self.has_prismatic else m
 
     def forward(self, q: torch.Tensor, frames: bool = False):
         """``q (N, dof)`` -> position ``(N, 3)``, rotation ``(N, 3, 3)`` of the end link.
@@ -102,24 +129,17 @@ class FastKinematics:
         """
         if q.shape[0] >= (PLANAR_FRAMES_FROM if frames else PLANAR_FROM):
             return self._forward_planar(q, frames)
-        n = q.shape[0]
-        qr = q * self.rev_float if self.has_prismatic else q
-        c, s = torch.cos(qr), torch.sin(qr)
-        zero, one = torch.zeros_like(c), torch.ones_like(c)
-        rz = torch.stack((c, -s, zero, s, c, zero, zero, zero, one), dim=-1).reshape(n, self.dof, 3, 3)
-        rot = torch.matmul(self.k, rz)  # (N, dof, 3, 3)
-        t = self.u + self.w * q[..., None] if self.has_prismatic else self.u.expand(n, self.dof, 3)
-        m = torch.cat((torch.cat((rot, t[..., None]), dim=-1), self.bottom.expand(n, self.dof, 1, 4)), dim=-2)
+        m = self._joint_transforms(q)
         g = m[:, 0]
         chain = [g]
         for j in range(1, self.dof):
-            g = torch.matmul(g, m[:, j])
+            g = torch.bmm(g, m[:, j])
             chain.append(g)
         end = torch.matmul(g, self.tail)
         pos, rot_end = end[:, :3, 3], end[:, :3, :3]
         if frames:
             gs = torch.stack(chain, dim=1)  # (N, dof, 4, 4)
-            axes = torch.matmul(gs[..., :3, :3], self.e[..., None]).squeeze(-1)
+            axes = (gs[..., :3, :3] * self.e[:, None, :]).sum(-1)
             return pos, rot_end, axes, gs[..., :3, 3]
         return pos, rot_end
 
@@ -161,8 +181,15 @@ class FastKinematics:
         """The last row of the end link's rotation (the root frame's z axis seen from the end
         link): ``q (N, dof)`` -> ``(N, 3)``, at a fraction of :meth:`forward`'s cost.
 
-        ``u_j = u_{j-1} k_j Rz(q_j)`` needs one row per joint and no translation, in the planar
-        layout ``u (3, N)``. Differentiable, like :meth:`forward`."""
+        ``u_j = u_{j-1} k_j Rz(q_j)`` needs one row per joint and no translation: below
+        ``PLANAR_ROW_FROM`` configurations one ``(N, 1, 3) x (N, 3, 3)`` product per joint, from
+        there on the planar layout ``u (3, N)``. Differentiable, like :meth:`forward`."""
+        if q.shape[0] < PLANAR_ROW_FROM:  # the row through the joints' 3x3 blocks, one bmm each
+            m = self._joint_transforms(q)[..., :3, :3]
+            row = m[:, 0, 2:3]  # (N, 1, 3)
+            for j in range(1, self.dof):
+                row = torch.bmm(row, m[:, j])
+            return torch.matmul(row[:, 0], self.tail[:3, :3])
         qt = q.transpose(0, 1)
         qr = qt * self.rev_float[:, None] if self.has_prismatic else qt
         c, s = torch.cos(qr), torch.sin(qr)

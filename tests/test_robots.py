@@ -559,18 +559,19 @@ def test_empty_batch_and_non_contiguous_input(panda):
 
 
 def _both_layouts(kin, q, frames):
-    """The kernel's two layouts on the same ``q``: (4x4-product outputs, planar outputs)."""
+    """The kernel's two layouts on the same ``q``: (4x4-product outputs, planar outputs), each
+    followed by the rotation's last row in that layout."""
     from robots import _fk
 
     small = _fk.FastKinematics.forward.__get__(kin)
-    saved = _fk.PLANAR_FROM, _fk.PLANAR_FRAMES_FROM
+    saved = _fk.PLANAR_FROM, _fk.PLANAR_FRAMES_FROM, _fk.PLANAR_ROW_FROM
     try:
-        _fk.PLANAR_FROM = _fk.PLANAR_FRAMES_FROM = 10 ** 12
-        product = small(q, frames)
-        _fk.PLANAR_FROM = _fk.PLANAR_FRAMES_FROM = 0
-        planar = small(q, frames)
+        _fk.PLANAR_FROM = _fk.PLANAR_FRAMES_FROM = _fk.PLANAR_ROW_FROM = 10 ** 12
+        product = small(q, frames) + (kin.last_row(q),)
+        _fk.PLANAR_FROM = _fk.PLANAR_FRAMES_FROM = _fk.PLANAR_ROW_FROM = 0
+        planar = small(q, frames) + (kin.last_row(q),)
     finally:
-        _fk.PLANAR_FROM, _fk.PLANAR_FRAMES_FROM = saved
+        _fk.PLANAR_FROM, _fk.PLANAR_FRAMES_FROM, _fk.PLANAR_ROW_FROM = saved
     return product, planar
 
 
@@ -603,7 +604,8 @@ def test_planar_layout_equals_product_layout(all_robots, name, frames):
     q = torch.rand(500, kin.dof, dtype=F64, generator=torch.Generator().manual_seed(3)) * 4 - 2
     q.requires_grad_(True)
     product, planar = _both_layouts(kin, q, frames)
-    assert len(product) == len(planar) == (4 if frames else 2)
+    assert len(product) == len(planar) == (5 if frames else 3)
+    torch.testing.assert_close(product[-1], product[1][:, 2], atol=1e-15, rtol=0)
     for a, b in zip(product, planar):
         assert a.shape == b.shape
         torch.testing.assert_close(b, a, atol=1e-14, rtol=0)

@@ -90,14 +90,20 @@ def box_qp(h, g, l, u, at_lo=None, at_hi=None, rounds: int = QP_ROUNDS, damping=
     hh, gg, ll, uu, cc, tt, fl, fu, lam_s = h, g, l, u, c, tiny, fin_l, fin_u, damping
     for r in range(rounds):
         fixed = lo_s | hi_s
-        dfix = torch.where(lo_s, ll, torch.where(hi_s, uu, torch.zeros_like(gg)))
-        fac = hh.factor(~fixed, start=lam_s)
-        rhs = gg + hh.matvec(dfix)
-        d = torch.where(fixed, dfix, -fac.solve(rhs))
-        lam = torch.where(fixed, gg + hh.matvec(d), torch.zeros_like(gg))
-        new_lo = (lam + cc * (ll - d) > tt) & fl
-        new_hi = (lam + cc * (uu - d) < -tt) & fu & ~new_lo
-        stable = ((new_lo == lo_s) & (new_hi == hi_s)).all(1)
+        if bool(fixed.any()):
+            dfix = torch.where(lo_s, ll, torch.where(hi_s, uu, torch.zeros_like(gg)))
+            fac = hh.factor(~fixed, start=lam_s)
+            d = torch.where(fixed, dfix, -fac.solve(gg + hh.matvec(dfix)))
+            lam = torch.where(fixed, gg + hh.matvec(d), torch.zeros_like(gg))
+            new_lo = (lam + cc * (ll - d) > tt) & fl
+            new_hi = (lam + cc * (uu - d) < -tt) & fu & ~new_lo
+            stable = ((new_lo == lo_s) & (new_hi == hi_s)).all(1)
+        else:  # nothing held at a bound (the common case): no multipliers, the sets are empty
+            fac = hh.factor(None, start=lam_s)
+            d = -fac.solve(gg)
+            new_lo = (cc * (ll - d) > tt) & fl
+            new_hi = (cc * (uu - d) < -tt) & fu & ~new_lo
+            stable = ~(new_lo | new_hi).any(1)
         same = stable | (r == rounds - 1)
         if todo is None:
             used += 1

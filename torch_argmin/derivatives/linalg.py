@@ -182,18 +182,28 @@ class DenseSymmetric:
 
 @functools.lru_cache(maxsize=32)
 def _band_layout(T: int, d: int, W: int):
-    """Index maps into LAPACK's lower band storage ``ab (W d, n)``, ``ab[i - j, j] = A[i, j]``:
-    where the lower triangles of the way-point blocks ``(T, d, d)`` go (source and destination
-    flat indices), and the row ``j + k`` of every storage position ``(k, j)`` (clamped)."""
+    """Index maps into LAPACK's lower band storage ``ab (W d, n)``, ``ab[i - j, j] = A[i, j]``,
+    flattened: where the lower triangles of the way-point blocks ``(T, d, d)`` go (source and
+    destination flat indices), where ``kron(Q, I_d)`` goes (its entries ``Q[t, t - L]`` from the
+    lower band ``(T, W)``: source and destination; they only fill the rows ``k = L d``), and the
+    row ``j + k`` of every storage position ``(k, j)`` (clamped)."""
     t, a, b = np.meshgrid(np.arange(T), np.arange(d), np.arange(d), indexing="ij")
     keep = a >= b
     t, a, b = t[keep], a[keep], b[keep]
     n = T * d
     src = (t * d + a) * d + b
     dst = (a - b) * n + t * d + b
+    lag, col = [], []
+    for L in range(W):
+        j = np.arange(n - L * d)
+        lag.append(np.full(j.shape, L))
+        col.append(j)
+    lag, col = np.concatenate(lag), np.concatenate(col)
+    q_src = (lag + col // d) * W + lag  # band[t, L] with t = L + (column's way-point)
+    q_dst = lag * d * n + col
     k, j = np.meshgrid(np.arange(W * d), np.arange(n), indexing="ij")
     row = np.minimum(j + k, n - 1)
-    return tuple(torch.as_tensor(x, dtype=torch.long) for x in (src, dst, row.reshape(-1)))
+    return tuple(torch.as_tensor(x, dtype=torch.long) for x in (src, dst, q_src, q_dst, row.reshape(-1)))
 
 
 def dense_band(band: torch.Tensor) -> torch.Tensor:
@@ -382,15 +392,12 @@ class BlockBanded:
         """The free-restricted matrix in LAPACK's lower band storage, float64 on the CPU:
         ``(B, W d, n)``; fixed variables get an identity row and column."""
         T, d, W, n = self.T, self.d, self.W, self.n
-        src, dst, row = _band_layout(T, d, W)
-        # kron(Q, I_d) only has the rows k = L d of the storage: Q[t, t - L] at column (t - L) d + a
-        band = self.band.detach().to("cpu", torch.float64)
-        const = torch.zeros(W * d, n, dtype=torch.float64)
-        for L in range(W):
-            const[L * d, :n - L * d] = band[L:, L].repeat_interleave(d)
-        ab = torch.zeros(self.B, W * d * n, dtype=torch.float64)
-        ab[:, dst] = self.blocks.detach().to("cpu", torch.float64).reshape(self.B, -1)[:, src]
-        ab = ab.reshape(self.B, W * d, n) + const
+        src, dst, q_src, q_dst, row = _band_layout(T, d, W)
+        const = torch.zeros(W * d * n, dtype=torch.float64)
+        const[q_dst] = self.band.detach().to("cpu", torch.float64).reshape(-1)[q_src]
+        ab = const.expand(self.B, -1).clone()
+        ab.index_add_(1, dst, self.blocks.detach().to("cpu", torch.float64).reshape(self.B, -1)[:, src])
+        ab = ab.reshape(self.B, W * d, n)
         if free is not None:
             f = free.reshape(self.B, n).to("cpu", torch.float64)
             if not bool(f.all()):
@@ -427,32 +434,34 @@ class BlockBanded:
         abn = ab.numpy()
         scale = 1.0 + ab[:, 0].abs().amax(1)
 
-        plain = {}  # undamped factors already computed, by problem
+        done = {}  # factors already computed, by (problem, damping)
+
+        def one(i: int, lam: float):
+            if (i, lam) not in done:
+                a = abn[i]
+                if lam:
+                    a = a.copy()
+                    a[0] += lam
+                done[(i, lam)] = lapack.dpbtrf(a, lower=1)
+            return done[(i, lam)]
 
         def attempt(idx, lam):
             ok = torch.zeros(idx.numel(), dtype=torch.bool)
             out = np.empty((idx.numel(),) + abn.shape[1:])
-            lam_np = lam.detach().to("cpu", torch.float64).numpy()
-            for k, i in enumerate(idx.tolist()):
-                if lam_np[k] == 0 and i in plain:
-                    out[k], info = plain[i]
-                else:
-                    a = abn[i]
-                    if lam_np[k]:
-                        a = a.copy()
-                        a[0] += lam_np[k]
-                    out[k], info = lapack.dpbtrf(a, lower=1)
+            for k, (i, lam_k) in enumerate(zip(idx.tolist(), lam.detach().to("cpu", torch.float64).tolist())):
+                out[k], info = one(i, lam_k)
                 ok[k] = info == 0
             return torch.from_numpy(out), ok
 
         dev = self.blocks.device
-        if damping is None and (start is None or not bool(start.any())):
-            # the common case first: plain Cholesky of every problem, no bookkeeping (where some
-            # fail, the damped retry below reuses these factors)
-            plain.update((i, lapack.dpbtrf(abn[i], lower=1)) for i in range(self.B))
-            if all(info == 0 for _, info in plain.values()):
-                return self._lapack_factor(np.stack([plain[i][0] for i in range(self.B)]),
-                                           torch.zeros(self.B, dtype=self.blocks.dtype, device=dev),
+        if damping is None:
+            # the common case first: every problem at its starting damping (none without
+            # ``start``), no bookkeeping; where some fail, the damped retry below reuses these
+            lam0 = [0.0] * self.B if start is None else start.detach().to("cpu", torch.float64).tolist()
+            first = [one(i, lam) for i, lam in enumerate(lam0)]
+            if all(info == 0 for _, info in first):
+                return self._lapack_factor(np.stack([c for c, _ in first]),
+                                           torch.tensor(lam0, dtype=self.blocks.dtype, device=dev),
                                            np.ones(self.B, dtype=bool), free)
         guess = lambda idx: self._damping_guess(idx.to(dev)).to("cpu", torch.float64)
         damping, ok, pieces = _damped_retry(scale, attempt, guess,
