@@ -673,3 +673,33 @@ def test_projected_gradient_zero_at_box_minimum(panda):
     assert float(derivatives.projected_gradient(xi, grad, lower, upper).abs().max()) == 0.0
     act = derivatives.active_set(xi, grad, lower, upper)
     torch.testing.assert_close(act, (target < lower) | (target > upper), rtol=0, atol=0)
+
+
+def test_band_cache_shared_by_take_and_follows_the_weights(panda):
+    # The joint terms' band is computed once per weights and shared by the problem's take()
+    # copies (a solver takes the running rows every step); a changed weight gives a new band.
+    from torch_argmin.derivatives.structured import _band
+
+    prob, xi, p = noisy_case("final-configuration", panda, 3, 8, seed=4)
+    calls = []
+    original = type(prob).band
+
+    def counting(self):
+        calls.append(1)
+        return original(self)
+
+    type(prob).band = counting
+    try:
+        band, q = _band(prob.take(torch.tensor([0, 2])))
+        again, _ = _band(prob.take(torch.tensor([1])))
+        assert len(calls) == 1 and again is band
+        with torch.no_grad():
+            prob.weights["rho_v"] *= 2.0
+        changed, q2 = _band(prob.take(torch.tensor([1])))
+        assert len(calls) == 2
+        torch.testing.assert_close(changed, original(prob))
+        assert not torch.equal(q2, q)
+        converted = prob.to(dtype=torch.float32)  # another dtype: a cache of its own
+        assert _band(converted)[1].dtype == torch.float32 and len(calls) == 3
+    finally:
+        type(prob).band = original

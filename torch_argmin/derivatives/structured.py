@@ -67,14 +67,22 @@ def evaluate(problem, xi: torch.Tensor, p: torch.Tensor, expansion=None):
 
 
 def _band(problem):
-    """``problem.band()`` and its dense ``Q``, cached on the problem for its current weights."""
+    """``problem.band()`` and its dense ``Q``, cached for the problem's current weights.
+
+    The cache is a dict the problem may carry as ``_band_cache`` (the trajectory problems make
+    one at construction, and their ``take`` copies share it, so the rows of a batch that a solver
+    takes each step reuse it); a problem without one gets one of its own."""
     key = tuple(float(w) for w in getattr(problem, "weights", {}).values()) + (problem.T,)
-    cached = getattr(problem, "_band_cache", None)
-    if cached is None or cached[0] != key:
+    cache = getattr(problem, "_band_cache", None)
+    if not isinstance(cache, dict):
+        cache = {}
+        problem._band_cache = cache
+    if key not in cache:
+        if len(cache) >= 8:  # weights being learnt: keep the newest few
+            cache.pop(next(iter(cache)))
         band = problem.band()
-        cached = (key, band, dense_band(band).to(device=problem.device, dtype=problem.dtype))
-        problem._band_cache = cached
-    return cached[1], cached[2]
+        cache[key] = (band, dense_band(band).to(device=problem.device, dtype=problem.dtype))
+    return cache[key]
 
 
 def supports(problem) -> bool:

@@ -81,6 +81,7 @@ class TrajectoryProblem:
         if len(sizes) > 1:
             raise ValueError(f"context: expected batch sizes 1 or one common B, got "
                              f"{ {k: v.shape[0] for k, v in self.context.items()} }")
+        self._band_cache = {}  # the joint terms' band by weights, shared with take()'s copies
         self._build_terms()
 
     # -- construction helpers -------------------------------------------------------------------
@@ -159,7 +160,7 @@ class TrajectoryProblem:
         new.roll, new.pitch = conv(self.roll), conv(self.pitch)
         new.lower, new.upper = conv(self.lower), conv(self.upper)
         new.context = {k: conv(v) for k, v in self.context.items()}
-        new.__dict__.pop("_band_cache", None)
+        new._band_cache = {}  # another dtype or device: a cache of its own
         new._build_terms()
         return new
 
