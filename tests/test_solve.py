@@ -374,3 +374,35 @@ def test_float32_reaches_the_float64_cost(float32_results, name):
 def test_float32_converges_with_default_tol(float32_results, name):
     _, _, res, _ = float32_results[name]
     assert res.status == ["converged"] * 2
+
+
+def _tensors(value):
+    """Every tensor of a result (also inside nested results and dicts)."""
+    import dataclasses
+
+    if isinstance(value, torch.Tensor):
+        return [value]
+    if dataclasses.is_dataclass(value):
+        return [t for f in dataclasses.fields(value) for t in _tensors(getattr(value, f.name))]
+    if isinstance(value, dict):
+        return [t for v in value.values() for t in _tensors(v)]
+    return []
+
+
+def test_closed_form_solves_return_ordinary_tensors(cases):
+    # The Newton arithmetic of closed-form problems runs in inference mode; what it returns are
+    # ordinary tensors (in-place changes and autograd work), and so is what it caches.
+    import torch_argmin as ta
+    from torch_argmin.derivatives.structured import _band
+
+    prob, p, xi0 = cases["final-position"]
+    assert derivatives.autograd_free(prob) and not derivatives.autograd_free(prob, "dense")
+    res = solve(prob, p, xi0)
+    assert not any(t.is_inference() for t in _tensors(res)) and len(_tensors(res)) >= 8
+    res.xi[0, 0, 0] += 0.0  # in place: not allowed on an inference tensor
+    w = torch.tensor(2.0, dtype=res.xi.dtype, requires_grad=True)
+    (w * res.xi).sum().backward()  # saved for backward: not allowed on an inference tensor
+    assert all(not t.is_inference() for t in _band(prob))
+    ad = ta.adapt(prob, res.xi, p, p + 0.01, polish="converge", bounds="active")
+    assert not any(t.is_inference() for t in _tensors(ad)) and ad.polish is not None
+    assert not torch.is_inference_mode_enabled()

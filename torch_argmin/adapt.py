@@ -14,6 +14,7 @@ import torch
 
 from . import _checks, modes
 from . import implicit
+from ._numeric import numeric, ordinary
 from ._problem import box, clip, take
 from .solve import solve
 
@@ -142,7 +143,7 @@ def adapt(problem, xi_prior: torch.Tensor, p_prior: torch.Tensor, p_target: torc
     t0 = time.perf_counter()
     lo, hi = box(problem, xi_prior)
     eta = torch.tensor(etas, dtype=xi_prior.dtype, device=xi_prior.device)
-    with torch.no_grad():
+    with numeric(problem, hessian):  # inference mode where nothing needs autograd (see _numeric)
         p_target = p_target.detach()
         st, run = _start(problem, xi_prior.detach(), p_prior.detach(), p_target, lo, hi, max_iters)
         for it in range(max_iters):
@@ -154,8 +155,10 @@ def adapt(problem, xi_prior: torch.Tensor, p_prior: torch.Tensor, p_target: torc
         _stop_reached(st, run, p_target, tol)
         polish_res = _polish(st, problem, p_target, polish, hessian) if polish else None
         p_reached = problem.achieved(st.xi)
-    return AdaptResult(st.xi, p_reached, st.f, st.iters, st.reason, st.eta_hist, st.cost_hist, st.clipped,
-                       st.damped, polish_res, time.perf_counter() - t0)
+    res = ordinary(AdaptResult(st.xi, p_reached, st.f, st.iters, st.reason, st.eta_hist, st.cost_hist,
+                               st.clipped, st.damped, polish_res))
+    res.seconds = time.perf_counter() - t0
+    return res
 
 
 @dataclass

@@ -13,6 +13,7 @@ from dataclasses import dataclass, field
 import torch
 
 from . import _checks, modes
+from ._numeric import numeric, ordinary
 from . import protocols as P
 from . import derivatives as D
 from ._newton import newton
@@ -106,7 +107,8 @@ def solve(problem, p: torch.Tensor, xi0: torch.Tensor | None = None, method: mod
         res = _empty(xi0)
         res.seconds = time.perf_counter() - t0
         return res
-    with torch.no_grad():
+    # the Newton arithmetic of closed-form problems runs in inference mode (see _numeric)
+    with numeric(problem, hessian) if method == "newton" else torch.no_grad():
         p = p.detach()
         lo, hi = box(problem, xi0)
         xi = clip(xi0.detach(), lo, hi)
@@ -118,6 +120,7 @@ def solve(problem, p: torch.Tensor, xi0: torch.Tensor | None = None, method: mod
         else:
             res = _scipy(problem, p, xi, lo, hi, method, max_iters, options or {})
     res.clipped_start = clipped
+    res = ordinary(res)
     res.seconds = time.perf_counter() - t0
     return res
 

@@ -44,6 +44,15 @@ def _use_structured(problem, method: str) -> bool:
     return method == "structured" or (method == "auto" and _structured.supports(problem))
 
 
+def autograd_free(problem, method: str = "auto") -> bool:
+    """Whether :func:`evaluate`, :func:`linearisation` and the problem's cost need no autograd at
+    all for ``problem`` (the structured path with closed-form derivatives; a problem's own
+    ``derivatives`` may use autograd, so it does not count)."""
+    if method == "auto" and P.provides(problem, "derivatives"):
+        return False
+    return _use_structured(problem, method) and _structured.closed_form(problem)
+
+
 def gradient(problem, xi: torch.Tensor, p: torch.Tensor) -> torch.Tensor:
     """``grad_xi f``, same shape as ``xi``."""
     return _dense.gradient(problem, xi, p)
@@ -124,5 +133,5 @@ def projected_gradient(xi, grad, lower, upper) -> torch.Tensor:
     return xi - clip(xi - grad, lower, upper)
 
 
-__all__ = ["evaluate", "linearisation", "gradient", "hessian", "cross_hessian", "cross_jvp", "active_set", "projected_gradient",
+__all__ = ["autograd_free", "evaluate", "linearisation", "gradient", "hessian", "cross_hessian", "cross_jvp", "active_set", "projected_gradient",
            "BlockBanded", "DenseSymmetric", "BlockSparseCross", "DenseCross", "Factor"]

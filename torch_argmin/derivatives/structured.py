@@ -80,8 +80,9 @@ def _band(problem):
     if key not in cache:
         if len(cache) >= 8:  # weights being learnt: keep the newest few
             cache.pop(next(iter(cache)))
-        band = problem.band()
-        cache[key] = (band, dense_band(band).to(device=problem.device, dtype=problem.dtype))
+        with torch.inference_mode(False):  # ordinary tensors, also when a solve fills the cache
+            band = problem.band()
+            cache[key] = (band, dense_band(band).to(device=problem.device, dtype=problem.dtype))
     return cache[key]
 
 
