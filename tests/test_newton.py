@@ -138,3 +138,25 @@ def test_float32_bound_heavy(panda):
     res = ta.solve(prob, p.float(), xi.float())
     assert res.status == ["converged"]
     assert abs(float(res.cost[0]) - float(ref.cost[0])) <= 1e-4 * float(ref.cost[0])
+
+
+def test_damping_control():
+    # Per problem: a full step the model predicted well relaxes the damping to a third; a damped
+    # step the line search shortened raises it 4x (not to the poor-model floor, 1e-5 of the
+    # curvature); an undamped shortened step stays undamped; a poor full step grows to that floor;
+    # a rejected step is retried with 100x.
+    from torch_argmin._newton import _next_damping
+
+    f64 = dict(dtype=torch.float64)
+    lam_used = torch.tensor([3.0, 1e-3, 0.0, 0.0, 2e-3], **f64)
+    ok = torch.tensor([True, True, True, True, False])
+    full = torch.tensor([True, False, False, True, False])
+    f = torch.full((5,), 10.0, **f64)
+    f_new = torch.tensor([9.0, 9.5, 9.9, 9.99], **f64)  # the accepted rows' new costs
+    predicted = torch.tensor([1.0, 1.0, 1.0, 1.0, 1.0], **f64)
+    curvature = torch.full((5,), 1e4 - 1.0, **f64)  # scale = 1 + curvature = 1e4
+    length = torch.full((5,), 0.1, **f64)
+    x = torch.zeros(5, 4, **f64)
+    lam, retry = _next_damping(lam_used, ok, full, f, f_new, predicted, curvature, length, x)
+    torch.testing.assert_close(lam, torch.tensor([1.0, 4e-3, 0.0, 0.1, 10.0], **f64))
+    assert retry.tolist() == [False, False, False, False, True]

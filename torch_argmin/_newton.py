@@ -19,8 +19,9 @@ Each iteration, for every running problem of the batch:
 5. **line search** along the feasible segment ``x + alpha d``: ``alpha = 1`` is evaluated with
    its derivatives (they are the next iteration's when it is accepted, as it nearly always is
    near a solution); otherwise halvings are scored in two batched cost calls (1/2 .. 1/8, then
-   down to 1/4096); after a damped full step the model predicted well, 2x, 4x and 8x longer
-   steps are scored in one more.
+   down to 1/4096); after a damped full step the model predicted well, where the undamped
+   model's best step along it is at least 1.5x longer, 2x, 4x and 8x longer steps are scored in
+   one more.
 """
 from __future__ import annotations
 
@@ -225,11 +226,14 @@ def _next_damping(lam_used, ok, full, f, f_new, predicted, curvature, length, x)
     more gradient-like step) unless it was already negligible or the damping is exhausted."""
     scale = 1.0 + curvature
     grow = torch.minimum(torch.maximum(4.0 * lam_used, 1e-5 * scale), 1e3 * scale)
+    # a damped step the line search shortened: 4x, not at once the poor-model floor (which cost
+    # long runs of tiny steps in curved valleys: up to a third fewer iterations on (C))
+    shorter = torch.minimum(torch.maximum(4.0 * lam_used, 1e-8 * scale), 1e3 * scale)
     ratio = torch.zeros_like(f)
     ratio[torch.nonzero(ok).flatten()] = (f[ok] - f_new) / predicted[ok].clamp(min=1e-300)
     lam = torch.where(full & (ratio > 0.75), lam_used / 3.0,
                       torch.where(full & (ratio > 0.25), 0.5 * lam_used,
-                                  torch.where(ok & ~full & (lam_used == 0), lam_used, grow)))
+                                  torch.where(ok & ~full, torch.where(lam_used == 0, lam_used, shorter), grow)))
     lam = torch.where(lam < 1e-8 * scale, torch.zeros_like(lam), lam)
     negligible = length <= 1e-12 * (1.0 + _flat(x).abs().amax(1))
     retry = ~ok & ~negligible & (lam_used < _MAX_DAMPING * scale)
@@ -282,12 +286,16 @@ def newton(problem, p, xi, lo, hi, tol: float, max_iters: int, method: str = "au
         step, at_lo, at_hi, lam_used, _, used = box_qp(h, gf, l, u, at_lo, at_hi, damping=lam)
         damped[run] |= lam_used > 0
         rounds[run] += used
-        predicted = -((gf * step).sum(1) + 0.5 * (step * h.matvec(step)).sum(1))
+        slope, curv = (gf * step).sum(1), (step * h.matvec(step)).sum(1)
+        predicted = -(slope + 0.5 * curv)
         length = step.abs().amax(1)
         step = step.reshape(x.shape)
         # -- line search -------------------------------------------------------------------------------
+        # longer steps are worth scoring where the step was damped and the undamped model's best
+        # step along it, -slope / curv, is at least 1.5x as long
+        longer = (lam_used > 0) & ((curv <= 0) | (-slope >= 1.5 * curv))
         ok, full, x_new, f_new, g_new, h_new = _line_search(prob, x, pr, f, g, step, lo, hi, method,
-                                                            longer=lam_used > 0, predicted=predicted)
+                                                            longer=longer, predicted=predicted)
         # -- the next step's damping ---------------------------------------------------------------
         lam, retry = _next_damping(lam_used, ok, full, f, f_new, predicted, curvature, length, x)
         for j in torch.nonzero(~ok & ~retry).flatten().tolist():
