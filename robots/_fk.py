@@ -221,16 +221,33 @@ def first_order(kin: FastKinematics, q: torch.Tensor):
     Returns ``pos (N, 3)``, ``rot (N, 3, 3)``, ``dpos (N, dof, 3)``, ``drot (N, dof, 3, 3)``
     (derivative with respect to joint j in slot j) and ``axes (N, dof, 3)`` (world joint axes).
     """
+    pos, rot, dpos, axes = position_first_order(kin, q)
+    return pos, rot, dpos, rotation_derivatives(kin, rot, axes), axes
+
+
+def position_first_order(kin: FastKinematics, q: torch.Tensor):
+    """:func:`first_order` without the rotation's derivatives (:func:`rotation_derivatives` and
+    :func:`last_row_derivatives` give them from ``rot`` and ``axes``): ``pos, rot, dpos, axes``."""
     pos, rot, axes, origins = kin.forward(q, frames=True)
-    n, dof = q.shape
-    # d R / d q_j = [z_j]x R: the cross product of z_j with each column of R
-    drot = torch.cross(axes[:, :, :, None].expand(n, dof, 3, 3), rot[:, None].expand(n, dof, 3, 3), dim=2)
     if kin.has_prismatic:
         dpos = _linear_columns(pos, axes, origins, kin.rev_bool)
-        drot = drot * kin.rev_float[:, None, None]
     else:
         dpos = torch.cross(axes, pos[:, None, :] - origins, dim=-1)
-    return pos, rot, dpos, drot, axes
+    return pos, rot, dpos, axes
+
+
+def rotation_derivatives(kin: FastKinematics, rot: torch.Tensor, axes: torch.Tensor) -> torch.Tensor:
+    """``d R / d q_j = [z_j]x R`` (zero for a prismatic joint): ``(N, dof, 3, 3)``."""
+    n, dof = axes.shape[0], axes.shape[1]
+    drot = torch.cross(axes[:, :, :, None].expand(n, dof, 3, 3), rot[:, None].expand(n, dof, 3, 3), dim=2)
+    return drot * kin.rev_float[:, None, None] if kin.has_prismatic else drot
+
+
+def last_row_derivatives(kin: FastKinematics, rot: torch.Tensor, axes: torch.Tensor) -> torch.Tensor:
+    """The last row of :func:`rotation_derivatives`, ``(N, dof, 3)``: row 2 of ``[z_j]x R`` is
+    ``z_j0 R[1, :] - z_j1 R[0, :]`` (what roll and pitch terms need, at a fraction of the cost)."""
+    ju = axes[:, :, 0, None] * rot[:, None, 1] - axes[:, :, 1, None] * rot[:, None, 0]
+    return ju * kin.rev_float[:, None] if kin.has_prismatic else ju
 
 
 def contract_second(kin: FastKinematics, dpos, drot, axes, w_pos, w_rot) -> torch.Tensor:
@@ -242,5 +259,21 @@ def contract_second(kin: FastKinematics, dpos, drot, axes, w_pos, w_rot) -> torc
     """
     wj = torch.cross(dpos, w_pos[:, None, :].expand_as(dpos), dim=-1)
     wj = wj + torch.cross(drot, w_rot[:, None].expand_as(drot), dim=2).sum(-1)
+    h = torch.matmul(axes, wj.transpose(1, 2)) * kin.upper_mask  # z_i . w_j for i <= j (revolute i)
+    return h + h.transpose(1, 2) * kin.offdiag_mask
+
+
+def contract_second_row(kin: FastKinematics, dpos, axes, rot, w_pos, w_row) -> torch.Tensor:
+    """:func:`contract_second` for a rotation weight with only a last row ``w_row (N, 3)`` (the
+    roll and pitch terms see nothing else), without the rotation's derivatives.
+
+    With ``W = e_3 w_row^T``: ``sum_b (dR/dq_j)[:, b] x W[:, b] = (dR/dq_j w_row) x e_3`` and
+    ``dR/dq_j w_row = z_j x (R w_row)`` (zero for a prismatic j): one cross product per joint
+    instead of three. ``(N, dof, dof)``."""
+    v = torch.cross(axes, (rot @ w_row[..., None]).transpose(1, 2).expand_as(axes), dim=-1)
+    if kin.has_prismatic:
+        v = v * kin.rev_float[:, None]
+    wj = torch.cross(dpos, w_pos[:, None, :].expand_as(dpos), dim=-1)
+    wj = wj + torch.stack((v[..., 1], -v[..., 0], torch.zeros_like(v[..., 0])), dim=-1)
     h = torch.matmul(axes, wj.transpose(1, 2)) * kin.upper_mask  # z_i . w_j for i <= j (revolute i)
     return h + h.transpose(1, 2) * kin.offdiag_mask

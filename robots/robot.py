@@ -29,26 +29,60 @@ class PoseExpansion:
     """Second-order expansion of the end-link pose at ``q (..., dof)``.
 
     ``position (..., 3)``, ``rotation (..., 3, 3)``, ``dposition (..., 3, dof)``,
-    ``drotation (..., 3, 3, dof)``; :meth:`contract` gives ``sum_k w_k d2 pose_k / dq dq``.
+    ``drotation (..., 3, 3, dof)`` and ``dlast_row (..., 3, dof)`` (the derivatives of the
+    rotation's last row; both computed on first use); :meth:`contract` gives
+    ``sum_k w_k d2 pose_k / dq dq``.
     """
 
-    def __init__(self, kin, lead, pos, rot, dpos, drot, axes):
+    def __init__(self, kin, lead, pos, rot, dpos, axes):
         self._kin, self._lead = kin, tuple(lead)
-        self._dpos, self._drot, self._axes = dpos, drot, axes
-        dof = dpos.shape[1]
+        self._rot, self._dpos, self._axes = rot, dpos, axes
+        self._drot = self._drotation = self._dlast_row = None
+        self.dof = dpos.shape[1]
         self.position = pos.reshape(*lead, 3)
         self.rotation = rot.reshape(*lead, 3, 3)
-        self.dposition = dpos.permute(0, 2, 1).reshape(*lead, 3, dof)
-        self.drotation = drot.permute(0, 2, 3, 1).reshape(*lead, 3, 3, dof)
+        self.dposition = dpos.permute(0, 2, 1).reshape(*lead, 3, self.dof)
 
-    def contract(self, weight_position: torch.Tensor, weight_rotation: torch.Tensor) -> torch.Tensor:
+    def _flat_drotation(self) -> torch.Tensor:
+        """``d R / d q_j`` in the kernel's layout ``(N, dof, 3, 3)`` (computed once)."""
+        if self._drot is None:
+            self._drot = _fk.rotation_derivatives(self._kin, self._rot, self._axes)
+        return self._drot
+
+    @property
+    def drotation(self) -> torch.Tensor:
+        """``d R / d q``: ``(..., 3, 3, dof)``."""
+        if self._drotation is None:
+            drot = self._flat_drotation()
+            self._drotation = drot.permute(0, 2, 3, 1).reshape(*self._lead, 3, 3, self.dof)
+        return self._drotation
+
+    @property
+    def dlast_row(self) -> torch.Tensor:
+        """``d R[2, :] / d q`` (what roll and pitch depend on): ``(..., 3, dof)``."""
+        if self._dlast_row is None:
+            ju = _fk.last_row_derivatives(self._kin, self._rot, self._axes)
+            self._dlast_row = ju.permute(0, 2, 1).reshape(*self._lead, 3, self.dof)
+        return self._dlast_row
+
+    def contract(self, weight_position: torch.Tensor, weight_rotation: torch.Tensor | None = None,
+                 weight_last_row: torch.Tensor | None = None) -> torch.Tensor:
         """Hessian of ``<weight_position, x(q)> + <weight_rotation, R(q)>`` in ``q``.
 
-        ``weight_position (..., 3)``, ``weight_rotation (..., 3, 3)`` -> ``(..., dof, dof)``.
+        ``weight_position (..., 3)``, ``weight_rotation (..., 3, 3)`` -> ``(..., dof, dof)``; or,
+        instead of ``weight_rotation``, ``weight_last_row (..., 3)``: a weight on the rotation's
+        last row only (the same as ``weight_rotation`` zero but for that row, computed without
+        the rotation's derivatives).
         """
+        if (weight_rotation is None) == (weight_last_row is None):
+            raise ValueError("contract: expected one of weight_rotation and weight_last_row")
         n = self._dpos.shape[0]
-        h = _fk.contract_second(self._kin, self._dpos, self._drot, self._axes,
-                                weight_position.reshape(n, 3), weight_rotation.reshape(n, 3, 3))
+        if weight_last_row is not None:
+            h = _fk.contract_second_row(self._kin, self._dpos, self._axes, self._rot,
+                                        weight_position.reshape(n, 3), weight_last_row.reshape(n, 3))
+        else:
+            h = _fk.contract_second(self._kin, self._dpos, self._flat_drotation(), self._axes,
+                                    weight_position.reshape(n, 3), weight_rotation.reshape(n, 3, 3))
         return h.reshape(*self._lead, h.shape[-2], h.shape[-1])
 
 
@@ -159,8 +193,8 @@ class Robot:
         q = self._check_q(q)
         with torch.no_grad():
             flat = q.reshape(-1, self.dof).detach()
-            pos, rot, dpos, drot, axes = _fk.first_order(self._fast, flat)
-        return PoseExpansion(self._fast, q.shape[:-1], pos, rot, dpos, drot, axes)
+            pos, rot, dpos, axes = _fk.position_first_order(self._fast, flat)
+        return PoseExpansion(self._fast, q.shape[:-1], pos, rot, dpos, axes)
 
     def folded_chain(self) -> "_fk.FoldedChain":
         """The chain's constants as the fast kernel uses them (float64 numpy arrays), for

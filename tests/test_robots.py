@@ -622,3 +622,48 @@ def test_fast_matches_pk_values_large_batch(panda):
     assert (fast.position - ref.position).abs().max().item() < 1e-7
     assert (fast.rotation - ref.rotation).abs().max().item() < 1e-9
     torch.testing.assert_close(panda.jacobian(q)[:7], panda.jacobian(q[:7]), atol=1e-14, rtol=0)
+
+
+def _expansion(kin, q):
+    from robots import _fk
+    from robots.robot import PoseExpansion
+
+    pos, rot, dpos, axes = _fk.position_first_order(kin, q)
+    return PoseExpansion(kin, q.shape[:-1], pos, rot, dpos, axes)
+
+
+@pytest.mark.parametrize("name", robots.available() + ["prismatic"])
+def test_pose_expansion_matches_autograd(all_robots, name):
+    # The analytic first and contracted second derivatives of the end-link pose (the closed-form
+    # Hessians rest on them) against autograd through the forward kinematics, for every arm and
+    # a chain with a prismatic joint; the last-row shortcut equals the general contraction.
+    from robots._fk import FastKinematics
+
+    kin = FastKinematics(_prismatic_chain()) if name == "prismatic" else all_robots[name]._fast
+    g = torch.Generator().manual_seed(11)
+    q = torch.rand(6, kin.dof, dtype=F64, generator=g) * 3 - 1.5
+    exp = _expansion(kin, q)
+    w_pos = torch.randn(6, 3, dtype=F64, generator=g)
+    w_rot = torch.randn(6, 3, 3, dtype=F64, generator=g)
+    w_row = torch.zeros_like(w_rot)
+    w_row[:, 2] = w_rot[:, 2]
+
+    def pose(qi):
+        pos, rot = kin.forward(qi[None])
+        return pos[0], rot[0]
+
+    for i in range(q.shape[0]):
+        jp, jr = torch.autograd.functional.jacobian(pose, q[i])
+        torch.testing.assert_close(exp.dposition[i], jp, atol=1e-12, rtol=0)
+        torch.testing.assert_close(exp.drotation[i], jr, atol=1e-12, rtol=0)
+        torch.testing.assert_close(exp.dlast_row[i], jr[2], atol=1e-12, rtol=0)
+        for w in (w_rot, w_row):
+            phi = lambda qi: (pose(qi)[0] * w_pos[i]).sum() + (pose(qi)[1] * w[i]).sum()
+            want = torch.autograd.functional.hessian(phi, q[i])
+            torch.testing.assert_close(exp.contract(w_pos, w)[i], want, atol=1e-11, rtol=0)
+    torch.testing.assert_close(exp.contract(w_pos, weight_last_row=w_rot[:, 2]), exp.contract(w_pos, w_row),
+                               atol=1e-13, rtol=0)
+    with pytest.raises(ValueError, match="one of weight_rotation and weight_last_row"):
+        exp.contract(w_pos)
+    with pytest.raises(ValueError, match="one of weight_rotation and weight_last_row"):
+        exp.contract(w_pos, w_rot, weight_last_row=w_rot[:, 2])

@@ -54,7 +54,12 @@ class Robot(Protocol):
 @runtime_checkable
 class SecondOrderRobot(Robot, Protocol):
     """A :class:`Robot` with analytic derivatives: ``fk_second_order(q)`` (pose, Jacobians and
-    contracted second derivatives) and ``jacobian(q)``."""
+    contracted second derivatives) and ``jacobian(q)``.
+
+    The expansion ``fk_second_order`` returns has ``position``, ``rotation``, ``dposition``,
+    ``drotation`` and ``contract(weight_position, weight_rotation)``; optionally also
+    ``dlast_row`` and ``contract(weight_position, weight_last_row=...)`` for weights on the
+    rotation's last row only (:func:`last_row_expansion` asks)."""
 
     def fk_second_order(self, q: torch.Tensor) -> Any: ...
 
@@ -101,6 +106,12 @@ def provides(obj, name: str) -> bool:
     (``check``, ``take``, ``tensors``, ``initial_guess``, ``derivatives``, ``achieved``,
     ``pose_cost``, ``to``; a robot's ``rotation_last_row``)."""
     return callable(getattr(obj, name, None))
+
+
+def last_row_expansion(expansion) -> bool:
+    """Whether a pose expansion offers the last-row shortcut (``dlast_row`` and
+    ``contract(..., weight_last_row=...)``; see :class:`SecondOrderRobot`)."""
+    return hasattr(type(expansion), "dlast_row")
 
 
 def missing_problem_members(obj) -> list:

@@ -55,11 +55,18 @@ def evaluate(problem, xi: torch.Tensor, p: torch.Tensor, expansion=None):
     pd = problem.pose_derivatives(exp.position, exp.rotation, p)
     jv, jg = problem.joint_derivatives(xi, p)
     cost = jv + pd.value
-    dpos, drot = exp.dposition, exp.drotation  # (B, T, 3, d), (B, T, 3, 3, d)
-    grad = (jg + (dpos * pd.grad_position[..., None]).sum(-2)
-            + (drot * pd.grad_rotation[..., None]).sum((-3, -2)))
-    ju = drot[:, :, 2]  # (B, T, 3, d)
-    blocks = exp.contract(pd.grad_position, pd.grad_rotation)
+    dpos = exp.dposition  # (B, T, 3, d)
+    grad = jg + (dpos * pd.grad_position[..., None]).sum(-2)
+    if getattr(pd, "grad_row", None) is not None and P.last_row_expansion(exp):
+        # the terms see only the rotation's last row: its derivatives, not all nine
+        ju = exp.dlast_row  # (B, T, 3, d)
+        grad = grad + (ju * pd.grad_row[..., None]).sum(-2)
+        blocks = exp.contract(pd.grad_position, weight_last_row=pd.grad_row)
+    else:
+        drot = exp.drotation  # (B, T, 3, 3, d)
+        grad = grad + (drot * pd.grad_rotation[..., None]).sum((-3, -2))
+        ju = drot[:, :, 2]
+        blocks = exp.contract(pd.grad_position, pd.grad_rotation)
     blocks = blocks + pd.curvature_position[..., None, None] * (dpos.transpose(-1, -2) @ dpos)
     blocks = blocks + ju.transpose(-1, -2) @ (pd.hess_rotation_row @ ju)
     band, q = _band(problem)

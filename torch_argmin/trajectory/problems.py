@@ -36,6 +36,8 @@ class PoseDerivatives:
     is non-zero for the roll/pitch terms); curvature_position ``(B, T)``: the Hessian in a
     way-point's position is ``curvature_position[b, t] * I_3``; hess_rotation_row ``(B, T, 3, 3)``:
     the Hessian in the rotation's last row. No cross terms between position and rotation.
+    grad_row ``(B, T, 3)`` or None: where given, ``grad_rotation`` is zero but for its last row,
+    which is ``grad_row`` (the derivatives then skip the rest of the rotation's derivatives).
     """
 
     value: torch.Tensor
@@ -43,6 +45,7 @@ class PoseDerivatives:
     grad_rotation: torch.Tensor
     curvature_position: torch.Tensor
     hess_rotation_row: torch.Tensor
+    grad_row: torch.Tensor | None = None
 
 
 class TrajectoryProblem:
@@ -252,7 +255,7 @@ class TrajectoryProblem:
             g_pos[:, term.waypoint] += g
             curv[:, term.waypoint] += c
         g_rot = torch.nn.functional.pad(g_row[..., None, :], (0, 0, 2, 0))
-        return PoseDerivatives(value, g_pos, g_rot, curv, h_row)
+        return PoseDerivatives(value, g_pos, g_rot, curv, h_row, grad_row=g_row)
 
     def _joint_derivatives(self, xi, anchors):
         """Smoothness plus ``anchors``: ``[(JointAnchor term, target (B|1, d))]``."""
