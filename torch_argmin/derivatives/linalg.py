@@ -433,7 +433,6 @@ class BlockBanded:
 
         ab = self.lapack_band(free)
         abn = ab.numpy()
-        scale = 1.0 + ab[:, 0].abs().amax(1)
 
         done = {}  # factors already computed, by (problem, damping)
 
@@ -465,6 +464,7 @@ class BlockBanded:
                                            torch.tensor(lam0, dtype=self.blocks.dtype, device=dev),
                                            np.ones(self.B, dtype=bool), free)
         guess = lambda idx: self._damping_guess(idx.to(dev)).to("cpu", torch.float64)
+        scale = 1.0 + ab[:, 0].abs().amax(1)
         damping, ok, pieces = _damped_retry(scale, attempt, guess,
                                             fixed=None if damping is None else damping.to("cpu", torch.float64),
                                             start=None if start is None else start.to("cpu", torch.float64))

@@ -247,13 +247,17 @@ class TrajectoryProblem:
         value, g_row, h_row = self._orient.derivatives(rotation)
         value = value.sum(-1)
         b, T = rotation.shape[0], rotation.shape[1]
-        g_pos = torch.zeros_like(position).expand(b, T, 3).clone()
-        curv = torch.zeros(b, T, dtype=position.dtype, device=position.device)
+        g_pos = curv = 0.0
+        pad = torch.nn.functional.pad
         for term, target in self.position_terms(p):
             v, g, c = term.derivatives(position, target)
+            w = term.waypoint % T  # the term's gradient and curvature sit at its way-point
             value = value + v
-            g_pos[:, term.waypoint] += g
-            curv[:, term.waypoint] += c
+            g_pos = g_pos + pad(g[:, None, :], (0, 0, w, T - 1 - w))
+            curv = curv + pad(c.expand(b, 1), (w, T - 1 - w))
+        if not isinstance(g_pos, torch.Tensor):  # no position term
+            g_pos = torch.zeros_like(position).expand(b, T, 3)
+            curv = torch.zeros(b, T, dtype=position.dtype, device=position.device)
         g_rot = torch.nn.functional.pad(g_row[..., None, :], (0, 0, 2, 0))
         return PoseDerivatives(value, g_pos, g_rot, curv, h_row, grad_row=g_row)
 
