@@ -160,3 +160,9 @@ def test_damping_control():
     lam, retry = _next_damping(lam_used, ok, full, f, f_new, predicted, curvature, length, x)
     torch.testing.assert_close(lam, torch.tensor([1.0, 4e-3, 0.0, 0.1, 10.0], **f64))
     assert retry.tolist() == [False, False, False, False, True]
+    # every step accepted (the shortcut): the same rules
+    keep = torch.arange(4)
+    lam4, retry4 = _next_damping(lam_used[keep], ok[keep], full[keep], f[keep], f_new, predicted[keep],
+                                 curvature[keep], length[keep], x[keep])
+    torch.testing.assert_close(lam4, lam[:4])
+    assert not retry4.any()

@@ -225,16 +225,22 @@ def _next_damping(lam_used, ok, full, f, f_new, predicted, curvature, length, x)
     steps make the most progress). A rejected step is retried with 100x the damping (a shorter,
     more gradient-like step) unless it was already negligible or the damping is exhausted."""
     scale = 1.0 + curvature
-    grow = torch.minimum(torch.maximum(4.0 * lam_used, 1e-5 * scale), 1e3 * scale)
+    four = 4.0 * lam_used
+    grow = torch.minimum(torch.maximum(four, 1e-5 * scale), 1e3 * scale)
     # a damped step the line search shortened: 4x, not at once the poor-model floor (which cost
     # long runs of tiny steps in curved valleys: up to a third fewer iterations on (C))
-    shorter = torch.minimum(torch.maximum(4.0 * lam_used, 1e-8 * scale), 1e3 * scale)
-    ratio = torch.zeros_like(f)
-    ratio[torch.nonzero(ok).flatten()] = (f[ok] - f_new) / predicted[ok].clamp(min=1e-300)
+    shorter = torch.where(lam_used == 0, lam_used, torch.minimum(torch.maximum(four, 1e-8 * scale), 1e3 * scale))
+    if f_new.shape[0] == f.shape[0]:  # every step accepted (the common case)
+        ratio = (f - f_new) / predicted.clamp(min=1e-300)
+    else:
+        ratio = torch.zeros_like(f)
+        acc = torch.nonzero(ok).flatten()
+        ratio[acc] = (f[acc] - f_new) / predicted[acc].clamp(min=1e-300)
     lam = torch.where(full & (ratio > 0.75), lam_used / 3.0,
-                      torch.where(full & (ratio > 0.25), 0.5 * lam_used,
-                                  torch.where(ok & ~full, torch.where(lam_used == 0, lam_used, shorter), grow)))
-    lam = torch.where(lam < 1e-8 * scale, torch.zeros_like(lam), lam)
+                      torch.where(full & (ratio > 0.25), 0.5 * lam_used, torch.where(ok & ~full, shorter, grow)))
+    lam = torch.where(lam < 1e-8 * scale, 0.0, lam)
+    if f_new.shape[0] == f.shape[0]:
+        return lam, torch.zeros_like(ok)
     negligible = length <= 1e-12 * (1.0 + _flat(x).abs().amax(1))
     retry = ~ok & ~negligible & (lam_used < _MAX_DAMPING * scale)
     lam = torch.where(ok, lam, torch.maximum(100.0 * lam_used, 1e-3 * scale))
@@ -260,20 +266,24 @@ def newton(problem, p, xi, lo, hi, tol: float, max_iters: int, method: str = "au
     f_prev = torch.full((b,), float("inf"), dtype=dt, device=dev)
     at_lo = at_hi = None
     lam = torch.zeros(b, dtype=dt, device=dev)  # least damping of the next step
+    whole = True  # no problem has left the batch yet (``run`` is every problem, in order)
     for it in range(max_iters + 1):
-        f_all[run], g_all[run], xi[run] = f, g, x
         # -- convergence test -------------------------------------------------------------------
         pg, curvature, floor, bad, done = _convergence(x, f, g, h, f_prev, lo, hi, tol, eps)
-        for i in run[bad].tolist():
-            status[i] = "nonfinite"
-        for i in run[done].tolist():
-            status[i] = "converged"
-        keep = ~(bad | done)
-        if it == max_iters or not bool(keep.any()):
+        stop = bad | done
+        n_stop = int(stop.sum())
+        if n_stop:
+            for i in run[bad].tolist():
+                status[i] = "nonfinite"
+            for i in run[done].tolist():
+                status[i] = "converged"
+            f_all[run], g_all[run], xi[run] = f, g, x  # the state of the problems that leave
+        if it == max_iters or n_stop == run.numel():
+            f_all[run], g_all[run], xi[run] = f, g, x
             break
-        if not bool(keep.all()):
-            rows = torch.nonzero(keep).flatten()
-            run, prob = run[rows], take(prob, rows)
+        if n_stop:
+            rows = torch.nonzero(~stop).flatten()
+            run, prob, whole = run[rows], take(prob, rows), False
             x, pr, f, g, h, f_prev, floor, pg = x[rows], pr[rows], f[rows], g[rows], h.take(rows), \
                 f_prev[rows], floor[rows], pg[rows]
             curvature = curvature[rows]
@@ -284,8 +294,12 @@ def newton(problem, p, xi, lo, hi, tol: float, max_iters: int, method: str = "au
         l, u = _flat(lo - x), _flat(hi - x)
         gf = _flat(g)
         step, at_lo, at_hi, lam_used, _, used = box_qp(h, gf, l, u, at_lo, at_hi, damping=lam)
-        damped[run] |= lam_used > 0
-        rounds[run] += used
+        if whole:
+            damped |= lam_used > 0
+            rounds += used
+        else:
+            damped[run] |= lam_used > 0
+            rounds[run] += used
         slope, curv = (gf * step).sum(1), (step * h.matvec(step)).sum(1)
         predicted = -(slope + 0.5 * curv)
         length = step.abs().amax(1)
@@ -298,24 +312,30 @@ def newton(problem, p, xi, lo, hi, tol: float, max_iters: int, method: str = "au
                                                             longer=longer, predicted=predicted)
         # -- the next step's damping ---------------------------------------------------------------
         lam, retry = _next_damping(lam_used, ok, full, f, f_new, predicted, curvature, length, x)
+        if x_new.shape[0] == run.numel():  # every step accepted (the common case)
+            if whole:
+                iterations += 1
+            else:
+                iterations[run] += 1
+            f_prev = f
+            x, f, g, h = x_new, f_new, g_new, h_new
+            continue
         for j in torch.nonzero(~ok & ~retry).flatten().tolist():
             status[int(run[j])] = "converged" if float(pg[j]) <= 10 * float(floor[j]) else "line_search_failed"
         acc = torch.nonzero(ok).flatten()
         iterations[run[acc]] += 1
+        # merge the accepted rows into the current state
+        f_prev = torch.where(ok, f, f_prev)
+        x, f, g = x.clone(), f.clone(), g.clone()
+        x[acc], f[acc], g[acc] = x_new, f_new, g_new
+        h.assign(acc, h_new)
         stay = ok | retry
-        if not bool(stay.any()):
-            break
-        if acc.numel() < run.numel():  # merge the accepted rows into the current state
-            f_prev = torch.where(ok, f, f_prev)
-            x, f, g = x.clone(), f.clone(), g.clone()
-            x[acc], f[acc], g[acc] = x_new, f_new, g_new
-            h.assign(acc, h_new)
-            rows = torch.nonzero(stay).flatten()
-            if rows.numel() < run.numel():
-                run, prob, pr = run[rows], take(prob, rows), pr[rows]
-                at_lo, at_hi, lam, f_prev = at_lo[rows], at_hi[rows], lam[rows], f_prev[rows]
-                x, f, g, h = x[rows], f[rows], g[rows], h.take(rows)
-        else:
-            f_prev = f
-            x, f, g, h = x_new, f_new, g_new, h_new
+        rows = torch.nonzero(stay).flatten()
+        if rows.numel() < run.numel():
+            f_all[run], g_all[run], xi[run] = f, g, x  # the state of the problems that leave
+            if rows.numel() == 0:
+                break
+            run, prob, pr, whole = run[rows], take(prob, rows), pr[rows], False
+            at_lo, at_hi, lam, f_prev = at_lo[rows], at_hi[rows], lam[rows], f_prev[rows]
+            x, f, g, h = x[rows], f[rows], g[rows], h.take(rows)
     return NewtonOutput(xi, f_all, g_all, iterations, status, damped, rounds)
