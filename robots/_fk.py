@@ -23,6 +23,18 @@ from ._chain import SerialChainData
 PLANAR_FROM = 512
 PLANAR_FRAMES_FROM = 384
 PLANAR_ROW_FROM = 768
+# Beyond this many configurations the planar layout runs in slices of it: its temporaries then
+# stay in the cache (memory traffic, not arithmetic, bounds it there; measured at 180 000
+# configurations: the rotation's last row 48 -> 24 ms, the pose 98 -> 54 ms).
+PLANAR_SLICE = 16384
+
+
+def _sliced(fn, q: torch.Tensor, *args):
+    """``fn(q, *args)`` on slices of ``PLANAR_SLICE`` configurations, outputs concatenated."""
+    parts = [fn(q[i:i + PLANAR_SLICE], *args) for i in range(0, q.shape[0], PLANAR_SLICE)]
+    if isinstance(parts[0], tuple):
+        return tuple(torch.cat(p) for p in zip(*parts))
+    return torch.cat(parts)
 
 
 def _z_to(a: np.ndarray) -> np.ndarray:
@@ -127,6 +139,8 @@ class FastKinematics:
         operations: at small batches their count is what costs time); from there on, the planar
         form (:meth:`_forward_planar`), whose operations run on long contiguous rows.
         """
+        if q.shape[0] > PLANAR_SLICE:
+            return _sliced(self._forward_planar, q, frames)
         if q.shape[0] >= (PLANAR_FRAMES_FROM if frames else PLANAR_FROM):
             return self._forward_planar(q, frames)
         m = self._joint_transforms(q)
@@ -184,6 +198,8 @@ class FastKinematics:
         ``u_j = u_{j-1} k_j Rz(q_j)`` needs one row per joint and no translation: below
         ``PLANAR_ROW_FROM`` configurations one ``(N, 1, 3) x (N, 3, 3)`` product per joint, from
         there on the planar layout ``u (3, N)``. Differentiable, like :meth:`forward`."""
+        if q.shape[0] > PLANAR_SLICE:
+            return _sliced(self.last_row, q)
         if q.shape[0] < PLANAR_ROW_FROM:  # the row through the joints' 3x3 blocks, one bmm each
             m = self._joint_transforms(q)[..., :3, :3]
             row = m[:, 0, 2:3]  # (N, 1, 3)

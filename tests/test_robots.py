@@ -667,3 +667,21 @@ def test_pose_expansion_matches_autograd(all_robots, name):
         exp.contract(w_pos)
     with pytest.raises(ValueError, match="one of weight_rotation and weight_last_row"):
         exp.contract(w_pos, w_rot, weight_last_row=w_rot[:, 2])
+
+
+@pytest.mark.parametrize("name", ["panda", "prismatic"])
+def test_planar_layout_in_slices_equals_whole(all_robots, name, monkeypatch):
+    # Large batches run the planar layout in slices (cache-sized): the same outputs and gradients.
+    from robots import _fk
+    from robots._fk import FastKinematics
+
+    kin = FastKinematics(_prismatic_chain()) if name == "prismatic" else all_robots[name]._fast
+    q = (torch.rand(1000, kin.dof, dtype=F64, generator=torch.Generator().manual_seed(9)) * 4 - 2).requires_grad_(True)
+    whole = kin.forward(q, frames=True) + (kin.last_row(q), kin.forward(q)[1])
+    monkeypatch.setattr(_fk, "PLANAR_SLICE", 300)  # 4 slices, the last one short
+    sliced = kin.forward(q, frames=True) + (kin.last_row(q), kin.forward(q)[1])
+    for a, b in zip(whole, sliced):
+        torch.testing.assert_close(b, a, atol=1e-15, rtol=0)
+    g_whole = torch.autograd.grad(sum(a.sum() for a in whole), q)[0]
+    g_sliced = torch.autograd.grad(sum(b.sum() for b in sliced), q)[0]
+    torch.testing.assert_close(g_sliced, g_whole, atol=1e-13, rtol=0)
