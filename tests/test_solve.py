@@ -406,3 +406,25 @@ def test_closed_form_solves_return_ordinary_tensors(cases):
     ad = ta.adapt(prob, res.xi, p, p + 0.01, polish="converge", bounds="active")
     assert not any(t.is_inference() for t in _tensors(ad)) and ad.polish is not None
     assert not torch.is_inference_mode_enabled()
+
+
+def test_band_cache_keeps_no_graph(cases):
+    # A problem whose band() is built from weights that require grad: the cache a solve fills
+    # holds a constant (no autograd graph kept alive, usable in later backward passes).
+    from torch_argmin.derivatives.structured import _band
+
+    prob, p, xi0 = cases["final-configuration"]
+
+    class Graphy(type(prob)):
+        def band(self):
+            r = self.weights["rho_v"]
+            return super().band() * (r / r.detach())  # equal values, with a graph
+
+    g = Graphy.__new__(Graphy)  # the same problem, with the subclass's band()
+    g.__dict__.update(prob.__dict__)
+    g._band_cache = {}
+    g.weights = dict(prob.weights, rho_v=prob.weights["rho_v"].clone().requires_grad_(True))
+    with torch.no_grad():
+        solve(g, p, xi0, max_iters=2)
+    band, q = _band(g)
+    assert not band.requires_grad and not q.requires_grad and band.grad_fn is None

@@ -6,7 +6,13 @@ in evaluate, cost or the linear algebra), :func:`numeric` runs the solve in
 of small tensor operations is what costs time); elsewhere in ``torch.no_grad``, which still lets a
 problem differentiate internally. :func:`ordinary` turns the results back into ordinary tensors, so
 that callers may modify them in place or use them in autograd (the layer's backward does).
-Caches filled during a solve are built with ``torch.inference_mode(False)`` for the same reason.
+Caches filled during a solve are built with ``torch.inference_mode(False)`` and ``torch.no_grad``
+for the same reason (ordinary constants, no autograd graph kept alive).
+
+So the closed-form path must not use autograd inside: a robot's ``fk_second_order`` and a
+problem's ``pose_derivatives`` / ``joint_derivatives`` are analytic (as the protocols say); a
+problem that needs autograd there should not declare them (it then gets the autograd path,
+solved under ``torch.no_grad``).
 """
 from __future__ import annotations
 

@@ -59,7 +59,8 @@ class SecondOrderRobot(Robot, Protocol):
     The expansion ``fk_second_order`` returns has ``position``, ``rotation``, ``dposition``,
     ``drotation`` and ``contract(weight_position, weight_rotation)``; optionally also
     ``dlast_row`` and ``contract(weight_position, weight_last_row=...)`` for weights on the
-    rotation's last row only (:func:`last_row_expansion` asks)."""
+    rotation's last row only (:func:`last_row_expansion` asks). All of it analytic, without
+    autograd: the closed-form solves run it in ``torch.inference_mode``."""
 
     def fk_second_order(self, q: torch.Tensor) -> Any: ...
 

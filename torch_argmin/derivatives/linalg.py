@@ -203,7 +203,7 @@ def _band_layout(T: int, d: int, W: int):
     q_dst = lag * d * n + col
     k, j = np.meshgrid(np.arange(W * d), np.arange(n), indexing="ij")
     row = np.minimum(j + k, n - 1)
-    with torch.inference_mode(False):  # cached: ordinary tensors, also when a solve builds them
+    with torch.inference_mode(False), torch.no_grad():  # cached: ordinary constants, also in a solve
         return tuple(torch.as_tensor(x, dtype=torch.long) for x in (src, dst, q_src, q_dst, row.reshape(-1)))
 
 

@@ -87,7 +87,7 @@ def _band(problem):
     if key not in cache:
         if len(cache) >= 8:  # weights being learnt: keep the newest few
             cache.pop(next(iter(cache)))
-        with torch.inference_mode(False):  # ordinary tensors, also when a solve fills the cache
+        with torch.inference_mode(False), torch.no_grad():  # ordinary constants, also when a solve fills it
             band = problem.band()
             cache[key] = (band, dense_band(band).to(device=problem.device, dtype=problem.dtype))
     return cache[key]

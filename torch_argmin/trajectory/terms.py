@@ -33,7 +33,7 @@ def _diff_transpose(r: torch.Tensor) -> torch.Tensor:
 def _difference_gram(T: int, order: int) -> torch.Tensor:
     """``D^T D`` for the ``order``-th difference matrix ``D`` of length ``T`` (float64; cached,
     not to be modified)."""
-    with torch.inference_mode(False):  # cached: an ordinary tensor, also when a solve builds it
+    with torch.inference_mode(False), torch.no_grad():  # cached: an ordinary constant, also in a solve
         d = torch.eye(T, dtype=torch.float64)
         for _ in range(order):
             d = d[1:] - d[:-1]
