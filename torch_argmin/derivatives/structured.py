@@ -79,7 +79,8 @@ def _band(problem):
     The cache is a dict the problem may carry as ``_band_cache`` (the trajectory problems make
     one at construction, and their ``take`` copies share it, so the rows of a batch that a solver
     takes each step reuse it); a problem without one gets one of its own."""
-    key = tuple(float(w) for w in getattr(problem, "weights", {}).values()) + (problem.T,)
+    key = tuple(float(w.detach()) if isinstance(w, torch.Tensor) else float(w)
+                for w in getattr(problem, "weights", {}).values()) + (problem.T,)
     cache = getattr(problem, "_band_cache", None)
     if not isinstance(cache, dict):
         cache = {}
