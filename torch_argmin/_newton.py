@@ -230,7 +230,8 @@ def _next_damping(lam_used, ok, full, f, f_new, predicted, curvature, length, x)
     # a damped step the line search shortened: 4x, not at once the poor-model floor (which cost
     # long runs of tiny steps in curved valleys: up to a third fewer iterations on (C))
     shorter = torch.where(lam_used == 0, lam_used, torch.minimum(torch.maximum(four, 1e-8 * scale), 1e3 * scale))
-    if f_new.shape[0] == f.shape[0]:  # every step accepted (the common case)
+    every = f_new.shape[0] == f.shape[0]  # every step accepted (the common case)
+    if every:
         ratio = (f - f_new) / predicted.clamp(min=1e-300)
     else:
         ratio = torch.zeros_like(f)
@@ -239,7 +240,7 @@ def _next_damping(lam_used, ok, full, f, f_new, predicted, curvature, length, x)
     lam = torch.where(full & (ratio > 0.75), lam_used / 3.0,
                       torch.where(full & (ratio > 0.25), 0.5 * lam_used, torch.where(ok & ~full, shorter, grow)))
     lam = torch.where(lam < 1e-8 * scale, 0.0, lam)
-    if f_new.shape[0] == f.shape[0]:
+    if every:  # nothing to retry
         return lam, torch.zeros_like(ok)
     negligible = length <= 1e-12 * (1.0 + _flat(x).abs().amax(1))
     retry = ~ok & ~negligible & (lam_used < _MAX_DAMPING * scale)
