@@ -231,19 +231,11 @@ def geometric_jacobian(kin: FastKinematics, q: torch.Tensor):
     return _linear_columns(pos, axes, origins, rev), axes * rev[:, None]
 
 
-def first_order(kin: FastKinematics, q: torch.Tensor):
-    """Pose and its first derivatives, ``q (N, dof)``, plus what :func:`contract_second` needs.
-
-    Returns ``pos (N, 3)``, ``rot (N, 3, 3)``, ``dpos (N, dof, 3)``, ``drot (N, dof, 3, 3)``
-    (derivative with respect to joint j in slot j) and ``axes (N, dof, 3)`` (world joint axes).
-    """
-    pos, rot, dpos, axes = position_first_order(kin, q)
-    return pos, rot, dpos, rotation_derivatives(kin, rot, axes), axes
-
-
 def position_first_order(kin: FastKinematics, q: torch.Tensor):
-    """:func:`first_order` without the rotation's derivatives (:func:`rotation_derivatives` and
-    :func:`last_row_derivatives` give them from ``rot`` and ``axes``): ``pos, rot, dpos, axes``."""
+    """The pose and the position's derivatives, ``q (N, dof)``: ``pos (N, 3)``, ``rot (N, 3, 3)``,
+    ``dpos (N, dof, 3)`` (derivative with respect to joint j in slot j) and ``axes (N, dof, 3)``
+    (world joint axes). The rotation's derivatives follow from ``rot`` and ``axes``
+    (:func:`rotation_derivatives`, :func:`last_row_derivatives`) where they are needed."""
     pos, rot, axes, origins = kin.forward(q, frames=True)
     if kin.has_prismatic:
         dpos = _linear_columns(pos, axes, origins, kin.rev_bool)
@@ -275,8 +267,7 @@ def contract_second(kin: FastKinematics, dpos, drot, axes, w_pos, w_rot) -> torc
     """
     wj = torch.cross(dpos, w_pos[:, None, :].expand_as(dpos), dim=-1)
     wj = wj + torch.cross(drot, w_rot[:, None].expand_as(drot), dim=2).sum(-1)
-    h = torch.matmul(axes, wj.transpose(1, 2)) * kin.upper_mask  # z_i . w_j for i <= j (revolute i)
-    return h + h.transpose(1, 2) * kin.offdiag_mask
+    return _symmetric_contraction(kin, axes, wj)
 
 
 def contract_second_row(kin: FastKinematics, dpos, axes, rot, w_pos, w_row) -> torch.Tensor:
@@ -291,5 +282,11 @@ def contract_second_row(kin: FastKinematics, dpos, axes, rot, w_pos, w_row) -> t
         v = v * kin.rev_float[:, None]
     wj = torch.cross(dpos, w_pos[:, None, :].expand_as(dpos), dim=-1)
     wj = wj + torch.stack((v[..., 1], -v[..., 0], torch.zeros_like(v[..., 0])), dim=-1)
-    h = torch.matmul(axes, wj.transpose(1, 2)) * kin.upper_mask  # z_i . w_j for i <= j (revolute i)
+    return _symmetric_contraction(kin, axes, wj)
+
+
+def _symmetric_contraction(kin: FastKinematics, axes, wj) -> torch.Tensor:
+    """The contracted Hessian ``z_i . w_j`` for ``i <= j`` (revolute i), mirrored below the
+    diagonal: ``axes, wj (N, dof, 3)`` -> ``(N, dof, dof)``."""
+    h = torch.matmul(axes, wj.transpose(1, 2)) * kin.upper_mask
     return h + h.transpose(1, 2) * kin.offdiag_mask

@@ -278,9 +278,9 @@ def newton(problem, p, xi, lo, hi, tol: float, max_iters: int, method: str = "au
                 status[i] = "nonfinite"
             for i in run[done].tolist():
                 status[i] = "converged"
-            f_all[run], g_all[run], xi[run] = f, g, x  # the state of the problems that leave
-        if it == max_iters or n_stop == run.numel():
+        if n_stop or it == max_iters:  # the state of the problems that leave
             f_all[run], g_all[run], xi[run] = f, g, x
+        if it == max_iters or n_stop == run.numel():
             break
         if n_stop:
             rows = torch.nonzero(~stop).flatten()
