@@ -2,7 +2,8 @@
 
 Per benchmark (``DIR/data/<benchmark>.npz``): of the priors, the worst roll/pitch error over all
 way-points, the way-points touching a bound, the joint path length (sum over way-points of the
-joint-space step length), the start-goal joint distance and end-effector distance; per band, the
+joint-space step length), the start-goal joint distance and end-effector distance, the goals' least
+joint motion per metre (``datasets.goal_motion``, their dexterity); per band, the
 displacements and, for the final-configuration benchmark, the joint motion of the perturbed goal
 per metre of end-effector displacement. Printed as tables and saved as ``dataset_stats.json`` and
 ``dataset_stats.md`` in ``DIR``, beside the limits the generator enforces.
@@ -34,6 +35,8 @@ def stats(ds: datasets.Dataset, robot) -> dict:
            "path_length_median": float(path.median()),
            "joint_distance_range": [float((qg - qs).norm(dim=1).min()), float((qg - qs).norm(dim=1).max())],
            "ee_distance_range": [float(v) for v in (robot.fk(qg).position - robot.fk(qs).position).norm(dim=1).aminmax()],
+           "goal_motion_range": [float(v) for v in datasets.goal_motion(robot, qg.to(robot.dtype)).aminmax()],
+           "goal_motion_limit": datasets.goal_motion_limit(robot, lo, hi),
            "bands": {}}
     d = robot.dof
     for band, b in ds.bands.items():
@@ -52,12 +55,18 @@ def markdown(all_stats: dict) -> str:
     lines = ["# Data set statistics", "",
              f"Limits enforced by the generator: worst orientation error of a prior <= "
              f"{datasets.MAX_ORIENTATION_ERROR} rad, at most {datasets.MAX_AT_BOUND} way-points at a bound, "
-             f"start-goal end effectors {datasets._SEPARATION[0]}-{datasets._SEPARATION[1]} m apart.", "",
+             f"start-goal end effectors {datasets._SEPARATION[0]}-{datasets._SEPARATION[1]} m apart, goals "
+             f"among the {100 * datasets.GOAL_QUANTILE:g} % most dexterous of the arm's oriented configurations "
+             "(least joint motion per metre of end-effector motion at the target roll/pitch, median over "
+             "directions, within the limit shown; 'goal dexterity' counts the goals drawn and rejected).", "",
              table(["benchmark", "priors", "rejected", "worst orientation error (rad)", "way-points at a bound (max)",
-                    "joint path length, median (rad)", "start-goal joint distance (rad)", "start-goal EE distance (m)"],
+                    "joint path length, median (rad)", "start-goal joint distance (rad)", "start-goal EE distance (m)",
+                    "goal's least joint motion (rad/m), limit"],
                    [[b, s["priors"], s["rejected"], f"{s['worst_orientation_error_max']:.3f}", s["at_bound_max"],
                      f"{s['path_length_median']:.2f}", "%.2f-%.2f" % tuple(s["joint_distance_range"]),
-                     "%.2f-%.2f" % tuple(s["ee_distance_range"])] for b, s in all_stats.items()]), "",
+                     "%.2f-%.2f" % tuple(s["ee_distance_range"]),
+                     "%.2f-%.2f, %.2f" % (*s["goal_motion_range"], s["goal_motion_limit"])]
+                    for b, s in all_stats.items()]), "",
              table(["benchmark", "band", "n", "displacement (m)", "(A) joint motion per metre, median (rad/m)",
                     "(A) perturbed goal's orientation error, max (rad)"],
                    [[b, band, r["n"], "%.3f-%.3f" % tuple(r["displacement_range"]),

@@ -4,12 +4,17 @@ Per benchmark: ``priors`` prior trajectories, each optimal for its own problem, 
 of end-effector displacement ``per_band`` perturbations (spread evenly over the priors). The tasks
 are made to look like a planner's (as the paper's do):
 
-- a start is a random configuration from the middle half of the problem's bounds (after a 15
+- a goal is a random configuration from the middle half of the problem's bounds (after a 15
   degree margin), moved onto the target roll/pitch by an IK that moves the joints least, its
-  end effector 35-80 % of the arm's reach from the shoulder;
-- its goal is reached from it by continuation (straight end-effector steps of 3 cm, each an IK
-  solve from the previous configuration), so start and goal share an IK branch; the end
-  effectors are 50-120 cm apart;
+  end effector 35-80 % of the arm's reach from the shoulder, and in the arm's dexterous region:
+  the least joint motion that moves its end effector at the target roll/pitch
+  (:func:`goal_motion`, rad per metre) is among the lowest :data:`GOAL_QUANTILE` of such
+  configurations (for the Panda about 2.8 rad/m, against 3.2 at the median);
+- its start is reached from it by continuation (straight end-effector steps of 3 cm, each an IK
+  solve from the previous configuration, the joints moving least), so start and goal share an
+  IK branch; the end effectors are 50-120 cm apart, the start inside the same margin box. (The
+  goal is drawn first because its conditioning is what the (A) perturbations feel; a path
+  followed back is the same path.)
 - the prior is the Newton solution from the joint-space line; it is kept only if its worst
   roll/pitch error is <= 0.1 rad and at most 2 way-points touch a bound (rejections are counted
   and reported);
@@ -35,7 +40,7 @@ from torch_argmin.trajectory import FinalConfiguration
 from . import ik, registry
 from ._files import FileError, UnreadableFile, atomic_write, fault_point, read_npz, warn
 
-FORMAT_VERSION = 2  # 2: planner-like tasks (continuation IK, prior filters)
+FORMAT_VERSION = 3  # 2: planner-like tasks (continuation IK, prior filters); 3: dexterous goals
 BENCHMARKS = registry.BENCHMARKS
 BANDS = {"small": (0.0, 0.10), "medium": (0.10, 0.20), "large": (0.20, 0.30), "xlarge": (0.30, 0.40)}
 _SEPARATION = (0.50, 1.20)  # metres between the start and goal end effectors of a prior
@@ -46,6 +51,7 @@ _STEP = 0.03  # metres per continuation step
 SPREAD = 0.5  # starts are drawn from the middle half of the (margin) box, where planners start
 REACH = (0.35, 0.80)  # end effector's distance from the shoulder, as fractions of the arm's reach
 DIRECTIONS = ("random", "authors")
+GOAL_QUANTILE = 0.03  # goals are kept within this lowest fraction of joint motion per metre
 
 
 @dataclass
@@ -66,7 +72,7 @@ class Dataset:
     q_goal: np.ndarray
     context: dict
     bands: dict  # band -> {"prior": (N,), "p_target": (N, m), "displacement": (N,)}
-    rejected: dict = None  # priors the generator drew again, by reason
+    rejected: dict = None  # draws the generator rejected, by reason ("goal dexterity": goals drawn)
     direction: str = "random"  # how (B), (C) targets move: "random" or "authors"
     robot: str = "panda"  # the arm (registry name)
 
@@ -149,7 +155,7 @@ def _in_reach(robot, q, x, r_max):
     return (r >= REACH[0] * r_max) & (r <= REACH[1] * r_max) & (x[:, 2] > 0.1)
 
 
-def _draw_starts(robot, n, gen, lo, hi, r_max):
+def _draw_oriented(robot, n, gen, lo, hi, r_max):
     """``n`` configurations inside ``[lo, hi]`` shrunk by the margin, on the target roll/pitch,
     their end effectors within the comfortable part of the reach (:data:`REACH`)."""
     inner_lo, inner_hi = lo + MARGIN, hi - MARGIN
@@ -165,25 +171,79 @@ def _draw_starts(robot, n, gen, lo, hi, r_max):
             break
     q = torch.cat(out)
     if q.shape[0] < n:
-        raise RuntimeError(f"could only draw {q.shape[0]} of {n} oriented starts")
+        raise RuntimeError(f"could only draw {q.shape[0]} of {n} oriented configurations")
     return q[:n]
 
 
+def _sphere(k: int = 256) -> torch.Tensor:
+    """``k`` unit vectors spread evenly over the sphere (a Fibonacci lattice): ``(k, 3)``."""
+    i = torch.arange(k, dtype=torch.float64) + 0.5
+    z = 1.0 - 2.0 * i / k
+    phi = i * (3.0 - 5.0 ** 0.5) * 3.141592653589793
+    r = (1.0 - z * z).sqrt()
+    return torch.stack((r * phi.cos(), r * phi.sin(), z), 1)
+
+
+def goal_motion(robot, q: torch.Tensor) -> torch.Tensor:
+    """How far the joints must move per metre of end-effector motion at ``q (N, d)``: ``(N,)``
+    (rad/m).
+
+    The least-norm joint velocity that moves the end effector at unit speed while holding roll
+    and pitch (the world-frame angular velocity's x and y stay zero: roll and pitch depend only on
+    the world z axis seen from the end effector), median over directions of the motion. What an
+    (A) perturbation of a goal at ``q`` costs in joint space, to first order."""
+    jac = robot.jacobian(q)[..., :5, :].to(torch.float64)  # linear x y z, angular x y
+    least = torch.linalg.pinv(jac)[..., :3]  # (N, d, 3): joint velocity per end-effector velocity
+    return (least @ _sphere().T).norm(dim=-2).median(dim=-1).values.to(q.dtype)
+
+
+_MOTION_LIMITS = {}
+
+
+def goal_motion_limit(robot, lo, hi) -> float:
+    """The :data:`GOAL_QUANTILE` quantile of :func:`goal_motion` over 2000 configurations drawn as
+    goals are (a fixed seed, so the same for every data set of the arm and bounds)."""
+    key = (robot.name, str(robot.dtype), tuple(lo.tolist()), tuple(hi.tolist()))
+    if key not in _MOTION_LIMITS:
+        g = torch.Generator().manual_seed(2024)
+        q = _draw_oriented(robot, 2000, g, lo, hi, max_reach(robot))
+        _MOTION_LIMITS[key] = float(torch.quantile(goal_motion(robot, q).double(), GOAL_QUANTILE))
+    return _MOTION_LIMITS[key]
+
+
+def _start_points(robot, qg, gen, r_max, tries: int = 32):
+    """For goals ``qg (N, d)``: start points 50-120 cm from each goal's end effector in a random
+    direction, the first of ``tries`` draws that lies in the comfortable reach (goals without one
+    are dropped). Returns ``(qg (M, d), x_start (M, 3))``."""
+    n = qg.shape[0]
+    xg = robot.fk(qg).position
+    length = _SEPARATION[0] + (_SEPARATION[1] - _SEPARATION[0]) * torch.rand(n, tries, generator=gen,
+                                                                            dtype=torch.float64)
+    x = xg[:, None] + _unit_vectors(n * tries, gen, robot.dtype).reshape(n, tries, 3) * length[..., None].to(robot.dtype)
+    fits = _in_reach(robot, qg.repeat_interleave(tries, 0), x.reshape(-1, 3), r_max).reshape(n, tries)
+    first = fits.to(torch.int8).argmax(1)
+    found = fits.any(1)
+    return qg[found], x[torch.arange(n), first][found]
+
+
 def _draw_endpoints(robot, n, gen, lo, hi, max_rounds=30):
+    """``n`` pairs (q_start, q_goal) on the target orientation, the goal in the dexterous region
+    (:func:`goal_motion` within :func:`goal_motion_limit`), the start reached from it by
+    continuation, end effectors 50-120 cm apart, both inside the margin box. Also returns how
+    many drawn goals the dexterity limit rejected."""
     r_max = max_reach(robot)
-    """``n`` pairs (q_start, q_goal) on the target orientation, the goal reached from the start
-    by continuation, end effectors 50-120 cm apart, both inside the margin box."""
+    limit = goal_motion_limit(robot, lo, hi)
     inner_lo, inner_hi = lo + MARGIN, hi - MARGIN
-    starts, goals = [], []
+    starts, goals, rejected = [], [], 0
     for _ in range(max_rounds):
-        qs = _draw_starts(robot, 4 * n, gen, lo, hi, r_max)
-        xs = robot.fk(qs).position
-        length = _SEPARATION[0] + (_SEPARATION[1] - _SEPARATION[0]) * torch.rand(qs.shape[0], generator=gen,
-                                                                                dtype=torch.float64)
-        xg = xs + _unit_vectors(qs.shape[0], gen, robot.dtype) * length[:, None].to(robot.dtype)
-        qg, ok = ik.continuation(robot, qs, xg, _STEP, lower=inner_lo, upper=inner_hi)
-        reached = (robot.fk(qg).position - xg).norm(dim=1) < 5e-3
-        keep = ok & reached & (orientation_error(robot, qg) < 1e-2) & _in_reach(robot, qg, xg, r_max)
+        qg = _draw_oriented(robot, 16 * n, gen, lo, hi, r_max)
+        dexterous = goal_motion(robot, qg) <= limit
+        rejected += int((~dexterous).sum())
+        qg = qg[dexterous]
+        qg, xs = _start_points(robot, qg, gen, r_max)
+        qs, ok = ik.continuation(robot, qg, xs, _STEP, lower=inner_lo, upper=inner_hi)
+        reached = (robot.fk(qs).position - xs).norm(dim=1) < 5e-3
+        keep = ok & reached & (orientation_error(robot, qs) < 1e-2) & _in_reach(robot, qs, xs, r_max)
         starts.append(qs[keep])
         goals.append(qg[keep])
         if sum(s.shape[0] for s in starts) >= n:
@@ -191,7 +251,7 @@ def _draw_endpoints(robot, n, gen, lo, hi, max_rounds=30):
     qs, qg = torch.cat(starts), torch.cat(goals)
     if qs.shape[0] < n:
         raise RuntimeError(f"could only draw {qs.shape[0]} of {n} start/goal pairs")
-    return qs[:n], qg[:n]
+    return qs[:n], qg[:n], rejected
 
 
 def _prior_problem(benchmark, robot, T, bounds, qs, qg):
@@ -215,12 +275,13 @@ def generate(benchmark: str, robot, seed: int = 0, priors: int = 6, per_band: in
     gen = torch.Generator().manual_seed(seed * 1000 + BENCHMARKS.index(benchmark))
     lo, hi = problem_box(robot, T, bounds)
     kept = {"xi": [], "p": [], "qs": [], "qg": [], "ctx": []}
-    rejected = {"not converged": 0, "orientation": 0, "at bound": 0}
+    rejected = {"goal dexterity": 0, "not converged": 0, "orientation": 0, "at bound": 0}
     for _ in range(30):
         need = priors - len(kept["xi"])
         if need <= 0:
             break
-        qs, qg = _draw_endpoints(robot, need + 2, gen, lo, hi)
+        qs, qg, clumsy = _draw_endpoints(robot, need + 2, gen, lo, hi)
+        rejected["goal dexterity"] += clumsy
         prob, p, line, ctx = _prior_problem(benchmark, robot, T, bounds, qs, qg)
         res = solve(prob, p, line, tol=1e-8, max_iters=150)
         worst, touch = prior_quality(robot, res.xi, lo, hi)

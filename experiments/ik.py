@@ -95,6 +95,8 @@ def continuation(robot, q: torch.Tensor, x_target: torch.Tensor, step: float = 0
     least). A configuration whose step does not converge or ends more than ``max_miss`` from its
     intermediate target is given up at once (the target is out of reach). Returns
     ``(q (B, d), ok (B,) bool)``: every step converged."""
+    if q.shape[0] == 0:
+        return q.clone(), torch.ones(0, dtype=torch.bool, device=q.device)
     x0 = robot.fk(q).position
     n = max(1, int(torch.ceil((x_target - x0).norm(dim=1).max() / step)))
     ok = torch.ones(q.shape[0], dtype=torch.bool, device=q.device)

@@ -343,6 +343,34 @@ def _assert_same_dataset(a, b):
     assert a.key() == b.key()
 
 
+def test_goal_motion_is_the_least_joint_motion_that_holds_roll_and_pitch(panda):
+    """goal_motion against an independent computation: the minimum-norm solution of
+    [d position / dq; d (roll, pitch) / dq] v = [u; 0] (autograd through fk and roll_pitch_yaw),
+    median over the same directions."""
+    from torch_argmin.orientation import roll_pitch_yaw
+
+    g = torch.Generator().manual_seed(5)
+    q = panda.lower + (panda.upper - panda.lower) * (0.25 + 0.5 * torch.rand(4, panda.dof, generator=g,
+                                                                            dtype=torch.float64))
+
+    def task(qi):
+        pose = panda.fk(qi[None])
+        return torch.cat((pose.position[0], roll_pitch_yaw(pose.rotation)[0, :2]))
+
+    u = datasets._sphere()
+    assert torch.allclose(u.norm(dim=1), torch.ones(u.shape[0], dtype=torch.float64))
+    want = []
+    for qi in q:
+        jac = torch.autograd.functional.jacobian(task, qi)  # (5, d)
+        rhs = torch.cat((u.T, torch.zeros(2, u.shape[0], dtype=torch.float64)))
+        v = torch.linalg.pinv(jac) @ rhs  # least-norm joint velocities, (d, k)
+        assert torch.allclose(jac @ v, rhs, atol=1e-9)
+        want.append(v.norm(dim=0).median())
+    got = datasets.goal_motion(panda, q)
+    assert got.shape == (4,)
+    torch.testing.assert_close(got, torch.stack(want), rtol=1e-9, atol=0)
+
+
 def test_generate_is_deterministic_for_a_seed(panda, via_point_set):
     again = datasets.generate("via-point", panda, **SMALL)
     _assert_same_dataset(again, via_point_set)
@@ -381,7 +409,10 @@ def test_via_point_set_shapes_and_band(panda, via_point_set):
     assert 0.50 <= sep <= 1.20
     worst, touch = datasets.prior_quality(panda, torch.as_tensor(ds.xi_prior), lo, hi)
     assert float(worst.max()) <= datasets.MAX_ORIENTATION_ERROR and int(touch.max()) <= datasets.MAX_AT_BOUND
-    assert set(ds.rejected) == {"not converged", "orientation", "at bound"}
+    assert set(ds.rejected) == {"goal dexterity", "not converged", "orientation", "at bound"}
+    # the goal is in the dexterous region
+    limit = datasets.goal_motion_limit(panda, lo, hi)
+    assert float(datasets.goal_motion(panda, torch.as_tensor(ds.q_goal)).max()) <= limit
     np.testing.assert_allclose(ds.context["x_goal"], xg.numpy(), rtol=0, atol=1e-12)
     np.testing.assert_array_equal(ds.context["q_start"], ds.q_start)
 
@@ -500,7 +531,7 @@ def test_reproduce_writes_every_file(reference_run):
     assert set(s["vs_slsqp"][BENCH]) == {*METHODS, "newton"}
     assert all(v["n"] == 1 for v in s["vs_slsqp"][BENCH].values())
     settings = dict(s["settings"][BENCH])
-    assert set(settings.pop("priors_rejected")) == {"not converged", "orientation", "at bound"}
+    assert set(settings.pop("priors_rejected")) == {"goal dexterity", "not converged", "orientation", "at bound"}
     assert settings == {"priors": 1, "T": T_SMALL, "seed": 0, "per_band": 2, "bands": ["small", "medium"],
                         "direction": "random"}
 
