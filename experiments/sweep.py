@@ -23,6 +23,7 @@ import numpy as np
 
 from . import _cli, datasets, registry
 from ._files import atomic_write
+from ._runs import RUN_VERSION
 
 ROBOTS = ("panda", *registry.REFERENCE_CONFIGURATIONS)
 SUMMARY_METHODS = (registry.FAITHFUL, registry.EXACT)
@@ -52,8 +53,11 @@ class Cell:
         return f"{self.name}-{self.key()[:8]}"
 
     def key(self) -> str:
-        """A digest of every setting: a stored result of other settings is not reused."""
-        return hashlib.sha256(json.dumps(asdict(self), sort_keys=True).encode()).hexdigest()[:16]
+        """A digest of every setting and of the versions of the task generator and of the run's
+        methods: a stored result of other settings, or made by an older generator or older
+        methods, is not reused."""
+        versions = {"data_format": datasets.FORMAT_VERSION, "run_version": RUN_VERSION}
+        return hashlib.sha256(json.dumps({**asdict(self), **versions}, sort_keys=True).encode()).hexdigest()[:16]
 
 
 def grid(robots, benchmarks, bands, seeds, **sizes) -> list:

@@ -94,3 +94,14 @@ def test_other_sizes_are_another_cell():
     a = sweep.Cell("ur5", "via-point", "small", 0, **TINY)
     b = sweep.Cell("ur5", "via-point", "small", 0, **{**TINY, "per_band": 3})
     assert a.name == b.name and a.folder != b.folder and a.key() != b.key()
+
+
+def test_a_new_generator_or_run_version_is_another_cell(monkeypatch):
+    """A stored cell made by an older task generator or older methods is not reused."""
+    cell = sweep.Cell("ur5", "via-point", "small", 0, **TINY)
+    before = cell.key()
+    monkeypatch.setattr(sweep.datasets, "FORMAT_VERSION", sweep.datasets.FORMAT_VERSION + 1)
+    assert cell.key() != before
+    monkeypatch.undo()
+    monkeypatch.setattr(sweep, "RUN_VERSION", sweep.RUN_VERSION + 1)
+    assert cell.key() != before
