@@ -12,7 +12,8 @@ are made to look like a planner's (as the paper's do):
   configurations (for the Panda about 2.8 rad/m, against 3.2 at the median);
 - its start is reached from it by continuation (straight end-effector steps of 3 cm, each an IK
   solve from the previous configuration, the joints moving least), so start and goal share an
-  IK branch; the end effectors are 50-120 cm apart, the start inside the same margin box. (The
+  IK branch; the end effectors are 50-120 cm apart, the start inside the same margin box and
+  its end effector also 35-80 % of the reach from the shoulder. (The
   goal is drawn first because its conditioning is what the (A) perturbations feel; a path
   followed back is the same path.)
 - the prior is the Newton solution from the joint-space line; it is kept only if its worst
@@ -44,11 +45,11 @@ FORMAT_VERSION = 3  # 2: planner-like tasks (continuation IK, prior filters); 3:
 BENCHMARKS = registry.BENCHMARKS
 BANDS = {"small": (0.0, 0.10), "medium": (0.10, 0.20), "large": (0.20, 0.30), "xlarge": (0.30, 0.40)}
 _SEPARATION = (0.50, 1.20)  # metres between the start and goal end effectors of a prior
-MARGIN = 15.0 * 3.141592653589793 / 180.0  # starts this far inside the problem's bounds (rad)
+MARGIN = 15.0 * 3.141592653589793 / 180.0  # goals and starts this far inside the problem's bounds (rad)
 MAX_ORIENTATION_ERROR = 0.1  # rad: a prior must satisfy the orientation task
 MAX_AT_BOUND = 2  # way-points of a prior that may touch a bound
 _STEP = 0.03  # metres per continuation step
-SPREAD = 0.5  # starts are drawn from the middle half of the (margin) box, where planners start
+SPREAD = 0.5  # goals are drawn from the middle half of the (margin) box, where planners work
 REACH = (0.35, 0.80)  # end effector's distance from the shoulder, as fractions of the arm's reach
 DIRECTIONS = ("random", "authors")
 GOAL_QUANTILE = 0.03  # goals are kept within this lowest fraction of joint motion per metre
@@ -72,7 +73,7 @@ class Dataset:
     q_goal: np.ndarray
     context: dict
     bands: dict  # band -> {"prior": (N,), "p_target": (N, m), "displacement": (N,)}
-    rejected: dict = None  # draws the generator rejected, by reason ("goal dexterity": goals drawn)
+    rejected: dict = None  # draws the generator rejected, by reason ("goal dexterity": drawn goals)
     direction: str = "random"  # how (B), (C) targets move: "random" or "authors"
     robot: str = "panda"  # the arm (registry name)
 
@@ -191,10 +192,18 @@ def goal_motion(robot, q: torch.Tensor) -> torch.Tensor:
     The least-norm joint velocity that moves the end effector at unit speed while holding roll
     and pitch (the world-frame angular velocity's x and y stay zero: roll and pitch depend only on
     the world z axis seen from the end effector), median over directions of the motion. What an
-    (A) perturbation of a goal at ``q`` costs in joint space, to first order."""
+    (A) perturbation of a goal at ``q`` costs in joint space, to first order. Where the five
+    constraints cannot all be met (fewer than 5 joints, or a singular configuration) the motion is
+    ``inf``: such a goal is never dexterous. (Joint motion is a norm over all joints, so for arms
+    with prismatic joints it mixes metres with radians.)"""
     jac = robot.jacobian(q)[..., :5, :].to(torch.float64)  # linear x y z, angular x y
+    u = _sphere().to(jac)  # (k, 3)
     least = torch.linalg.pinv(jac)[..., :3]  # (N, d, 3): joint velocity per end-effector velocity
-    return (least @ _sphere().T).norm(dim=-2).median(dim=-1).values.to(q.dtype)
+    v = least @ u.T  # (N, d, k)
+    want = torch.cat((u.T, torch.zeros(2, u.shape[0], dtype=jac.dtype, device=jac.device)))  # (5, k)
+    met = ((jac @ v) - want).abs().amax(dim=(-2, -1)) <= 1e-8
+    motion = v.norm(dim=-2).median(dim=-1).values
+    return torch.where(met, motion, torch.full_like(motion, float("inf"))).to(q.dtype)
 
 
 _MOTION_LIMITS = {}
@@ -202,8 +211,10 @@ _MOTION_LIMITS = {}
 
 def goal_motion_limit(robot, lo, hi) -> float:
     """The :data:`GOAL_QUANTILE` quantile of :func:`goal_motion` over 2000 configurations drawn as
-    goals are (a fixed seed, so the same for every data set of the arm and bounds)."""
-    key = (robot.name, str(robot.dtype), tuple(lo.tolist()), tuple(hi.tolist()))
+    goals are (a fixed seed and its own generator, so the same for every data set of the arm and
+    bounds; computed once per process and settings)."""
+    key = (robot.name, str(robot.dtype), str(robot.device), tuple(lo.tolist()), tuple(hi.tolist()),
+           GOAL_QUANTILE, REACH, SPREAD, MARGIN)
     if key not in _MOTION_LIMITS:
         g = torch.Generator().manual_seed(2024)
         q = _draw_oriented(robot, 2000, g, lo, hi, max_reach(robot))
@@ -226,7 +237,10 @@ def _start_points(robot, qg, gen, r_max, tries: int = 32):
     return qg[found], x[torch.arange(n), first][found]
 
 
-def _draw_endpoints(robot, n, gen, lo, hi, max_rounds=30):
+_ENDPOINT_ROUNDS = 30  # rounds of goal draws before the generator gives up
+
+
+def _draw_endpoints(robot, n, gen, lo, hi):
     """``n`` pairs (q_start, q_goal) on the target orientation, the goal in the dexterous region
     (:func:`goal_motion` within :func:`goal_motion_limit`), the start reached from it by
     continuation, end effectors 50-120 cm apart, both inside the margin box. Also returns how
@@ -235,7 +249,7 @@ def _draw_endpoints(robot, n, gen, lo, hi, max_rounds=30):
     limit = goal_motion_limit(robot, lo, hi)
     inner_lo, inner_hi = lo + MARGIN, hi - MARGIN
     starts, goals, rejected = [], [], 0
-    for _ in range(max_rounds):
+    for _ in range(_ENDPOINT_ROUNDS):
         qg = _draw_oriented(robot, 16 * n, gen, lo, hi, r_max)
         dexterous = goal_motion(robot, qg) <= limit
         rejected += int((~dexterous).sum())
@@ -250,7 +264,10 @@ def _draw_endpoints(robot, n, gen, lo, hi, max_rounds=30):
             break
     qs, qg = torch.cat(starts), torch.cat(goals)
     if qs.shape[0] < n:
-        raise RuntimeError(f"could only draw {qs.shape[0]} of {n} start/goal pairs")
+        raise RuntimeError(f"could only draw {qs.shape[0]} of {n} start/goal pairs: {rejected} drawn goals "
+                           f"were outside the dexterous region (joint motion above {limit:.3g} rad/m, the "
+                           f"lowest {100 * GOAL_QUANTILE:g} % of the arm's oriented configurations), and the "
+                           "continuation to a start failed for the others")
     return qs[:n], qg[:n], rejected
 
 

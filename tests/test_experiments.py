@@ -24,7 +24,7 @@ import torch
 
 import torch_argmin as ta
 from _helpers import without_timing
-from experiments import datasets, metrics, registry, reproduce
+from experiments import datasets, ik, metrics, registry, reproduce
 
 F64 = torch.float64
 T_SMALL = 8
@@ -344,9 +344,9 @@ def _assert_same_dataset(a, b):
 
 
 def test_goal_motion_is_the_least_joint_motion_that_holds_roll_and_pitch(panda):
-    """goal_motion against an independent computation: the minimum-norm solution of
-    [d position / dq; d (roll, pitch) / dq] v = [u; 0] (autograd through fk and roll_pitch_yaw),
-    median over the same directions."""
+    """goal_motion against an independent computation: for every direction u, the minimum-norm
+    joint velocity with d position / dq v = u and d (roll, pitch) / dq v = 0 (autograd through fk
+    and roll_pitch_yaw), from its KKT system, median over the same directions."""
     from torch_argmin.orientation import roll_pitch_yaw
 
     g = torch.Generator().manual_seed(5)
@@ -359,19 +359,65 @@ def test_goal_motion_is_the_least_joint_motion_that_holds_roll_and_pitch(panda):
 
     u = datasets._sphere()
     assert torch.allclose(u.norm(dim=1), torch.ones(u.shape[0], dtype=torch.float64))
+    d = panda.dof
     want = []
     for qi in q:
         jac = torch.autograd.functional.jacobian(task, qi)  # (5, d)
-        rhs = torch.cat((u.T, torch.zeros(2, u.shape[0], dtype=torch.float64)))
-        v = torch.linalg.pinv(jac) @ rhs  # least-norm joint velocities, (d, k)
-        assert torch.allclose(jac @ v, rhs, atol=1e-9)
+        kkt = torch.zeros(d + 5, d + 5, dtype=torch.float64)
+        kkt[:d, :d] = torch.eye(d, dtype=torch.float64)
+        kkt[:d, d:], kkt[d:, :d] = jac.T, jac
+        rhs = torch.cat((torch.zeros(d, u.shape[0], dtype=torch.float64), u.T,
+                         torch.zeros(2, u.shape[0], dtype=torch.float64)))
+        v = torch.linalg.solve(kkt, rhs)[:d]  # min |v|^2 / 2 s.t. jac v = [u; 0]
         want.append(v.norm(dim=0).median())
     got = datasets.goal_motion(panda, q)
     assert got.shape == (4,)
     torch.testing.assert_close(got, torch.stack(want), rtol=1e-9, atol=0)
 
 
-def test_generate_is_deterministic_for_a_seed(panda, via_point_set):
+def test_goal_motion_is_infinite_where_the_constraints_cannot_be_met():
+    """Fewer than 5 joints cannot move the end effector and hold roll and pitch: never dexterous."""
+    class FourJoints:
+        def jacobian(self, q):
+            g = torch.Generator().manual_seed(0)
+            return torch.randn(q.shape[0], 6, 4, generator=g, dtype=torch.float64)
+
+    got = datasets.goal_motion(FourJoints(), torch.zeros(3, 4, dtype=torch.float64))
+    assert torch.isinf(got).all()
+
+
+def test_start_points_lie_in_reach_at_the_separation(panda):
+    g = torch.Generator().manual_seed(1)
+    lo, hi = datasets.problem_box(panda, T_SMALL, "paper")
+    r_max = datasets.max_reach(panda)
+    qg = datasets._draw_oriented(panda, 6, g, lo, hi, r_max)
+    kept, xs = datasets._start_points(panda, qg, g, r_max)
+    assert kept.shape[0] == xs.shape[0] >= 1 and xs.shape[1] == 3
+    assert all(any(torch.equal(k, q) for q in qg) for k in kept)  # goals are kept, not changed
+    sep = (panda.fk(kept).position - xs).norm(dim=1)
+    assert bool(((sep >= datasets._SEPARATION[0]) & (sep <= datasets._SEPARATION[1])).all())
+    assert bool(datasets._in_reach(panda, kept, xs, r_max).all())
+    # no start point fits a reach of a few centimetres: every goal is dropped
+    none, xs0 = datasets._start_points(panda, qg, g, 0.05)
+    assert none.shape == (0, panda.dof) and xs0.shape == (0, 3)
+
+
+def test_continuation_of_an_empty_batch(panda):
+    q, ok = ik.continuation(panda, torch.zeros(0, panda.dof, dtype=torch.float64),
+                            torch.zeros(0, 3, dtype=torch.float64))
+    assert q.shape == (0, panda.dof) and ok.shape == (0,)
+
+
+def test_too_few_dexterous_goals_is_a_clear_error(panda, monkeypatch):
+    monkeypatch.setattr(datasets, "goal_motion_limit", lambda robot, lo, hi: 0.0)
+    monkeypatch.setattr(datasets, "_ENDPOINT_ROUNDS", 2)
+    with pytest.raises(RuntimeError, match="outside the dexterous region"):
+        datasets.generate("via-point", panda, **SMALL)
+
+
+def test_generate_is_deterministic_for_a_seed(panda, via_point_set, monkeypatch):
+    # the dexterity limit drawn again too (its reference draw has its own generator)
+    monkeypatch.setattr(datasets, "_MOTION_LIMITS", {})
     again = datasets.generate("via-point", panda, **SMALL)
     _assert_same_dataset(again, via_point_set)
     other = datasets.generate("via-point", panda, **{**SMALL, "seed": 4})
