@@ -109,6 +109,32 @@ def fd_cross(prob, xi, p, h=1e-5):
 
 # -- gradient, Hessian, cross-Hessian of the three problems -------------------------------------
 
+@pytest.mark.parametrize("W", [1, 2, 4])
+def test_lapack_band_storage_of_the_free_restricted_matrix(W):
+    """``lapack_band(free)[b, k, j] = A_F[j + k, j]`` (zero past the end), with ``A_F`` the dense
+    matrix whose fixed rows and columns are replaced by the identity's: every mask, including the
+    last variables fixed and a problem with nothing free."""
+    B, T, d = 4, 6, 3
+    band, q = random_band(T, W, seed=10 + W, psd=False)
+    h = BlockBanded(band, spd_blocks(B, T, d, seed=3) - torch.eye(d, dtype=F64))
+    n = T * d
+    free = random_free(B, n, seed=W)
+    free[1, -4:] = False  # the last variables fixed
+    free[2] = False  # nothing free
+    dense = h.to_dense()
+    for mask in (None, free):
+        ab = h.lapack_band(mask)
+        assert ab.shape == (B, W * d, n) and ab.dtype == F64
+        for b in range(B):
+            f = torch.ones(n, dtype=torch.bool) if mask is None else mask[b]
+            ff = (f[:, None] & f[None, :]).to(F64)
+            want = dense[b] * ff + torch.diag((~f).to(F64))
+            got = torch.zeros(W * d, n, dtype=F64)
+            for k in range(W * d):
+                got[k, :n - k] = torch.diagonal(want, -k)
+            torch.testing.assert_close(ab[b], got, rtol=0, atol=0)
+
+
 @pytest.mark.parametrize("name", BENCHMARKS)
 def test_gradient_matches_finite_differences(cases, name):
     prob, p, xi = cases[name]

@@ -184,9 +184,8 @@ class DenseSymmetric:
 def _band_layout(T: int, d: int, W: int):
     """Index maps into LAPACK's lower band storage ``ab (W d, n)``, ``ab[i - j, j] = A[i, j]``,
     flattened: where the lower triangles of the way-point blocks ``(T, d, d)`` go (source and
-    destination flat indices), where ``kron(Q, I_d)`` goes (its entries ``Q[t, t - L]`` from the
-    lower band ``(T, W)``: source and destination; they only fill the rows ``k = L d``), and the
-    row ``j + k`` of every storage position ``(k, j)`` (clamped)."""
+    destination flat indices), and where ``kron(Q, I_d)`` goes (its entries ``Q[t, t - L]`` from
+    the lower band ``(T, W)``: source and destination; they only fill the rows ``k = L d``)."""
     t, a, b = np.meshgrid(np.arange(T), np.arange(d), np.arange(d), indexing="ij")
     keep = a >= b
     t, a, b = t[keep], a[keep], b[keep]
@@ -201,10 +200,8 @@ def _band_layout(T: int, d: int, W: int):
     lag, col = np.concatenate(lag), np.concatenate(col)
     q_src = (lag + col // d) * W + lag  # band[t, L] with t = L + (column's way-point)
     q_dst = lag * d * n + col
-    k, j = np.meshgrid(np.arange(W * d), np.arange(n), indexing="ij")
-    row = np.minimum(j + k, n - 1)
     with torch.inference_mode(False), torch.no_grad():  # cached: ordinary constants, also in a solve
-        return tuple(torch.as_tensor(x, dtype=torch.long) for x in (src, dst, q_src, q_dst, row.reshape(-1)))
+        return tuple(torch.as_tensor(x, dtype=torch.long) for x in (src, dst, q_src, q_dst))
 
 
 def dense_band(band: torch.Tensor) -> torch.Tensor:
@@ -393,7 +390,7 @@ class BlockBanded:
         """The free-restricted matrix in LAPACK's lower band storage, float64 on the CPU:
         ``(B, W d, n)``; fixed variables get an identity row and column."""
         T, d, W, n = self.T, self.d, self.W, self.n
-        src, dst, q_src, q_dst, row = _band_layout(T, d, W)
+        src, dst, q_src, q_dst = _band_layout(T, d, W)
         const = torch.zeros(W * d * n, dtype=torch.float64)
         const[q_dst] = self.band.detach().to("cpu", torch.float64).reshape(-1)[q_src]
         ab = const.expand(self.B, -1).clone()
@@ -402,7 +399,10 @@ class BlockBanded:
         if free is not None:
             f = free.reshape(self.B, n).to("cpu", torch.float64)
             if not bool(f.all()):
-                ab = ab * (f[:, None, :] * f[:, row].reshape(self.B, W * d, n))
+                # entry (k, j) is A[j + k, j]: kept where both variables are free; f shifted by k
+                # for every k at once (a strided view; zero past the end, where ab is zero anyway)
+                shifted = torch.nn.functional.pad(f, (0, W * d - 1)).unfold(1, W * d, 1).transpose(1, 2)
+                ab.mul_(f[:, None, :]).mul_(shifted)  # in place: ab is our own copy (no 14 MB temporaries at B=180)
                 ab[:, 0] += 1.0 - f
         return ab
 
