@@ -522,6 +522,34 @@ def test_factor_indefinite_some_of_batch(B, bad):
             assert rel(f.solve(rhs), restricted_solve(dense, rhs, free, f.damping)) < 1e-8, type(mat).__name__
 
 
+@pytest.mark.parametrize("B, bad", [(5, ((3, 4),)), (4, ((1, 0), (2, 6), (3, 3)))])
+def test_lapack_and_block_routes_pick_the_same_damping(B, bad):
+    """LAPACK tries the damping ladder level by level (fewer factorisations), the batched block
+    route all levels at once: both keep the least level that works, so the same damping, also
+    from a starting damping and on the free variables only."""
+    plain = indefinite_case(B=B, seed=39, bad=bad)
+    # the same blocks on a band Q = 950 I: H needs ~50 of the blocks' bound ~1100, so a lower
+    # level of the ladder (0.1 of it) is the one kept
+    band = torch.zeros(plain.T, 4, dtype=F64)
+    band[:, 0] = 950.0
+    for bb in (plain, BlockBanded(band, plain.blocks)):
+        n = bb.n
+        rhs = torch.randn(B, n, generator=torch.Generator().manual_seed(40), dtype=F64)
+        start = torch.full((B,), 1e-3, dtype=F64)
+        levels = set()
+        for free in (None, random_free(B, n, seed=41, frac=0.2)):
+            for st in (None, start):
+                fl = bb.factor(free, route="lapack", start=st)
+                fb = bb.factor(free, route="blocks", start=st)
+                assert bool(fl.ok.all()) and bool(fb.ok.all())
+                torch.testing.assert_close(fl.damping, fb.damping, rtol=1e-12, atol=0)
+                torch.testing.assert_close(fl.solve(rhs), fb.solve(rhs), rtol=1e-9, atol=1e-12)
+                safe = bb._damping_guess(torch.arange(B))
+                rows = [b for b, _ in bad if float(fl.damping[b]) > 10 * (0.0 if st is None else float(st[b]))]
+                levels |= {round(float(x), 3) for x in (fl.damping / safe)[rows]}
+        assert levels == ({1.0} if bb is plain else {0.1}), levels
+
+
 @pytest.mark.parametrize("B, bad", [(5, ((3, 4),)), (3, ((1, 2), (2, 5)))])
 def test_damping_is_not_excessive(B, bad):
     """The damping is within a factor 2 of what is needed: minus the least eigenvalue of the

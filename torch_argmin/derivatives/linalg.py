@@ -51,13 +51,17 @@ def _select(payload, rows):
 
 
 def _damped_retry(diag_scale: torch.Tensor, attempt, first=None,
-                  fixed: torch.Tensor | None = None, start: torch.Tensor | None = None):
+                  fixed: torch.Tensor | None = None, start: torch.Tensor | None = None,
+                  sequential: bool = False):
     """Run ``attempt(index, damping) -> (payload, ok)`` on the problems ``index``.
 
     First undamped; where that fails and a safe damping ``first`` is known (a ``(B,)`` tensor, or
     a function of the failed indices, so that it is computed only when needed), the ladder
     ``first * _LADDER`` is tried in one batched attempt and the least damping that works is kept
     (over-damping slows Newton down); what still fails gets geometrically growing damping.
+    ``sequential``: for an ``attempt`` that factors problem by problem anyway (LAPACK), the ladder
+    is tried level by level from the least, each level only where the lower ones failed: the
+    same damping is kept, with fewer factorisations.
     With ``fixed (B,)`` only that damping is tried; with ``start (B,)`` the first attempt uses
     that damping instead of none, and later ones at least 10 times it.
     Returns the damping per problem ``(B,)``, ok ``(B,)``, and (index, payload, ok) pieces."""
@@ -79,15 +83,26 @@ def _damped_retry(diag_scale: torch.Tensor, attempt, first=None,
         levels = torch.tensor(_LADDER, dtype=diag_scale.dtype, device=dev)
         floor = _DAMPING_START * diag_scale[todo]
         lam = torch.maximum(safe[todo][None, :] * levels[:, None], torch.maximum(floor, least[todo])[None, :])
-        payload_l, ok_l = attempt(todo.repeat(len(_LADDER)), lam.reshape(-1))
-        ok_l = ok_l.reshape(len(_LADDER), -1)
-        pick = torch.where(ok_l.any(0), ok_l.float().argmax(0), torch.full_like(todo, len(_LADDER) - 1))
-        lam_pick = lam.gather(0, pick[None]).squeeze(0)
-        cols = torch.arange(todo.numel(), device=dev)
-        ok = ok_l[pick, cols]
-        pieces.append((todo, _select(payload_l, pick * todo.numel() + cols), ok))
-        damping[todo] = torch.where(ok, lam_pick, damping[todo])
-        todo = todo[~ok]
+        if sequential:  # the levels are non-decreasing: the first that works is the least
+            rest = torch.arange(todo.numel(), device=dev)
+            for level in range(len(_LADDER)):
+                if rest.numel() == 0:
+                    break
+                payload, ok = attempt(todo[rest], lam[level, rest])
+                pieces.append((todo[rest], payload, ok))
+                damping[todo[rest[ok]]] = lam[level, rest[ok]]
+                rest = rest[~ok]
+            todo = todo[rest]
+        else:  # one batched attempt of every level
+            payload_l, ok_l = attempt(todo.repeat(len(_LADDER)), lam.reshape(-1))
+            ok_l = ok_l.reshape(len(_LADDER), -1)
+            pick = torch.where(ok_l.any(0), ok_l.float().argmax(0), torch.full_like(todo, len(_LADDER) - 1))
+            lam_pick = lam.gather(0, pick[None]).squeeze(0)
+            cols = torch.arange(todo.numel(), device=dev)
+            ok = ok_l[pick, cols]
+            pieces.append((todo, _select(payload_l, pick * todo.numel() + cols), ok))
+            damping[todo] = torch.where(ok, lam_pick, damping[todo])
+            todo = todo[~ok]
     base = torch.maximum(torch.maximum(safe, _DAMPING_START * diag_scale), least)
     for i in range(_DAMPING_TRIES):
         if todo.numel() == 0:
@@ -467,7 +482,8 @@ class BlockBanded:
         scale = 1.0 + ab[:, 0].abs().amax(1)
         damping, ok, pieces = _damped_retry(scale, attempt, guess,
                                             fixed=None if damping is None else damping.to("cpu", torch.float64),
-                                            start=None if start is None else start.to("cpu", torch.float64))
+                                            start=None if start is None else start.to("cpu", torch.float64),
+                                            sequential=True)
         if len(pieces) == 1:
             chol = pieces[0][1].numpy()
         else:
