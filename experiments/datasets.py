@@ -193,8 +193,9 @@ def goal_motion(robot, q: torch.Tensor) -> torch.Tensor:
     and pitch (the world-frame angular velocity's x and y stay zero: roll and pitch depend only on
     the world z axis seen from the end effector), median over directions of the motion. What an
     (A) perturbation of a goal at ``q`` costs in joint space, to first order. Where the five
-    constraints cannot all be met (fewer than 5 joints, or a singular configuration) the motion is
-    ``inf``: such a goal is never dexterous. (Joint motion is a norm over all joints, so for arms
+    constraints cannot all be met (fewer than 5 joints, or a singular configuration that cannot
+    move the end effector in some direction while holding roll and pitch) the motion is ``inf``:
+    such a goal is never dexterous. (Joint motion is a norm over all joints, so for arms
     with prismatic joints it mixes metres with radians.)"""
     jac = robot.jacobian(q)[..., :5, :].to(torch.float64)  # linear x y z, angular x y
     u = _sphere().to(jac)  # (k, 3)
@@ -234,7 +235,7 @@ def _start_points(robot, qg, gen, r_max, tries: int = 32):
     fits = _in_reach(robot, qg.repeat_interleave(tries, 0), x.reshape(-1, 3), r_max).reshape(n, tries)
     first = fits.to(torch.int8).argmax(1)
     found = fits.any(1)
-    return qg[found], x[torch.arange(n), first][found]
+    return qg[found], x[torch.arange(n, device=x.device), first][found]
 
 
 _ENDPOINT_ROUNDS = 30  # rounds of goal draws before the generator gives up
