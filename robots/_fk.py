@@ -78,7 +78,6 @@ class FastKinematics:
         # axis for a prismatic one
         es = [np.array([0.0, 0.0, 1.0]) if r else j.axis for r, j in zip(revolute, data.joints)]
         self._np = dict(k=np.stack(ks), u=np.stack(us), w=np.stack(ws), tail=tail, e=np.stack(es),
-                        bottom=np.array([[0.0, 0.0, 0.0, 1.0]]),
                         rev_float=np.array(revolute, dtype=float))
         self.revolute = tuple(revolute)
         self.has_prismatic = not all(revolute)

@@ -267,7 +267,6 @@ def newton(problem, p, xi, lo, hi, tol: float, max_iters: int, method: str = "au
     f_prev = torch.full((b,), float("inf"), dtype=dt, device=dev)
     at_lo = at_hi = None
     lam = torch.zeros(b, dtype=dt, device=dev)  # least damping of the next step
-    whole = True  # no problem has left the batch yet (``run`` is every problem, in order)
     for it in range(max_iters + 1):
         # -- convergence test -------------------------------------------------------------------
         pg, curvature, floor, bad, done = _convergence(x, f, g, h, f_prev, lo, hi, tol, eps)
@@ -284,7 +283,7 @@ def newton(problem, p, xi, lo, hi, tol: float, max_iters: int, method: str = "au
             break
         if n_stop:
             rows = torch.nonzero(~stop).flatten()
-            run, prob, whole = run[rows], take(prob, rows), False
+            run, prob = run[rows], take(prob, rows)
             x, pr, f, g, h, f_prev, floor, pg = x[rows], pr[rows], f[rows], g[rows], h.take(rows), \
                 f_prev[rows], floor[rows], pg[rows]
             curvature = curvature[rows]
@@ -295,6 +294,7 @@ def newton(problem, p, xi, lo, hi, tol: float, max_iters: int, method: str = "au
         l, u = _flat(lo - x), _flat(hi - x)
         gf = _flat(g)
         step, at_lo, at_hi, lam_used, _, used = box_qp(h, gf, l, u, at_lo, at_hi, damping=lam)
+        whole = run.numel() == b  # no problem has left the batch yet: ``run`` is every problem, in order
         if whole:
             damped |= lam_used > 0
             rounds += used
@@ -336,7 +336,7 @@ def newton(problem, p, xi, lo, hi, tol: float, max_iters: int, method: str = "au
             f_all[run], g_all[run], xi[run] = f, g, x  # the state of the problems that leave
             if rows.numel() == 0:
                 break
-            run, prob, pr, whole = run[rows], take(prob, rows), pr[rows], False
+            run, prob, pr = run[rows], take(prob, rows), pr[rows]
             at_lo, at_hi, lam, f_prev = at_lo[rows], at_hi[rows], lam[rows], f_prev[rows]
             x, f, g, h = x[rows], f[rows], g[rows], h.take(rows)
     return NewtonOutput(xi, f_all, g_all, iterations, status, damped, rounds)
