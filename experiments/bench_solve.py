@@ -5,6 +5,11 @@ band is re-solved warm from its prior by IPOPT (CasADi, exact Hessian; one probl
 by our Newton one problem at a time (B=1) and as one batch, and by SciPy SLSQP on a small sample.
 "Best" is the lower of the Newton and IPOPT costs; a solve has converged when its projected
 gradient is <= 1e-8 and its cost within 1e-8 (relative) of the best.
+
+Cold solves (``--cold N``): N fresh start / goal pairs drawn as the priors are
+(:func:`experiments.datasets.endpoints`), each benchmark's problem solved from the straight
+line between them by Newton (B=1 and batched, at most 100 iterations) and by IPOPT from the
+same line with its own cold-start settings (:data:`torch_argmin.ipopt.COLD_START`).
 """
 from __future__ import annotations
 
@@ -18,7 +23,9 @@ import torch
 import robots
 import torch_argmin as ta
 
-from . import _cli, datasets
+from torch_argmin.ipopt import COLD_START
+
+from . import _cli, datasets, registry
 from ._files import FileError
 from ._timing import table
 
@@ -51,6 +58,49 @@ def _good(res_cost, res_pg, best):
     return (res_pg <= 1e-8) & ((res_cost - best) <= 1e-8 * best.abs())
 
 
+def _share(k: int, n: int) -> str:
+    return f"{100 * k / n:.1f} %"
+
+
+def _compare(prob, p, xi0, ipopt_options=None):
+    """IPOPT (one problem at a time), Newton B=1 and Newton batched from ``xi0``, with what the
+    tables need: the results, the seconds per problem and of the batch, the best cost, and
+    which solves reached it."""
+    one = torch.tensor([0])
+    ta.solve(prob.take(one), p[:1], xi0[:1], method="ipopt", options=ipopt_options)  # build the NLP once
+    ip = ta.solve(prob, p, xi0, method="ipopt", options=ipopt_options)  # one problem at a time inside
+    nw1, nw1_s = _one_at_a_time(prob, p, xi0)
+    t0 = time.perf_counter()
+    nwb = ta.solve(prob, p, xi0)
+    tb = time.perf_counter() - t0
+    best = torch.minimum(ip.cost, torch.minimum(nwb.cost, _cat(nw1, "cost")))
+    return dict(ip=ip, ip_s=ip.info["solver_seconds"], nw1=nw1, nw1_s=nw1_s, nwb=nwb, tb=tb, best=best,
+                ip_ok=(ip.cost - best) <= 1e-8 * best.abs(),  # an interior point: judged on its cost
+                nw1_ok=_good(_cat(nw1, "cost"), _cat(nw1, "projected_gradient"), best),
+                nwb_ok=_good(nwb.cost, nwb.projected_gradient, best),
+                worse=int((nwb.cost > ip.cost * (1 + 1e-8) + 1e-12).sum()),
+                nw1_iters=_cat(nw1, "iterations"))
+
+
+def run_cold(robot, n: int, seed: int = 0, T: int = 50, bounds: str = "paper") -> tuple[list, list]:
+    """Cold solves of ``n`` fresh tasks per benchmark from the straight line (see the module
+    docstring): a table row and a target row per benchmark."""
+    qs, qg = datasets.endpoints(robot, n, seed, bounds)
+    rows, ratio_rows = [], []
+    for bench in datasets.BENCHMARKS:
+        prob, p, line, _ = registry.task_problem(bench, robot, qs, qg, T, bounds)
+        c = _compare(prob, p, line, COLD_START)
+        ip_med, nw1_med = statistics.median(c["ip_s"]), statistics.median(c["nw1_s"])
+        ok = int(c["nw1_ok"].sum())  # Newton stops at 100 iterations: converged means within 100
+        rows.append([bench, n, f"{ip_med * 1e3:.1f}", f"{float(c['ip'].iterations.double().median()):.0f}",
+                     f"{int(c['ip_ok'].sum())}/{n}", f"{nw1_med * 1e3:.1f}",
+                     f"{float(c['nw1_iters'].double().median()):.0f}", int(c["nw1_iters"].max()), f"{ok}/{n}",
+                     f"{c['tb']:.2f}", f"{c['tb'] / n * 1e3:.1f}", f"{int(c['nwb_ok'].sum())}/{n}", c["worse"]])
+        ratio_rows.append([bench, "cold", f"{nw1_med / ip_med:.2f}", f"{ip_med / (c['tb'] / n):.1f}",
+                           f"{_share(ok, n)} (within 100)", _share(c["worse"], n)])
+    return rows, ratio_rows
+
+
 def run(data: Path, bands, slsqp: int, limit: int | None = None) -> tuple[list, list]:
     rows, ratio_rows = [], []
     for bench in datasets.BENCHMARKS:
@@ -66,25 +116,16 @@ def run(data: Path, bands, slsqp: int, limit: int | None = None) -> tuple[list, 
                 idx = torch.arange(min(limit, xi_prior.shape[0]))
                 prob, xi_prior, p_target = prob.take(idx), xi_prior[idx], p_target[idx]
             n = xi_prior.shape[0]
-            ta.solve(prob.take(torch.tensor([0])), p_target[:1], xi_prior[:1], method="ipopt")  # build once
-            ip = ta.solve(prob, p_target, xi_prior, method="ipopt")  # one problem at a time inside
-            ip_s = ip.info["solver_seconds"]  # IPOPT's own call, per problem
-            nw1, nw1_s = _one_at_a_time(prob, p_target, xi_prior)
-            t0 = time.perf_counter()
-            nwb = ta.solve(prob, p_target, xi_prior)
-            tb = time.perf_counter() - t0
-            ip_cost, nw_cost = ip.cost, nwb.cost
-            best = torch.minimum(ip_cost, torch.minimum(nw_cost, _cat(nw1, "cost")))
-            ip_ok = (ip_cost - best) <= 1e-8 * best.abs()  # an interior point: judged on its cost
-            nw1_ok = _good(_cat(nw1, "cost"), _cat(nw1, "projected_gradient"), best)
-            nwb_ok = _good(nwb.cost, nwb.projected_gradient, best)
-            worse = int((nwb.cost > ip_cost * (1 + 1e-8) + 1e-12).sum())
+            c = _compare(prob, p_target, xi_prior)
+            ip, ip_s, nw1, nw1_s, tb, best = c["ip"], c["ip_s"], c["nw1"], c["nw1_s"], c["tb"], c["best"]
+            ip_ok, nw1_ok, nwb_ok, worse = c["ip_ok"], c["nw1_ok"], c["nwb_ok"], c["worse"]
             sl = [ta.solve(prob.take(torch.tensor([i])), p_target[i:i + 1], xi_prior[i:i + 1], method="slsqp")
                   for i in range(min(slsqp, n))]
             sl_s = statistics.median([r.seconds for r in sl]) if sl else float("nan")
             sl_gap = max(float((r.cost[0] - best[i]) / best[i].abs()) for i, r in enumerate(sl)) if sl else float("nan")
             ip_med, nw1_med = statistics.median(ip_s), statistics.median(nw1_s)
-            it30 = int((_cat(nw1, "iterations") <= 30).sum())
+            it30 = int((c["nw1_iters"] <= 30).sum())
+            ok30 = int((nw1_ok & (c["nw1_iters"] <= 30)).sum())
             rows.append([bench, band, n,
                          f"{ip_med * 1e3:.1f}", f"{float(ip.iterations.double().median()):.0f}",
                          f"{int(ip_ok.sum())}/{n}",
@@ -92,8 +133,8 @@ def run(data: Path, bands, slsqp: int, limit: int | None = None) -> tuple[list, 
                          f"{int(nw1_ok.sum())}/{n}", f"{it30}/{n}",
                          f"{tb:.2f}", f"{tb / n * 1e3:.1f}", f"{int(nwb_ok.sum())}/{n}", worse,
                          f"{sl_s:.1f}" if sl else "-", f"{sl_gap:+.1e}" if sl else "-"])
-            ratio_rows.append([bench, band, f"{nw1_med / ip_med:.2f}", "<= 0.5",
-                               f"{ip_med / (tb / n):.1f}", ">= 8"])
+            ratio_rows.append([bench, band, f"{nw1_med / ip_med:.2f}", f"{ip_med / (tb / n):.1f}",
+                               f"{_share(ok30, n)} (within 30)", _share(worse, n)])
     return rows, ratio_rows
 
 
@@ -110,6 +151,9 @@ def parser() -> argparse.ArgumentParser:
                     help="SLSQP re-solves per band (one problem each), >= 0 (default 2)")
     ap.add_argument("--limit", type=_cli.positive_int, default=None,
                     help="use only the first N perturbations of a band, >= 1 (default: all)")
+    ap.add_argument("--cold", type=_cli.nonnegative_int, default=60,
+                    help="fresh tasks per benchmark solved cold from the straight line, >= 0 (default 60; "
+                         "0 skips them)")
     return ap
 
 
@@ -129,7 +173,20 @@ def main(argv=None) -> int:
     print(table(["benchmark", "band", "n", "IPOPT ms", "IPOPT iters", "IPOPT ok", "Newton B=1 ms",
                  "Newton iters", "Newton ok", "<= 30 iters", "batched s", "batched ms/problem", "batched ok",
                  "Newton worse than IPOPT", "SLSQP s", "SLSQP cost vs best"], rows))
+    if args.cold:
+        robot = robots.load(datasets.load(args.data / f"{datasets.BENCHMARKS[0]}.npz").robot)
+        cold_rows, cold_ratios = run_cold(robot, args.cold)
+        ratios += cold_ratios
+        print()
+        print(f"Cold solves from the straight line: {args.cold} fresh tasks per benchmark ({robot.name}, T=50, drawn "
+              "as the priors are), IPOPT with its cold-start settings (mu_init 0.1, no warm start), Newton "
+              "at most 100 iterations.")
+        print(table(["benchmark", "n", "IPOPT ms", "IPOPT iters", "IPOPT ok", "Newton B=1 ms", "Newton iters",
+                     "Newton max iters", "Newton ok", "batched s", "batched ms/problem", "batched ok",
+                     "Newton worse than IPOPT"], cold_rows))
     print()
-    print(table(["benchmark", "band", "Newton B=1 / IPOPT", "target", "IPOPT / batched per problem", "target"],
-                ratios))
+    print("Targets: Newton B=1 <= 0.5x IPOPT's median; batched per problem <= IPOPT's median / 8 (the ratio >= 8); "
+          "converged >= 99.5 % (warm: within 30 iterations, cold: within 100); a worse optimum than IPOPT's <= 1 %.")
+    print(table(["benchmark", "band", "Newton B=1 / IPOPT", "IPOPT / batched per problem", "Newton converged",
+                 "Newton worse than IPOPT"], ratios))
     return 0

@@ -272,6 +272,19 @@ def _draw_endpoints(robot, n, gen, lo, hi):
     return qs[:n], qg[:n], rejected
 
 
+COLD_STREAM = 777  # offset of the cold-start endpoints' random stream (the data sets use 0, 1, 2)
+
+
+def endpoints(robot, n: int, seed: int = 0, bounds: str = "paper"):
+    """``n`` start / goal pairs ``(n, d)`` each, drawn as the data sets' priors are (dexterous goal,
+    start by continuation, the same limits), from a random stream of their own: tasks to solve
+    from the straight line between them (the solver's cold starts). Deterministic for a seed."""
+    gen = torch.Generator().manual_seed(seed * 1000 + COLD_STREAM)
+    lo, hi = problem_box(robot, 2, bounds)
+    qs, qg, _ = _draw_endpoints(robot, n, gen, lo, hi)
+    return qs, qg
+
+
 def _prior_problem(benchmark, robot, T, bounds, qs, qg):
     return registry.task_problem(benchmark, robot, qs, qg, T, bounds)
 

@@ -762,3 +762,35 @@ def test_every_arm_has_a_documented_task_orientation():
         assert (float(prob.roll), float(prob.pitch)) == (roll, pitch)
     with pytest.raises(ValueError, match="robot: expected one of"):
         registry.orientation(type("Arm", (), {"name": "iiwa"})())
+
+
+def test_cold_endpoints_are_deterministic_and_planner_like(panda):
+    # the cold-start tasks come from a stream of their own, drawn as the priors' endpoints are
+    qs, qg = datasets.endpoints(panda, 3, seed=0)
+    qs2, qg2 = datasets.endpoints(panda, 3, seed=0)
+    assert torch.equal(qs, qs2) and torch.equal(qg, qg2)
+    assert qs.shape == qg.shape == (3, panda.dof)
+    lo, hi = datasets.problem_box(panda, 2, "paper")
+    for q in (qs, qg):
+        assert bool((q >= lo + datasets.MARGIN - 1e-9).all() and (q <= hi - datasets.MARGIN + 1e-9).all())
+        assert float(datasets.orientation_error(panda, q).max()) < 1e-2
+    sep = (panda.fk(qs).position - panda.fk(qg).position).norm(dim=1)
+    assert bool(((sep >= 0.5 - 5e-3) & (sep <= 1.2 + 5e-3)).all())
+    assert float(datasets.goal_motion(panda, qg).max()) <= datasets.goal_motion_limit(panda, lo, hi)
+    other, _ = datasets.endpoints(panda, 3, seed=1)
+    assert not torch.equal(other, qs)
+
+
+def test_bench_solve_cold_rows(panda):
+    # cold solves from the straight line, every benchmark: Newton (B=1 and batched) and IPOPT
+    # reach the same optimum on these small tasks, and the target row reports the share
+    from experiments import bench_solve
+
+    rows, ratios = bench_solve.run_cold(panda, 2, T=T_SMALL)
+    assert [r[0] for r in rows] == list(datasets.BENCHMARKS)
+    for row in rows:
+        n = row[1]
+        assert n == 2 and row[4] == "2/2" and row[8] == "2/2" and row[11] == "2/2" and row[12] == 0, row
+        assert 1 <= row[7] <= 100
+    for r in ratios:
+        assert r[1] == "cold" and r[4] == "100.0 % (within 100)" and r[5] == "0.0 %"

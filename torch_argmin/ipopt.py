@@ -46,6 +46,10 @@ OPTIONS = {
     "print_time": False,
 }
 
+# for a start without multipliers (a straight line, say): IPOPT's own defaults for the barrier
+# start and no warm start, over OPTIONS (``solve(..., method="ipopt", options=COLD_START)``)
+COLD_START = {"ipopt.mu_init": 0.1, "ipopt.warm_start_init_point": "no"}
+
 
 def _casadi():
     try:
