@@ -20,8 +20,10 @@ METHODS = {  # name -> adapt() options; "alg1-paper" is the paper's algorithm as
     "alg1-active-polish1": dict(select="min-cost", bounds="active", polish=1, linear_solver="damped"),
     # ours, faster line search: the largest eta that lowers the cost, tried from the largest down
     "alg1-active-maxeta": dict(select="max-eta", bounds="active", polish=0, linear_solver="damped"),
-    # our exact adaptation: the bound-aware predictor, then Newton steps until each problem converges
-    "alg1-exact": dict(select="min-cost", bounds="active", polish="converge", linear_solver="damped"),
+    # our exact adaptation: one bound-aware predictor step (Algorithm 1's direction and its 20-eta
+    # line search), then Newton steps until each problem converges; more predictor steps cost more
+    # than the Newton iterations they save (measured: docs/design.md, section 5)
+    "alg1-exact": dict(select="min-cost", bounds="active", max_iters=1, polish="converge", linear_solver="damped"),
 }
 FAITHFUL = "alg1-paper"
 EXACT = "alg1-exact"

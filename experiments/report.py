@@ -152,8 +152,8 @@ def _table1(summary: dict) -> list:
              "authors' code ((A) largest joint difference, (B) largest coordinate difference, (C) as ours); "
              "smoothness gap ours (difference of the velocity norms) / the authors' code (of the squared "
              "norms). Paper: JAX on an RTX 2080 GPU, one perturbation at a time, against SLSQP.", "",
-             "Each benchmark has two rows: the paper's algorithm, and our exact adaptation (alg1-exact: the "
-             "bound-aware predictor, then Newton steps until each problem converges) beside it.", "",
+             "Each benchmark has two rows: the paper's algorithm, and our exact adaptation (alg1-exact: one "
+             "bound-aware Algorithm 1 step as the predictor, then Newton steps until each problem converges) beside it.", "",
              "| benchmark | method | SLSQP re-solve s (n) | IPOPT re-solve s, median (n) | Newton re-solve s/problem (batched) | "
              "adaptation s, B=1 | adaptation s each, batched | speed-up vs SLSQP, B=1 / batched | "
              "speed-up vs IPOPT, B=1 / batched | orientation gap < 0.1 | "
@@ -187,8 +187,8 @@ def _variants(summary: dict) -> list:
              "alg1-active: bound-aware directions (active variables held); "
              "alg1-active-polish1: the same plus one Newton step; "
              "alg1-active-maxeta: bound-aware, the largest eta that lowers the cost (tried from the largest "
-             "down: fewer candidates scored); alg1-exact: bound-aware, then Newton steps until each problem "
-             "converges.", "",
+             "down: fewer candidates scored); alg1-exact: one bound-aware step, then Newton steps until each "
+             "problem converges.", "",
              "| benchmark | method | s, B=1 | s/adaptation, batched | orientation gap < 0.1 | "
              "residual ratio < 1.2, ours / authors' | smoothness gap < 0.05, ours / authors' |",
              "|---|---|---|---|---|---|---|"]

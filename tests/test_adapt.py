@@ -582,15 +582,19 @@ def test_polish(priors, name):
 
 
 @pytest.mark.parametrize("name", NAMES)
-def test_polish_converge_is_the_exact_re_solve(priors, name):
-    """Predictor (bound-aware Algorithm 1) then corrector (Newton to convergence): the result is
-    an optimum of the perturbed problem that a warm re-solve from the prior also finds, by our
-    Newton or by IPOPT (the problems are not convex: on one final-position case the two re-solves
-    end in different local optima, 0.935 and 1.134, and the adaptation in IPOPT's)."""
+@pytest.mark.parametrize("steps", [30, 1])
+def test_polish_converge_is_the_exact_re_solve(priors, name, steps):
+    """Predictor (bound-aware Algorithm 1, up to 30 steps or the single step of the experiments'
+    exact adaptation) then corrector (Newton to convergence): the result is an optimum of the
+    perturbed problem that a warm re-solve from the prior also finds, by our Newton or by IPOPT
+    (the problems are not convex: on one final-position case the two re-solves end in different
+    local optima, 0.935 and 1.134, and the adaptation in IPOPT's)."""
     pytest.importorskip("casadi")
     pr = priors[name]
     pt = perturb(name, pr.p, 0.1, seed=6)
-    res = adapt(pr.problem, pr.xi, pr.p, pt, bounds="active", linear_solver="damped", polish="converge")
+    res = adapt(pr.problem, pr.xi, pr.p, pt, bounds="active", linear_solver="damped", polish="converge",
+                max_iters=steps)
+    assert int(res.iterations.max()) <= steps
     assert res.polish.status == ["converged"] * B, res.polish.status
     assert float(res.polish.projected_gradient.max()) <= 1e-8
     newton, ipopt = solve(pr.problem, pt, pr.xi), solve(pr.problem, pt, pr.xi, method="ipopt")

@@ -128,7 +128,8 @@ def adapt(problem, xi_prior: torch.Tensor, p_prior: torch.Tensor, p_target: torc
     (the paper), ``"active"`` holds active variables fixed (ours). ``polish="converge"`` adds
     Newton steps of :func:`solve` until each problem converges (at most ``POLISH_CAP``; the
     per-problem status is in ``result.polish.status``): predictor, then corrector, our exact
-    adaptation. ``polish=k`` adds k projected
+    adaptation (fastest with a single predictor step, ``max_iters=1``: more steps cost more than
+    the Newton iterations they save). ``polish=k`` adds k projected
     Newton steps on the perturbed problem at the end (ours; 0 is the paper's algorithm).
     A problem stops when no candidate lowers ``f(xi_k, p_target)`` (``no_decrease``, keeping
     ``xi_k``), when ``|p_target - p_k|_inf <= tol`` (``reached``), after ``max_iters`` steps, on
