@@ -13,7 +13,7 @@ from pathlib import Path
 from ._files import UnreadableFile, read_npz, warn
 from .registry import METHODS
 
-RUN_VERSION = 5  # 2: Newton with box-QP steps as the reference, IPOPT re-solves; 3: + alg1-active-maxeta, alg1-exact; 4: Newton damping rules revised (the reference changes on some (C) problems); 5: alg1-exact with one predictor step
+RUN_VERSION = 6  # 2: Newton with box-QP steps as the reference, IPOPT re-solves; 3: + alg1-active-maxeta, alg1-exact; 4: Newton damping rules revised (the reference changes on some (C) problems); 5: alg1-exact with one predictor step; 6: Newton takes Gauss-Newton steps where the exact Hessian needs damping (anchored problems)
 
 
 def _read_jsonl(path: Path, key: str) -> list:

@@ -166,3 +166,86 @@ def test_damping_control():
                                  curvature[keep], length[keep], x[keep])
     torch.testing.assert_close(lam4, lam[:4])
     assert not retry4.any()
+
+
+# -- the Gauss-Newton model: where the exact Hessian needs damping --------------------------------
+
+def _via_point(panda, T=6, shift=0.15):
+    q = oriented_configurations(panda, 2, seed=11)
+    prob, p, line = build("via-point", panda, q[:1], q[1:], T)
+    solved = ta.solve(prob, p, line)
+    assert solved.status == ["converged"]
+    return prob, p, solved.xi, p + shift  # a prior and a target 26 cm away
+
+
+def test_gauss_newton_matrix_matches_an_autograd_reference(panda):
+    # kron(Q, I) + 2 sum_r J_r^T J_r over the pose residuals r (sqrt(rho_o) times the roll and
+    # pitch errors at every way-point, sqrt(rho_x) times the position errors at the goal and the
+    # via way-point), their joint-space Jacobians J_r by autograd through the FK
+    from torch_argmin import derivatives as D
+    from torch_argmin.orientation import roll_pitch
+
+    prob, p, xi, pt = _via_point(panda)
+    xi = xi + 0.05 * torch.randn(xi.shape, generator=torch.Generator().manual_seed(2), dtype=F64)
+    _, _, h = D.evaluate(prob, xi, pt, gauss_newton=True)
+    got = h.gauss_newton().to_dense()[0]
+    T, d = xi.shape[1:]
+    rho_o, rho_x = float(prob.weights["rho_o"]), float(prob.weights["rho_x"])
+    at_position = {T - 1, prob.mid}
+    ref = torch.kron(h.q, torch.eye(d, dtype=F64))
+    for t in range(T):
+        def residuals(q):
+            pose = panda.fk(q[None])
+            angles = torch.stack(roll_pitch(pose.rotation[..., 2, :]), -1)[0]  # (2,): the targets shift them only
+            r = [rho_o ** 0.5 * angles]
+            if t in at_position:
+                r.append(rho_x ** 0.5 * pose.position[0])
+            return torch.cat(r)
+        jr = torch.autograd.functional.jacobian(residuals, xi[0, t])
+        ref[t * d:(t + 1) * d, t * d:(t + 1) * d] += 2.0 * jr.T @ jr
+    torch.testing.assert_close(got, ref, rtol=1e-10, atol=1e-8)
+    assert float(torch.linalg.eigvalsh(got).min()) > 0  # Q is positive definite here: so is the model
+
+
+def test_gauss_newton_only_where_the_joint_terms_anchor_the_trajectory(panda):
+    from torch_argmin import derivatives as D
+
+    q = oriented_configurations(panda, 2, seed=11)
+    for name, expected in (("final-configuration", True), ("via-point", True), ("final-position", False)):
+        prob, _, _ = build(name, panda, q[:1], q[1:], 8)
+        assert D.gauss_newton_available(prob) is expected, name
+
+
+def test_newton_with_gauss_newton_steps_reaches_the_exact_newton_optimum(panda, monkeypatch):
+    # the same optimum as Newton with damped exact steps only, in fewer iterations here, and the
+    # steps that left the exact Hessian are reported as damped
+    from torch_argmin import _newton
+
+    prob, _, xi, pt = _via_point(panda, T=12, shift=0.2)
+    taken = []
+    steps = _newton._steps
+    monkeypatch.setattr(_newton, "_steps", lambda *a: (lambda out: (taken.append(bool(out[-1].any())), out)[1])(steps(*a)))
+    res = ta.solve(prob, pt, xi)
+    assert any(taken) and res.status == ["converged"] and bool(res.damped[0])
+    monkeypatch.setattr(_newton.D, "gauss_newton_available", lambda *a, **k: False)
+    exact = ta.solve(prob, pt, xi)
+    assert exact.status == ["converged"]
+    torch.testing.assert_close(res.cost, exact.cost, rtol=1e-10, atol=0)
+    torch.testing.assert_close(res.xi, exact.xi, rtol=0, atol=1e-6)
+    assert int(res.iterations[0]) <= int(exact.iterations[0])
+
+
+def test_box_qp_without_the_damping_ladder():
+    # ladder=False: only the given damping; a problem where it is not positive definite stops at
+    # once (damping inf, d = 0, not exact); the others are solved as with the ladder
+    h, g = _banded(3, 9, 3, seed=5)
+    bad, _ = _banded(1, 9, 3, seed=6, indefinite=True)
+    h = BlockBanded(h.band, torch.cat((h.blocks[:2], bad.blocks)))
+    grad = torch.randn(3, 27, generator=g, dtype=F64)
+    l, u = torch.full_like(grad, -0.5), torch.full_like(grad, 0.5)
+    d, lo_s, hi_s, damping, exact, rounds = box_qp(h, grad, l, u, ladder=False)
+    d_ref, _, _, damping_ref, exact_ref, _ = box_qp(h, grad, l, u)
+    assert torch.isinf(damping[2]) and not bool(exact[2]) and bool((d[2] == 0).all())
+    assert float(damping_ref[2]) > 0 and torch.isfinite(damping_ref[2])
+    torch.testing.assert_close(d[:2], d_ref[:2], rtol=0, atol=1e-12)
+    assert torch.equal(damping[:2], damping_ref[:2]) and bool(exact[:2].all())

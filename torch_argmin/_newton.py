@@ -57,7 +57,7 @@ def _flat(x):
     return x.reshape(x.shape[0], -1)
 
 
-def box_qp(h, g, l, u, at_lo=None, at_hi=None, rounds: int = QP_ROUNDS, damping=None):
+def box_qp(h, g, l, u, at_lo=None, at_hi=None, rounds: int = QP_ROUNDS, damping=None, ladder: bool = True):
     """Solve ``min_d g.d + 1/2 d.H d`` s.t. ``l <= d <= u`` for every problem of the batch.
 
     h: a :class:`~torch_argmin.derivatives.BlockBanded` or ``DenseSymmetric`` ``(B, n, n)``;
@@ -69,7 +69,9 @@ def box_qp(h, g, l, u, at_lo=None, at_hi=None, rounds: int = QP_ROUNDS, damping=
     (the exact minimiser of the damped model) or after ``rounds`` (then ``clip(d)``; the rounds
     can cycle on matrices like these: ``exact`` says where they did not).
     ``damping (B,)``: the least damping ``H + lambda I`` to use (more where that is not
-    positive definite on the free variables).
+    positive definite on the free variables); with ``ladder=False`` only that damping (none
+    without it) is tried, and a problem where it is not positive definite stops at once with
+    d = 0, damping ``inf`` and exact False.
     Returns d ``(B, n)``, at_lo, at_hi, the damping used ``(B,)``, exact ``(B,)`` bool and
     rounds ``(B,)``.
     """
@@ -93,19 +95,24 @@ def box_qp(h, g, l, u, at_lo=None, at_hi=None, rounds: int = QP_ROUNDS, damping=
         fixed = lo_s | hi_s
         if bool(fixed.any()):
             dfix = torch.where(lo_s, ll, torch.where(hi_s, uu, torch.zeros_like(gg)))
-            fac = hh.factor(~fixed, start=lam_s)
+            fac = hh.factor(~fixed, start=lam_s) if ladder else hh.factor(~fixed, damping=_fixed(lam_s, gg))
             d = torch.where(fixed, dfix, -fac.solve(gg + hh.matvec(dfix)))
             lam = torch.where(fixed, gg + hh.matvec(d), torch.zeros_like(gg))
             new_lo = (lam + cc * (ll - d) > tt) & fl
             new_hi = (lam + cc * (uu - d) < -tt) & fu & ~new_lo
             stable = ((new_lo == lo_s) & (new_hi == hi_s)).all(1)
         else:  # nothing held at a bound (the common case): no multipliers, the sets are empty
-            fac = hh.factor(None, start=lam_s)
+            fac = hh.factor(None, start=lam_s) if ladder else hh.factor(None, damping=_fixed(lam_s, gg))
             d = -fac.solve(gg)
             new_lo = (cc * (ll - d) > tt) & fl
             new_hi = (cc * (uu - d) < -tt) & fu & ~new_lo
             stable = ~(new_lo | new_hi).any(1)
-        same = stable | (r == rounds - 1)
+        failed = ~fac.ok if not ladder else None
+        if failed is not None and bool(failed.any()):  # not positive definite at the given damping
+            d = torch.where(failed[:, None], torch.zeros_like(d), d)
+            stable = stable & ~failed
+            fac.damping = torch.where(failed, torch.full_like(fac.damping, float("inf")), fac.damping)
+        same = stable | (r == rounds - 1) | (failed if failed is not None else False)
         if todo is None:
             used += 1
             used_damping = torch.maximum(used_damping, fac.damping)
@@ -131,10 +138,15 @@ def box_qp(h, g, l, u, at_lo=None, at_hi=None, rounds: int = QP_ROUNDS, damping=
     # a step that does not descend (cap reached on a cycling active set): a scaled projected
     # gradient step, always a descent direction where the projected gradient is not zero
     slope = (g * d_out).sum(1)
-    bad = ~(slope < 0)
+    bad = ~(slope < 0) & torch.isfinite(used_damping)  # (not where ``ladder=False`` gave up)
     if bool(bad.any()):
         d_out = torch.where(bad[:, None], clip(-g / c, l, u), d_out)
     return d_out, at_lo, at_hi, used_damping, exact, used
+
+
+def _fixed(lam, g):
+    """The damping to try alone: ``lam (R,)``, or none."""
+    return torch.zeros(g.shape[0], dtype=g.dtype, device=g.device) if lam is None else lam
 
 
 def _score(problem, x, p, d, rows, alpha, lo, hi):
@@ -148,14 +160,14 @@ def _score(problem, x, p, d, rows, alpha, lo, hi):
     return cand, fc
 
 
-def _move(problem, p, method, idx, x_to, x1, f1, g1, h1):
+def _move(problem, p, method, idx, x_to, x1, f1, g1, h1, gn=False):
     """Evaluate rows ``idx`` at ``x_to`` and write them into the state ``x1, f1, g1, h1``."""
-    f2, g2, h2 = D.evaluate(take(problem, idx), x_to, p[idx], method)
+    f2, g2, h2 = D.evaluate(take(problem, idx), x_to, p[idx], method, gauss_newton=gn)
     x1[idx], f1[idx], g1[idx] = x_to, f2, g2
     h1.assign(idx, h2)
 
 
-def _line_search(problem, x, p, f, g, d, lo, hi, method, longer, predicted):
+def _line_search(problem, x, p, f, g, d, lo, hi, method, longer, predicted, gn=False):
     """Armijo search on ``x + alpha d``. Returns accepted ``(R,)`` bool, full ``(R,)`` bool (the
     whole step was taken), and for the accepted rows in their order the new x, cost, gradient
     and Hessian. ``longer (R,)``: rows whose step was damped; where their full step lowered the
@@ -165,7 +177,7 @@ def _line_search(problem, x, p, f, g, d, lo, hi, method, longer, predicted):
     slope = (g * d).flatten(1).sum(1)
     slack = max(1e-13, 10 * torch.finfo(dt).eps) * (1.0 + f.abs())  # round-off of f near the optimum
     x1 = clip(x + d, lo, hi)
-    f1, g1, h1 = D.evaluate(problem, x1, p, method)
+    f1, g1, h1 = D.evaluate(problem, x1, p, method, gauss_newton=gn)
     ok = torch.isfinite(f1) & (f1 <= f + ARMIJO * slope + slack)
     full = ok.clone()
     rows = torch.nonzero(ok & longer & ((f - f1) >= 0.75 * predicted)).flatten()
@@ -175,7 +187,7 @@ def _line_search(problem, x, p, f, g, d, lo, hi, method, longer, predicted):
         best = fc.argmin(1)
         lower = torch.nonzero(fc.gather(1, best[:, None]).squeeze(1) < f1[rows]).flatten()
         if lower.numel():
-            _move(problem, p, method, rows[lower], cand[lower, best[lower]], x1, f1, g1, h1)
+            _move(problem, p, method, rows[lower], cand[lower, best[lower]], x1, f1, g1, h1, gn)
     rej = torch.nonzero(~ok).flatten()
     # two stages of halvings, each scored in one batched cost call: 1/2 .. 1/8, then the rest
     for first_k, last_k in ((1, 3), (4, HALVINGS)):
@@ -188,7 +200,7 @@ def _line_search(problem, x, p, f, g, d, lo, hi, method, longer, predicted):
         if bool(found.any()):
             hit = torch.nonzero(found).flatten()
             first = passes[hit].to(torch.int8).argmax(1)  # the largest alpha that passes
-            _move(problem, p, method, rej[hit], cand[hit, first], x1, f1, g1, h1)
+            _move(problem, p, method, rej[hit], cand[hit, first], x1, f1, g1, h1, gn)
             ok[rej[hit]] = True
         rej = rej[~found]
     acc = torch.nonzero(ok).flatten()
@@ -214,6 +226,22 @@ def _convergence(x, f, g, h, f_prev, lo, hi, tol, eps):
     return pg, curvature, floor, bad, done
 
 
+def _ratio(ok, f, f_new, predicted):
+    """Actual over predicted decrease ``(R,)`` of the accepted steps (``f_new`` holds only
+    theirs, in order); zero where the step was rejected."""
+    if f_new.shape[0] == f.shape[0]:
+        return (f - f_new) / predicted.clamp(min=1e-300)
+    ratio = torch.zeros_like(f)
+    acc = torch.nonzero(ok).flatten()
+    ratio[acc] = (f[acc] - f_new) / predicted[acc].clamp(min=1e-300)
+    return ratio
+
+
+def _predicted_well(ok, f, f_new, predicted, at_least: float = 0.25):
+    """Where the accepted step lowered the cost by at least ``at_least`` of the prediction."""
+    return ok & (_ratio(ok, f, f_new, predicted) >= at_least)
+
+
 def _next_damping(lam_used, ok, full, f, f_new, predicted, curvature, length, x):
     """Levenberg-Marquardt control of the damping: the next step's least damping ``(R,)`` and
     which rejected steps are retried ``(R,)``.
@@ -231,12 +259,7 @@ def _next_damping(lam_used, ok, full, f, f_new, predicted, curvature, length, x)
     # long runs of tiny steps in curved valleys: up to a third fewer iterations on (C))
     shorter = torch.where(lam_used == 0, lam_used, torch.minimum(torch.maximum(four, 1e-8 * scale), 1e3 * scale))
     every = f_new.shape[0] == f.shape[0]  # every step accepted (the common case)
-    if every:
-        ratio = (f - f_new) / predicted.clamp(min=1e-300)
-    else:
-        ratio = torch.zeros_like(f)
-        acc = torch.nonzero(ok).flatten()
-        ratio[acc] = (f[acc] - f_new) / predicted[acc].clamp(min=1e-300)
+    ratio = _ratio(ok, f, f_new, predicted)
     lam = torch.where(full & (ratio > 0.75), lam_used / 3.0,
                       torch.where(full & (ratio > 0.25), 0.5 * lam_used, torch.where(ok & ~full, shorter, grow)))
     lam = torch.where(lam < 1e-8 * scale, 0.0, lam)
@@ -246,6 +269,42 @@ def _next_damping(lam_used, ok, full, f, f_new, predicted, curvature, length, x)
     retry = ~ok & ~negligible & (lam_used < _MAX_DAMPING * scale)
     lam = torch.where(ok, lam, torch.maximum(100.0 * lam_used, 1e-3 * scale))
     return lam, retry
+
+
+def _steps(h, g, l, u, at_lo, at_hi, lam, gn_on):
+    """The Newton steps of the running problems: the box-QP step of the exact Hessian, and for
+    the problems ``gn_on (R,)`` (Gauss-Newton allowed, see :func:`derivatives.gauss_newton_available`)
+    the step of the Gauss-Newton model wherever the exact Hessian is not positive definite at
+    the least damping ``lam`` (no damping ladder for them: the Gauss-Newton model is positive
+    semi-definite and bounded by the joint terms). Returns the steps, sets, damping used and
+    QP rounds of every row, the model each row's step minimises (a BlockBanded) and where the
+    Gauss-Newton step was taken ``(R,)``."""
+    none = torch.zeros_like(gn_on)
+    if not bool(gn_on.any()):
+        step, at_lo, at_hi, lam_used, _, used = box_qp(h, g, l, u, at_lo, at_hi, damping=lam)
+        return step, at_lo, at_hi, lam_used, used, h, none
+    if bool(gn_on.all()):
+        step, at_lo, at_hi, lam_used, _, used = box_qp(h, g, l, u, at_lo, at_hi, damping=lam, ladder=False)
+    else:
+        step, lam_used = torch.zeros_like(g), torch.zeros_like(lam)
+        used = torch.zeros(g.shape[0], dtype=torch.long, device=g.device)
+        guess = (at_lo, at_hi)
+        at_lo, at_hi = torch.zeros_like(g, dtype=torch.bool), torch.zeros_like(g, dtype=torch.bool)
+        for rows, ladder in ((torch.nonzero(gn_on).flatten(), False), (torch.nonzero(~gn_on).flatten(), True)):
+            lo_g, hi_g = (None, None) if guess[0] is None else (guess[0][rows], guess[1][rows])
+            out = box_qp(h.take(rows), g[rows], l[rows], u[rows], lo_g, hi_g, damping=lam[rows], ladder=ladder)
+            step[rows], at_lo[rows], at_hi[rows], lam_used[rows], used[rows] = out[0], out[1], out[2], out[3], out[5]
+    took = torch.isinf(lam_used)
+    rows = torch.nonzero(took).flatten()
+    if rows.numel() == 0:
+        return step, at_lo, at_hi, lam_used, used, h, none
+    hg = h.gauss_newton().take(rows)
+    s2, lo2, hi2, lam2, _, used2 = box_qp(hg, g[rows], l[rows], u[rows], at_lo[rows], at_hi[rows])
+    step[rows], at_lo[rows], at_hi[rows], lam_used[rows] = s2, lo2, hi2, lam2
+    used[rows] += used2
+    blocks = h.blocks.clone()
+    blocks[rows] = hg.blocks
+    return step, at_lo, at_hi, lam_used, used, D.BlockBanded(h.band, blocks, h._q), took
 
 
 def newton(problem, p, xi, lo, hi, tol: float, max_iters: int, method: str = "auto") -> NewtonOutput:
@@ -263,10 +322,12 @@ def newton(problem, p, xi, lo, hi, tol: float, max_iters: int, method: str = "au
     run = torch.arange(b, device=dev)
     prob = problem
     x, pr = xi.clone(), p
-    f, g, h = D.evaluate(prob, x, pr, method)
+    gn = D.gauss_newton_available(problem, method)
+    f, g, h = D.evaluate(prob, x, pr, method, gauss_newton=gn)
     f_prev = torch.full((b,), float("inf"), dtype=dt, device=dev)
     at_lo = at_hi = None
     lam = torch.zeros(b, dtype=dt, device=dev)  # least damping of the next step
+    gn_on = torch.full((b,), gn, dtype=torch.bool, device=dev)  # Gauss-Newton steps still allowed
     for it in range(max_iters + 1):
         # -- convergence test -------------------------------------------------------------------
         pg, curvature, floor, bad, done = _convergence(x, f, g, h, f_prev, lo, hi, tol, eps)
@@ -287,21 +348,22 @@ def newton(problem, p, xi, lo, hi, tol: float, max_iters: int, method: str = "au
             x, pr, f, g, h, f_prev, floor, pg = x[rows], pr[rows], f[rows], g[rows], h.take(rows), \
                 f_prev[rows], floor[rows], pg[rows]
             curvature = curvature[rows]
-            lam = lam[rows]
+            lam, gn_on = lam[rows], gn_on[rows]
             if at_lo is not None:
                 at_lo, at_hi = at_lo[rows], at_hi[rows]
         # -- Newton step: the box-constrained quadratic model ---------------------------------------
         l, u = _flat(lo - x), _flat(hi - x)
         gf = _flat(g)
-        step, at_lo, at_hi, lam_used, _, used = box_qp(h, gf, l, u, at_lo, at_hi, damping=lam)
+        step, at_lo, at_hi, lam_used, used, model, took = _steps(h, gf, l, u, at_lo, at_hi, lam, gn_on)
+        modified = took | (lam_used > 0)
         whole = run.numel() == b  # no problem has left the batch yet: ``run`` is every problem, in order
         if whole:
-            damped |= lam_used > 0
+            damped |= modified
             rounds += used
         else:
-            damped[run] |= lam_used > 0
+            damped[run] |= modified
             rounds[run] += used
-        slope, curv = (gf * step).sum(1), (step * h.matvec(step)).sum(1)
+        slope, curv = (gf * step).sum(1), (step * model.matvec(step)).sum(1)
         predicted = -(slope + 0.5 * curv)
         length = step.abs().amax(1)
         step = step.reshape(x.shape)
@@ -310,8 +372,12 @@ def newton(problem, p, xi, lo, hi, tol: float, max_iters: int, method: str = "au
         # step along it, -slope / curv, is at least 1.5x as long
         longer = (lam_used > 0) & ((curv <= 0) | (-slope >= 1.5 * curv))
         ok, full, x_new, f_new, g_new, h_new = _line_search(prob, x, pr, f, g, step, lo, hi, method,
-                                                            longer=longer, predicted=predicted)
+                                                            longer=longer, predicted=predicted, gn=gn)
         # -- the next step's damping ---------------------------------------------------------------
+        if bool(took.any()):
+            # a full Gauss-Newton step the model over-predicted: its slow, linear regime near a
+            # solution (the residual curvature it leaves out matters there): exact steps from now on
+            gn_on = gn_on & ~(took & full & ~_predicted_well(ok, f, f_new, predicted))
         lam, retry = _next_damping(lam_used, ok, full, f, f_new, predicted, curvature, length, x)
         if x_new.shape[0] == run.numel():  # every step accepted (the common case)
             if whole:
@@ -337,6 +403,6 @@ def newton(problem, p, xi, lo, hi, tol: float, max_iters: int, method: str = "au
             if rows.numel() == 0:
                 break
             run, prob, pr = run[rows], take(prob, rows), pr[rows]
-            at_lo, at_hi, lam, f_prev = at_lo[rows], at_hi[rows], lam[rows], f_prev[rows]
+            at_lo, at_hi, lam, f_prev, gn_on = at_lo[rows], at_hi[rows], lam[rows], f_prev[rows], gn_on[rows]
             x, f, g, h = x[rows], f[rows], g[rows], h.take(rows)
     return NewtonOutput(xi, f_all, g_all, iterations, status, damped, rounds)

@@ -53,6 +53,15 @@ def autograd_free(problem, method: str = "auto") -> bool:
     return _use_structured(problem, method) and _structured.closed_form(problem)
 
 
+def gauss_newton_available(problem, method: str = "auto") -> bool:
+    """Whether :func:`evaluate` can give ``problem`` a Gauss-Newton model that its joint terms
+    alone keep strongly convex (:func:`structured.joints_strongly_convex`): the closed-form
+    trajectory path with an anchored smoothness. The Newton solver takes that model's step where
+    the exact Hessian needs damping."""
+    return (autograd_free(problem, method) and _structured.gauss_newton_model(problem)
+            and _structured.joints_strongly_convex(problem))
+
+
 def gradient(problem, xi: torch.Tensor, p: torch.Tensor) -> torch.Tensor:
     """``grad_xi f``, same shape as ``xi``."""
     return _dense.gradient(problem, xi, p)
@@ -72,18 +81,19 @@ def hessian(problem, xi: torch.Tensor, p: torch.Tensor, method: str = "auto"):
     return DenseSymmetric(_dense.hessian(problem, xi, p))
 
 
-def evaluate(problem, xi: torch.Tensor, p: torch.Tensor, method: str = "auto"):
+def evaluate(problem, xi: torch.Tensor, p: torch.Tensor, method: str = "auto", gauss_newton: bool = False):
     """Cost ``(B,)``, gradient (shape of ``xi``) and Hessian (as :func:`hessian`) at once.
 
     Trajectory problems with closed-form derivatives take one kinematics pass and no autograd
-    (:func:`torch_argmin.derivatives.structured.evaluate`); a problem with its own
+    (:func:`torch_argmin.derivatives.structured.evaluate`; ``gauss_newton``: their Hessian also
+    carries a Gauss-Newton model's blocks); a problem with its own
     ``derivatives(xi, p) -> (cost (B,), gradient (B, *S), hessian (B, n, n))`` uses those (with
     ``method`` "auto"); other problems get autograd."""
     if method == "auto" and P.provides(problem, "derivatives"):
         cost, grad, hess = problem.derivatives(xi, p)
         return cost, grad, DenseSymmetric(hess)
     if _use_structured(problem, method) and _structured.closed_form(problem):
-        return _structured.evaluate(problem, xi, p)
+        return _structured.evaluate(problem, xi, p, gauss_newton=gauss_newton)
     return problem.cost(xi, p), gradient(problem, xi, p), hessian(problem, xi, p, method)
 
 
@@ -133,5 +143,5 @@ def projected_gradient(xi, grad, lower, upper) -> torch.Tensor:
     return xi - clip(xi - grad, lower, upper)
 
 
-__all__ = ["autograd_free", "evaluate", "linearisation", "gradient", "hessian", "cross_hessian", "cross_jvp", "active_set", "projected_gradient",
+__all__ = ["autograd_free", "gauss_newton_available", "evaluate", "linearisation", "gradient", "hessian", "cross_hessian", "cross_jvp", "active_set", "projected_gradient",
            "BlockBanded", "DenseSymmetric", "BlockSparseCross", "DenseCross", "Factor"]

@@ -273,10 +273,15 @@ class BlockBanded:
     :meth:`to_dense`.
     """
 
-    def __init__(self, band: torch.Tensor, blocks: torch.Tensor, q: torch.Tensor | None = None):
+    def __init__(self, band: torch.Tensor, blocks: torch.Tensor, q: torch.Tensor | None = None,
+                 gauss_newton: tuple | None = None):
         self.band = band.to(dtype=blocks.dtype, device=blocks.device)
         self.blocks = blocks
         self._q = q  # the dense T x T matrix Q (built on first use when not given)
+        # optional: what a Gauss-Newton model of the same cost is made of, built on demand by
+        # gauss_newton() (see structured.evaluate): (c (B, T), J_x (B, T, 3, d), J_u (B, T, 3, d),
+        # G_u (B, T, 3, 3)); carried along by take / assign
+        self.gauss_newton_parts = gauss_newton
         self.B, self.T, self.d = blocks.shape[0], blocks.shape[1], blocks.shape[2]
         self.W = band.shape[1]
         # way-points per super-block of the factorisation: >= W - 1 keeps it block tridiagonal;
@@ -395,11 +400,28 @@ class BlockBanded:
 
     def take(self, rows: torch.Tensor) -> "BlockBanded":
         """The problems ``rows`` of the batch."""
-        return BlockBanded(self.band, self.blocks[rows], self._q)
+        gn = self.gauss_newton_parts
+        return BlockBanded(self.band, self.blocks[rows], self._q, None if gn is None else tuple(t[rows] for t in gn))
 
     def assign(self, rows: torch.Tensor, other: "BlockBanded") -> None:
         """Overwrite the problems ``rows`` with those of ``other`` (same band; in place)."""
         self.blocks[rows] = other.blocks
+        mine, theirs = self.gauss_newton_parts, other.gauss_newton_parts
+        if mine is not None and theirs is not None:  # the parts may be views: copies, then written
+            self.gauss_newton_parts = tuple(t.index_copy(0, rows, o) for t, o in zip(mine, theirs))
+        else:
+            self.gauss_newton_parts = None
+
+    def gauss_newton(self) -> "BlockBanded":
+        """The Gauss-Newton matrix ``kron(Q, I_d) + blockdiag(c J_x^T J_x + J_u^T G_u J_u)``: ``c``
+        the position terms' curvature, ``J_x``, ``J_u`` the Jacobians of a way-point's position
+        and of its rotation's last row, ``G_u`` the orientation residuals' outer products (positive
+        semi-definite, so the matrix is where ``Q`` is). Needs ``evaluate(..., gauss_newton=True)``."""
+        if self.gauss_newton_parts is None or self.gauss_newton_parts[3] is None:
+            raise ValueError("gauss_newton: this matrix carries no Gauss-Newton model")
+        c, jx, ju, gu = self.gauss_newton_parts
+        blocks = c[..., None, None] * (jx.transpose(-1, -2) @ jx) + ju.transpose(-1, -2) @ (gu @ ju)
+        return BlockBanded(self.band, blocks, self._q)
 
     def lapack_band(self, free: torch.Tensor | None = None) -> torch.Tensor:
         """The free-restricted matrix in LAPACK's lower band storage, float64 on the CPU:

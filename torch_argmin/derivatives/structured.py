@@ -44,15 +44,21 @@ def cross_jvp(problem, xi: torch.Tensor, p: torch.Tensor, dp: torch.Tensor, expa
     return out
 
 
-def evaluate(problem, xi: torch.Tensor, p: torch.Tensor, expansion=None):
+def evaluate(problem, xi: torch.Tensor, p: torch.Tensor, expansion=None, gauss_newton: bool = False):
     """Cost ``(B,)``, gradient ``(B, T, d)`` and Hessian (:class:`BlockBanded`) of a trajectory
     problem in one kinematics pass, from closed-form derivatives (see :func:`closed_form`).
 
     gradient = joint gradient + ``J_x^T g_x + dR^T g_R``; blocks = ``sum_k g_k d2 pose_k``
     (analytic second-order kinematics) + ``c_t J_x^T J_x`` + ``J_u^T H_u J_u`` with ``u`` the
-    rotation's last row. ``expansion``: ``robot.fk_second_order(xi)`` where the caller has it."""
+    rotation's last row. ``expansion``: ``robot.fk_second_order(xi)`` where the caller has it.
+    ``gauss_newton`` (problems with ``gauss_newton_model``): the Hessian also carries what the
+    Gauss-Newton model is made of (built on demand by :meth:`BlockBanded.gauss_newton`: the
+    second-order kinematics and the residuals' own curvature left out)."""
     exp = problem.robot.fk_second_order(xi) if expansion is None else expansion
-    pd = problem.pose_derivatives(exp.position, exp.rotation, p)
+    if gauss_newton:
+        pd = problem.pose_derivatives(exp.position, exp.rotation, p, gauss_newton=True)
+    else:
+        pd = problem.pose_derivatives(exp.position, exp.rotation, p)
     jv, jg = problem.joint_derivatives(xi, p)
     cost = jv + pd.value
     dpos = exp.dposition  # (B, T, 3, d)
@@ -69,8 +75,30 @@ def evaluate(problem, xi: torch.Tensor, p: torch.Tensor, expansion=None):
         blocks = exp.contract(pd.grad_position, pd.grad_rotation)
     blocks = blocks + pd.curvature_position[..., None, None] * (dpos.transpose(-1, -2) @ dpos)
     blocks = blocks + ju.transpose(-1, -2) @ (pd.hess_rotation_row @ ju)
+    gn = (pd.curvature_position, dpos, ju, pd.gauss_newton_row) if gauss_newton else None
     band, q = _band(problem)
-    return cost, grad, BlockBanded(band, blocks, q)
+    return cost, grad, BlockBanded(band, blocks, q, gn)
+
+
+def gauss_newton_model(problem) -> bool:
+    """Whether the problem's pose derivatives give a Gauss-Newton model
+    (``gauss_newton_model`` set, closed-form derivatives on the rotation's last row)."""
+    return bool(getattr(problem, "gauss_newton_model", False)) and closed_form(problem)
+
+
+def joints_strongly_convex(problem) -> bool:
+    """Whether the joint terms alone make the cost strongly convex: ``Q`` positive definite
+    with its least eigenvalue above ``1e-10`` of its largest (an anchored way-point with the
+    smoothness, as in the final-configuration and via-point problems; the final-position problem's
+    differences alone leave a shift of the whole trajectory free). A Gauss-Newton model is then
+    bounded by the joint terms alone, whatever the pose terms' Jacobians."""
+    band, q = _band(problem)
+    cache = problem._band_cache
+    key = ("strongly convex", band.data_ptr())
+    if key not in cache:
+        ev = torch.linalg.eigvalsh(q.to(torch.float64))
+        cache[key] = bool(ev[0] > 1e-10 * ev[-1].abs())
+    return cache[key]
 
 
 def _band(problem):

@@ -38,6 +38,8 @@ class PoseDerivatives:
     the Hessian in the rotation's last row. No cross terms between position and rotation.
     grad_row ``(B, T, 3)`` or None: where given, ``grad_rotation`` is zero but for its last row,
     which is ``grad_row`` (the derivatives then skip the rest of the rotation's derivatives).
+    gauss_newton_row ``(B, T, 3, 3)`` or None: the Gauss-Newton part of ``hess_rotation_row``
+    (positive semi-definite), where asked for.
     """
 
     value: torch.Tensor
@@ -46,6 +48,7 @@ class PoseDerivatives:
     curvature_position: torch.Tensor
     hess_rotation_row: torch.Tensor
     grad_row: torch.Tensor | None = None
+    gauss_newton_row: torch.Tensor | None = None
 
 
 class TrajectoryProblem:
@@ -57,10 +60,13 @@ class TrajectoryProblem:
 
     The paper's problems also give their derivatives in closed form, which the solver's fast path
     uses (a subclass without them gets autograd): ``joint_derivatives(xi, p) -> (value (B,),
-    gradient (B, T, d))`` and ``pose_derivatives(position, rotation, p) -> PoseDerivatives``.
+    gradient (B, T, d))`` and ``pose_derivatives(position, rotation, p) -> PoseDerivatives``
+    (with ``gauss_newton=True`` also the Gauss-Newton Hessian of the pose terms: the solver's
+    model where the exact Hessian needs damping, see ``gauss_newton_model``).
     """
 
     param_dim: int = 0
+    gauss_newton_model = True  # pose_derivatives(..., gauss_newton=True) gives gauss_newton_row
 
     def __init__(self, robot, T: int, weights: dict, bounds, roll, pitch, context: dict,
                  wrap_roll: bool = False):
@@ -242,9 +248,10 @@ class TrajectoryProblem:
         ``p``. What the closed-form cross-Hessian product ``C dp`` needs."""
         raise NotImplementedError
 
-    def pose_derivatives(self, position, rotation, p) -> PoseDerivatives:
-        """The orientation at every way-point plus :meth:`position_terms`, in closed form."""
-        value, g_row, h_row = self._orient.derivatives(rotation)
+    def pose_derivatives(self, position, rotation, p, gauss_newton: bool = False) -> PoseDerivatives:
+        """The orientation at every way-point plus :meth:`position_terms`, in closed form;
+        ``gauss_newton``: also the orientation's Gauss-Newton Hessian (``gauss_newton_row``)."""
+        value, g_row, h_row, gn_row = self._orient.derivatives(rotation, gauss_newton)
         value = value.sum(-1)
         b, T = rotation.shape[0], rotation.shape[1]
         g_pos = curv = 0.0
@@ -259,7 +266,7 @@ class TrajectoryProblem:
             g_pos = torch.zeros_like(position).expand(b, T, 3)
             curv = torch.zeros(b, T, dtype=position.dtype, device=position.device)
         g_rot = torch.nn.functional.pad(g_row[..., None, :], (0, 0, 2, 0))
-        return PoseDerivatives(value, g_pos, g_rot, curv, h_row, grad_row=g_row)
+        return PoseDerivatives(value, g_pos, g_rot, curv, h_row, grad_row=g_row, gauss_newton_row=gn_row)
 
     def _joint_derivatives(self, xi, anchors):
         """Smoothness plus ``anchors``: ``[(JointAnchor term, target (B|1, d))]``."""

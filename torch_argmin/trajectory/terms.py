@@ -148,11 +148,13 @@ class Orientation:
         zero = torch.zeros_like(a)
         return er, ep, torch.stack((zero, r_b, r_c), -1), torch.stack((p_a, zero, zero), -1)
 
-    def derivatives(self, rotation: torch.Tensor):
+    def derivatives(self, rotation: torch.Tensor, gauss_newton: bool = False):
         """Closed-form value and derivatives in the rotation's last row ``u = (R31, R32, R33)``.
 
-        ``rotation (B, T, 3, 3)`` -> value ``(B, T)``, gradient ``(B, T, 3)`` and Hessian
-        ``(B, T, 3, 3)`` in ``u``. roll = atan2(R32, R33) and pitch = -asin(R31) depend on ``u``
+        ``rotation (B, T, 3, 3)`` -> value ``(B, T)``, gradient ``(B, T, 3)``, Hessian
+        ``(B, T, 3, 3)`` in ``u`` and, with ``gauss_newton``, the Gauss-Newton part of that
+        Hessian ``2 rho (grad e_r grad e_r^T + grad e_p grad e_p^T)`` (positive semi-definite; the
+        residuals' own curvature left out), else None. roll = atan2(R32, R33) and pitch = -asin(R31) depend on ``u``
         only; on rotation matrices ``1 - R31^2 = R32^2 + R33^2 = s^2``, which the formulas use
         (so that, composed with a rotation ``R(q)``, they give the exact joint-space derivatives
         of :meth:`per_waypoint`). At the singularity ``s = 0`` the derivatives are set to zero,
@@ -169,7 +171,11 @@ class Orientation:
         hess = two * torch.stack((p_a * p_a + ep * a * p_a * inv, zero, zero,
                                   zero, r_b * r_b - bc, h_bc,
                                   zero, h_bc, r_c * r_c + bc), dim=-1).reshape(*a.shape, 3, 3)
-        return value, grad, hess
+        gn = None
+        if gauss_newton:
+            gn = two * torch.stack((p_a * p_a, zero, zero, zero, r_b * r_b, r_b * r_c,
+                                    zero, r_b * r_c, r_c * r_c), dim=-1).reshape(*a.shape, 3, 3)
+        return value, grad, hess, gn
 
 
 class Position:
