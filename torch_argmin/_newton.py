@@ -15,7 +15,15 @@ Each iteration, for every running problem of the batch:
    factorisation's damping ladder and reported); after a step the quadratic model predicted well
    the next one starts from a third of it (as IPOPT's inertia correction does), after a poor or
    shortened one from 4x, and a rejected step is retried with 100x more (a shorter, more
-   gradient-like step) until the damping is exhausted;
+   gradient-like step) until the damping is exhausted. **Gauss-Newton** instead, for problems
+   whose joint terms alone are strongly convex (``derivatives.gauss_newton_available``): where
+   ``H_FF`` is not positive definite at the least damping, the step of the Gauss-Newton model
+   (the pose terms' residual curvature and second-order kinematics left out: positive definite,
+   no ladder). Far from a solution, where the perturbed task's large residuals make ``H``
+   indefinite, its steps are long and well predicted (the via-point re-solves take 40 % fewer
+   iterations); a full Gauss-Newton step that the model over-predicted (less than a quarter of
+   the predicted decrease) ends them for that problem, whose exact steps then converge
+   quadratically;
 5. **line search** along the feasible segment ``x + alpha d``: ``alpha = 1`` is evaluated with
    its derivatives (they are the next iteration's when it is accepted, as it nearly always is
    near a solution); otherwise halvings are scored in two batched cost calls (1/2 .. 1/8, then

@@ -86,7 +86,8 @@ def evaluate(problem, xi: torch.Tensor, p: torch.Tensor, method: str = "auto", g
 
     Trajectory problems with closed-form derivatives take one kinematics pass and no autograd
     (:func:`torch_argmin.derivatives.structured.evaluate`; ``gauss_newton``: their Hessian also
-    carries a Gauss-Newton model's blocks); a problem with its own
+    carries what its Gauss-Newton model is made of, see ``BlockBanded.gauss_newton``); a problem
+    with its own
     ``derivatives(xi, p) -> (cost (B,), gradient (B, *S), hessian (B, n, n))`` uses those (with
     ``method`` "auto"); other problems get autograd."""
     if method == "auto" and P.provides(problem, "derivatives"):

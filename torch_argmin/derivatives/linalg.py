@@ -417,7 +417,7 @@ class BlockBanded:
         the position terms' curvature, ``J_x``, ``J_u`` the Jacobians of a way-point's position
         and of its rotation's last row, ``G_u`` the orientation residuals' outer products (positive
         semi-definite, so the matrix is where ``Q`` is). Needs ``evaluate(..., gauss_newton=True)``."""
-        if self.gauss_newton_parts is None or self.gauss_newton_parts[3] is None:
+        if self.gauss_newton_parts is None:
             raise ValueError("gauss_newton: this matrix carries no Gauss-Newton model")
         c, jx, ju, gu = self.gauss_newton_parts
         blocks = c[..., None, None] * (jx.transpose(-1, -2) @ jx) + ju.transpose(-1, -2) @ (gu @ ju)

@@ -75,7 +75,9 @@ def evaluate(problem, xi: torch.Tensor, p: torch.Tensor, expansion=None, gauss_n
         blocks = exp.contract(pd.grad_position, pd.grad_rotation)
     blocks = blocks + pd.curvature_position[..., None, None] * (dpos.transpose(-1, -2) @ dpos)
     blocks = blocks + ju.transpose(-1, -2) @ (pd.hess_rotation_row @ ju)
-    gn = (pd.curvature_position, dpos, ju, pd.gauss_newton_row) if gauss_newton else None
+    gn = None  # what the Gauss-Newton model is made of, where the problem gives it
+    if gauss_newton and getattr(pd, "gauss_newton_row", None) is not None:
+        gn = (pd.curvature_position, dpos, ju, pd.gauss_newton_row)
     band, q = _band(problem)
     return cost, grad, BlockBanded(band, blocks, q, gn)
 
@@ -93,12 +95,17 @@ def joints_strongly_convex(problem) -> bool:
     differences alone leave a shift of the whole trajectory free). A Gauss-Newton model is then
     bounded by the joint terms alone, whatever the pose terms' Jacobians."""
     band, q = _band(problem)
+    key = ("strongly convex",) + _weights_key(problem)  # beside the band, for the same weights
     cache = problem._band_cache
-    key = ("strongly convex", band.data_ptr())
     if key not in cache:
         ev = torch.linalg.eigvalsh(q.to(torch.float64))
         cache[key] = bool(ev[0] > 1e-10 * ev[-1].abs())
     return cache[key]
+
+
+def _weights_key(problem) -> tuple:
+    return tuple(float(w.detach()) if isinstance(w, torch.Tensor) else float(w)
+                 for w in getattr(problem, "weights", {}).values()) + (problem.T,)
 
 
 def _band(problem):
@@ -107,8 +114,7 @@ def _band(problem):
     The cache is a dict the problem may carry as ``_band_cache`` (the trajectory problems make
     one at construction, and their ``take`` copies share it, so the rows of a batch that a solver
     takes each step reuse it); a problem without one gets one of its own."""
-    key = tuple(float(w.detach()) if isinstance(w, torch.Tensor) else float(w)
-                for w in getattr(problem, "weights", {}).values()) + (problem.T,)
+    key = _weights_key(problem)
     cache = getattr(problem, "_band_cache", None)
     if not isinstance(cache, dict):
         cache = {}
