@@ -249,3 +249,38 @@ def test_box_qp_without_the_damping_ladder():
     assert float(damping_ref[2]) > 0 and torch.isfinite(damping_ref[2])
     torch.testing.assert_close(d[:2], d_ref[:2], rtol=0, atol=1e-12)
     assert torch.equal(damping[:2], damping_ref[:2]) and bool(exact[:2].all())
+
+
+def test_batch_with_gauss_newton_steps_equals_one_at_a_time(panda):
+    # rows that take Gauss-Newton steps, end them, converge and leave at different iterations:
+    # the batch gives each the iterates it gets alone
+    q = oriented_configurations(panda, 2, seed=11)
+    prob, p, line = build("via-point", panda, q[:1], q[1:], 12)
+    xi = ta.solve(prob, p, line).xi
+    shifts = torch.tensor([[0.2, 0.2, 0.2], [0.05, -0.02, 0.0], [-0.15, 0.1, 0.05]], dtype=F64)
+    pt = p + shifts
+    batch = ta.solve(prob, pt, xi.expand(3, -1, -1).clone())
+    assert batch.status == ["converged"] * 3 and len(set(batch.iterations.tolist())) >= 2
+    for i in range(3):
+        alone = ta.solve(prob, pt[i:i + 1], xi)
+        torch.testing.assert_close(batch.xi[i:i + 1], alone.xi, rtol=0, atol=1e-12)
+        assert int(alone.iterations[0]) == int(batch.iterations[i])
+
+
+def test_pose_derivatives_without_the_gauss_newton_keyword(panda):
+    # a subclass that overrides pose_derivatives with the plain signature gets no Gauss-Newton
+    # model, and the solver its damped exact steps
+    from torch_argmin import derivatives as D
+
+    class Plain(ta.ViaPoint):
+        def pose_derivatives(self, position, rotation, p):
+            return super().pose_derivatives(position, rotation, p)
+
+    q = oriented_configurations(panda, 2, seed=11)
+    prob, p, line = build("via-point", panda, q[:1], q[1:], 12)
+    plain = Plain(panda, q_start=prob.context["q_start"], x_goal=prob.context["x_goal"], mid=prob.mid, T=12)
+    assert D.gauss_newton_available(prob) and not D.gauss_newton_available(plain)
+    xi = ta.solve(prob, p, line).xi
+    a, b = ta.solve(prob, p + 0.2, xi), ta.solve(plain, p + 0.2, xi)
+    assert a.status == b.status == ["converged"]
+    torch.testing.assert_close(a.cost, b.cost, rtol=1e-10, atol=0)

@@ -288,7 +288,7 @@ def _steps(h, g, l, u, at_lo, at_hi, lam, gn_on):
     QP rounds of every row, the model each row's step minimises (a BlockBanded) and where the
     Gauss-Newton step was taken ``(R,)``."""
     none = torch.zeros_like(gn_on)
-    if not bool(gn_on.any()):
+    if not bool(gn_on.any()) or getattr(h, "gauss_newton_parts", None) is None:  # (none given: the ladder)
         step, at_lo, at_hi, lam_used, _, used = box_qp(h, g, l, u, at_lo, at_hi, damping=lam)
         return step, at_lo, at_hi, lam_used, used, h, none
     if bool(gn_on.all()):
@@ -306,7 +306,7 @@ def _steps(h, g, l, u, at_lo, at_hi, lam, gn_on):
     rows = torch.nonzero(took).flatten()
     if rows.numel() == 0:
         return step, at_lo, at_hi, lam_used, used, h, none
-    hg = h.gauss_newton().take(rows)
+    hg = h.take(rows).gauss_newton()
     s2, lo2, hi2, lam2, _, used2 = box_qp(hg, g[rows], l[rows], u[rows], at_lo[rows], at_hi[rows])
     step[rows], at_lo[rows], at_hi[rows], lam_used[rows] = s2, lo2, hi2, lam2
     used[rows] += used2
@@ -384,8 +384,9 @@ def newton(problem, p, xi, lo, hi, tol: float, max_iters: int, method: str = "au
         # -- the next step's damping ---------------------------------------------------------------
         if bool(took.any()):
             # a full Gauss-Newton step the model over-predicted: its slow, linear regime near a
-            # solution (the residual curvature it leaves out matters there): exact steps from now on
-            gn_on = gn_on & ~(took & full & ~_predicted_well(ok, f, f_new, predicted))
+            # solution (the residual curvature it leaves out matters there); a rejected one would
+            # only be repeated: exact, damped steps from now on
+            gn_on = gn_on & ~(took & ((full & ~_predicted_well(ok, f, f_new, predicted)) | ~ok))
         lam, retry = _next_damping(lam_used, ok, full, f, f_new, predicted, curvature, length, x)
         if x_new.shape[0] == run.numel():  # every step accepted (the common case)
             if whole:

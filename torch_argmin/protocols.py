@@ -89,7 +89,10 @@ class StructuredProblem(Problem, Protocol):
 class ClosedFormProblem(StructuredProblem, Protocol):
     """A :class:`StructuredProblem` with closed-form derivatives: ``joint_derivatives(xi, p) ->
     (value, gradient)``, ``pose_derivatives(position, rotation, p) -> PoseDerivatives`` and
-    ``target_tangents(dp)`` (how the targets move with ``p``, for ``C dp``)."""
+    ``target_tangents(dp)`` (how the targets move with ``p``, for ``C dp``). Optionally
+    ``gauss_newton_model = True`` with ``pose_derivatives(..., gauss_newton=True)`` filling
+    ``PoseDerivatives.gauss_newton_row``: the solver's Gauss-Newton steps (see
+    ``derivatives.gauss_newton_available``)."""
 
     def joint_derivatives(self, xi: torch.Tensor, p: torch.Tensor) -> Any: ...
 

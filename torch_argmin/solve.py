@@ -30,7 +30,8 @@ class SolveResult:
     status: list of B strings, one of ``STATUSES``; projected_gradient (B,): infinity norm of
     ``xi - clip(xi - grad)``; active (B, T, d) bool: variables held at a bound; clipped_start (B,)
     bool: the start was outside the bounds and was clipped; damped (B,) bool: some Newton step
-    needed a damped Hessian; seconds: wall time of the whole call.
+    needed a damped Hessian or, where the exact one was not positive definite, took the
+    Gauss-Newton model's step; seconds: wall time of the whole call.
     """
 
     xi: torch.Tensor

@@ -7,6 +7,7 @@ block-sparse: only the way-points whose terms see ``p`` have non-zero rows.
 """
 from __future__ import annotations
 
+import inspect
 from dataclasses import dataclass
 
 import torch
@@ -83,9 +84,15 @@ def evaluate(problem, xi: torch.Tensor, p: torch.Tensor, expansion=None, gauss_n
 
 
 def gauss_newton_model(problem) -> bool:
-    """Whether the problem's pose derivatives give a Gauss-Newton model
-    (``gauss_newton_model`` set, closed-form derivatives on the rotation's last row)."""
-    return bool(getattr(problem, "gauss_newton_model", False)) and closed_form(problem)
+    """Whether the problem's pose derivatives give a Gauss-Newton model: closed-form derivatives,
+    ``gauss_newton_model`` set and a ``pose_derivatives`` that takes ``gauss_newton`` (a subclass
+    that overrides it with the plain signature gets none)."""
+    if not (bool(getattr(problem, "gauss_newton_model", False)) and closed_form(problem)):
+        return False
+    try:
+        return "gauss_newton" in inspect.signature(problem.pose_derivatives).parameters
+    except (TypeError, ValueError):
+        return False
 
 
 def joints_strongly_convex(problem) -> bool:
