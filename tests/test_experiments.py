@@ -791,6 +791,6 @@ def test_bench_solve_cold_rows(panda):
     for row in rows:
         n = row[1]
         assert n == 2 and row[4] == "2/2" and row[8] == "2/2" and row[11] == "2/2" and row[12] == 0, row
-        assert 1 <= row[7] <= 100
+        assert row[7] in range(1, 101)  # the largest iteration count, within the cap
     for r in ratios:
         assert r[1] == "cold" and r[4] == "100.0 % (within 100)" and r[5] == "0.0 %"
