@@ -291,8 +291,9 @@ def _steps(h, g, l, u, at_lo, at_hi, lam, gn_on):
     if not bool(gn_on.any()) or getattr(h, "gauss_newton_parts", None) is None:  # (none given: the ladder)
         step, at_lo, at_hi, lam_used, _, used = box_qp(h, g, l, u, at_lo, at_hi, damping=lam)
         return step, at_lo, at_hi, lam_used, used, h, none
+    exact = D.BlockBanded(h.band, h.blocks, h._q)  # the QP rounds need not carry the Gauss-Newton parts
     if bool(gn_on.all()):
-        step, at_lo, at_hi, lam_used, _, used = box_qp(h, g, l, u, at_lo, at_hi, damping=lam, ladder=False)
+        step, at_lo, at_hi, lam_used, _, used = box_qp(exact, g, l, u, at_lo, at_hi, damping=lam, ladder=False)
     else:
         step, lam_used = torch.zeros_like(g), torch.zeros_like(lam)
         used = torch.zeros(g.shape[0], dtype=torch.long, device=g.device)
@@ -300,7 +301,7 @@ def _steps(h, g, l, u, at_lo, at_hi, lam, gn_on):
         at_lo, at_hi = torch.zeros_like(g, dtype=torch.bool), torch.zeros_like(g, dtype=torch.bool)
         for rows, ladder in ((torch.nonzero(gn_on).flatten(), False), (torch.nonzero(~gn_on).flatten(), True)):
             lo_g, hi_g = (None, None) if guess[0] is None else (guess[0][rows], guess[1][rows])
-            out = box_qp(h.take(rows), g[rows], l[rows], u[rows], lo_g, hi_g, damping=lam[rows], ladder=ladder)
+            out = box_qp(exact.take(rows), g[rows], l[rows], u[rows], lo_g, hi_g, damping=lam[rows], ladder=ladder)
             step[rows], at_lo[rows], at_hi[rows], lam_used[rows], used[rows] = out[0], out[1], out[2], out[3], out[5]
     took = torch.isinf(lam_used)
     rows = torch.nonzero(took).flatten()
@@ -380,7 +381,8 @@ def newton(problem, p, xi, lo, hi, tol: float, max_iters: int, method: str = "au
         # step along it, -slope / curv, is at least 1.5x as long
         longer = (lam_used > 0) & ((curv <= 0) | (-slope >= 1.5 * curv))
         ok, full, x_new, f_new, g_new, h_new = _line_search(prob, x, pr, f, g, step, lo, hi, method,
-                                                            longer=longer, predicted=predicted, gn=gn)
+                                                            longer=longer, predicted=predicted,
+                                                            gn=gn and bool(gn_on.any()))
         # -- the next step's damping ---------------------------------------------------------------
         if bool(took.any()):
             # a full Gauss-Newton step the model over-predicted: its slow, linear regime near a

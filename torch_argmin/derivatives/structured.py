@@ -7,6 +7,7 @@ block-sparse: only the way-points whose terms see ``p`` have non-zero rows.
 """
 from __future__ import annotations
 
+import functools
 import inspect
 from dataclasses import dataclass
 
@@ -89,8 +90,14 @@ def gauss_newton_model(problem) -> bool:
     that overrides it with the plain signature gets none)."""
     if not (bool(getattr(problem, "gauss_newton_model", False)) and closed_form(problem)):
         return False
+    return _takes_gauss_newton(type(problem))
+
+
+@functools.lru_cache(maxsize=64)
+def _takes_gauss_newton(cls) -> bool:
+    """Whether ``cls.pose_derivatives`` takes the ``gauss_newton`` keyword (once per class)."""
     try:
-        return "gauss_newton" in inspect.signature(problem.pose_derivatives).parameters
+        return "gauss_newton" in inspect.signature(cls.pose_derivatives).parameters
     except (TypeError, ValueError):
         return False
 
