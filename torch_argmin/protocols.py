@@ -157,14 +157,19 @@ def is_closed_form(obj) -> bool:
 
 
 
-def check_takes_names(obj) -> bool:
-    """Whether ``obj.check`` accepts ``names=`` (the caller's argument names for its messages)."""
+def accepts_keyword(fn, name: str) -> bool:
+    """Whether the callable ``fn`` takes a parameter ``name`` (False where it cannot be told)."""
     import inspect
 
     try:
-        return "names" in inspect.signature(obj.check).parameters
+        return name in inspect.signature(fn).parameters
     except (TypeError, ValueError):
         return False
+
+
+def check_takes_names(obj) -> bool:
+    """Whether ``obj.check`` accepts ``names=`` (the caller's argument names for its messages)."""
+    return accepts_keyword(obj.check, "names")
 
 
 

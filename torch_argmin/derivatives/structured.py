@@ -8,7 +8,6 @@ block-sparse: only the way-points whose terms see ``p`` have non-zero rows.
 from __future__ import annotations
 
 import functools
-import inspect
 from dataclasses import dataclass
 
 import torch
@@ -96,10 +95,7 @@ def gauss_newton_model(problem) -> bool:
 @functools.lru_cache(maxsize=64)
 def _takes_gauss_newton(cls) -> bool:
     """Whether ``cls.pose_derivatives`` takes the ``gauss_newton`` keyword (once per class)."""
-    try:
-        return "gauss_newton" in inspect.signature(cls.pose_derivatives).parameters
-    except (TypeError, ValueError):
-        return False
+    return P.accepts_keyword(cls.pose_derivatives, "gauss_newton")
 
 
 def joints_strongly_convex(problem) -> bool:
