@@ -96,8 +96,9 @@ def run_cold(robot, n: int, seed: int = 0, T: int = 50, bounds: str = "paper") -
                      f"{int(c['ip_ok'].sum())}/{n}", f"{nw1_med * 1e3:.1f}",
                      f"{float(c['nw1_iters'].double().median()):.0f}", int(c["nw1_iters"].max()), f"{ok}/{n}",
                      f"{c['tb']:.2f}", f"{c['tb'] / n * 1e3:.1f}", f"{int(c['nwb_ok'].sum())}/{n}", c["worse"]])
+        ip100 = int((c["ip_ok"] & (c["ip"].iterations <= 100)).sum())
         ratio_rows.append([bench, "cold", f"{nw1_med / ip_med:.2f}", f"{ip_med / (c['tb'] / n):.1f}",
-                           f"{_share(ok, n)} (within 100)", _share(c["worse"], n)])
+                           f"{_share(ok, n)} (within 100)", _share(c["worse"], n), f"{_share(ip100, n)} (within 100)"])
     return rows, ratio_rows
 
 
@@ -133,8 +134,9 @@ def run(data: Path, bands, slsqp: int, limit: int | None = None) -> tuple[list, 
                          f"{int(nw1_ok.sum())}/{n}", f"{it30}/{n}",
                          f"{tb:.2f}", f"{tb / n * 1e3:.1f}", f"{int(nwb_ok.sum())}/{n}", worse,
                          f"{sl_s:.1f}" if sl else "-", f"{sl_gap:+.1e}" if sl else "-"])
+            ip30 = int((ip_ok & (ip.iterations <= 30)).sum())
             ratio_rows.append([bench, band, f"{nw1_med / ip_med:.2f}", f"{ip_med / (tb / n):.1f}",
-                               f"{_share(ok30, n)} (within 30)", _share(worse, n)])
+                               f"{_share(ok30, n)} (within 30)", _share(worse, n), f"{_share(ip30, n)} (within 30)"])
     return rows, ratio_rows
 
 
@@ -186,7 +188,9 @@ def main(argv=None) -> int:
                      "Newton worse than IPOPT"], cold_rows))
     print()
     print("Targets: Newton B=1 <= 0.5x IPOPT's median; batched per problem <= IPOPT's median / 8 (the ratio >= 8); "
-          "converged >= 99.5 % (warm: within 30 iterations, cold: within 100); a worse optimum than IPOPT's <= 1 %.")
+          "converged >= 99.5 % (warm: within 30 iterations, cold: within 100); a worse optimum than IPOPT's <= 1 %. "
+          "The last column: IPOPT's share at its best cost within the same number of its own iterations (context "
+          "for the convergence target, not a target).")
     print(table(["benchmark", "band", "Newton B=1 / IPOPT", "IPOPT / batched per problem", "Newton converged",
-                 "Newton worse than IPOPT"], ratios))
+                 "Newton worse than IPOPT", "IPOPT converged"], ratios))
     return 0

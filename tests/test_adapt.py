@@ -602,6 +602,26 @@ def test_polish_converge_is_the_exact_re_solve(priors, name, steps):
     assert bool((same(newton) | same(ipopt)).all()), (res.cost, newton.cost, ipopt.cost)
 
 
+def test_polish_tolerance_and_cap(priors):
+    """The corrector's tolerance and cap are the caller's: a loose tolerance stops earlier (every
+    problem within it), a cap of one step stops the problems that need more with ``max_iters``,
+    and the default tolerance is the solver's (1e-8 in float64)."""
+    pr = priors["via-point"]
+    pt = perturb("via-point", pr.p, 0.1, seed=6)
+    kw = dict(bounds="active", linear_solver="damped", polish="converge", max_iters=1)
+    tight = adapt(pr.problem, pr.xi, pr.p, pt, **kw)
+    loose = adapt(pr.problem, pr.xi, pr.p, pt, polish_tol=1e-3, **kw)
+    assert tight.polish.status == loose.polish.status == ["converged"] * B
+    assert float(tight.polish.projected_gradient.max()) <= 1e-8
+    assert float(loose.polish.projected_gradient.max()) <= 1e-3
+    assert bool((loose.polish.iterations <= tight.polish.iterations).all())
+    assert bool((loose.polish.iterations < tight.polish.iterations).any()), (loose.polish.iterations, tight.polish.iterations)
+    capped = adapt(pr.problem, pr.xi, pr.p, pt, polish_cap=1, **kw)
+    assert capped.polish.iterations.tolist() == [min(1, k) for k in tight.polish.iterations.tolist()]
+    for s, k in zip(capped.polish.status, tight.polish.iterations.tolist()):
+        assert s == ("converged" if k <= 1 else "max_iters"), (capped.polish.status, tight.polish.iterations)
+
+
 # -- argument checks ---------------------------------------------------------------------------
 
 def _bad_cases():
@@ -630,6 +650,8 @@ def _bad_cases():
         "etas nan": (lambda xi, p, pt: dict(etas=(0.5, float("nan"))), "etas"),
         "polish negative": (lambda xi, p, pt: dict(polish=-1), "polish"),
         "polish unknown word": (lambda xi, p, pt: dict(polish="forever"), "polish"),
+        "polish_cap zero": (lambda xi, p, pt: dict(polish="converge", polish_cap=0), "polish_cap"),
+        "polish_tol nan": (lambda xi, p, pt: dict(polish="converge", polish_tol=float("nan")), "polish_tol"),
     }
 
 

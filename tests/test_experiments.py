@@ -794,3 +794,4 @@ def test_bench_solve_cold_rows(panda):
         assert row[7] in range(1, 101)  # the largest iteration count, within the cap
     for r in ratios:
         assert r[1] == "cold" and r[4] == "100.0 % (within 100)" and r[5] == "0.0 %"
+        assert r[6] == "100.0 % (within 100)"  # IPOPT's share on the same test

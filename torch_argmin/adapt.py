@@ -50,7 +50,8 @@ class AdaptResult:
     info: dict = field(default_factory=dict)
 
 
-def _check(problem, xi_prior, p_prior, p_target, etas, max_iters, select, bounds, polish, tol, hessian):
+def _check(problem, xi_prior, p_prior, p_target, etas, max_iters, select, bounds, polish, tol, hessian,
+           polish_tol, polish_cap):
     _checks.choice("select", select, SELECT)
     _checks.choice("bounds", bounds, implicit.BOUNDS)
     _checks.choice("hessian", hessian, modes.HESSIANS)
@@ -62,6 +63,9 @@ def _check(problem, xi_prior, p_prior, p_target, etas, max_iters, select, bounds
         except ValueError:
             raise ValueError(f"polish: expected an int >= 0 or 'converge', got {polish!r}") from None
     _checks.tolerance("tol", tol)
+    if polish_tol is not None:
+        _checks.tolerance("polish_tol", polish_tol)
+    _checks.count("polish_cap", polish_cap, minimum=1)
     _checks.tensor("xi_prior", xi_prior)
     _checks.contract(problem, xi_prior, p_prior, ("xi_prior", "p_prior"), achieved=True)
     for name, t in (("p_prior", p_prior), ("p_target", p_target)):
@@ -120,17 +124,20 @@ def _line_search(prob, x, delta, lo, hi, eta, f_cur, p_t, select):
 def adapt(problem, xi_prior: torch.Tensor, p_prior: torch.Tensor, p_target: torch.Tensor,
           etas=PAPER_ETAS, max_iters: int = 30, select: modes.Select = "min-cost",
           bounds: modes.Bounds = "ignore", polish: int | str = 0, tol: float = 1e-6,
-          hessian: modes.Hessian = "auto", linear_solver: modes.LinearSolver = "lu") -> AdaptResult:
+          hessian: modes.Hessian = "auto", linear_solver: modes.LinearSolver = "lu",
+          polish_tol: float | None = None, polish_cap: int = POLISH_CAP) -> AdaptResult:
     """Adapt ``xi_prior (B, T, d)``, optimal for ``p_prior (B, m)``, to ``p_target (B, m)``.
 
     ``select="min-cost"`` takes the candidate of least cost (the authors' code), ``"max-eta"`` the
     largest eta that lowers the cost (the paper's text). ``bounds="ignore"`` uses the full Hessian
     (the paper), ``"active"`` holds active variables fixed (ours). ``polish="converge"`` adds
-    Newton steps of :func:`solve` until each problem converges (at most ``POLISH_CAP``; the
+    Newton steps of :func:`solve` until each problem converges (projected gradient <=
+    ``polish_tol``, the solver's default tolerance when None; at most ``polish_cap`` steps; the
     per-problem status is in ``result.polish.status``): predictor, then corrector, our exact
     adaptation (fastest with a single predictor step, ``max_iters=1``: more steps cost more than
     the Newton iterations they save). ``polish=k`` adds k projected
-    Newton steps on the perturbed problem at the end (ours; 0 is the paper's algorithm).
+    Newton steps on the perturbed problem at the end (ours; 0 is the paper's algorithm; they stop
+    early where the projected gradient reaches ``polish_tol``).
     A problem stops when no candidate lowers ``f(xi_k, p_target)`` (``no_decrease``, keeping
     ``xi_k``), when ``|p_target - p_k|_inf <= tol`` (``reached``), after ``max_iters`` steps, on
     a non-finite value, or where the linear system is singular (``singular``); a stopped problem
@@ -139,7 +146,8 @@ def adapt(problem, xi_prior: torch.Tensor, p_prior: torch.Tensor, p_target: torc
     no damping, also where ``H`` is indefinite; ``"damped"`` (ours) damps a Cholesky there
     (``damped`` in the result says where).
     """
-    etas = _check(problem, xi_prior, p_prior, p_target, etas, max_iters, select, bounds, polish, tol, hessian)
+    etas = _check(problem, xi_prior, p_prior, p_target, etas, max_iters, select, bounds, polish, tol, hessian,
+                  polish_tol, polish_cap)
     _checks.choice("linear_solver", linear_solver, implicit.LINEAR_SOLVERS)
     t0 = time.perf_counter()
     lo, hi = box(problem, xi_prior)
@@ -154,7 +162,7 @@ def adapt(problem, xi_prior: torch.Tensor, p_prior: torch.Tensor, p_target: torc
             run = _step(st, problem, run, it, p_target, lo, hi, eta, select, bounds, hessian, linear_solver)
         # a problem whose last allowed step reached the target has "reached", not "max_iters"
         _stop_reached(st, run, p_target, tol)
-        polish_res = _polish(st, problem, p_target, polish, hessian) if polish else None
+        polish_res = _polish(st, problem, p_target, polish, hessian, polish_tol, polish_cap) if polish else None
         p_reached = problem.achieved(st.xi)
     res = ordinary(AdaptResult(st.xi, p_reached, st.f, st.iters, st.reason, st.eta_hist, st.cost_hist,
                                st.clipped, st.damped, polish_res))
@@ -237,11 +245,11 @@ def _step(st: _State, problem, run, it, p_target, lo, hi, eta, select, bounds, h
     return acc
 
 
-def _polish(st: _State, problem, p_target, polish, hessian):
+def _polish(st: _State, problem, p_target, polish, hessian, tol, cap):
     """Newton steps of :func:`solve` from the adapted trajectories (``polish`` steps at most, or
-    until convergence); a problem keeps the lower of the two costs."""
-    cap = POLISH_CAP if polish == "converge" else polish
-    res = solve(problem, p_target, st.xi, max_iters=cap, hessian=hessian)
+    until convergence within ``cap`` steps, to the projected-gradient tolerance ``tol``); a
+    problem keeps the lower of the two costs."""
+    res = solve(problem, p_target, st.xi, tol=tol, max_iters=cap if polish == "converge" else polish, hessian=hessian)
     better = res.cost <= st.f
     st.xi = torch.where(better.reshape(-1, *[1] * (st.xi.dim() - 1)), res.xi, st.xi)
     st.f = torch.where(better, res.cost, st.f)
