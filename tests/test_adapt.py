@@ -451,6 +451,46 @@ def test_generic_problem_one_exact_step(select):
     torch.testing.assert_close(res.p_reached, pt, rtol=0, atol=1e-14)
 
 
+class FlatDirection:
+    """``f = w (xi_0 - p)^2 + v xi_1^2`` over ``xi (B, 1, 2)``, ``achieved(xi) = xi_0``, with per
+    problem weights ``v (B,)``: where ``v = 0`` the Hessian ``diag(2 w, 0)`` is singular."""
+
+    lower = -math.inf
+    upper = math.inf
+
+    def __init__(self, v):
+        self.v = v
+
+    def cost(self, xi, p):
+        x = xi.reshape(xi.shape[0], -1)
+        return 3.0 * (x[:, 0] - p[:, 0]).square() + self.v * x[:, 1].square()
+
+    def achieved(self, xi):
+        return xi.reshape(xi.shape[0], -1)[:, :1].clone()
+
+    def take(self, index):
+        return FlatDirection(self.v[index])
+
+
+def test_singular_system_stops_the_problem():
+    """The authors' undamped solve cannot step where H is singular: that problem stops at once
+    with ``singular`` (keeping its prior), the others of the batch go on; the damped solve (ours)
+    steps there too."""
+    prob = FlatDirection(torch.tensor([1.0, 0.0, 2.0], dtype=F64))
+    xi0 = torch.tensor([[[0.2, 0.0]], [[0.4, 0.0]], [[-0.1, 0.0]]], dtype=F64)
+    p0 = xi0[:, 0, :1].clone()
+    pt = p0 + 0.3
+    res = adapt(prob, xi0, p0, pt)
+    assert res.stop_reason == ["reached", "singular", "reached"], res.stop_reason
+    assert res.iterations.tolist() == [1, 0, 1]
+    assert torch.equal(res.xi[1], xi0[1])
+    torch.testing.assert_close(res.p_reached[[0, 2]], pt[[0, 2]], rtol=0, atol=1e-14)
+    assert not bool(res.damped.any())
+    damped = adapt(prob, xi0, p0, pt, linear_solver="damped")
+    assert damped.stop_reason == ["reached"] * 3 and damped.damped.tolist() == [False, True, False]
+    torch.testing.assert_close(damped.p_reached, pt, rtol=0, atol=1e-6)
+
+
 class Barrier:
     """``f = 0.5 |xi - p|^2``, infinite where ``xi_0 > 0.9``; no bounds; ``achieved(xi) = xi``."""
 
@@ -786,25 +826,32 @@ def _dense_algorithm1(problem, xi, p_prior, p_target, etas, max_iters):
 
 
 def test_faithful_default_matches_an_independent_dense_algorithm1(priors):
-    """The default (LU, no damping) is the authors' Algorithm 1, also where H is indefinite."""
-    indefinite = []
+    """The default (LU, no damping) is the authors' Algorithm 1, also where H is indefinite: to
+    1e-9 wherever the Hessian's condition number is <= 1e7 (among them at least four runs that
+    meet indefinite Hessians); on worse conditioned ones (final position, ~1e8) to the round-off
+    bound of a linear solve, 4 eps cond |x|: the structured and the dense Hessian differ by
+    round-off, which a solve amplifies by the condition number."""
+    strict_indefinite, cases = [], []
     for name in NAMES:
         pr = priors[name]
-        p_target = perturb(name, pr.p, 0.2 if name != "final-configuration" else 1.0, seed=3)
-        for i in range(2):
+        p_target = perturb(name, pr.p, {"final-configuration": 1.5, "via-point": 0.3}.get(name, 0.2), seed=3)
+        for i in range(B):
             idx = torch.tensor([i])
             prob = pr.problem.take(idx)
             # 8 steps: enough to meet indefinite Hessians, few enough that the round-off of two
-            # different factorisations of ill-conditioned matrices (condition ~1e7) stays < 1e-9
+            # different factorisations of ill-conditioned matrices stays within the bounds
             ref, indef = _dense_algorithm1(prob, pr.xi[idx], pr.p[idx], p_target[idx], PAPER_ETAS, 8)
-            if indef:
-                indefinite.append((name, i))
             res = adapt(prob, pr.xi[idx], pr.p[idx], p_target[idx], max_iters=8)
             assert not bool(res.damped.any())
-            # 1e-9, or the round-off bound of a linear solve where H is worse conditioned (the
-            # final-position problems reach a condition number of ~1e8: the structured and the
-            # dense Hessian differ by round-off, which the solve amplifies by the condition number)
             ev = torch.linalg.eigvalsh(derivatives.hessian(prob, pr.xi[idx], pr.p[idx]).to_dense()[0]).abs()
-            bound = max(1e-9, 4 * torch.finfo(F64).eps * float(ev.max() / ev.min()) * float(ref.abs().max()))
-            torch.testing.assert_close(res.xi, ref, rtol=0, atol=bound)
-    assert len(indefinite) >= 2, f"the comparison should include indefinite Hessians, got {indefinite}"
+            cond = float(ev.max() / ev.min())
+            err = float((res.xi - ref).abs().max())
+            cases.append((name, i, indef, f"cond {cond:.1e}", f"error {err:.1e}"))
+            if cond <= 1e7:
+                assert err <= 1e-9, cases[-1]
+                if indef:
+                    strict_indefinite.append((name, i))
+            else:
+                assert err <= 4 * torch.finfo(F64).eps * cond * float(ref.abs().max()), cases[-1]
+    # (measured: 5 such runs, final configuration and via point, errors <= 1.3e-12)
+    assert len(strict_indefinite) >= 4, f"the 1e-9 comparison should include indefinite Hessians, got {cases}"

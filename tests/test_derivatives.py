@@ -639,6 +639,51 @@ def test_factor_given_damping_on_positive_definite():
         assert rel(f.solve(rhs), want) < 1e-11
 
 
+@pytest.mark.parametrize("B, bad", [(4, ((1, 0), (2, 6), (3, 3)))])
+def test_solve_lu_exact_on_indefinite_matrices(B, bad):
+    """``solve_lu`` (Algorithm 1's undamped solve): the exact solution of ``H_FF x_F = rhs_F``
+    also where H is indefinite (banded LU there, banded Cholesky elsewhere, on the CPU; dense LU
+    for a DenseSymmetric), fixed variables at zero, nothing reported singular."""
+    bb = indefinite_case(B=B, seed=41, bad=bad)
+    dense = bb.to_dense()
+    n = dense.shape[-1]
+    rhs = torch.randn(B, n, generator=torch.Generator().manual_seed(42), dtype=F64)
+    for free in (None, random_free(B, n, seed=43, frac=0.2)):
+        least = least_eig_free(dense, free)
+        assert bool((least[[b for b, _ in bad]] < 0).all())  # indefinite where expected
+        ref = restricted_solve(dense, rhs, free)
+        for mat in (bb, DenseSymmetric(dense)):
+            x, singular = mat.solve_lu(rhs, free)
+            assert not bool(singular.any()), type(mat).__name__
+            assert rel(x, ref) < 1e-10, type(mat).__name__
+            if free is not None:
+                assert float(x[~free].abs().max()) == 0.0
+
+
+def test_solve_lu_reports_singular_problems():
+    """A problem whose (free-restricted) matrix is singular is reported, with a zero solution;
+    the others of the batch are solved as usual."""
+    B, T, d = 3, 6, 2
+    band = torch.zeros(T, 4, dtype=F64)  # no coupling: block diagonal
+    blocks = spd_blocks(B, T, d, seed=44)
+    blocks[1, 2] = torch.tensor([[1.0, 0.0], [0.0, 0.0]], dtype=F64)  # a zero row and column
+    bb = BlockBanded(band, blocks)
+    dense = bb.to_dense()
+    rhs = torch.randn(B, T * d, generator=torch.Generator().manual_seed(45), dtype=F64)
+    for mat in (bb, DenseSymmetric(dense)):
+        x, singular = mat.solve_lu(rhs)
+        assert singular.tolist() == [False, True, False], type(mat).__name__
+        assert float(x[1].abs().max()) == 0.0
+        for b in (0, 2):
+            torch.testing.assert_close(x[b], torch.linalg.solve(dense[b], rhs[b]), rtol=1e-12, atol=1e-12)
+    # holding the offending variable fixed makes the rest regular
+    free = torch.ones(B, T * d, dtype=torch.bool)
+    free[1, 2 * d + 1] = False
+    x, singular = bb.solve_lu(rhs, free)
+    assert not bool(singular.any())
+    assert rel(x, restricted_solve(dense, rhs, free)) < 1e-12
+
+
 def test_dense_factor_failure_reports_not_ok():
     """A matrix no damping can fix (NaN): ok is False and that problem's solution is zero."""
     good = torch.tensor([[2.0, 0.5], [0.5, 1.0]], dtype=F64)
