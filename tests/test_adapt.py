@@ -382,6 +382,36 @@ def test_max_eta_scores_few_candidates(priors):
         p_k = pr.problem.achieved(x)
 
 
+def test_max_eta_one_problem_scores_in_at_most_two_calls(priors):
+    """For a single problem a cost call's overhead outweighs its candidates: after the largest
+    eta, the rest are scored at once (at most two calls a step), with the same choice as the
+    whole grid's largest lowering eta."""
+    pr = priors["via-point"]
+    pt = perturb("via-point", pr.p, 0.2)
+    calls = []
+    cost = type(pr.problem).cost
+
+    class Counting(type(pr.problem)):
+        def cost(self, xi, p):
+            calls.append(xi.shape[0])
+            return cost(self, xi, p)
+
+    batch = adapt(pr.problem, pr.xi, pr.p, pt, select="max-eta", max_iters=5)  # other stage sizes
+    seen = set()
+    for i in range(B):
+        idx = torch.tensor([i])
+        counting = copy.copy(pr.problem.take(idx))
+        counting.__class__ = Counting
+        calls.clear()
+        res = adapt(counting, pr.xi[idx], pr.p[idx], pt[idx], select="max-eta", max_iters=5)
+        searches = int(res.iterations[0]) + (res.stop_reason[0] == "no_decrease")
+        assert len(calls[1:]) <= 2 * searches and set(calls[1:]) <= {1, len(ETAS) - 1}, calls
+        seen.update(calls[1:])
+        torch.testing.assert_close(res.eta_history, batch.eta_history[idx], rtol=0, atol=0, equal_nan=True)
+        torch.testing.assert_close(res.xi, batch.xi[idx], rtol=0, atol=1e-12)
+    assert len(ETAS) - 1 in seen  # some search went past the largest eta
+
+
 # -- bounds ------------------------------------------------------------------------------------
 
 class BoxQuadratic:

@@ -21,6 +21,10 @@ from .solve import solve
 PAPER_ETAS = tuple(round(0.05 * k, 2) for k in range(1, 21))  # 0.05, 0.10, ..., 1.00
 SELECT = modes.SELECT
 POLISH_CAP = 100  # Newton steps at most for polish="converge" (the solver's default cap)
+# "max-eta": a stage after the first scores at least this many candidates in all: for a few
+# problems a cost call's fixed overhead outweighs the candidates' own work (measured, Panda,
+# T = 50, one problem: 1 candidate 0.43-0.59 ms, 20 candidates 0.78-1.0 ms)
+STAGE_CANDIDATES = 64
 STOP_REASONS = modes.STOP_REASONS
 
 
@@ -93,7 +97,9 @@ def _line_search(prob, x, delta, lo, hi, eta, f_cur, p_t, select):
     ``"min-cost"`` scores every eta at once (the authors' code). ``"max-eta"`` wants the largest
     eta that lowers the cost: it tries the etas from the largest down in stages of 1, 2, 4, ...
     etas, only for the problems still searching, so that the common case (the largest eta
-    lowers the cost) costs one candidate per problem instead of all of them (same choice)."""
+    lowers the cost) costs one candidate per problem instead of all of them (same choice); a
+    later stage takes more etas where the problems still searching are few (at least
+    ``STAGE_CANDIDATES`` candidates a stage: at B = 1, the rest at once)."""
     if select == "min-cost":
         cand, fc = _scores(prob, x, delta, lo, hi, eta, p_t)
         best = torch.where(torch.isfinite(fc), fc, torch.full_like(fc, float("inf"))).argmin(1)
@@ -117,7 +123,7 @@ def _line_search(prob, x, delta, lo, hi, eta, f_cur, p_t, select):
         new[done], f_new[done] = cand[rows, first[rows]], fc[rows, first[rows]]
         e_new[done], ok[done] = etas[first[rows]], True
         searching = searching[~hit]
-        start, size = start + size, 2 * size
+        start, size = start + size, max(2 * size, -(-STAGE_CANDIDATES // max(searching.numel(), 1)))
     return new, f_new, e_new, ok
 
 
