@@ -124,6 +124,8 @@ def run(data: Path, bands, slsqp: int, limit: int | None = None) -> tuple[list, 
                   for i in range(min(slsqp, n))]
             sl_s = statistics.median([r.seconds for r in sl]) if sl else float("nan")
             sl_gap = max(float((r.cost[0] - best[i]) / best[i].abs()) for i, r in enumerate(sl)) if sl else float("nan")
+            sl_it = statistics.median(int(r.iterations[0]) for r in sl) if sl else float("nan")
+            sl_ok = sum(bool(_good(r.cost, r.projected_gradient, best[i:i + 1])[0]) for i, r in enumerate(sl))
             ip_med, nw1_med = statistics.median(ip_s), statistics.median(nw1_s)
             it30 = int((c["nw1_iters"] <= 30).sum())
             ok30 = int((nw1_ok & (c["nw1_iters"] <= 30)).sum())
@@ -133,7 +135,8 @@ def run(data: Path, bands, slsqp: int, limit: int | None = None) -> tuple[list, 
                          f"{nw1_med * 1e3:.1f}", f"{statistics.median(r.iterations.item() for r in nw1):.0f}",
                          f"{int(nw1_ok.sum())}/{n}", f"{it30}/{n}",
                          f"{tb:.2f}", f"{tb / n * 1e3:.1f}", f"{int(nwb_ok.sum())}/{n}", worse,
-                         f"{sl_s:.1f}" if sl else "-", f"{sl_gap:+.1e}" if sl else "-"])
+                         f"{sl_s:.1f}" if sl else "-", f"{sl_it:.0f}" if sl else "-", f"{sl_ok}/{len(sl)}" if sl else "-",
+                         f"{sl_gap:+.1e}" if sl else "-"])
             ip30 = int((ip_ok & (ip.iterations <= 30)).sum())
             ratio_rows.append([bench, band, f"{nw1_med / ip_med:.2f}", f"{ip_med / (tb / n):.1f}",
                                f"{_share(ok30, n)} (within 30)", _share(worse, n), f"{_share(ip30, n)} (within 30)"])
@@ -174,7 +177,7 @@ def main(argv=None) -> int:
           "interior-point method that stays off the bounds: its cost only).")
     print(table(["benchmark", "band", "n", "IPOPT ms", "IPOPT iters", "IPOPT ok", "Newton B=1 ms",
                  "Newton iters", "Newton ok", "<= 30 iters", "batched s", "batched ms/problem", "batched ok",
-                 "Newton worse than IPOPT", "SLSQP s", "SLSQP cost vs best"], rows))
+                 "Newton worse than IPOPT", "SLSQP s", "SLSQP iters", "SLSQP ok", "SLSQP cost vs best"], rows))
     if args.cold:
         robot = robots.load(datasets.load(args.data / f"{datasets.BENCHMARKS[0]}.npz").robot)
         cold_rows, cold_ratios = run_cold(robot, args.cold)

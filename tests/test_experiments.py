@@ -781,6 +781,26 @@ def test_cold_endpoints_are_deterministic_and_planner_like(panda):
     assert not torch.equal(other, qs)
 
 
+def test_bench_solve_warm_rows(panda, tmp_path):
+    # the warm table on tiny data sets of every benchmark: IPOPT, Newton (B=1 and batched) and
+    # SLSQP on the same perturbation, each row with its counts, the target row with both shares
+    pytest.importorskip("casadi")
+    from experiments import bench_solve
+
+    for bench in datasets.BENCHMARKS:
+        datasets.save(datasets.generate(bench, panda, **SMALL), tmp_path / f"{bench}.npz")
+    rows, ratios = bench_solve.run(tmp_path, ["small"], slsqp=1, limit=1)
+    assert [r[:3] for r in rows] == [[b, "small", 1] for b in datasets.BENCHMARKS]
+    for row in rows:
+        assert row[5] == row[8] == row[12] == "1/1" and row[13] == 0, row  # IPOPT, Newton, batched at the best
+        assert int(row[15]) >= 1 and row[16] in ("0/1", "1/1"), row  # SLSQP: its iterations and whether it got there
+        assert float(row[17]) >= -1e-8, row  # no lower than the best of Newton and IPOPT
+    for row, r in zip(rows, ratios):
+        assert r[4] == ("100.0 % (within 30)" if int(row[7]) <= 30 else "0.0 % (within 30)") and r[5] == "0.0 %", r
+        # IPOPT's share on the same test, from its own iteration count
+        assert r[6] == ("100.0 % (within 30)" if int(row[4]) <= 30 else "0.0 % (within 30)"), (row, r)
+
+
 def test_bench_solve_cold_rows(panda):
     # cold solves from the straight line, every benchmark: Newton (B=1 and batched) and IPOPT
     # reach the same optimum on these small tasks, and the target row reports the share

@@ -8,8 +8,9 @@ robot, T, weights, targets, via way-point) and cached; ``p`` and the context (st
 configuration, fixed end-effector points) are its parameters, so a batch reuses it.
 
 Settings (chosen so that IPOPT stops at the optimum Newton reaches, and warm starts as a user
-would): exact Hessian, MUMPS, ``tol`` 1e-10 and ``dual_inf_tol`` 1e-8 (the latter is IPOPT's
-unscaled gradient test; its default of 1 stops far too early here), warm start from ``xi0`` with
+would): exact Hessian, MUMPS, ``tol`` 1e-10, ``dual_inf_tol`` 1e-8 (IPOPT's unscaled gradient
+test; its default of 1 stops far too early here) and ``compl_inf_tol`` 1e-8 (the unscaled
+complementarity of the bound multipliers; default 1e-4), warm start from ``xi0`` with
 the bound multipliers estimated from the gradient there (``-g`` on variables at a bound),
 ``mu_init`` 1e-6 and all warm-start pushes 1e-9. Needs the ``baselines`` extra
 (``pip install -e '.[baselines]'``). The statuses "Solved_To_Acceptable_Level" and
