@@ -126,6 +126,7 @@ def figure(rows: list[dict], bench: str, band: str, path: Path) -> Path:
     from . import figures  # (headless matplotlib)
 
     plt = figures.plt
+    from matplotlib import ticker as mticker
 
     fig, ax = plt.subplots(figsize=(6.4, 4.4))
     floor = 1e-12
@@ -139,6 +140,10 @@ def figure(rows: list[dict], bench: str, band: str, path: Path) -> Path:
             ax.plot([r["per_ms"], r["b1_ms"]], [g, g], color=color, lw=0.8, alpha=0.5)
     ax.set_xscale("log")
     ax.set_yscale("log")
+    # plain labels at 1, 2, 5 x 10^k (matplotlib's minor labels "3 x 10^0 4 x 10^0" run together)
+    ax.xaxis.set_major_locator(mticker.LogLocator(base=10.0, subs=(1.0, 2.0, 5.0)))
+    ax.xaxis.set_major_formatter(mticker.FuncFormatter(lambda v, _: f"{v:g}"))
+    ax.xaxis.set_minor_formatter(mticker.NullFormatter())
     ax.set_xlabel("ms per problem (filled: one at a time; hollow: the band as one batch)")
     ax.set_ylabel(f"median relative cost gap to the best re-solve (floor {floor:g})")
     ax.set_title(f"{bench}, {band} band: time vs cost gap")
