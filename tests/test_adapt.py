@@ -340,21 +340,27 @@ def test_max_eta_ignores_eta_order(priors):
     assert a.eta_history.tolist() == b.eta_history.tolist()
 
 
+def _counting(problem, rows):
+    """A copy of ``problem`` whose cost calls append their batch size to ``rows``."""
+    cost = type(problem).cost
+
+    class Counting(type(problem)):
+        def cost(self, xi, p):
+            rows.append(xi.shape[0])
+            return cost(self, xi, p)
+
+    counting = copy.copy(problem)
+    counting.__class__ = Counting
+    return counting
+
+
 def test_max_eta_scores_few_candidates(priors):
     # max-eta tries the etas from the largest down, only where no larger one lowered the cost:
     # the same steps as scoring the whole grid, for a fraction of the candidates.
     pr = priors["via-point"]
     pt = perturb("via-point", pr.p, 0.05)
     rows = []
-    cost = type(pr.problem).cost
-
-    class Counting(type(pr.problem)):
-        def cost(self, xi, p):
-            rows.append(xi.shape[0])
-            return cost(self, xi, p)
-
-    counting = copy.copy(pr.problem)
-    counting.__class__ = Counting
+    counting = _counting(pr.problem, rows)
     res = adapt(counting, pr.xi, pr.p, pt, select="max-eta", max_iters=3)
     lazy = sum(rows[1:])  # rows[0]: the priors' costs
     # line searches: the accepted steps and the one that found no decrease
@@ -389,19 +395,11 @@ def test_max_eta_one_problem_scores_in_at_most_two_calls(priors):
     pr = priors["via-point"]
     pt = perturb("via-point", pr.p, 0.2)
     calls = []
-    cost = type(pr.problem).cost
-
-    class Counting(type(pr.problem)):
-        def cost(self, xi, p):
-            calls.append(xi.shape[0])
-            return cost(self, xi, p)
-
     batch = adapt(pr.problem, pr.xi, pr.p, pt, select="max-eta", max_iters=5)  # other stage sizes
     seen = set()
     for i in range(B):
         idx = torch.tensor([i])
-        counting = copy.copy(pr.problem.take(idx))
-        counting.__class__ = Counting
+        counting = _counting(pr.problem.take(idx), calls)
         calls.clear()
         res = adapt(counting, pr.xi[idx], pr.p[idx], pt[idx], select="max-eta", max_iters=5)
         searches = int(res.iterations[0]) + (res.stop_reason[0] == "no_decrease")
