@@ -72,6 +72,8 @@ def bench_band(bench: str, ds, band: str, robot, sample: int) -> list[dict]:
         rows.append(_row("IPOPT re-solve", secs, float(sum(secs)), n, ipopt.cost, best, shares(ipopt.xi)))
         rows[-1]["batch_s"] = float("nan")  # one problem at a time: no batched form
         rows[-1]["per_ms"] = 1e3 * statistics.median(secs)
+        # the same problems as the B=1 timings of the others, for like-for-like B=1 ratios
+        rows[-1]["sample_ms"] = 1e3 * statistics.median(secs[:sample])
     b1 = _b1_times(lambda i: ta.solve(prob.take(one(i)), p_target[one(i)], xi_prior[one(i)]), n, sample)
     rows.append(_row("Newton re-solve", b1, newton_s, n, newton.cost, best, shares(newton.xi)))
     for name, opts in METHODS.items():
@@ -92,11 +94,12 @@ def targets(rows: list[dict]) -> list[list]:
     for bench, band in cells:
         by = {r["method"]: r for r in rows if r["benchmark"] == bench and r["band"] == band}
         ip = by.get("IPOPT re-solve")
-        ip_ms = ip["b1_ms"] if ip else float("nan")
+        ip_ms = ip["b1_ms"] if ip else float("nan")  # the whole band's median: the batched ratios
+        ip_1 = ip["sample_ms"] if ip else float("nan")  # the B=1 sample's: the B=1 ratios
         f, e = by[FAITHFUL], by[EXACT]
-        out.append([bench, band, f"{ip_ms:.1f}",
-                    f"{f['b1_ms']:.1f} ({f['b1_ms'] / ip_ms * 3:.2f})", f"{f['batch_s']:.2f}",
-                    f"{100 * e['within_1e6']:.1f}", f"{e['b1_ms']:.1f} ({e['b1_ms'] / ip_ms:.2f})",
+        out.append([bench, band, f"{ip_1:.1f} / {ip_ms:.1f}",
+                    f"{f['b1_ms']:.1f} ({f['b1_ms'] / ip_1 * 3:.2f})", f"{f['batch_s']:.2f}",
+                    f"{100 * e['within_1e6']:.1f}", f"{e['b1_ms']:.1f} ({e['b1_ms'] / ip_1:.2f})",
                     f"{e['per_ms']:.2f} ({e['per_ms'] / ip_ms * 5:.2f})"])
     return out
 
@@ -203,8 +206,9 @@ def main(argv=None) -> int:
     print()
     print("Targets (ratio to the target in brackets: <= 1 meets it): faithful B=1 <= IPOPT median / 3, "
           "faithful batch <= 0.25 s; exact (alg1-exact): gap <= 1e-6 in >= 99 %, B=1 <= IPOPT median, "
-          "batched per problem <= IPOPT median / 5.")
-    print(table(["benchmark", "band", "IPOPT median ms", "faithful B=1 ms", "faithful batch s",
+          "batched per problem <= IPOPT median / 5. The B=1 ratios use IPOPT's median over the same "
+          f"perturbations (the first {args.sample} of the band), the batched ones its median over the band.")
+    print(table(["benchmark", "band", "IPOPT median ms (B=1 sample / band)", "faithful B=1 ms", "faithful batch s",
                  "exact gap <= 1e-6 %", "exact B=1 ms", "exact batched ms/problem"], targets(rows)))
     if "medium" in args.bands:
         print()

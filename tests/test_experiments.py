@@ -735,6 +735,10 @@ def test_bench_adapt_table_and_figure(reference_run, tmp_path, capsys):
     for name in ("IPOPT re-solve", "Newton re-solve", *METHODS):
         assert f"| {BENCH} | medium | {name} " in out, name
     assert "faithful B=1 ms" in out and "exact gap <= 1e-6 %" in out and "| passes" in out
+    # IPOPT's median over the B=1 sample (the B=1 ratios' reference) beside its band median
+    target = [line for line in out.splitlines() if line.startswith(f"| {BENCH} | medium | ") and " / " in line][0]
+    sample_ms, band_ms = (float(v) for v in target.split("|")[3].split("/"))
+    assert sample_ms > 0 and band_ms > 0
     fig = tmp_path / f"time-vs-gap-{BENCH}.png"
     assert fig.read_bytes()[:8] == PNG_MAGIC
     # the exact adaptation reaches the best re-solve on these two problems
