@@ -38,11 +38,12 @@ def _b1_times(fn, n: int, sample: int) -> list[float]:
     return out
 
 
-def _row(name, b1, batch_s, n, cost, best, shares):
+def _row(name, b1, batch_s, n, cost, best, shares, candidates=None):
     gap = ((cost - best) / best.abs()).clamp(min=0.0).numpy()
     return dict(method=name, b1_ms=1e3 * statistics.median(b1), batch_s=batch_s,
                 per_ms=1e3 * batch_s / n, gap_median=float(np.median(gap)),
-                within_1e6=float(np.mean(gap <= 1e-6)), **shares)
+                within_1e6=float(np.mean(gap <= 1e-6)),
+                candidates=float("nan") if candidates is None else candidates / n, **shares)
 
 
 def bench_band(bench: str, ds, band: str, robot, sample: int) -> list[dict]:
@@ -80,7 +81,7 @@ def bench_band(bench: str, ds, band: str, robot, sample: int) -> list[dict]:
         b1 = _b1_times(lambda i: ta.adapt(prob.take(one(i)), xi_prior[one(i)], p_prior[one(i)],
                                           p_target[one(i)], **opts), n, sample)
         a = ta.adapt(prob, xi_prior, p_prior, p_target, **opts)
-        rows.append(_row(name, b1, a.seconds, n, a.cost, best, shares(a.xi)))
+        rows.append(_row(name, b1, a.seconds, n, a.cost, best, shares(a.xi), a.info["candidates"]))
     for r in rows:
         r.update(benchmark=bench, band=band, n=n)
     return rows
@@ -196,13 +197,15 @@ def main(argv=None) -> int:
           f"B=1: median over the first {args.sample} perturbations of a band, each alone (IPOPT: its own call "
           "time, median over the band); batched: the whole band in one call. Gap: relative cost above the best "
           "re-solve (Newton or IPOPT), which is also the reference of the paper's shares (orientation gap < 0.1 rad, "
-          "residual ratio < 1.2, smoothness gap < 0.05).")
+          "residual ratio < 1.2, smoothness gap < 0.05). Candidates/problem: trajectories whose costs the line "
+          "searches computed per adaptation in the batched run (each one kinematics pass over T way-points).")
     print(table(["benchmark", "band", "method", "B=1 ms", "batched s", "batched ms/problem", "median gap",
-                 "gap <= 1e-6 %", "orient. %", "residual %", "smooth. %"],
+                 "gap <= 1e-6 %", "orient. %", "residual %", "smooth. %", "candidates/problem"],
                 [[r["benchmark"], r["band"], r["method"], f"{r['b1_ms']:.1f}",
                   "-" if not np.isfinite(r["batch_s"]) else f"{r['batch_s']:.2f}", f"{r['per_ms']:.2f}",
                   f"{r['gap_median']:.1e}", f"{100 * r['within_1e6']:.1f}", f"{100 * r['orientation_gap']:.1f}",
-                  f"{100 * r['residual_ratio']:.1f}", f"{100 * r['smoothness_gap']:.1f}"] for r in rows]))
+                  f"{100 * r['residual_ratio']:.1f}", f"{100 * r['smoothness_gap']:.1f}",
+                  "-" if not np.isfinite(r["candidates"]) else f"{r['candidates']:.1f}"] for r in rows]))
     print()
     print("Targets (ratio to the target in brackets: <= 1 meets it): faithful B=1 <= IPOPT median / 3, "
           "faithful batch <= 0.25 s; exact (alg1-exact): gap <= 1e-6 in >= 99 %, B=1 <= IPOPT median, "

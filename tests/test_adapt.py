@@ -370,6 +370,8 @@ def test_max_eta_scores_few_candidates(priors):
     grid_searches = int(grid.iterations.sum()) + sum(r == "no_decrease" for r in grid.stop_reason)
     assert sum(rows[1:]) == len(ETAS) * grid_searches
     assert lazy < len(ETAS) * searches
+    # the result reports the candidates its line searches scored
+    assert res.info["candidates"] == lazy and grid.info["candidates"] == sum(rows[1:])
     # where the largest eta lowers every cost, one candidate per problem is scored
     rows.clear()
     one = adapt(counting, pr.xi, pr.p, pt, select="max-eta", max_iters=1)

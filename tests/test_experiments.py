@@ -744,6 +744,12 @@ def test_bench_adapt_table_and_figure(reference_run, tmp_path, capsys):
     # the exact adaptation reaches the best re-solve on these two problems
     row = [line for line in out.splitlines() if line.startswith(f"| {BENCH} | medium | alg1-exact ")][0]
     assert row.split("|")[8].strip() == "100.0"
+    # candidates scored: 20 per step for the faithful line search, "-" for the re-solves
+    faithful = [line for line in out.splitlines() if line.startswith(f"| {BENCH} | medium | alg1-paper ")][0]
+    k = float(faithful.split("|")[12])
+    assert k >= 20 and round(k * 2) % 20 == 0, faithful  # (two perturbations in the band)
+    ipopt = [line for line in out.splitlines() if line.startswith(f"| {BENCH} | medium | IPOPT re-solve ")][0]
+    assert ipopt.split("|")[12].strip() == "-"
 
 
 def test_every_arm_has_a_documented_task_orientation():

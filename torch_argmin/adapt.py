@@ -37,7 +37,9 @@ class AdaptResult:
     (``STOP_REASONS``); eta_history (B, max_iters) and cost_history (B, max_iters + 1), NaN-padded
     (cost_history[:, 0] is the prior's cost on the perturbed problem); clipped_prior (B,) bool;
     damped (B,) bool: some direction used a damped Hessian; polish: the :class:`SolveResult` of the
-    polishing Newton steps, or None; seconds: wall time.
+    polishing Newton steps, or None; seconds: wall time; info["candidates"]: the candidate
+    trajectories whose costs the line searches computed, over the batch (each a kinematics pass
+    over its T way-points: what ``select`` trades).
     """
 
     xi: torch.Tensor
@@ -92,7 +94,7 @@ def _scores(prob, x, delta, lo, hi, eta, p_t):
 
 def _line_search(prob, x, delta, lo, hi, eta, f_cur, p_t, select):
     """One step of every running problem: the selected candidate ``(R, T, d)``, its cost and eta
-    ``(R,)``, and whether it lowers the cost ``(R,)``.
+    ``(R,)``, whether it lowers the cost ``(R,)``, and how many candidates were scored (an int).
 
     ``"min-cost"`` scores every eta at once (the authors' code). ``"max-eta"`` wants the largest
     eta that lowers the cost: it tries the etas from the largest down in stages of 1, 2, 4, ...
@@ -105,16 +107,17 @@ def _line_search(prob, x, delta, lo, hi, eta, f_cur, p_t, select):
         best = torch.where(torch.isfinite(fc), fc, torch.full_like(fc, float("inf"))).argmin(1)
         rows = torch.arange(x.shape[0], device=x.device)
         f_best = fc[rows, best]
-        return cand[rows, best], f_best, eta[best], torch.isfinite(f_best) & (f_best < f_cur)
+        return cand[rows, best], f_best, eta[best], torch.isfinite(f_best) & (f_best < f_cur), fc.numel()
     order = torch.argsort(eta, descending=True, stable=True)
     new, f_new = x.clone(), f_cur.clone()
     e_new = torch.full_like(f_cur, float("nan"))
     ok = torch.zeros_like(f_cur, dtype=torch.bool)
     searching = torch.arange(x.shape[0], device=x.device)
-    start, size = 0, 1
+    start, size, scored = 0, 1, 0
     while start < order.numel() and searching.numel():
         etas = eta[order[start:start + size]]
         cand, fc = _scores(take(prob, searching), x[searching], delta[searching], lo, hi, etas, p_t[searching])
+        scored += fc.numel()
         lower = torch.isfinite(fc) & (fc < f_cur[searching, None])
         hit = lower.any(1)
         first = lower.to(torch.int8).argmax(1)  # the largest eta of this stage that lowers the cost
@@ -124,7 +127,7 @@ def _line_search(prob, x, delta, lo, hi, eta, f_cur, p_t, select):
         e_new[done], ok[done] = etas[first[rows]], True
         searching = searching[~hit]
         start, size = start + size, max(2 * size, -(-STAGE_CANDIDATES // max(searching.numel(), 1)))
-    return new, f_new, e_new, ok
+    return new, f_new, e_new, ok, scored
 
 
 def adapt(problem, xi_prior: torch.Tensor, p_prior: torch.Tensor, p_target: torch.Tensor,
@@ -171,7 +174,7 @@ def adapt(problem, xi_prior: torch.Tensor, p_prior: torch.Tensor, p_target: torc
         polish_res = _polish(st, problem, p_target, polish, hessian, polish_tol, polish_cap) if polish else None
         p_reached = problem.achieved(st.xi)
     res = ordinary(AdaptResult(st.xi, p_reached, st.f, st.iters, st.reason, st.eta_hist, st.cost_hist,
-                               st.clipped, st.damped, polish_res))
+                               st.clipped, st.damped, polish_res, info={"candidates": st.candidates}))
     res.seconds = time.perf_counter() - t0
     return res
 
@@ -190,6 +193,7 @@ class _State:
     damped: torch.Tensor
     clipped: torch.Tensor
     reason: list
+    candidates: int = 0  # candidates the line searches scored
 
 
 def _start(problem, xi_prior, p_prior, p_target, lo, hi, max_iters):
@@ -231,7 +235,8 @@ def _step(st: _State, problem, run, it, p_target, lo, hi, eta, select, bounds, h
                                                   hessian, linear_solver=linear_solver)
     st.damped[run] |= damping > 0
     delta = delta.reshape(x.shape)
-    new, f_new, e_new, ok = _line_search(prob, x, delta, lo, hi, eta, st.f[run], p_target[run], select)
+    new, f_new, e_new, ok, scored = _line_search(prob, x, delta, lo, hi, eta, st.f[run], p_target[run], select)
+    st.candidates += scored
     nonfinite = ~torch.isfinite(delta.flatten(1)).all(1) & ~singular
     ok &= ~nonfinite & ~singular
     for i in run[nonfinite].tolist():
