@@ -482,8 +482,8 @@ def test_generic_problem_one_exact_step(select):
 
 
 class FlatDirection:
-    """``f = w (xi_0 - p)^2 + v xi_1^2`` over ``xi (B, 1, 2)``, ``achieved(xi) = xi_0``, with per
-    problem weights ``v (B,)``: where ``v = 0`` the Hessian ``diag(2 w, 0)`` is singular."""
+    """``f = 3 (xi_0 - p)^2 + v xi_1^2`` over ``xi (B, 1, 2)``, ``achieved(xi) = xi_0``, with per
+    problem weights ``v (B,)``: where ``v = 0`` the Hessian ``diag(6, 0)`` is singular."""
 
     lower = -math.inf
     upper = math.inf
