@@ -38,10 +38,10 @@ def _b1_times(fn, n: int, sample: int) -> list[float]:
     return out
 
 
-def _row(name, b1, batch_s, n, cost, best, shares, candidates=None):
+def _row(name, b1, batch_s, n, cost, best, shares, candidates=None, per_ms=None):
     gap = ((cost - best) / best.abs()).clamp(min=0.0).numpy()
     return dict(method=name, b1_ms=1e3 * statistics.median(b1), batch_s=batch_s,
-                per_ms=1e3 * batch_s / n, gap_median=float(np.median(gap)),
+                per_ms=1e3 * batch_s / n if per_ms is None else per_ms, gap_median=float(np.median(gap)),
                 within_1e6=float(np.mean(gap <= 1e-6)),
                 candidates=float("nan") if candidates is None else candidates / n, **shares)
 
@@ -69,12 +69,11 @@ def bench_band(bench: str, ds, band: str, robot, sample: int) -> list[dict]:
         return {k: float(np.mean(m[k])) for k in SHARES}
 
     if ipopt is not None:
+        # one problem at a time (no batched form): its B=1 time over the same problems as the
+        # others' B=1 timings, its time per problem over the whole band
         secs = ipopt.info["solver_seconds"]
-        rows.append(_row("IPOPT re-solve", secs, float(sum(secs)), n, ipopt.cost, best, shares(ipopt.xi)))
-        rows[-1]["batch_s"] = float("nan")  # one problem at a time: no batched form
-        rows[-1]["per_ms"] = 1e3 * statistics.median(secs)
-        # the same problems as the B=1 timings of the others, for like-for-like B=1 ratios
-        rows[-1]["sample_ms"] = 1e3 * statistics.median(secs[:sample])
+        rows.append(_row("IPOPT re-solve", secs[:sample], float("nan"), n, ipopt.cost, best, shares(ipopt.xi),
+                         per_ms=1e3 * statistics.median(secs)))
     b1 = _b1_times(lambda i: ta.solve(prob.take(one(i)), p_target[one(i)], xi_prior[one(i)]), n, sample)
     rows.append(_row("Newton re-solve", b1, newton_s, n, newton.cost, best, shares(newton.xi)))
     for name, opts in METHODS.items():
@@ -95,8 +94,8 @@ def targets(rows: list[dict]) -> list[list]:
     for bench, band in cells:
         by = {r["method"]: r for r in rows if r["benchmark"] == bench and r["band"] == band}
         ip = by.get("IPOPT re-solve")
-        ip_ms = ip["b1_ms"] if ip else float("nan")  # the whole band's median: the batched ratios
-        ip_1 = ip["sample_ms"] if ip else float("nan")  # the B=1 sample's: the B=1 ratios
+        ip_ms = ip["per_ms"] if ip else float("nan")  # the whole band's median: the batched ratios
+        ip_1 = ip["b1_ms"] if ip else float("nan")  # the B=1 sample's: the B=1 ratios
         f, e = by[FAITHFUL], by[EXACT]
         out.append([bench, band, f"{ip_1:.1f} / {ip_ms:.1f}",
                     f"{f['b1_ms']:.1f} ({f['b1_ms'] / ip_1 * 3:.2f})", f"{f['batch_s']:.2f}",
@@ -124,6 +123,14 @@ def fastest_passing(rows: list[dict], band: str = "medium") -> list[list]:
     return [r[:6] for r in out]
 
 
+def _nice_limits(lo: float, hi: float) -> tuple[float, float]:
+    """The widest of 1, 2, 5 x 10^k at or below ``lo`` and the least at or above ``hi`` (> 0)."""
+    def steps(v):
+        k = np.floor(np.log10(v))
+        return [m * 10.0 ** e for e in (k - 1, k, k + 1) for m in (1.0, 2.0, 5.0)]
+    return max(s for s in steps(lo) if s <= lo * (1 + 1e-9)), min(s for s in steps(hi) if s >= hi * (1 - 1e-9))
+
+
 def figure(rows: list[dict], bench: str, band: str, path: Path) -> Path:
     """Time per problem against the median cost gap, one point per method (B=1 filled, batched
     per problem hollow), log axes."""
@@ -148,6 +155,7 @@ def figure(rows: list[dict], bench: str, band: str, path: Path) -> Path:
     ax.xaxis.set_major_locator(mticker.LogLocator(base=10.0, subs=(1.0, 2.0, 5.0)))
     ax.xaxis.set_major_formatter(mticker.FuncFormatter(lambda v, _: f"{v:g}"))
     ax.xaxis.set_minor_formatter(mticker.NullFormatter())
+    ax.set_xlim(*_nice_limits(*ax.get_xlim()))  # a labelled tick at each end
     ax.set_xlabel("ms per problem (filled: one at a time; hollow: the band as one batch)")
     ax.set_ylabel(f"median relative cost gap to the best re-solve (floor {floor:g})")
     ax.set_title(f"{bench}, {band} band: time vs cost gap")
@@ -195,12 +203,14 @@ def main(argv=None) -> int:
             rows += bench_band(bench, ds, band, robot, args.sample)
     print(f"Adaptation vs exact re-solves, {robot.name}, T={ds.T}, float64, {torch.get_num_threads()} torch thread(s). "
           f"B=1: median over the first {args.sample} perturbations of a band, each alone (IPOPT: its own call "
-          "time, median over the band); batched: the whole band in one call. Gap: relative cost above the best "
+          "time, median over the same perturbations; its ms/problem: median over the band); batched: the whole "
+          "band in one call. Gap: relative cost above the best "
           "re-solve (Newton or IPOPT), which is also the reference of the paper's shares (orientation gap < 0.1 rad, "
-          "residual ratio < 1.2, smoothness gap < 0.05). Candidates/problem: trajectories whose costs the line "
-          "searches computed per adaptation in the batched run (each one kinematics pass over T way-points).")
+          "residual ratio < 1.2, smoothness gap < 0.05). Line-search candidates/problem: trajectories whose costs "
+          "Algorithm 1's line searches computed per adaptation in the batched run (each one kinematics pass over T "
+          "way-points; the polishing Newton steps come on top).")
     print(table(["benchmark", "band", "method", "B=1 ms", "batched s", "batched ms/problem", "median gap",
-                 "gap <= 1e-6 %", "orient. %", "residual %", "smooth. %", "candidates/problem"],
+                 "gap <= 1e-6 %", "orient. %", "residual %", "smooth. %", "line-search candidates/problem"],
                 [[r["benchmark"], r["band"], r["method"], f"{r['b1_ms']:.1f}",
                   "-" if not np.isfinite(r["batch_s"]) else f"{r['batch_s']:.2f}", f"{r['per_ms']:.2f}",
                   f"{r['gap_median']:.1e}", f"{100 * r['within_1e6']:.1f}", f"{100 * r['orientation_gap']:.1f}",

@@ -62,6 +62,11 @@ def _share(k: int, n: int) -> str:
     return f"{100 * k / n:.1f} %"
 
 
+def _within(ok, iterations, cap: int) -> str:
+    """The share of ``ok (n,)`` reached within ``cap`` iterations, with the limit said."""
+    return f"{_share(int((ok & (iterations <= cap)).sum()), ok.numel())} (within {cap})"
+
+
 def _compare(prob, p, xi0, ipopt_options=None):
     """IPOPT (one problem at a time), Newton B=1 and Newton batched from ``xi0``, with what the
     tables need: the results, the seconds per problem and of the batch, the best cost, and
@@ -96,9 +101,9 @@ def run_cold(robot, n: int, seed: int = 0, T: int = 50, bounds: str = "paper") -
                      f"{int(c['ip_ok'].sum())}/{n}", f"{nw1_med * 1e3:.1f}",
                      f"{float(c['nw1_iters'].double().median()):.0f}", int(c["nw1_iters"].max()), f"{ok}/{n}",
                      f"{c['tb']:.2f}", f"{c['tb'] / n * 1e3:.1f}", f"{int(c['nwb_ok'].sum())}/{n}", c["worse"]])
-        ip100 = int((c["ip_ok"] & (c["ip"].iterations <= 100)).sum())
         ratio_rows.append([bench, "cold", f"{nw1_med / ip_med:.2f}", f"{ip_med / (c['tb'] / n):.1f}",
-                           f"{_share(ok, n)} (within 100)", _share(c["worse"], n), f"{_share(ip100, n)} (within 100)"])
+                           f"{_share(ok, n)} (within 100)", _share(c["worse"], n),
+                           _within(c["ip_ok"], c["ip"].iterations, 100)])
     return rows, ratio_rows
 
 
@@ -125,10 +130,10 @@ def run(data: Path, bands, slsqp: int, limit: int | None = None) -> tuple[list, 
             sl_s = statistics.median([r.seconds for r in sl]) if sl else float("nan")
             sl_gap = max(float((r.cost[0] - best[i]) / best[i].abs()) for i, r in enumerate(sl)) if sl else float("nan")
             sl_it = statistics.median(int(r.iterations[0]) for r in sl) if sl else float("nan")
-            sl_ok = sum(bool(_good(r.cost, r.projected_gradient, best[i:i + 1])[0]) for i, r in enumerate(sl))
+            # judged on its cost, as IPOPT is (SLSQP stops on its own criterion, not on the projected gradient)
+            sl_ok = sum(bool(r.cost[0] - best[i] <= 1e-8 * best[i].abs()) for i, r in enumerate(sl))
             ip_med, nw1_med = statistics.median(ip_s), statistics.median(nw1_s)
             it30 = int((c["nw1_iters"] <= 30).sum())
-            ok30 = int((nw1_ok & (c["nw1_iters"] <= 30)).sum())
             rows.append([bench, band, n,
                          f"{ip_med * 1e3:.1f}", f"{float(ip.iterations.double().median()):.0f}",
                          f"{int(ip_ok.sum())}/{n}",
@@ -137,9 +142,9 @@ def run(data: Path, bands, slsqp: int, limit: int | None = None) -> tuple[list, 
                          f"{tb:.2f}", f"{tb / n * 1e3:.1f}", f"{int(nwb_ok.sum())}/{n}", worse,
                          f"{sl_s:.1f}" if sl else "-", f"{sl_it:.0f}" if sl else "-", f"{sl_ok}/{len(sl)}" if sl else "-",
                          f"{sl_gap:+.1e}" if sl else "-"])
-            ip30 = int((ip_ok & (ip.iterations <= 30)).sum())
             ratio_rows.append([bench, band, f"{nw1_med / ip_med:.2f}", f"{ip_med / (tb / n):.1f}",
-                               f"{_share(ok30, n)} (within 30)", _share(worse, n), f"{_share(ip30, n)} (within 30)"])
+                               _within(nw1_ok, c["nw1_iters"], 30), _share(worse, n),
+                               _within(ip_ok, ip.iterations, 30)])
     return rows, ratio_rows
 
 
@@ -174,10 +179,12 @@ def main(argv=None) -> int:
     print(f"Warm re-solves from the prior (the data sets' arm and T), float64, {torch.get_num_threads()} torch thread(s). "
           "IPOPT: its own call time, median over the band; Newton B=1: median over the band; batched: one call "
           "for the whole band. ok = projected gradient <= 1e-8 and cost within 1e-8 of the best found (IPOPT, an "
-          "interior-point method that stays off the bounds: its cost only).")
+          "interior-point method that stays off the bounds: its cost only; SLSQP, on a sample of the band: its "
+          "cost only, its median iterations and its worst cost above the best).")
     print(table(["benchmark", "band", "n", "IPOPT ms", "IPOPT iters", "IPOPT ok", "Newton B=1 ms",
                  "Newton iters", "Newton ok", "<= 30 iters", "batched s", "batched ms/problem", "batched ok",
-                 "Newton worse than IPOPT", "SLSQP s", "SLSQP iters", "SLSQP ok", "SLSQP cost vs best"], rows))
+                 "Newton worse than IPOPT", "SLSQP s", "SLSQP iters", "SLSQP at best", "SLSQP worst cost vs best"],
+                rows))
     if args.cold:
         robot = robots.load(datasets.load(args.data / f"{datasets.BENCHMARKS[0]}.npz").robot)
         cold_rows, cold_ratios = run_cold(robot, args.cold)
@@ -192,8 +199,8 @@ def main(argv=None) -> int:
     print()
     print("Targets: Newton B=1 <= 0.5x IPOPT's median; batched per problem <= IPOPT's median / 8 (the ratio >= 8); "
           "converged >= 99.5 % (warm: within 30 iterations, cold: within 100); a worse optimum than IPOPT's <= 1 %. "
-          "The last column: IPOPT's share at its best cost within the same number of its own iterations (context "
-          "for the convergence target, not a target).")
+          "The last column: IPOPT's share at the best cost within the same number of its own iterations (judged on "
+          "its cost only, as in the first table; context for the convergence target, not a target).")
     print(table(["benchmark", "band", "Newton B=1 / IPOPT", "IPOPT / batched per problem", "Newton converged",
                  "Newton worse than IPOPT", "IPOPT converged"], ratios))
     return 0

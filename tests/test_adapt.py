@@ -397,7 +397,9 @@ def test_max_eta_one_problem_scores_in_at_most_two_calls(priors):
     pr = priors["via-point"]
     pt = perturb("via-point", pr.p, 0.2)
     calls = []
-    batch = adapt(pr.problem, pr.xi, pr.p, pt, select="max-eta", max_iters=5)  # other stage sizes
+    # a batch of 64 (each problem 16 times) searches in other stages: 1, then 2 or more etas
+    many = torch.arange(B).repeat(16)
+    batch = adapt(pr.problem.take(many), pr.xi[many], pr.p[many], pt[many], select="max-eta", max_iters=5)
     seen = set()
     for i in range(B):
         idx = torch.tensor([i])
@@ -513,6 +515,7 @@ def test_singular_system_stops_the_problem():
     res = adapt(prob, xi0, p0, pt)
     assert res.stop_reason == ["reached", "singular", "reached"], res.stop_reason
     assert res.iterations.tolist() == [1, 0, 1]
+    assert res.info["candidates"] == 2 * len(PAPER_ETAS)  # the singular problem is not searched
     assert torch.equal(res.xi[1], xi0[1])
     torch.testing.assert_close(res.p_reached[[0, 2]], pt[[0, 2]], rtol=0, atol=1e-14)
     assert not bool(res.damped.any())
@@ -680,6 +683,8 @@ def test_polish_tolerance_and_cap(priors):
     pt = perturb("via-point", pr.p, 0.1, seed=6)
     kw = dict(bounds="active", linear_solver="damped", polish="converge", max_iters=1)
     tight = adapt(pr.problem, pr.xi, pr.p, pt, **kw)
+    explicit = adapt(pr.problem, pr.xi, pr.p, pt, polish_tol=1e-8, **kw)
+    assert torch.equal(tight.polish.iterations, explicit.polish.iterations) and torch.equal(tight.xi, explicit.xi)
     loose = adapt(pr.problem, pr.xi, pr.p, pt, polish_tol=1e-3, **kw)
     assert tight.polish.status == loose.polish.status == ["converged"] * B
     assert float(tight.polish.projected_gradient.max()) <= 1e-8
@@ -721,7 +726,9 @@ def _bad_cases():
         "polish negative": (lambda xi, p, pt: dict(polish=-1), "polish"),
         "polish unknown word": (lambda xi, p, pt: dict(polish="forever"), "polish"),
         "polish_cap zero": (lambda xi, p, pt: dict(polish="converge", polish_cap=0), "polish_cap"),
+        "polish_cap with polish=k": (lambda xi, p, pt: dict(polish=3, polish_cap=1), "polish_cap"),
         "polish_tol nan": (lambda xi, p, pt: dict(polish="converge", polish_tol=float("nan")), "polish_tol"),
+        "polish_tol without polish": (lambda xi, p, pt: dict(polish_tol=1e-6), "polish_tol"),
     }
 
 

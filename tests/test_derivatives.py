@@ -639,11 +639,11 @@ def test_factor_given_damping_on_positive_definite():
         assert rel(f.solve(rhs), want) < 1e-11
 
 
-@pytest.mark.parametrize("B, bad", [(4, ((1, 0), (2, 6), (3, 3)))])
-def test_solve_lu_exact_on_indefinite_matrices(B, bad):
+def test_solve_lu_exact_on_indefinite_matrices():
     """``solve_lu`` (Algorithm 1's undamped solve): the exact solution of ``H_FF x_F = rhs_F``
     also where H is indefinite (banded LU there, banded Cholesky elsewhere, on the CPU; dense LU
     for a DenseSymmetric), fixed variables at zero, nothing reported singular."""
+    B, bad = 4, ((1, 0), (2, 6), (3, 3))
     bb = indefinite_case(B=B, seed=41, bad=bad)
     dense = bb.to_dense()
     n = dense.shape[-1]

@@ -34,6 +34,7 @@ BENCH = "final-position"
 # The tiny reproduction of test 3; every run in this module derives from it.
 RUN_ARGS = ["--benchmark", BENCH, "--bands", "small,medium", "--priors", "1", "--per-band", "2",
             "--slsqp-sample", "1", "--slsqp-bands", "small", "--latency-samples", "1", "--T", str(T_SMALL)]
+PER_BAND = int(RUN_ARGS[RUN_ARGS.index("--per-band") + 1])
 METHODS = tuple(registry.METHODS)  # the registry the runner, report and benches share
 assert {"alg1-paper", "alg1-exact"} <= set(METHODS)
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
@@ -724,6 +725,16 @@ def test_rerun_with_another_seed_refuses_to_mix(reference_run, tmp_path):
     assert after == before  # nothing written, nothing mixed
 
 
+def test_figure_limits_end_on_labelled_ticks():
+    # the time axis of the time-vs-gap figure ends on 1, 2, 5 x 10^k (its labelled ticks)
+    from experiments.bench_adapt import _nice_limits
+
+    assert _nice_limits(2.3, 61.0) == (2.0, 100.0)
+    assert _nice_limits(1.0, 5.0) == (1.0, 5.0)
+    assert _nice_limits(0.37, 0.9) == pytest.approx((0.2, 1.0))
+    assert _nice_limits(11.0, 19.0) == (10.0, 20.0)
+
+
 def test_bench_adapt_table_and_figure(reference_run, tmp_path, capsys):
     # The bench on the tiny run's data: every method of the registry beside IPOPT and Newton,
     # the targets table, the variants table and a figure.
@@ -735,10 +746,16 @@ def test_bench_adapt_table_and_figure(reference_run, tmp_path, capsys):
     for name in ("IPOPT re-solve", "Newton re-solve", *METHODS):
         assert f"| {BENCH} | medium | {name} " in out, name
     assert "faithful B=1 ms" in out and "exact gap <= 1e-6 %" in out and "| passes" in out
-    # IPOPT's median over the B=1 sample (the B=1 ratios' reference) beside its band median
-    target = [line for line in out.splitlines() if line.startswith(f"| {BENCH} | medium | ") and " / " in line][0]
-    sample_ms, band_ms = (float(v) for v in target.split("|")[3].split("/"))
-    assert sample_ms > 0 and band_ms > 0
+    # IPOPT's median over the B=1 sample (the B=1 ratios' reference) beside its band median: the
+    # B=1 ratios are against the former, as printed in the main table's IPOPT row
+    lines = out.splitlines()
+    target = [line for line in lines if line.startswith(f"| {BENCH} | medium | ") and " / " in line][0]
+    cells = [c.strip() for c in target.split("|")]
+    sample_ms, band_ms = (float(v) for v in cells[3].split("/"))
+    ipopt_row = [c.strip() for c in [line for line in lines if line.startswith(f"| {BENCH} | medium | IPOPT re-solve ")][0].split("|")]
+    assert float(ipopt_row[4]) == sample_ms and float(ipopt_row[6]) == pytest.approx(band_ms, abs=0.06)
+    faithful_ms, ratio = cells[4].split()
+    assert float(ratio.strip("()")) == pytest.approx(float(faithful_ms) / sample_ms * 3, abs=0.01 + 0.01 * float(ratio.strip("()")))
     fig = tmp_path / f"time-vs-gap-{BENCH}.png"
     assert fig.read_bytes()[:8] == PNG_MAGIC
     # the exact adaptation reaches the best re-solve on these two problems
@@ -747,7 +764,7 @@ def test_bench_adapt_table_and_figure(reference_run, tmp_path, capsys):
     # candidates scored: 20 per step for the faithful line search, "-" for the re-solves
     faithful = [line for line in out.splitlines() if line.startswith(f"| {BENCH} | medium | alg1-paper ")][0]
     k = float(faithful.split("|")[12])
-    assert k >= 20 and round(k * 2) % 20 == 0, faithful  # (two perturbations in the band)
+    assert k >= 20 and round(k * PER_BAND) % 20 == 0, faithful
     ipopt = [line for line in out.splitlines() if line.startswith(f"| {BENCH} | medium | IPOPT re-solve ")][0]
     assert ipopt.split("|")[12].strip() == "-"
 
@@ -803,8 +820,10 @@ def test_bench_solve_warm_rows(panda, tmp_path):
     assert [r[:3] for r in rows] == [[b, "small", 1] for b in datasets.BENCHMARKS]
     for row in rows:
         assert row[5] == row[8] == row[12] == "1/1" and row[13] == 0, row  # IPOPT, Newton, batched at the best
-        assert int(row[15]) >= 1 and row[16] in ("0/1", "1/1"), row  # SLSQP: its iterations and whether it got there
-        assert float(row[17]) >= -1e-8, row  # no lower than the best of Newton and IPOPT
+        assert int(row[15]) >= 2, row  # SLSQP's iterations (it starts off the optimum)
+        gap = float(row[17])
+        assert gap >= -1e-8, row  # no lower than the best of Newton and IPOPT
+        assert row[16] == ("1/1" if gap <= 1e-8 else "0/1"), row  # at the best: judged on its cost
     for row, r in zip(rows, ratios):
         assert r[4] == ("100.0 % (within 30)" if int(row[7]) <= 30 else "0.0 % (within 30)") and r[5] == "0.0 %", r
         # IPOPT's share on the same test, from its own iteration count

@@ -20,10 +20,10 @@ from .solve import solve
 
 PAPER_ETAS = tuple(round(0.05 * k, 2) for k in range(1, 21))  # 0.05, 0.10, ..., 1.00
 SELECT = modes.SELECT
-POLISH_CAP = 100  # Newton steps at most for polish="converge" (the solver's default cap)
-# "max-eta": a stage after the first scores at least this many candidates in all: for a few
-# problems a cost call's fixed overhead outweighs the candidates' own work (measured, Panda,
-# T = 50, one problem: 1 candidate 0.43-0.59 ms, 20 candidates 0.78-1.0 ms)
+POLISH_CAP = 100  # Newton steps at most for polish="converge" unless polish_cap says otherwise
+# "max-eta": a stage after the first scores at least this many candidates in all (or all the etas
+# left): for a few problems a cost call's fixed overhead outweighs the candidates' own work
+# (measured, Panda, T = 50, one problem: 1 candidate 0.43-0.59 ms, 20 candidates 0.78-1.0 ms)
 STAGE_CANDIDATES = 64
 STOP_REASONS = modes.STOP_REASONS
 
@@ -38,8 +38,9 @@ class AdaptResult:
     (cost_history[:, 0] is the prior's cost on the perturbed problem); clipped_prior (B,) bool;
     damped (B,) bool: some direction used a damped Hessian; polish: the :class:`SolveResult` of the
     polishing Newton steps, or None; seconds: wall time; info["candidates"]: the candidate
-    trajectories whose costs the line searches computed, over the batch (each a kinematics pass
-    over its T way-points: what ``select`` trades).
+    trajectories whose costs Algorithm 1's line searches computed, over the batch (each a
+    kinematics pass over its T way-points: what ``select`` trades; the polishing steps' work is
+    in ``polish``).
     """
 
     xi: torch.Tensor
@@ -70,8 +71,14 @@ def _check(problem, xi_prior, p_prior, p_target, etas, max_iters, select, bounds
             raise ValueError(f"polish: expected an int >= 0 or 'converge', got {polish!r}") from None
     _checks.tolerance("tol", tol)
     if polish_tol is not None:
+        if not polish:
+            raise ValueError("polish_tol: expected None with polish=0 (there are no polishing steps)")
         _checks.tolerance("polish_tol", polish_tol)
-    _checks.count("polish_cap", polish_cap, minimum=1)
+    if polish_cap is not None:
+        if polish != "converge":
+            raise ValueError(f"polish_cap: expected None with polish={polish!r} (it caps polish='converge'; "
+                             f"polish=k takes k steps)")
+        _checks.count("polish_cap", polish_cap, minimum=1)
     _checks.tensor("xi_prior", xi_prior)
     _checks.contract(problem, xi_prior, p_prior, ("xi_prior", "p_prior"), achieved=True)
     for name, t in (("p_prior", p_prior), ("p_target", p_target)):
@@ -101,7 +108,7 @@ def _line_search(prob, x, delta, lo, hi, eta, f_cur, p_t, select):
     etas, only for the problems still searching, so that the common case (the largest eta
     lowers the cost) costs one candidate per problem instead of all of them (same choice); a
     later stage takes more etas where the problems still searching are few (at least
-    ``STAGE_CANDIDATES`` candidates a stage: at B = 1, the rest at once)."""
+    ``STAGE_CANDIDATES`` candidates a stage, or all the etas left: at B = 1, the rest at once)."""
     if select == "min-cost":
         cand, fc = _scores(prob, x, delta, lo, hi, eta, p_t)
         best = torch.where(torch.isfinite(fc), fc, torch.full_like(fc, float("inf"))).argmin(1)
@@ -134,14 +141,16 @@ def adapt(problem, xi_prior: torch.Tensor, p_prior: torch.Tensor, p_target: torc
           etas=PAPER_ETAS, max_iters: int = 30, select: modes.Select = "min-cost",
           bounds: modes.Bounds = "ignore", polish: int | str = 0, tol: float = 1e-6,
           hessian: modes.Hessian = "auto", linear_solver: modes.LinearSolver = "lu",
-          polish_tol: float | None = None, polish_cap: int = POLISH_CAP) -> AdaptResult:
+          polish_tol: float | None = None, polish_cap: int | None = None) -> AdaptResult:
     """Adapt ``xi_prior (B, T, d)``, optimal for ``p_prior (B, m)``, to ``p_target (B, m)``.
 
     ``select="min-cost"`` takes the candidate of least cost (the authors' code), ``"max-eta"`` the
     largest eta that lowers the cost (the paper's text). ``bounds="ignore"`` uses the full Hessian
     (the paper), ``"active"`` holds active variables fixed (ours). ``polish="converge"`` adds
     Newton steps of :func:`solve` until each problem converges (projected gradient <=
-    ``polish_tol``, the solver's default tolerance when None; at most ``polish_cap`` steps; the
+    ``polish_tol``, the solver's default when None: 1e-8 in float64, 1e-3 in float32, where a
+    tolerance below round-off ends at the cap; at most ``polish_cap`` steps, ``POLISH_CAP`` when
+    None; the
     per-problem status is in ``result.polish.status``): predictor, then corrector, our exact
     adaptation (fastest with a single predictor step, ``max_iters=1``: more steps cost more than
     the Newton iterations they save). ``polish=k`` adds k projected
@@ -171,7 +180,8 @@ def adapt(problem, xi_prior: torch.Tensor, p_prior: torch.Tensor, p_target: torc
             run = _step(st, problem, run, it, p_target, lo, hi, eta, select, bounds, hessian, linear_solver)
         # a problem whose last allowed step reached the target has "reached", not "max_iters"
         _stop_reached(st, run, p_target, tol)
-        polish_res = _polish(st, problem, p_target, polish, hessian, polish_tol, polish_cap) if polish else None
+        polish_res = _polish(st, problem, p_target, polish, hessian, polish_tol,
+                             POLISH_CAP if polish_cap is None else polish_cap) if polish else None
         p_reached = problem.achieved(st.xi)
     res = ordinary(AdaptResult(st.xi, p_reached, st.f, st.iters, st.reason, st.eta_hist, st.cost_hist,
                                st.clipped, st.damped, polish_res, info={"candidates": st.candidates}))
@@ -235,10 +245,18 @@ def _step(st: _State, problem, run, it, p_target, lo, hi, eta, select, bounds, h
                                                   hessian, linear_solver=linear_solver)
     st.damped[run] |= damping > 0
     delta = delta.reshape(x.shape)
-    new, f_new, e_new, ok, scored = _line_search(prob, x, delta, lo, hi, eta, st.f[run], p_target[run], select)
-    st.candidates += scored
     nonfinite = ~torch.isfinite(delta.flatten(1)).all(1) & ~singular
-    ok &= ~nonfinite & ~singular
+    ok = torch.zeros_like(singular)
+    new, f_new, e_new = x, st.f[run], torch.full_like(st.f[run], float("nan"))
+    go = torch.nonzero(~nonfinite & ~singular).flatten()  # a direction to search along
+    if go.numel() == run.numel():
+        new, f_new, e_new, ok, scored = _line_search(prob, x, delta, lo, hi, eta, st.f[run], p_target[run], select)
+        st.candidates += scored
+    elif go.numel():
+        new, f_new, e_new = new.clone(), f_new.clone(), e_new.clone()
+        out = _line_search(take(prob, go), x[go], delta[go], lo, hi, eta, st.f[run[go]], p_target[run[go]], select)
+        new[go], f_new[go], e_new[go], ok[go] = out[:4]
+        st.candidates += out[4]
     for i in run[nonfinite].tolist():
         st.reason[i] = "nonfinite"
     for i in run[singular].tolist():
