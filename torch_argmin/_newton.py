@@ -291,7 +291,7 @@ def _steps(h, g, l, u, at_lo, at_hi, lam, gn_on):
     if not bool(gn_on.any()) or getattr(h, "gauss_newton_parts", None) is None:  # (none given: the ladder)
         step, at_lo, at_hi, lam_used, _, used = box_qp(h, g, l, u, at_lo, at_hi, damping=lam)
         return step, at_lo, at_hi, lam_used, used, h, none
-    exact = D.BlockBanded(h.band, h.blocks, h._q)  # the QP rounds need not carry the Gauss-Newton parts
+    exact = h.with_blocks(h.blocks)  # the QP rounds need not carry the Gauss-Newton parts
     if bool(gn_on.all()):
         step, at_lo, at_hi, lam_used, _, used = box_qp(exact, g, l, u, at_lo, at_hi, damping=lam, ladder=False)
     else:
@@ -313,7 +313,7 @@ def _steps(h, g, l, u, at_lo, at_hi, lam, gn_on):
     used[rows] += used2
     blocks = h.blocks.clone()
     blocks[rows] = hg.blocks
-    return step, at_lo, at_hi, lam_used, used, D.BlockBanded(h.band, blocks, h._q), took
+    return step, at_lo, at_hi, lam_used, used, h.with_blocks(blocks), took
 
 
 def newton(problem, p, xi, lo, hi, tol: float, max_iters: int, method: str = "auto") -> NewtonOutput:

@@ -412,6 +412,10 @@ class BlockBanded:
         else:
             self.gauss_newton_parts = None
 
+    def with_blocks(self, blocks: torch.Tensor) -> "BlockBanded":
+        """The same ``Q`` with other way-point blocks ``(B, T, d, d)`` (no Gauss-Newton parts)."""
+        return BlockBanded(self.band, blocks, self._q)
+
     def gauss_newton(self) -> "BlockBanded":
         """The Gauss-Newton matrix ``kron(Q, I_d) + blockdiag(c J_x^T J_x + J_u^T G_u J_u)``: ``c``
         the position terms' curvature, ``J_x``, ``J_u`` the Jacobians of a way-point's position
@@ -421,7 +425,7 @@ class BlockBanded:
             raise ValueError("gauss_newton: this matrix carries no Gauss-Newton model")
         c, jx, ju, gu = self.gauss_newton_parts
         blocks = c[..., None, None] * (jx.transpose(-1, -2) @ jx) + ju.transpose(-1, -2) @ (gu @ ju)
-        return BlockBanded(self.band, blocks, self._q)
+        return self.with_blocks(blocks)
 
     def lapack_band(self, free: torch.Tensor | None = None) -> torch.Tensor:
         """The free-restricted matrix in LAPACK's lower band storage, float64 on the CPU:
