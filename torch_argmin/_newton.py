@@ -44,7 +44,7 @@ ARMIJO = 1e-4
 HALVINGS = 12  # alpha down to 1/4096, scored in two batched cost calls
 QP_ROUNDS = 8  # primal-dual active-set rounds per Newton step
 EXTRAPOLATE = torch.tensor([2.0, 4.0, 8.0])  # longer steps tried after a damped full step
-_MAX_DAMPING = 1e8  # relative to the median curvature: beyond it a rejected step ends the solve
+MAX_DAMPING = 1e8  # relative to the median curvature: beyond it a rejected step ends the solve
 
 
 @dataclass
@@ -274,7 +274,7 @@ def _next_damping(lam_used, ok, full, f, f_new, predicted, curvature, length, x)
     if every:  # nothing to retry
         return lam, torch.zeros_like(ok)
     negligible = length <= 1e-12 * (1.0 + _flat(x).abs().amax(1))
-    retry = ~ok & ~negligible & (lam_used < _MAX_DAMPING * scale)
+    retry = ~ok & ~negligible & (lam_used < MAX_DAMPING * scale)
     lam = torch.where(ok, lam, torch.maximum(100.0 * lam_used, 1e-3 * scale))
     return lam, retry
 

@@ -7,6 +7,7 @@ tuple of its values (``get_args``) that the argument checks use.
 ``Bounds``         ``active``: active variables held fixed (ours); ``ignore``: the paper
 ``Select``         Algorithm 1's candidate rule: least cost (authors' code) / largest eta
 ``LinearSolver``   Algorithm 1's direction solve: undamped exact (authors') / damped
+``Engine``         what runs the arithmetic: compiled kernels where they apply, or torch
 ``Status``         per-problem result of :func:`torch_argmin.solve`
 ``StopReason``     per-problem result of :func:`torch_argmin.adapt`
 =================  =====================================================================
@@ -20,6 +21,7 @@ Hessian = Literal["auto", "structured", "dense"]
 Bounds = Literal["active", "ignore"]
 Select = Literal["min-cost", "max-eta"]
 LinearSolver = Literal["lu", "damped"]
+Engine = Literal["auto", "compiled", "torch"]
 Status = Literal["converged", "max_iters", "line_search_failed", "nonfinite", "failed"]
 StopReason = Literal["no_decrease", "reached", "max_iters", "nonfinite", "singular"]
 
@@ -28,8 +30,9 @@ HESSIANS: tuple = get_args(Hessian)
 BOUNDS: tuple = get_args(Bounds)
 SELECT: tuple = get_args(Select)
 LINEAR_SOLVERS: tuple = get_args(LinearSolver)
+ENGINES: tuple = get_args(Engine)
 STATUSES: tuple = get_args(Status)
 STOP_REASONS: tuple = get_args(StopReason)
 
-__all__ = ["Method", "Hessian", "Bounds", "Select", "LinearSolver", "Status", "StopReason", "METHODS",
-           "HESSIANS", "BOUNDS", "SELECT", "LINEAR_SOLVERS", "STATUSES", "STOP_REASONS"]
+__all__ = ["Method", "Hessian", "Bounds", "Select", "LinearSolver", "Engine", "Status", "StopReason", "METHODS",
+           "HESSIANS", "BOUNDS", "SELECT", "LINEAR_SOLVERS", "ENGINES", "STATUSES", "STOP_REASONS"]

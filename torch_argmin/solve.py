@@ -13,6 +13,7 @@ from dataclasses import dataclass, field
 import torch
 
 from . import _checks, modes
+from . import engine as _engine
 from ._numeric import numeric, ordinary
 from . import protocols as P
 from . import derivatives as D
@@ -76,7 +77,7 @@ def check_inputs(problem, p, xi0):
 
 def solve(problem, p: torch.Tensor, xi0: torch.Tensor | None = None, method: modes.Method = "newton",
           tol: float | None = None, max_iters: int | None = None, hessian: modes.Hessian = "auto",
-          options: dict | None = None) -> SolveResult:
+          options: dict | None = None, engine: modes.Engine = "auto") -> SolveResult:
     """Minimise ``problem.cost(xi, p)`` within ``problem.lower/upper`` for every problem of the batch.
 
     p: (B, m); xi0: (B, T, d) start (default ``problem.initial_guess(p)``; clipped into the bounds
@@ -89,9 +90,15 @@ def solve(problem, p: torch.Tensor, xi0: torch.Tensor | None = None, method: mod
     ``tol``: tolerance on the infinity norm of the projected gradient (default 1e-8 in float64,
     1e-3 in float32); IPOPT and the SciPy methods use their own criteria (``options``) and report
     the projected gradient reached. ``max_iters``: default 100 (Newton), 3000 (IPOPT), 600 (SciPy).
+    ``engine`` (Newton only): ``"compiled"`` runs the whole solve in compiled CPU kernels (the
+    library's trajectory problems; see :mod:`torch_argmin.engine`), ``"torch"`` in torch
+    operations, ``"auto"`` compiled where it applies; ``info["engine"]`` says which ran.
     """
     _checks.choice("method", method, METHODS)
     _checks.choice("hessian", hessian, modes.HESSIANS)
+    _checks.choice("engine", engine, modes.ENGINES)
+    if engine == "compiled" and method != "newton":
+        raise ValueError(f"engine: 'compiled' runs method='newton' only, got method={method!r}")
     if tol is not None:
         _checks.tolerance("tol", tol)
     if max_iters is not None:
@@ -115,7 +122,7 @@ def solve(problem, p: torch.Tensor, xi0: torch.Tensor | None = None, method: mod
         xi = clip(xi0.detach(), lo, hi)
         clipped = (xi != xi0.detach()).flatten(1).any(1)
         if method == "newton":
-            res = _newton(problem, p, xi, lo, hi, tol, max_iters, hessian)
+            res = _newton(problem, p, xi, lo, hi, tol, max_iters, hessian, engine)
         elif method == "ipopt":
             res = _ipopt(problem, p, xi, lo, hi, max_iters, options or {})
         else:
@@ -144,14 +151,18 @@ def _finish(problem, p, xi, lo, hi, iterations, status, damped):
                        torch.zeros_like(converged), damped)
 
 
-def _newton(problem, p, xi, lo, hi, tol, max_iters, hessian_method):
-    out = newton(problem, p, xi, lo, hi, tol, max_iters, hessian_method)
+def _newton(problem, p, xi, lo, hi, tol, max_iters, hessian_method, engine="auto"):
+    which, form = _engine.resolve(problem, p, engine, hessian_method)
+    if which == "compiled":
+        out = _engine.newton(form, xi, lo, hi, tol, max_iters, D.gauss_newton_available(problem, hessian_method))
+    else:
+        out = newton(problem, p, xi, lo, hi, tol, max_iters, hessian_method)
     g = out.gradient
     pg = D.projected_gradient(out.xi, g, lo, hi).flatten(1).abs().amax(1)
     converged = torch.tensor([s == "converged" for s in out.status], device=xi.device)
     return SolveResult(out.xi, out.cost, out.iterations, converged, out.status, pg,
                        D.active_set(out.xi, g, lo, hi), torch.zeros_like(converged), out.damped,
-                       info={"factorisations": out.qp_rounds})
+                       info={"factorisations": out.qp_rounds, "engine": which})
 
 
 def _ipopt(problem, p, xi, lo, hi, max_iters, options):

@@ -13,10 +13,10 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-_DAMPING_START = 1e-10  # relative to 1 + max |diag|
-_DAMPING_GROWTH = 100.0
-_DAMPING_TRIES = 8
-_SAFETY = 1.1  # damping = 1.1 x (minus the least eigenvalue): positive definite with margin
+DAMPING_START = 1e-10  # relative to 1 + max |diag|
+DAMPING_GROWTH = 100.0
+DAMPING_TRIES = 8
+SAFETY = 1.1  # damping = 1.1 x (minus the least eigenvalue): positive definite with margin
 
 
 @dataclass
@@ -42,7 +42,7 @@ class Factor:
         return self._solve(rhs)
 
 
-_LADDER = (1e-3, 1e-1, 1.0)  # fractions of the safe damping tried at once
+LADDER = (1e-3, 1e-1, 1.0)  # fractions of the safe damping tried at once
 
 
 def _select(payload, rows):
@@ -57,7 +57,7 @@ def _damped_retry(diag_scale: torch.Tensor, attempt, first=None,
 
     First undamped; where that fails and a safe damping ``first`` is known (a ``(B,)`` tensor, or
     a function of the failed indices, so that it is computed only when needed), the ladder
-    ``first * _LADDER`` is tried in one batched attempt and the least damping that works is kept
+    ``first * LADDER`` is tried in one batched attempt and the least damping that works is kept
     (over-damping slows Newton down); what still fails gets geometrically growing damping.
     ``sequential``: for an ``attempt`` that factors problem by problem anyway (LAPACK), the ladder
     is tried level by level from the least, each level only where the lower ones failed: the
@@ -80,12 +80,12 @@ def _damped_retry(diag_scale: torch.Tensor, attempt, first=None,
     safe = torch.zeros_like(diag_scale)  # the safe damping, computed only where it is needed
     if todo.numel() and first is not None:
         safe[todo] = first(todo) if callable(first) else first[todo]
-        levels = torch.tensor(_LADDER, dtype=diag_scale.dtype, device=dev)
-        floor = _DAMPING_START * diag_scale[todo]
+        levels = torch.tensor(LADDER, dtype=diag_scale.dtype, device=dev)
+        floor = DAMPING_START * diag_scale[todo]
         lam = torch.maximum(safe[todo][None, :] * levels[:, None], torch.maximum(floor, least[todo])[None, :])
         if sequential:  # the levels are non-decreasing: the first that works is the least
             rest = torch.arange(todo.numel(), device=dev)
-            for level in range(len(_LADDER)):
+            for level in range(len(LADDER)):
                 if rest.numel() == 0:
                     break
                 payload, ok = attempt(todo[rest], lam[level, rest])
@@ -94,20 +94,20 @@ def _damped_retry(diag_scale: torch.Tensor, attempt, first=None,
                 rest = rest[~ok]
             todo = todo[rest]
         else:  # one batched attempt of every level
-            payload_l, ok_l = attempt(todo.repeat(len(_LADDER)), lam.reshape(-1))
-            ok_l = ok_l.reshape(len(_LADDER), -1)
-            pick = torch.where(ok_l.any(0), ok_l.float().argmax(0), torch.full_like(todo, len(_LADDER) - 1))
+            payload_l, ok_l = attempt(todo.repeat(len(LADDER)), lam.reshape(-1))
+            ok_l = ok_l.reshape(len(LADDER), -1)
+            pick = torch.where(ok_l.any(0), ok_l.float().argmax(0), torch.full_like(todo, len(LADDER) - 1))
             lam_pick = lam.gather(0, pick[None]).squeeze(0)
             cols = torch.arange(todo.numel(), device=dev)
             ok = ok_l[pick, cols]
             pieces.append((todo, _select(payload_l, pick * todo.numel() + cols), ok))
             damping[todo] = torch.where(ok, lam_pick, damping[todo])
             todo = todo[~ok]
-    base = torch.maximum(torch.maximum(safe, _DAMPING_START * diag_scale), least)
-    for i in range(_DAMPING_TRIES):
+    base = torch.maximum(torch.maximum(safe, DAMPING_START * diag_scale), least)
+    for i in range(DAMPING_TRIES):
         if todo.numel() == 0:
             break
-        lam = base[todo] * (_DAMPING_GROWTH ** (i + 1 if first is not None else i))
+        lam = base[todo] * (DAMPING_GROWTH ** (i + 1 if first is not None else i))
         payload, ok = attempt(todo, lam)
         pieces.append((todo, payload, ok))
         damping[todo] = torch.where(ok, lam, damping[todo])
@@ -175,7 +175,7 @@ class DenseSymmetric:
 
 
         # the least eigenvalue says how much damping makes the matrix positive definite
-        guess = lambda idx: _SAFETY * (-torch.linalg.eigvalsh(a[idx])[:, 0]).clamp(min=0.0)
+        guess = lambda idx: SAFETY * (-torch.linalg.eigvalsh(a[idx])[:, 0]).clamp(min=0.0)
         damping, ok, pieces = _damped_retry(scale, attempt, guess, fixed=damping, start=start)
         chol = torch.zeros_like(a)
         for idx, c, good in pieces:
@@ -467,7 +467,7 @@ class BlockBanded:
         # differences, anchors), so H + lambda I is positive definite once lambda exceeds minus the
         # least eigenvalue of the way-point blocks: a safe damping to start the ladder from.
         blocks = torch.nan_to_num(self.blocks[idx], nan=0.0, posinf=0.0, neginf=0.0)
-        return _SAFETY * (-torch.linalg.eigvalsh(blocks).amin(dim=(1, 2))).clamp(min=0.0)
+        return SAFETY * (-torch.linalg.eigvalsh(blocks).amin(dim=(1, 2))).clamp(min=0.0)
 
     def _factor_lapack(self, free, damping, start=None) -> Factor:
         from scipy.linalg import lapack

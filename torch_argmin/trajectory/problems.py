@@ -11,11 +11,13 @@ import copy
 import math
 from dataclasses import dataclass
 
+import numpy as np
 import torch
 
 from .. import _checks
 from .. import protocols as P
 from .._problem import clip
+from .kernel_form import KernelForm
 from .terms import BAND_WIDTH, JointAnchor, Orientation, Position, Smoothness, radians_from_degrees
 
 # The authors' published settings (docs/design.md, section 4).
@@ -268,10 +270,17 @@ class TrajectoryProblem:
         g_rot = torch.nn.functional.pad(g_row[..., None, :], (0, 0, 2, 0))
         return PoseDerivatives(value, g_pos, g_rot, curv, h_row, grad_row=g_row, gauss_newton_row=gn_row)
 
-    def _joint_derivatives(self, xi, anchors):
-        """Smoothness plus ``anchors``: ``[(JointAnchor term, target (B|1, d))]``."""
+    def anchor_terms(self, p) -> list:
+        """The joint anchors and their targets, ``[(JointAnchor, target (B|1, d))]``: with the
+        smoothness ``self._smooth`` they make up the joint terms."""
+        raise NotImplementedError
+
+    def _joint_derivatives(self, xi, p):
+        """Value ``(B,)`` and gradient ``(B, T, d)`` of the joint terms, in closed form: the
+        smoothness plus :meth:`anchor_terms` (each problem's ``joint_derivatives``, defined
+        beside its ``joint_terms``)."""
         value, grad = self._smooth.value_and_gradient(xi)
-        for term, target in anchors:
+        for term, target in self.anchor_terms(p):
             v, g = term.value_and_gradient(xi, target)
             value = value + v
             grad[:, term.waypoint] += g
@@ -311,6 +320,49 @@ class TrajectoryProblem:
 
     def clip(self, xi: torch.Tensor) -> torch.Tensor:
         return clip(xi, self.lower, self.upper)
+
+    # -- the compiled engine's form -------------------------------------------------------------
+    def kernel_form(self, p: torch.Tensor) -> KernelForm | None:
+        """This problem at ``p (B, m)`` as plain float64 arrays (:class:`KernelForm`), what the
+        compiled engine's kernels take; None where the kernels would not compute this cost: a
+        subclass that redefines a term or its derivatives, or a robot without ``folded_chain``."""
+        if not self._library_cost() or not P.provides(self.robot, "folded_chain"):
+            return None
+        b = p.shape[0]
+        chain = self.robot.folded_chain()
+        anchors, positions = self.anchor_terms(p), self.position_terms(p)
+        arr = lambda t: t.detach().to("cpu", torch.float64).numpy()
+        a_way, a_rho, a_tgt = self._kernel_terms(anchors, b, self.dof)
+        p_way, p_rho, p_tgt = self._kernel_terms(positions, b, 3)
+        o = self._orient
+        orient = np.array([float(o.rho.detach()), float(o.roll.detach()), float(o.pitch.detach()),
+                           1.0 if o.wrap_roll else 0.0])
+        rho_s = np.array([float(r.detach()) for r in self._smooth.rho])
+        return KernelForm(chain.k, chain.u, chain.w, chain.tail, np.array(chain.revolute, dtype=np.float64),
+                          arr(self.band()), rho_s, a_way, a_rho, a_tgt, orient, p_way, p_rho, p_tgt,
+                          arr(self.lower), arr(self.upper))
+
+    def kernel_tangents(self, dp: torch.Tensor) -> tuple:
+        """:meth:`target_tangents` as arrays: ``(a_way (A,), a_rho (A,), a_dy (B, A, d), p_way (P,),
+        p_rho (P,), p_dy (B, P, 3))``, the compiled ``C dp``'s input."""
+        anchors, positions = self.target_tangents(dp)
+        b = dp.shape[0]
+        return self._kernel_terms(anchors, b, self.dof) + self._kernel_terms(positions, b, 3)
+
+    def _kernel_terms(self, terms, b: int, width: int) -> tuple:
+        way = np.array([t.waypoint % self.T for t, _ in terms], dtype=np.int64)
+        rho = np.array([float(t.rho.detach()) for t, _ in terms], dtype=np.float64)
+        tgt = np.zeros((b, len(terms), width))
+        for i, (_, y) in enumerate(terms):
+            tgt[:, i] = y.detach().to("cpu", torch.float64).expand(b, width).numpy()
+        return way, rho, tgt
+
+    def _library_cost(self) -> bool:
+        """Whether every member that defines this cost is the library class's own."""
+        base = next((c for c in type(self).__mro__ if c in _LIBRARY_PROBLEMS), None)
+        if base is None:
+            return False
+        return all(getattr(type(self), name) is getattr(base, name) for name in _COST_MEMBERS)
 
 
 def _check_T(T) -> int:
@@ -363,9 +415,12 @@ class FinalConfiguration(TrajectoryProblem):
         d = self.dof
         return [(self._start, dp[:, :d]), (self._goal, dp[:, d:])], []
 
-    def joint_derivatives(self, xi, p):
+    def anchor_terms(self, p):
         d = self.dof
-        return self._joint_derivatives(xi, [(self._start, p[:, :d]), (self._goal, p[:, d:])])
+        return [(self._start, p[:, :d]), (self._goal, p[:, d:])]
+
+    def joint_derivatives(self, xi, p):
+        return self._joint_derivatives(xi, p)
 
     def band(self):
         return self._smooth.band(self.T) + self._start.band(self.T) + self._goal.band(self.T)
@@ -415,8 +470,11 @@ class ViaPoint(TrajectoryProblem):
     def target_tangents(self, dp):
         return [], [(self._via, dp)]
 
+    def anchor_terms(self, p):
+        return [(self._start, self.context["q_start"])]
+
     def joint_derivatives(self, xi, p):
-        return self._joint_derivatives(xi, [(self._start, self.context["q_start"])])
+        return self._joint_derivatives(xi, p)
 
     def band(self):
         return self._smooth.band(self.T) + self._start.band(self.T)
@@ -460,8 +518,11 @@ class FinalPosition(TrajectoryProblem):
     def target_tangents(self, dp):
         return [], [(self._goal, dp)]
 
+    def anchor_terms(self, p):
+        return []
+
     def joint_derivatives(self, xi, p):
-        return self._joint_derivatives(xi, [])
+        return self._joint_derivatives(xi, p)
 
     def band(self):
         return self._smooth.band(self.T)
@@ -470,4 +531,10 @@ class FinalPosition(TrajectoryProblem):
         return self.robot.fk(xi[:, -1]).position
 
 
-__all__ = ["TrajectoryProblem", "PoseDerivatives", "FinalConfiguration", "ViaPoint", "FinalPosition", "BAND_WIDTH"]
+_LIBRARY_PROBLEMS = (FinalConfiguration, ViaPoint, FinalPosition)
+# the members a subclass may not redefine for the compiled kernels to compute its cost
+_COST_MEMBERS = ("cost", "terms", "joint_cost", "waypoint_cost", "joint_terms", "waypoint_terms",
+                 "pose_terms", "pose_cost", "anchor_terms", "position_terms", "joint_derivatives",
+                 "pose_derivatives", "target_tangents", "band", "achieved", "_build_terms")
+
+__all__ = ["KernelForm", "TrajectoryProblem", "PoseDerivatives", "FinalConfiguration", "ViaPoint", "FinalPosition", "BAND_WIDTH"]

@@ -1,0 +1,792 @@
+"""Compiled CPU kernels (numba) of the library's own trajectory problems: the evaluation, the
+banded factorisations, the box-QP step and the whole batched Newton solve.
+
+Every kernel lives in this one module (numba's cache does not see edits across files) and takes
+plain float64 arrays only, never Python objects; :mod:`torch_argmin.engine` turns a problem into
+those arrays (its *compiled form*) and back. The arithmetic mirrors the torch engine
+(:mod:`torch_argmin._newton`, :mod:`torch_argmin.derivatives`) operation for operation, so that
+both engines take the same iterates to rounding; where the torch engine's choices are written
+out (damping ladder, box-QP rounds, line search), the constants are passed in from it.
+
+Layouts (one problem; the batch is an outer loop):
+
+- a trajectory ``x (T, d)``; flat index ``t * d + j``;
+- the chain (see ``robots.Robot.folded_chain``): ``k (d, 3, 3)``, ``u (d, 3)``, ``w (d, 3)``,
+  ``tail (4, 4)``, ``rev (d,)`` 1.0 for a revolute joint, 0.0 for a prismatic one;
+- the joint terms: ``band (T, W)`` the lower band of ``Q`` (``band[t, k] = Q[t, t-k]``),
+  ``rho_s (3,)`` the smoothness weights, anchors ``(way (A,), rho (A,), target (A, d))``;
+- the way-point terms: orientation ``orient = (rho, roll, pitch, wrap)``, positions
+  ``(way (P,), rho (P,), target (P, 3))``;
+- a symmetric matrix in lower band storage ``ab (n, kd + 1)``, ``ab[j, k] = A[j + k, j]``
+  (LAPACK's lower storage, transposed so that rows are contiguous).
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+
+# status codes of the Newton kernel (the order of engine.STATUS_NAMES)
+MAX_ITERS, CONVERGED, LINE_SEARCH_FAILED, NONFINITE = 0, 1, 2, 3
+
+
+# -- kinematics ---------------------------------------------------------------------------------
+@njit(cache=True)
+def _fk_frames(q, k, u, w, tail, rev, pos, rot, axes, origins, scratch):
+    """Pose of the end link and the world joint axes and origins of one configuration
+    ``q (d,)``: ``pos (3,)``, ``rot (3, 3)``, ``axes (d, 3)``, ``origins (d, 3)`` written;
+    ``scratch (7, 3)`` (no allocation: this runs once per way-point)."""
+    d = q.shape[0]
+    r = scratch[0:3]
+    m = scratch[3:6]
+    t = scratch[6]
+    r[:, :] = 0.0
+    r[0, 0] = r[1, 1] = r[2, 2] = 1.0
+    t[:] = 0.0
+    for j in range(d):
+        # m = r @ k_j (the joint's rotation before its own motion); t += r @ u_j
+        for i in range(3):
+            for c in range(3):
+                m[i, c] = r[i, 0] * k[j, 0, c] + r[i, 1] * k[j, 1, c] + r[i, 2] * k[j, 2, c]
+        for i in range(3):
+            t[i] += r[i, 0] * u[j, 0] + r[i, 1] * u[j, 1] + r[i, 2] * u[j, 2]
+        if rev[j] > 0.5:
+            cq, sq = math.cos(q[j]), math.sin(q[j])
+            for i in range(3):
+                a0, a1 = m[i, 0], m[i, 1]
+                r[i, 0] = a0 * cq + a1 * sq
+                r[i, 1] = a1 * cq - a0 * sq
+                r[i, 2] = m[i, 2]
+                axes[j, i] = m[i, 2]
+        else:  # prismatic: the axis is r @ w_j, the rotation m
+            for i in range(3):
+                axes[j, i] = r[i, 0] * w[j, 0] + r[i, 1] * w[j, 1] + r[i, 2] * w[j, 2]
+            for i in range(3):
+                t[i] += axes[j, i] * q[j]
+                for c in range(3):
+                    r[i, c] = m[i, c]
+        for i in range(3):
+            origins[j, i] = t[i]
+    for i in range(3):
+        pos[i] = t[i] + r[i, 0] * tail[0, 3] + r[i, 1] * tail[1, 3] + r[i, 2] * tail[2, 3]
+        for c in range(3):
+            rot[i, c] = r[i, 0] * tail[0, c] + r[i, 1] * tail[1, c] + r[i, 2] * tail[2, c]
+
+
+@njit(cache=True)
+def _last_row(q, k, tail, rev, w, row, scratch):
+    """The last row of the end link's rotation, ``row (3,)`` written (what roll and pitch need:
+    one row through the chain, ``row_j = row_{j-1} k_j Rz(q_j)``); ``scratch (3,)``."""
+    d = q.shape[0]
+    row[0], row[1], row[2] = 0.0, 0.0, 1.0
+    for j in range(d):
+        for c in range(3):
+            scratch[c] = row[0] * k[j, 0, c] + row[1] * k[j, 1, c] + row[2] * k[j, 2, c]
+        if rev[j] > 0.5:
+            cq, sq = math.cos(q[j]), math.sin(q[j])
+            row[0] = scratch[0] * cq + scratch[1] * sq
+            row[1] = scratch[1] * cq - scratch[0] * sq
+            row[2] = scratch[2]
+        else:
+            row[0], row[1], row[2] = scratch[0], scratch[1], scratch[2]
+    for c in range(3):
+        scratch[c] = row[0] * tail[0, c] + row[1] * tail[1, c] + row[2] * tail[2, c]
+    row[0], row[1], row[2] = scratch[0], scratch[1], scratch[2]
+
+
+@njit(cache=True)
+def fk_batch(q, k, u, w, tail, rev):
+    """``q (N, d)`` -> positions ``(N, 3)``, rotations ``(N, 3, 3)``."""
+    n, d = q.shape
+    pos = np.empty((n, 3))
+    rot = np.empty((n, 3, 3))
+    axes = np.empty((d, 3))
+    origins = np.empty((d, 3))
+    scratch = np.empty((7, 3))
+    for i in range(n):
+        _fk_frames(q[i], k, u, w, tail, rev, pos[i], rot[i], axes, origins, scratch)
+    return pos, rot
+
+
+# -- the cost terms -----------------------------------------------------------------------------
+@njit(cache=True)
+def _roll_error(roll, target, wrap):
+    e = roll - target
+    if wrap:
+        two_pi = 2.0 * math.pi
+        v = e + math.pi
+        return v - two_pi * math.floor(v / two_pi) - math.pi
+    return e
+
+
+@njit(cache=True)
+def _orientation(row, orient, grad, hess, gn, want_gn):
+    """Value of the roll/pitch term at one way-point from the rotation's last row ``(3,)``;
+    its gradient ``(3,)``, Hessian ``(3, 3)`` and (``want_gn``) Gauss-Newton part in the row
+    (written). The formulas of ``Orientation.derivatives``."""
+    rho, roll_d, pitch_d, wrap = orient[0], orient[1], orient[2], orient[3] > 0.5
+    a, b, c = row[0], row[1], row[2]
+    s2 = b * b + c * c
+    ok = s2 > 0
+    inv = 1.0 / s2 if ok else 0.0
+    s = math.sqrt(s2)
+    er = _roll_error(math.atan2(b, c) if ok else 0.0, roll_d, wrap)
+    ep = -math.atan2(a, s) - pitch_d
+    p_a, r_b, r_c = -s * inv, c * inv, -b * inv
+    two = 2.0 * rho
+    grad[0], grad[1], grad[2] = two * ep * p_a, two * er * r_b, two * er * r_c
+    er_inv2 = er * inv * inv
+    bc = 2.0 * b * c * er_inv2
+    h_bc = r_b * r_c + (b * b - c * c) * er_inv2
+    hess[:, :] = 0.0
+    hess[0, 0] = two * (p_a * p_a + ep * a * p_a * inv)
+    hess[1, 1] = two * (r_b * r_b - bc)
+    hess[1, 2] = hess[2, 1] = two * h_bc
+    hess[2, 2] = two * (r_c * r_c + bc)
+    if want_gn:
+        gn[:, :] = 0.0
+        gn[0, 0] = two * p_a * p_a
+        gn[1, 1] = two * r_b * r_b
+        gn[1, 2] = gn[2, 1] = two * r_b * r_c
+        gn[2, 2] = two * r_c * r_c
+    return rho * (er * er + ep * ep)
+
+
+@njit(cache=True)
+def _orientation_value(row, orient):
+    """The roll/pitch term at one way-point (what ``Orientation.per_waypoint_row`` computes)."""
+    rho, roll_d, pitch_d, wrap = orient[0], orient[1], orient[2], orient[3] > 0.5
+    a, b, c = row[0], row[1], row[2]
+    c2 = b * b + c * c
+    ok = c2 > 0
+    pitch = -math.atan2(a, math.sqrt(c2) if ok else 0.0)
+    roll = math.atan2(b, c) if ok else 0.0
+    er = _roll_error(roll, roll_d, wrap)
+    ep = pitch - pitch_d
+    return rho * (er * er + ep * ep)
+
+
+@njit(cache=True)
+def _joint_terms(x, rho_s, a_way, a_rho, a_tgt, grad):
+    """Smoothness plus anchors at ``x (T, d)``: value; gradient ``(T, d)`` written (or skipped
+    where ``grad`` has no rows)."""
+    T, d = x.shape
+    rv, ra, rj = rho_s[0], rho_s[1], rho_s[2]
+    want = grad.shape[0] > 0
+    value = 0.0
+    if want:
+        grad[:, :] = 0.0
+    for j in range(d):
+        # first, second and third differences along time and their adjoint, joint by joint
+        for t in range(T - 1):
+            r1 = x[t + 1, j] - x[t, j]
+            value += rv * r1 * r1
+            if want:
+                g = 2.0 * rv * r1
+                grad[t + 1, j] += g
+                grad[t, j] -= g
+        for t in range(T - 2):
+            r2 = x[t + 2, j] - 2.0 * x[t + 1, j] + x[t, j]
+            value += ra * r2 * r2
+            if want:
+                g = 2.0 * ra * r2
+                grad[t + 2, j] += g
+                grad[t + 1, j] -= 2.0 * g
+                grad[t, j] += g
+        for t in range(T - 3):
+            r3 = x[t + 3, j] - 3.0 * x[t + 2, j] + 3.0 * x[t + 1, j] - x[t, j]
+            value += rj * r3 * r3
+            if want:
+                g = 2.0 * rj * r3
+                grad[t + 3, j] += g
+                grad[t + 2, j] -= 3.0 * g
+                grad[t + 1, j] += 3.0 * g
+                grad[t, j] -= g
+    for a in range(a_way.shape[0]):
+        t = a_way[a]
+        for j in range(d):
+            r = x[t, j] - a_tgt[a, j]
+            value += a_rho[a] * r * r
+            if want:
+                grad[t, j] += 2.0 * a_rho[a] * r
+    return value
+
+
+@njit(cache=True)
+def cost(x, k, u, w, tail, rev, rho_s, a_way, a_rho, a_tgt, orient, p_way, p_rho, p_tgt):
+    """``f(x)`` of one trajectory ``x (T, d)`` (the light path of line searches: no derivatives)."""
+    T, d = x.shape
+    value = _joint_terms(x, rho_s, a_way, a_rho, a_tgt, np.empty((0, 0)))
+    pos = np.empty(3)
+    rot = np.empty((3, 3))
+    axes = np.empty((d, 3))
+    origins = np.empty((d, 3))
+    scratch = np.empty((7, 3))
+    row = np.empty(3)
+    for t in range(T):
+        _last_row(x[t], k, tail, rev, w, row, scratch[0])
+        value += _orientation_value(row, orient)
+    for m in range(p_way.shape[0]):
+        _fk_frames(x[p_way[m]], k, u, w, tail, rev, pos, rot, axes, origins, scratch)
+        for i in range(3):
+            r = pos[i] - p_tgt[m, i]
+            value += p_rho[m] * r * r
+    return value
+
+
+@njit(cache=True)
+def evaluate(x, k, u, w, tail, rev, rho_s, a_way, a_rho, a_tgt, orient, p_way, p_rho, p_tgt,
+             grad, blocks, gn_blocks, want_gn):
+    """Cost of ``x (T, d)``; its gradient ``(T, d)``, exact Hessian blocks ``(T, d, d)`` and
+    (``want_gn``) the Gauss-Newton model's blocks ``(T, d, d)``, written. The Hessian is
+    ``kron(Q, I_d) + blockdiag(blocks)`` (``Q`` from the band, not written here)."""
+    T, d = x.shape
+    value = _joint_terms(x, rho_s, a_way, a_rho, a_tgt, grad)
+    pos = np.empty(3)
+    rot = np.empty((3, 3))
+    axes = np.empty((d, 3))
+    origins = np.empty((d, 3))
+    dpos = np.empty((d, 3))
+    ju = np.empty((d, 3))
+    g_row = np.empty(3)
+    h_row = np.empty((3, 3))
+    gn_row = np.empty((3, 3))
+    g_pos = np.empty(3)
+    rw = np.empty(3)
+    wj = np.empty((d, 3))
+    hj = np.empty((d, 3))
+    scratch = np.empty((7, 3))
+    for t in range(T):
+        _fk_frames(x[t], k, u, w, tail, rev, pos, rot, axes, origins, scratch)
+        for j in range(d):
+            z0, z1, z2 = axes[j, 0], axes[j, 1], axes[j, 2]
+            if rev[j] > 0.5:
+                e0, e1, e2 = pos[0] - origins[j, 0], pos[1] - origins[j, 1], pos[2] - origins[j, 2]
+                dpos[j, 0] = z1 * e2 - z2 * e1
+                dpos[j, 1] = z2 * e0 - z0 * e2
+                dpos[j, 2] = z0 * e1 - z1 * e0
+                for c in range(3):
+                    ju[j, c] = z0 * rot[1, c] - z1 * rot[0, c]
+            else:
+                dpos[j, 0], dpos[j, 1], dpos[j, 2] = z0, z1, z2
+                ju[j, 0] = ju[j, 1] = ju[j, 2] = 0.0
+        value += _orientation(rot[2], orient, g_row, h_row, gn_row, want_gn)
+        g_pos[:] = 0.0
+        curv = 0.0
+        for m in range(p_way.shape[0]):
+            if p_way[m] == t:
+                for i in range(3):
+                    r = pos[i] - p_tgt[m, i]
+                    value += p_rho[m] * r * r
+                    g_pos[i] += 2.0 * p_rho[m] * r
+                curv += 2.0 * p_rho[m]
+        # gradient: J_x^T g_pos + J_u^T g_row
+        for j in range(d):
+            grad[t, j] += (dpos[j, 0] * g_pos[0] + dpos[j, 1] * g_pos[1] + dpos[j, 2] * g_pos[2]
+                           + ju[j, 0] * g_row[0] + ju[j, 1] * g_row[1] + ju[j, 2] * g_row[2])
+        # second-order kinematics contracted with the pose gradient (contract_second_row):
+        # w_j = dx/dq_j x g_pos + (v_j1, -v_j0, 0), v_j = z_j x (R g_row); h_ij = z_i . w_j, i <= j
+        for i in range(3):
+            rw[i] = rot[i, 0] * g_row[0] + rot[i, 1] * g_row[1] + rot[i, 2] * g_row[2]
+        for j in range(d):
+            z0, z1, z2 = axes[j, 0], axes[j, 1], axes[j, 2]
+            if rev[j] > 0.5:
+                v0 = z1 * rw[2] - z2 * rw[1]
+                v1 = z2 * rw[0] - z0 * rw[2]
+            else:
+                v0 = v1 = 0.0
+            wj[j, 0] = dpos[j, 1] * g_pos[2] - dpos[j, 2] * g_pos[1] + v1
+            wj[j, 1] = dpos[j, 2] * g_pos[0] - dpos[j, 0] * g_pos[2] - v0
+            wj[j, 2] = dpos[j, 0] * g_pos[1] - dpos[j, 1] * g_pos[0]
+            # H_row J_u, column j
+            for c in range(3):
+                hj[j, c] = h_row[c, 0] * ju[j, 0] + h_row[c, 1] * ju[j, 1] + h_row[c, 2] * ju[j, 2]
+        for i in range(d):
+            for j in range(i, d):
+                h = 0.0
+                if rev[i] > 0.5:
+                    h = axes[i, 0] * wj[j, 0] + axes[i, 1] * wj[j, 1] + axes[i, 2] * wj[j, 2]
+                jj = dpos[i, 0] * dpos[j, 0] + dpos[i, 1] * dpos[j, 1] + dpos[i, 2] * dpos[j, 2]
+                uu = ju[i, 0] * hj[j, 0] + ju[i, 1] * hj[j, 1] + ju[i, 2] * hj[j, 2]
+                blocks[t, i, j] = h + curv * jj + uu
+                if i != j:
+                    blocks[t, j, i] = h + curv * jj + ju[j, 0] * hj[i, 0] + ju[j, 1] * hj[i, 1] + ju[j, 2] * hj[i, 2]
+                if want_gn:
+                    gu = 0.0
+                    for a in range(3):
+                        gu += ju[i, a] * (gn_row[a, 0] * ju[j, 0] + gn_row[a, 1] * ju[j, 1] + gn_row[a, 2] * ju[j, 2])
+                    gn_blocks[t, i, j] = curv * jj + gu
+                    gn_blocks[t, j, i] = curv * jj + gu
+    return value
+
+
+@njit(cache=True)
+def cross_jvp(x, k, u, w, tail, rev, a_way, a_rho, a_dy, p_way, p_rho, p_dy, out):
+    """``C dp`` of one trajectory, ``out (T, d)`` written: a joint anchor whose target moves by
+    ``a_dy (A, d)`` gives ``-2 rho dy`` at its way-point, a position term whose target moves by
+    ``p_dy (P, 3)`` gives ``-2 rho J_x^T dy``."""
+    T, d = x.shape
+    out[:, :] = 0.0
+    for a in range(a_way.shape[0]):
+        for j in range(d):
+            out[a_way[a], j] -= 2.0 * a_rho[a] * a_dy[a, j]
+    pos = np.empty(3)
+    rot = np.empty((3, 3))
+    axes = np.empty((d, 3))
+    origins = np.empty((d, 3))
+    scratch = np.empty((7, 3))
+    for m in range(p_way.shape[0]):
+        t = p_way[m]
+        _fk_frames(x[t], k, u, w, tail, rev, pos, rot, axes, origins, scratch)
+        for j in range(d):
+            z0, z1, z2 = axes[j, 0], axes[j, 1], axes[j, 2]
+            if rev[j] > 0.5:
+                e0, e1, e2 = pos[0] - origins[j, 0], pos[1] - origins[j, 1], pos[2] - origins[j, 2]
+                c0, c1, c2 = z1 * e2 - z2 * e1, z2 * e0 - z0 * e2, z0 * e1 - z1 * e0
+            else:
+                c0, c1, c2 = z0, z1, z2
+            out[t, j] -= 2.0 * p_rho[m] * (c0 * p_dy[m, 0] + c1 * p_dy[m, 1] + c2 * p_dy[m, 2])
+
+
+# -- banded matrices ----------------------------------------------------------------------------
+@njit(cache=True)
+def band_matrix(band, blocks, free, lam, ab):
+    """``kron(Q, I_d) + blockdiag(blocks) + lam I`` restricted to the ``free (n,)`` variables
+    (fixed ones get an identity row and column), in lower band storage ``ab (n, W d)``."""
+    T, d = blocks.shape[0], blocks.shape[1]
+    W = band.shape[1]
+    n = T * d
+    ab[:, :] = 0.0
+    for t in range(T):
+        for a in range(d):
+            col = t * d + a
+            for b in range(a, d):  # the block's lower triangle: A[t d + b, t d + a]
+                ab[col, b - a] = blocks[t, b, a]
+            for L in range(1, W):  # Q[t + L, t] on the joint's own diagonal
+                if t + L < T:
+                    ab[col, L * d] = band[t + L, L]
+            ab[col, 0] += band[t, 0]
+    kw = W * d
+    for j in range(n):
+        if free[j]:
+            for kk in range(1, kw):
+                if j + kk < n and not free[j + kk]:
+                    ab[j, kk] = 0.0
+            ab[j, 0] += lam
+        else:
+            for kk in range(kw):
+                ab[j, kk] = 0.0
+            ab[j, 0] = 1.0
+
+
+@njit(cache=True)
+def band_cholesky(ab):
+    """In place: the lower Cholesky factor of the band matrix ``ab (n, kd + 1)``. Returns False
+    (and leaves ``ab`` partly factored) where the matrix is not positive definite."""
+    n, kw = ab.shape
+    for j in range(n):
+        ajj = ab[j, 0]
+        if not (ajj > 0.0) or not math.isfinite(ajj):
+            return False
+        ajj = math.sqrt(ajj)
+        ab[j, 0] = ajj
+        kn = min(kw - 1, n - 1 - j)
+        inv = 1.0 / ajj
+        for i in range(1, kn + 1):
+            ab[j, i] *= inv
+        for kk in range(1, kn + 1):  # the trailing triangle: column j + kk, rows j + kk .. j + kn
+            lk = ab[j, kk]
+            row = ab[j + kk]
+            for i in range(kk, kn + 1):
+                row[i - kk] -= ab[j, i] * lk
+    return True
+
+
+@njit(cache=True)
+def band_solve(l, r):
+    """``L L^T x = r`` with a factor of :func:`band_cholesky`; ``r (n,)`` overwritten with x."""
+    n, kw = l.shape
+    for j in range(n):  # forward: L y = r
+        yj = r[j] / l[j, 0]
+        r[j] = yj
+        kn = min(kw - 1, n - 1 - j)
+        for i in range(1, kn + 1):
+            r[j + i] -= l[j, i] * yj
+    for j in range(n - 1, -1, -1):  # backward: L^T x = y
+        s = r[j]
+        kn = min(kw - 1, n - 1 - j)
+        for i in range(1, kn + 1):
+            s -= l[j, i] * r[j + i]
+        r[j] = s / l[j, 0]
+
+
+@njit(cache=True)
+def band_matvec(band, blocks, x, out):
+    """``(kron(Q, I_d) + blockdiag(blocks)) x`` for flat ``x (n,)``; ``out (n,)`` written."""
+    T, d = blocks.shape[0], blocks.shape[1]
+    W = band.shape[1]
+    for t in range(T):
+        for a in range(d):
+            s = band[t, 0] * x[t * d + a]
+            for L in range(1, W):
+                if t - L >= 0:
+                    s += band[t, L] * x[(t - L) * d + a]
+                if t + L < T:
+                    s += band[t + L, L] * x[(t + L) * d + a]
+            for b in range(d):
+                s += blocks[t, a, b] * x[t * d + b]
+            out[t * d + a] = s
+
+
+# -- factorisations with the damping ladder -------------------------------------------------------
+@njit(cache=True)
+def _safe_damping(blocks, safety):
+    """``safety`` x minus the least eigenvalue of the way-point blocks (0 if none is negative): with
+    ``kron(Q, I_d)`` positive semi-definite, a damping that makes the matrix positive definite."""
+    T, d = blocks.shape[0], blocks.shape[1]
+    least = np.inf
+    a = np.empty((d, d))
+    for t in range(T):
+        for i in range(d):
+            for j in range(d):
+                v = blocks[t, i, j]
+                a[i, j] = v if math.isfinite(v) else 0.0
+        ev = np.linalg.eigvalsh(a)
+        if ev[0] < least:
+            least = ev[0]
+    return safety * max(-least, 0.0)
+
+
+@njit(cache=True)
+def factor(band, blocks, free, start, ladder, ab, lc):
+    """Cholesky of ``H_FF + lambda I`` into ``ab (n, W d)``; returns (ok, lambda).
+
+    ``ladder=False``: only ``lambda = start``. Else ``start`` first; where that fails, the
+    torch engine's sequential ladder (``linalg._damped_retry``): ``max(safe * level, floor,
+    10 start)`` for each of three levels, then ``base * growth^(i + 1)`` for ``tries`` more,
+    ``safe`` from :func:`_safe_damping`, ``floor = damping_start * scale``,
+    ``scale = 1 + max |diag H_FF|``. A total failure keeps ``lambda = start``, ok False.
+    ``lc``: the ladder's constants (levels (3), damping_start, growth, tries, safety)."""
+    damping_start, growth, tries = lc[3], lc[4], int(lc[5])
+    band_matrix(band, blocks, free, start, ab)
+    if band_cholesky(ab):
+        return True, start
+    if not ladder:
+        return False, start
+    band_matrix(band, blocks, free, 0.0, ab)
+    scale = 0.0
+    for j in range(ab.shape[0]):
+        scale = max(scale, abs(ab[j, 0]))
+    scale += 1.0
+    safe = _safe_damping(blocks, lc[6])
+    least = 10.0 * start
+    floor = damping_start * scale
+    for level in lc[0:3]:
+        lam = max(safe * level, max(floor, least))
+        band_matrix(band, blocks, free, lam, ab)
+        if band_cholesky(ab):
+            return True, lam
+    base = max(max(safe, damping_start * scale), least)
+    for i in range(tries):
+        lam = base * growth ** (i + 1)
+        band_matrix(band, blocks, free, lam, ab)
+        if band_cholesky(ab):
+            return True, lam
+    return False, start
+
+
+@njit(cache=True)
+def box_qp(band, blocks, g, l, u, guess_lo, guess_hi, has_guess, damping, ladder, rounds, eps, ab, lc,
+           d_out, at_lo, at_hi):
+    """``min_d g.d + 1/2 d.H d`` s.t. ``l <= d <= u`` for one problem, by the torch engine's
+    primal-dual active set (``_newton.box_qp``): ``d_out``, ``at_lo``, ``at_hi (n,)`` written;
+    returns (damping used, exact, rounds). ``damping``: the least damping (the ladder's start);
+    ``ladder=False``: that damping only, and where it fails d = 0 and the damping is inf."""
+    n = g.shape[0]
+    T, d = blocks.shape[0], blocks.shape[1]
+    c = np.empty(n)
+    for t in range(T):
+        for a in range(d):
+            c[t * d + a] = max(abs(blocks[t, a, a] + band[t, 0]), 1e-12)
+    lo_s = np.empty(n, dtype=np.bool_)
+    hi_s = np.empty(n, dtype=np.bool_)
+    new_lo = np.empty(n, dtype=np.bool_)
+    new_hi = np.empty(n, dtype=np.bool_)
+    free = np.empty(n, dtype=np.bool_)
+    dfix = np.empty(n)
+    rhs = np.empty(n)
+    hd = np.empty(n)
+    dd = np.empty(n)
+    for i in range(n):
+        glo = guess_lo[i] if has_guess else (l[i] >= 0 and g[i] > 0)
+        ghi = guess_hi[i] if has_guess else (u[i] <= 0 and g[i] < 0)
+        lo_s[i] = glo and math.isfinite(l[i])
+        hi_s[i] = ghi and math.isfinite(u[i]) and not glo
+    used_damping = damping
+    exact = False
+    used = 0
+    for r in range(rounds):
+        anyfixed = False
+        for i in range(n):
+            free[i] = not (lo_s[i] or hi_s[i])
+            anyfixed = anyfixed or not free[i]
+            dfix[i] = l[i] if lo_s[i] else (u[i] if hi_s[i] else 0.0)
+        ok, lam_f = factor(band, blocks, free, damping, ladder, ab, lc)
+        if anyfixed:
+            band_matvec(band, blocks, dfix, hd)
+            for i in range(n):
+                rhs[i] = (g[i] + hd[i]) if free[i] else 0.0
+        else:
+            for i in range(n):
+                rhs[i] = g[i]
+        if ok:
+            band_solve(ab, rhs)
+            for i in range(n):
+                dd[i] = dfix[i] if not free[i] else -rhs[i]
+        else:
+            for i in range(n):
+                dd[i] = dfix[i] if not free[i] else 0.0
+        stable = True
+        if anyfixed:
+            band_matvec(band, blocks, dd, hd)
+        for i in range(n):
+            lam_i = (g[i] + hd[i]) if (anyfixed and not free[i]) else 0.0
+            tiny = 64.0 * eps * (1.0 + c[i])
+            new_lo[i] = (lam_i + c[i] * (l[i] - dd[i]) > tiny) and math.isfinite(l[i])
+            new_hi[i] = (lam_i + c[i] * (u[i] - dd[i]) < -tiny) and math.isfinite(u[i]) and not new_lo[i]
+            if new_lo[i] != lo_s[i] or new_hi[i] != hi_s[i]:
+                stable = False
+        failed = (not ladder) and (not ok)
+        if failed:
+            dd[:] = 0.0
+            stable = False
+            lam_f = np.inf
+        used += 1
+        used_damping = max(used_damping, lam_f)
+        if stable or r == rounds - 1 or failed:
+            exact = stable
+            break
+        lo_s[:] = new_lo
+        hi_s[:] = new_hi
+    slope = 0.0
+    for i in range(n):
+        v = min(max(dd[i], l[i]), u[i])
+        d_out[i] = v
+        slope += g[i] * v
+        at_lo[i] = lo_s[i]
+        at_hi[i] = hi_s[i]
+    if not (slope < 0) and math.isfinite(used_damping):
+        # a step that does not descend (a cycling active set): a scaled projected gradient step
+        for i in range(n):
+            d_out[i] = min(max(-g[i] / c[i], l[i]), u[i])
+    return used_damping, exact, used
+
+
+# -- the Newton solve -----------------------------------------------------------------------------
+@njit(cache=True)
+def _clip_step(x, alpha, s, lo, hi, out):
+    """``out = clip(x + alpha s, lo, hi)`` (flat)."""
+    for i in range(x.shape[0]):
+        out[i] = min(max(x[i] + alpha * s[i], lo[i]), hi[i])
+
+
+@njit(cache=True)
+def _lower_median_abs_diag(band, blocks, scratch):
+    T, d = blocks.shape[0], blocks.shape[1]
+    for t in range(T):
+        for a in range(d):
+            scratch[t * d + a] = abs(blocks[t, a, a] + band[t, 0])
+    s = np.sort(scratch)
+    return s[(s.shape[0] - 1) // 2]
+
+
+@njit(cache=True)
+def newton_one(x0, lo, hi, k, u, w, tail, rev, band, rho_s, a_way, a_rho, a_tgt, orient, p_way,
+               p_rho, p_tgt, gn_allowed, tol, max_iters, eps, consts, lc, x_out, g_out):
+    """The torch engine's Newton solve (``_newton.newton``) for one problem from ``x0 (T, d)``
+    inside ``lo``, ``hi (T, d)``: ``x_out``, ``g_out (T, d)`` written; returns (cost, iterations,
+    status, damped, factorisations). ``consts``: (armijo, halvings, qp rounds, max damping), ``lc``
+    the damping ladder's (see :func:`factor`): the torch engine's constants."""
+    T, d = x0.shape
+    n = T * d
+    armijo, halvings, qp_rounds, max_damping = consts[0], int(consts[1]), int(consts[2]), consts[3]
+    W = band.shape[1]
+    ab = np.empty((n, W * d))
+    x = x0.copy().reshape(n)
+    lof, hif = lo.reshape(n), hi.reshape(n)
+    g = np.empty(n)
+    blocks = np.empty((T, d, d))
+    gnb = np.empty((T, d, d))
+    x1 = np.empty(n)
+    g1 = np.empty(n)
+    blocks1 = np.empty((T, d, d))
+    gnb1 = np.empty((T, d, d))
+    cand = np.empty(n)
+    best = np.empty(n)
+    l = np.empty(n)
+    uu = np.empty(n)
+    step = np.empty(n)
+    at_lo = np.zeros(n, dtype=np.bool_)
+    at_hi = np.zeros(n, dtype=np.bool_)
+    s2 = np.empty(n)
+    lo2 = np.zeros(n, dtype=np.bool_)
+    hi2 = np.zeros(n, dtype=np.bool_)
+    hv = np.empty(n)
+    scratch = np.empty(n)
+    f = evaluate(x.reshape(T, d), k, u, w, tail, rev, rho_s, a_way, a_rho, a_tgt, orient, p_way, p_rho,
+                 p_tgt, g.reshape(T, d), blocks, gnb, gn_allowed)
+    f_prev = np.inf
+    has_guess = False
+    lam = 0.0
+    gn_on = gn_allowed
+    status = MAX_ITERS
+    iterations = 0
+    damped = False
+    rounds = 0
+    for it in range(max_iters + 1):
+        # -- convergence test
+        pg = 0.0
+        xmax = 0.0
+        finite = math.isfinite(f)
+        for i in range(n):
+            pg = max(pg, abs(x[i] - min(max(x[i] - g[i], lof[i]), hif[i])))
+            xmax = max(xmax, abs(x[i]))
+            finite = finite and math.isfinite(g[i])
+        curvature = _lower_median_abs_diag(band, blocks, scratch)
+        floor = eps * curvature * (1.0 + xmax)
+        stalled = (f_prev - f) <= 10.0 * eps * (1.0 + abs(f))
+        if not finite:
+            status = NONFINITE
+            break
+        if pg <= tol or (stalled and pg <= 10.0 * floor):
+            status = CONVERGED
+            break
+        if it == max_iters:
+            break
+        # -- the step: the box-constrained quadratic model
+        for i in range(n):
+            l[i] = lof[i] - x[i]
+            uu[i] = hif[i] - x[i]
+        took = False
+        if not gn_on:
+            lam_used, _, used = box_qp(band, blocks, g, l, uu, at_lo, at_hi, has_guess, lam, True, qp_rounds,
+                                       eps, ab, lc, step, at_lo, at_hi)
+        else:
+            lam_used, _, used = box_qp(band, blocks, g, l, uu, at_lo, at_hi, has_guess, lam, False, qp_rounds,
+                                       eps, ab, lc, step, at_lo, at_hi)
+            if math.isinf(lam_used):  # not positive definite at the least damping: Gauss-Newton
+                took = True
+                lam_used, _, used2 = box_qp(band, gnb, g, l, uu, at_lo, at_hi, True, 0.0, True, qp_rounds, eps,
+                                            ab, lc, s2, lo2, hi2)
+                step[:] = s2
+                at_lo[:] = lo2
+                at_hi[:] = hi2
+                used += used2
+        has_guess = True
+        damped = damped or took or lam_used > 0
+        rounds += used
+        slope = 0.0
+        for i in range(n):
+            slope += g[i] * step[i]
+        band_matvec(band, gnb if took else blocks, step, hv)
+        curv = 0.0
+        length = 0.0
+        for i in range(n):
+            curv += step[i] * hv[i]
+            length = max(length, abs(step[i]))
+        predicted = -(slope + 0.5 * curv)
+        longer = lam_used > 0 and (curv <= 0 or -slope >= 1.5 * curv)
+        # -- line search
+        gn_eval = gn_on
+        slack = max(1e-13, 10.0 * eps) * (1.0 + abs(f))
+        _clip_step(x, 1.0, step, lof, hif, x1)
+        f1 = evaluate(x1.reshape(T, d), k, u, w, tail, rev, rho_s, a_way, a_rho, a_tgt, orient, p_way, p_rho,
+                      p_tgt, g1.reshape(T, d), blocks1, gnb1, gn_eval)
+        ok = math.isfinite(f1) and f1 <= f + armijo * slope + slack
+        full = ok
+        if ok and longer and (f - f1) >= 0.75 * predicted:
+            # a damped step the model predicted well: a longer one may be lower
+            fb = np.inf
+            for alpha in (2.0, 4.0, 8.0):
+                _clip_step(x, alpha, step, lof, hif, cand)
+                fc = cost(cand.reshape(T, d), k, u, w, tail, rev, rho_s, a_way, a_rho, a_tgt, orient, p_way,
+                          p_rho, p_tgt)
+                if math.isfinite(fc) and fc < fb:
+                    fb = fc
+                    best[:] = cand
+            if fb < f1:
+                x1[:] = best
+                f1 = evaluate(x1.reshape(T, d), k, u, w, tail, rev, rho_s, a_way, a_rho, a_tgt, orient, p_way,
+                              p_rho, p_tgt, g1.reshape(T, d), blocks1, gnb1, gn_eval)
+        if not ok:  # halvings, the largest that passes
+            for m in range(1, halvings + 1):
+                alpha = 0.5 ** m
+                _clip_step(x, alpha, step, lof, hif, cand)
+                fc = cost(cand.reshape(T, d), k, u, w, tail, rev, rho_s, a_way, a_rho, a_tgt, orient, p_way,
+                          p_rho, p_tgt)
+                if math.isfinite(fc) and fc <= f + armijo * alpha * slope + slack:
+                    x1[:] = cand
+                    f1 = evaluate(x1.reshape(T, d), k, u, w, tail, rev, rho_s, a_way, a_rho, a_tgt, orient,
+                                  p_way, p_rho, p_tgt, g1.reshape(T, d), blocks1, gnb1, gn_eval)
+                    ok = True
+                    break
+        # -- the next step's damping (Levenberg-Marquardt control, ``_newton._next_damping``)
+        ratio = (f - f1) / max(predicted, 1e-300) if ok else 0.0
+        if took:
+            well = ok and ratio >= 0.25
+            if (full and not well) or not ok:
+                gn_on = False
+        scale = 1.0 + curvature
+        four = 4.0 * lam_used
+        grow = min(max(four, 1e-5 * scale), 1e3 * scale)
+        shorter = 0.0 if lam_used == 0 else min(max(four, 1e-8 * scale), 1e3 * scale)
+        if full and ratio > 0.75:
+            lam = lam_used / 3.0
+        elif full and ratio > 0.25:
+            lam = 0.5 * lam_used
+        elif ok and not full:
+            lam = shorter
+        else:
+            lam = grow
+        if lam < 1e-8 * scale:
+            lam = 0.0
+        if ok:
+            iterations += 1
+            f_prev = f
+            f = f1
+            x[:] = x1
+            g[:] = g1
+            blocks[:, :, :] = blocks1
+            gnb[:, :, :] = gnb1
+            continue
+        negligible = length <= 1e-12 * (1.0 + xmax)
+        retry = (not negligible) and lam_used < max_damping * scale
+        lam = max(100.0 * lam_used, 1e-3 * scale)
+        if not retry:
+            status = CONVERGED if pg <= 10.0 * floor else LINE_SEARCH_FAILED
+            break
+    x_out[:, :] = x.reshape(T, d)
+    g_out[:, :] = g.reshape(T, d)
+    return f, iterations, status, damped, rounds
+
+
+@njit(cache=True)
+def newton_batch(x0, lo, hi, k, u, w, tail, rev, band, rho_s, a_way, a_rho, a_tgt, orient, p_way, p_rho,
+                 p_tgt, gn_allowed, tol, max_iters, eps, consts, lc):
+    """:func:`newton_one` for every problem of ``x0 (B, T, d)`` (targets ``a_tgt (B, A, d)``,
+    ``p_tgt (B, P, 3)``): x, gradient ``(B, T, d)``, cost ``(B,)``, iterations, status,
+    factorisations ``(B,)`` int64, damped ``(B,)`` bool."""
+    b = x0.shape[0]
+    x = np.empty_like(x0)
+    g = np.empty_like(x0)
+    f = np.empty(b)
+    iters = np.empty(b, dtype=np.int64)
+    status = np.empty(b, dtype=np.int64)
+    rounds = np.empty(b, dtype=np.int64)
+    damped = np.empty(b, dtype=np.bool_)
+    for i in range(b):
+        f[i], iters[i], status[i], damped[i], rounds[i] = newton_one(
+            x0[i], lo, hi, k, u, w, tail, rev, band, rho_s, a_way, a_rho, a_tgt[i], orient, p_way, p_rho,
+            p_tgt[i], gn_allowed, tol, max_iters, eps, consts, lc, x[i], g[i])
+    return x, g, f, iters, status, rounds, damped
