@@ -225,11 +225,15 @@ def test_newton_with_gauss_newton_steps_reaches_the_exact_newton_optimum(panda, 
     taken = []
     steps = _newton._steps
     monkeypatch.setattr(_newton, "_steps", lambda *a: (lambda out: (taken.append(bool(out[-1].any())), out)[1])(steps(*a)))
-    res = ta.solve(prob, pt, xi)
+    res = ta.solve(prob, pt, xi, engine="torch")
     assert any(taken) and res.status == ["converged"] and bool(res.damped[0])
+    same = ta.solve(prob, pt, xi, engine="compiled")  # the compiled engine takes the same steps
+    assert same.iterations.tolist() == res.iterations.tolist() and bool(same.damped[0])
+    torch.testing.assert_close(same.xi, res.xi, rtol=0, atol=1e-10)
     monkeypatch.setattr(_newton.D, "gauss_newton_available", lambda *a, **k: False)
-    exact = ta.solve(prob, pt, xi)
+    exact = ta.solve(prob, pt, xi, engine="torch")
     assert exact.status == ["converged"]
+    assert ta.solve(prob, pt, xi, engine="compiled").iterations.tolist() == exact.iterations.tolist()
     torch.testing.assert_close(res.cost, exact.cost, rtol=1e-10, atol=0)
     torch.testing.assert_close(res.xi, exact.xi, rtol=0, atol=1e-6)
     assert int(res.iterations[0]) <= int(exact.iterations[0])

@@ -146,10 +146,7 @@ def contract(problem, xi: torch.Tensor | None, p: torch.Tensor | None, names=("x
         except (TypeError, ValueError, RuntimeError):
             raise ValueError(f"problem.{attr}: expected a number or a tensor, got "
                              f"{type(getattr(problem, attr)).__name__}") from None
-        try:
-            ok = torch.broadcast_shapes(b.shape, shape) == torch.Size(shape)
-        except RuntimeError:
-            ok = False
+        ok = b.ndim <= len(shape) and all(m in (1, n) for m, n in zip(reversed(b.shape), reversed(shape)))
         if not ok:
             raise ValueError(f"problem.{attr}: expected a shape that broadcasts to {shape} (that of {names[0]} "
                              f"without its batch dimension), got {tuple(b.shape)}")

@@ -168,48 +168,59 @@ def _orientation_value(row, orient):
 
 
 @njit(cache=True)
+def _adjoint_add(r, scale, extra, extra_scale, out):
+    """``out = D_1^T (scale r) + extra_scale extra`` along time for one joint: ``r (L,)`` ->
+    ``out (L + 1,)`` (``D_1^T r [t] = r[t - 1] - r[t]``, zero outside), ``extra (L + 1,)``."""
+    L = r.shape[0]
+    for t in range(L + 1):
+        a = scale * r[t - 1] if t >= 1 else 0.0
+        b = scale * r[t] if t < L else 0.0
+        out[t] = (a - b) + extra_scale * extra[t] if extra.shape[0] else a - b
+
+
+@njit(cache=True)
 def _joint_terms(x, rho_s, a_way, a_rho, a_tgt, grad):
     """Smoothness plus anchors at ``x (T, d)``: value; gradient ``(T, d)`` written (or skipped
-    where ``grad`` has no rows)."""
+    where ``grad`` has no rows). The gradient as ``Smoothness.value_and_gradient`` nests it:
+    ``D^T (D^T (D^T (2 rho_j r3) + 2 rho_a r2) + 2 rho_v r1)``, whose round-off is that of
+    the torch engine (near an optimum the terms cancel)."""
     T, d = x.shape
     rv, ra, rj = rho_s[0], rho_s[1], rho_s[2]
     want = grad.shape[0] > 0
-    value = 0.0
-    if want:
-        grad[:, :] = 0.0
+    s1 = s2 = s3 = 0.0
+    r1 = np.empty(T - 1)
+    r2 = np.empty(T - 2)
+    r3 = np.empty(T - 3)
+    ga = np.empty(T - 2)
+    gb = np.empty(T - 1)
+    gc = np.empty(T)
+    none = np.empty(0)
     for j in range(d):
-        # first, second and third differences along time and their adjoint, joint by joint
         for t in range(T - 1):
-            r1 = x[t + 1, j] - x[t, j]
-            value += rv * r1 * r1
-            if want:
-                g = 2.0 * rv * r1
-                grad[t + 1, j] += g
-                grad[t, j] -= g
+            r1[t] = x[t + 1, j] - x[t, j]
+            s1 += r1[t] * r1[t]
         for t in range(T - 2):
-            r2 = x[t + 2, j] - 2.0 * x[t + 1, j] + x[t, j]
-            value += ra * r2 * r2
-            if want:
-                g = 2.0 * ra * r2
-                grad[t + 2, j] += g
-                grad[t + 1, j] -= 2.0 * g
-                grad[t, j] += g
+            r2[t] = r1[t + 1] - r1[t]
+            s2 += r2[t] * r2[t]
         for t in range(T - 3):
-            r3 = x[t + 3, j] - 3.0 * x[t + 2, j] + 3.0 * x[t + 1, j] - x[t, j]
-            value += rj * r3 * r3
-            if want:
-                g = 2.0 * rj * r3
-                grad[t + 3, j] += g
-                grad[t + 2, j] -= 3.0 * g
-                grad[t + 1, j] += 3.0 * g
-                grad[t, j] -= g
+            r3[t] = r2[t + 1] - r2[t]
+            s3 += r3[t] * r3[t]
+        if want:
+            _adjoint_add(r3, 2.0 * rj, r2, 2.0 * ra, ga)
+            _adjoint_add(ga, 1.0, r1, 2.0 * rv, gb)
+            _adjoint_add(gb, 1.0, none, 0.0, gc)
+            for t in range(T):
+                grad[t, j] = gc[t]
+    value = rv * s1 + ra * s2 + rj * s3
     for a in range(a_way.shape[0]):
         t = a_way[a]
+        sa = 0.0
         for j in range(d):
             r = x[t, j] - a_tgt[a, j]
-            value += a_rho[a] * r * r
+            sa += r * r
             if want:
                 grad[t, j] += 2.0 * a_rho[a] * r
+        value += a_rho[a] * sa
     return value
 
 
@@ -283,8 +294,8 @@ def evaluate(x, k, u, w, tail, rev, rho_s, a_way, a_rho, a_tgt, orient, p_way, p
                 curv += 2.0 * p_rho[m]
         # gradient: J_x^T g_pos + J_u^T g_row
         for j in range(d):
-            grad[t, j] += (dpos[j, 0] * g_pos[0] + dpos[j, 1] * g_pos[1] + dpos[j, 2] * g_pos[2]
-                           + ju[j, 0] * g_row[0] + ju[j, 1] * g_row[1] + ju[j, 2] * g_row[2])
+            grad[t, j] += dpos[j, 0] * g_pos[0] + dpos[j, 1] * g_pos[1] + dpos[j, 2] * g_pos[2]
+            grad[t, j] += ju[j, 0] * g_row[0] + ju[j, 1] * g_row[1] + ju[j, 2] * g_row[2]
         # second-order kinematics contracted with the pose gradient (contract_second_row):
         # w_j = dx/dq_j x g_pos + (v_j1, -v_j0, 0), v_j = z_j x (R g_row); h_ij = z_i . w_j, i <= j
         for i in range(3):
@@ -441,21 +452,46 @@ def band_matvec(band, blocks, x, out):
 
 # -- factorisations with the damping ladder -------------------------------------------------------
 @njit(cache=True)
+def _positive_definite(a, work):
+    """Whether the small symmetric ``a (d, d)`` has a Cholesky factor (``work (d, d)`` scratch)."""
+    d = a.shape[0]
+    for j in range(d):
+        s = a[j, j]
+        for m in range(j):
+            s -= work[j, m] * work[j, m]
+        if not (s > 0.0):
+            return False
+        r = math.sqrt(s)
+        work[j, j] = r
+        for i in range(j + 1, d):
+            v = a[i, j]
+            for m in range(j):
+                v -= work[i, m] * work[j, m]
+            work[i, j] = v / r
+    return True
+
+
+@njit(cache=True)
 def _safe_damping(blocks, safety):
-    """``safety`` x minus the least eigenvalue of the way-point blocks (0 if none is negative): with
-    ``kron(Q, I_d)`` positive semi-definite, a damping that makes the matrix positive definite."""
+    """``safety`` x minus the least eigenvalue of the way-point blocks (0 if none is negative):
+    with ``kron(Q, I_d)`` positive semi-definite, a damping that makes the matrix positive
+    definite (``linalg.BlockBanded._damping_guess``). Blocks with a Cholesky factor have no
+    negative eigenvalue: only the others are decomposed."""
     T, d = blocks.shape[0], blocks.shape[1]
     least = np.inf
     a = np.empty((d, d))
+    work = np.empty((d, d))
     for t in range(T):
         for i in range(d):
             for j in range(d):
                 v = blocks[t, i, j]
                 a[i, j] = v if math.isfinite(v) else 0.0
+        if _positive_definite(a, work):
+            continue
         ev = np.linalg.eigvalsh(a)
         if ev[0] < least:
             least = ev[0]
-    return safety * max(-least, 0.0)
+    return safety * max(-least, 0.0) if math.isfinite(least) else 0.0
 
 
 @njit(cache=True)
@@ -773,11 +809,13 @@ def newton_one(x0, lo, hi, k, u, w, tail, rev, band, rho_s, a_way, a_rho, a_tgt,
 
 @njit(cache=True)
 def newton_batch(x0, lo, hi, k, u, w, tail, rev, band, rho_s, a_way, a_rho, a_tgt, orient, p_way, p_rho,
-                 p_tgt, gn_allowed, tol, max_iters, eps, consts, lc):
+                 p_tgt, gn_allowed, tol, max_iters, eps, consts, lc, active_tol):
     """:func:`newton_one` for every problem of ``x0 (B, T, d)`` (targets ``a_tgt (B, A, d)``,
     ``p_tgt (B, P, 3)``): x, gradient ``(B, T, d)``, cost ``(B,)``, iterations, status,
-    factorisations ``(B,)`` int64, damped ``(B,)`` bool."""
-    b = x0.shape[0]
+    factorisations ``(B,)`` int64, damped ``(B,)`` bool, the projected gradient's infinity
+    norm ``(B,)`` and the active set ``(B, T, d)`` bool (within ``active_tol`` of a bound with
+    the gradient pushing outward: ``derivatives.active_set``)."""
+    b, T, d = x0.shape
     x = np.empty_like(x0)
     g = np.empty_like(x0)
     f = np.empty(b)
@@ -789,4 +827,262 @@ def newton_batch(x0, lo, hi, k, u, w, tail, rev, band, rho_s, a_way, a_rho, a_tg
         f[i], iters[i], status[i], damped[i], rounds[i] = newton_one(
             x0[i], lo, hi, k, u, w, tail, rev, band, rho_s, a_way, a_rho, a_tgt[i], orient, p_way, p_rho,
             p_tgt[i], gn_allowed, tol, max_iters, eps, consts, lc, x[i], g[i])
-    return x, g, f, iters, status, rounds, damped
+    pg = np.zeros(b)
+    active = np.zeros((b, T, d), dtype=np.bool_)
+    for i in range(b):
+        for t in range(T):
+            for j in range(d):
+                xv, gv = x[i, t, j], g[i, t, j]
+                pg[i] = max(pg[i], abs(xv - min(max(xv - gv, lo[t, j]), hi[t, j])))
+                active[i, t, j] = (xv <= lo[t, j] + active_tol and gv > 0) or (xv >= hi[t, j] - active_tol and gv < 0)
+    return x, g, f, iters, status, rounds, damped, pg, active
+
+
+# -- Algorithm 1 ----------------------------------------------------------------------------------
+@njit(cache=True)
+def band_lu_solve(band, blocks, free, r):
+    """``A x = r`` by banded LU with partial pivoting and no damping (LAPACK's ``gbsv``; an
+    indefinite matrix is fine), ``A`` the free-restricted ``kron(Q, I_d) + blockdiag(blocks)``:
+    ``r (n,)`` overwritten with x; returns False where a pivot is exactly zero (singular)."""
+    T, d = blocks.shape[0], blocks.shape[1]
+    W = band.shape[1]
+    n = T * d
+    kl = W * d - 1
+    width = 3 * kl + 1
+    lower = np.empty((n, kl + 1))
+    band_matrix(band, blocks, free, 0.0, lower)
+    # row-wise band storage: a[i, c] = A[i, i - kl + c], c in [0, 3 kl] (room for the fill-in)
+    a = np.zeros((n, width))
+    for j in range(n):
+        for kk in range(kl + 1):
+            i = j + kk
+            if i < n:
+                a[i, j - i + kl] = lower[j, kk]  # A[i, j], below the diagonal
+                a[j, i - j + kl] = lower[j, kk]  # A[j, i], its mirror
+    for k in range(n):
+        last = min(n - 1, k + kl)
+        p = k
+        big = abs(a[k, kl])
+        for i in range(k + 1, last + 1):
+            v = abs(a[i, k - i + kl])
+            if v > big:
+                big, p = v, i
+        if big == 0.0:
+            return False
+        right = min(n - 1, k + 2 * kl)
+        if p != k:
+            for j in range(k, right + 1):
+                t = a[k, j - k + kl]
+                a[k, j - k + kl] = a[p, j - p + kl]
+                a[p, j - p + kl] = t
+            t = r[k]
+            r[k] = r[p]
+            r[p] = t
+        piv = a[k, kl]
+        for i in range(k + 1, last + 1):
+            l = a[i, k - i + kl] / piv
+            if l != 0.0:
+                for j in range(k + 1, right + 1):
+                    a[i, j - i + kl] -= l * a[k, j - k + kl]
+                r[i] -= l * r[k]
+    for k in range(n - 1, -1, -1):
+        s = r[k]
+        for j in range(k + 1, min(n - 1, k + 2 * kl) + 1):
+            s -= a[k, j - k + kl] * r[j]
+        r[k] = s / a[k, kl]
+    for i in range(n):
+        if not math.isfinite(r[i]):
+            return False
+    return True
+
+
+@njit(cache=True)
+def _achieved(x, k, u, w, tail, rev, parts, out, pos, rot, axes, origins, scratch):
+    """The parameter ``x (T, d)`` achieves (``TrajectoryProblem.kernel_achieved``), ``out (m,)``."""
+    d = x.shape[1]
+    c = 0
+    for r in range(parts.shape[0]):
+        t = parts[r, 1]
+        if parts[r, 0] == 0:
+            for j in range(d):
+                out[c] = x[t, j]
+                c += 1
+        else:
+            _fk_frames(x[t], k, u, w, tail, rev, pos, rot, axes, origins, scratch)
+            for i in range(3):
+                out[c] = pos[i]
+                c += 1
+
+
+@njit(cache=True)
+def _targets(base, mp, p, out):
+    """``out = base + mp p``: ``base (R, width)``, ``mp (R, width, m)``, ``p (m,)``."""
+    for r in range(base.shape[0]):
+        for i in range(base.shape[1]):
+            s = base[r, i]
+            for j in range(p.shape[0]):
+                s += mp[r, i, j] * p[j]
+            out[r, i] = s
+
+
+@njit(cache=True)
+def adapt_one(x0, p0, p_target, lo, hi, k, u, w, tail, rev, band, rho_s, a_way, a_rho, a_base, a_map, orient,
+              p_way, p_rho, p_base, p_map, parts, etas, max_iters, tol, min_cost, ignore_bounds, lu, lc,
+              eta_hist, cost_hist, x_out, p_out):
+    """Algorithm 1 (``adapt``) for one problem from the prior ``x0 (T, d)`` (inside the box)
+    achieving ``p0 (m,)``, towards ``p_target (m,)``: ``eta_hist (max_iters,)``,
+    ``cost_hist (max_iters + 1,)`` (NaN-filled by the caller), ``x_out (T, d)``, ``p_out (m,)``
+    written; returns (cost, iterations, stop code, damped, candidates scored). Stop codes: the
+    order of ``modes.STOP_REASONS`` (0 no_decrease, 1 reached, 2 max_iters, 3 nonfinite,
+    4 singular). ``min_cost``: the least-cost candidate (else the largest eta that lowers the
+    cost); ``ignore_bounds``: the full Hessian (else the active variables held); ``lu``: the
+    undamped solve by Cholesky, else LU with pivoting (else the damped Cholesky, ladder ``lc``)."""
+    T, d = x0.shape
+    n = T * d
+    m = p0.shape[0]
+    W = band.shape[1]
+    x = x0.copy()
+    p = p0.copy()
+    a_t = np.empty((a_base.shape[0], d))
+    p_t = np.empty((p_base.shape[0], 3))
+    a_tb = np.empty((a_base.shape[0], d))
+    p_tb = np.empty((p_base.shape[0], 3))
+    _targets(a_base, a_map, p_target, a_tb)
+    _targets(p_base, p_map, p_target, p_tb)
+    grad = np.empty((T, d))
+    blocks = np.empty((T, d, d))
+    gnb = np.empty((T, d, d))
+    rhs = np.empty((T, d))
+    dp = np.empty(m)
+    free = np.ones(n, dtype=np.bool_)
+    ab = np.empty((n, W * d))
+    cand = np.empty((T, d))
+    best = np.empty((T, d))
+    pos = np.empty(3)
+    rot = np.empty((3, 3))
+    axes = np.empty((d, 3))
+    origins = np.empty((d, 3))
+    scratch = np.empty((7, 3))
+    # the p-dependent terms' target motion, for C dp
+    a_dy = np.empty((a_base.shape[0], d))
+    p_dy = np.empty((p_base.shape[0], 3))
+    zero_a = np.zeros((a_base.shape[0], d))
+    zero_p = np.zeros((p_base.shape[0], 3))
+    f = cost(x, k, u, w, tail, rev, rho_s, a_way, a_rho, a_tb, orient, p_way, p_rho, p_tb)
+    cost_hist[0] = f
+    damped = False
+    scored = 0
+    iters = 0
+    code = 2
+    if not math.isfinite(f):
+        code = 3
+    else:
+        for it in range(max_iters + 1):
+            reached = True
+            for j in range(m):
+                if abs(p_target[j] - p[j]) > tol:
+                    reached = False
+            if reached:
+                code = 1
+                break
+            if it == max_iters:
+                break
+            # direction: H(x, p) delta = -C(x, p) (p_target - p)
+            _targets(a_base, a_map, p, a_t)
+            _targets(p_base, p_map, p, p_t)
+            evaluate(x, k, u, w, tail, rev, rho_s, a_way, a_rho, a_t, orient, p_way, p_rho, p_t, grad, blocks,
+                     gnb, False)
+            for j in range(m):
+                dp[j] = p_target[j] - p[j]
+            _targets(zero_a, a_map, dp, a_dy)
+            _targets(zero_p, p_map, dp, p_dy)
+            cross_jvp(x, k, u, w, tail, rev, a_way, a_rho, a_dy, p_way, p_rho, p_dy, rhs)
+            r = rhs.reshape(n)
+            xf = x.reshape(n)
+            gf = grad.reshape(n)
+            for i in range(n):
+                if ignore_bounds:
+                    free[i] = True
+                else:
+                    at = (xf[i] <= lo.reshape(n)[i] + 1e-9 and gf[i] > 0) or (xf[i] >= hi.reshape(n)[i] - 1e-9 and gf[i] < 0)
+                    free[i] = not at
+                    if at:
+                        r[i] = 0.0
+            ok = True
+            if lu:
+                band_matrix(band, blocks, free, 0.0, ab)
+                if band_cholesky(ab):
+                    band_solve(ab, r)
+                else:
+                    ok = band_lu_solve(band, blocks, free, r)
+            else:
+                ok, lam = factor(band, blocks, free, 0.0, True, ab, lc)
+                if ok:
+                    band_solve(ab, r)
+                    damped = damped or lam > 0
+            if not ok:
+                code = 4
+                break
+            finite = True
+            for i in range(n):
+                r[i] = -r[i] if free[i] else 0.0
+                finite = finite and math.isfinite(r[i])
+            if not finite:  # (the undamped solve reports a non-finite solution as singular)
+                code = 4 if lu else 3
+                break
+            # line search over the etas, every candidate scored on the perturbed problem
+            fb = np.inf
+            eb = np.nan
+            for e in range(etas.shape[0]):
+                eta = etas[e]
+                for t in range(T):
+                    for j in range(d):
+                        cand[t, j] = min(max(x[t, j] + eta * rhs[t, j], lo[t, j]), hi[t, j])
+                fc = cost(cand, k, u, w, tail, rev, rho_s, a_way, a_rho, a_tb, orient, p_way, p_rho, p_tb)
+                scored += 1
+                if min_cost:
+                    if math.isfinite(fc) and fc < fb:
+                        fb, eb = fc, eta
+                        best[:, :] = cand
+                elif math.isfinite(fc) and fc < f:
+                    fb, eb = fc, eta
+                    best[:, :] = cand
+                    break
+            if not (math.isfinite(fb) and fb < f):
+                code = 0
+                break
+            x[:, :] = best
+            f = fb
+            eta_hist[it] = eb
+            cost_hist[it + 1] = f
+            iters += 1
+            _achieved(x, k, u, w, tail, rev, parts, p, pos, rot, axes, origins, scratch)
+    x_out[:, :] = x
+    p_out[:] = p
+    return f, iters, code, damped, scored
+
+
+@njit(cache=True)
+def adapt_batch(x0, p0, p_target, lo, hi, k, u, w, tail, rev, band, rho_s, a_way, a_rho, a_base, a_map, orient,
+                p_way, p_rho, p_base, p_map, parts, etas, max_iters, tol, min_cost, ignore_bounds, lu, lc):
+    """:func:`adapt_one` for every problem of ``x0 (B, T, d)``; the etas in the order to try them
+    (largest first for the largest-eta rule). Returns x ``(B, T, d)``, p reached ``(B, m)``,
+    cost, iterations, stop codes, damped, eta and cost histories, candidates scored (over the
+    batch)."""
+    b = x0.shape[0]
+    x = np.empty_like(x0)
+    p = np.empty_like(p0)
+    f = np.empty(b)
+    iters = np.empty(b, dtype=np.int64)
+    codes = np.empty(b, dtype=np.int64)
+    damped = np.empty(b, dtype=np.bool_)
+    eta_hist = np.full((b, max_iters), np.nan)
+    cost_hist = np.full((b, max_iters + 1), np.nan)
+    scored = 0
+    for i in range(b):
+        f[i], iters[i], codes[i], damped[i], s = adapt_one(
+            x0[i], p0[i], p_target[i], lo, hi, k, u, w, tail, rev, band, rho_s, a_way, a_rho, a_base[i], a_map,
+            orient, p_way, p_rho, p_base[i], p_map, parts, etas, max_iters, tol, min_cost, ignore_bounds, lu, lc,
+            eta_hist[i], cost_hist[i], x[i], p[i])
+        scored += s
+    return x, p, f, iters, codes, damped, eta_hist, cost_hist, scored

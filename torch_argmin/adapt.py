@@ -13,6 +13,7 @@ from dataclasses import dataclass, field
 import torch
 
 from . import _checks, modes
+from . import engine as _engine
 from . import implicit
 from ._numeric import numeric, ordinary
 from ._problem import box, clip, take
@@ -141,7 +142,8 @@ def adapt(problem, xi_prior: torch.Tensor, p_prior: torch.Tensor, p_target: torc
           etas=PAPER_ETAS, max_iters: int = 30, select: modes.Select = "min-cost",
           bounds: modes.Bounds = "ignore", polish: int | str = 0, tol: float = 1e-6,
           hessian: modes.Hessian = "auto", linear_solver: modes.LinearSolver = "lu",
-          polish_tol: float | None = None, polish_cap: int | None = None) -> AdaptResult:
+          polish_tol: float | None = None, polish_cap: int | None = None,
+          engine: modes.Engine = "auto") -> AdaptResult:
     """Adapt ``xi_prior (B, T, d)``, optimal for ``p_prior (B, m)``, to ``p_target (B, m)``.
 
     ``select="min-cost"`` takes the candidate of least cost (the authors' code), ``"max-eta"`` the
@@ -163,30 +165,50 @@ def adapt(problem, xi_prior: torch.Tensor, p_prior: torch.Tensor, p_target: torc
     ``linear_solver="lu"`` (the authors' solve, the default) solves ``H delta = -C dp`` by LU with
     no damping, also where ``H`` is indefinite; ``"damped"`` (ours) damps a Cholesky there
     (``damped`` in the result says where).
+    ``engine``: ``"compiled"`` runs Algorithm 1 (and the corrector) in compiled CPU kernels, one
+    problem after another (the library's trajectory problems, see :mod:`torch_argmin.engine`;
+    its ``info["candidates"]`` counts the candidates it scored: the largest-eta rule stops at the
+    first that lowers the cost), ``"torch"`` in batched torch operations, ``"auto"`` compiled where
+    it applies; ``info["engine"]`` says which ran.
     """
     etas = _check(problem, xi_prior, p_prior, p_target, etas, max_iters, select, bounds, polish, tol, hessian,
                   polish_tol, polish_cap)
     _checks.choice("linear_solver", linear_solver, implicit.LINEAR_SOLVERS)
+    _checks.choice("engine", engine, modes.ENGINES)
     t0 = time.perf_counter()
     lo, hi = box(problem, xi_prior)
     eta = torch.tensor(etas, dtype=xi_prior.dtype, device=xi_prior.device)
-    with numeric(problem, hessian):  # inference mode where nothing needs autograd (see _numeric)
+    which, form = _engine.resolve(problem, p_target, engine, hessian)
+    # the torch engine runs in inference mode where nothing needs autograd (see _numeric)
+    with numeric(problem, hessian) if which == "torch" else torch.no_grad():
         p_target = p_target.detach()
-        st, run = _start(problem, xi_prior.detach(), p_prior.detach(), p_target, lo, hi, max_iters)
-        for it in range(max_iters):
-            run = _stop_reached(st, run, p_target, tol)
-            if run.numel() == 0:
-                break
-            run = _step(st, problem, run, it, p_target, lo, hi, eta, select, bounds, hessian, linear_solver)
-        # a problem whose last allowed step reached the target has "reached", not "max_iters"
-        _stop_reached(st, run, p_target, tol)
+        if which == "compiled":
+            st = _State(**_engine.algorithm1(problem, form, xi_prior.detach(), p_prior.detach(), p_target, eta,
+                                             max_iters, tol, select, bounds, linear_solver))
+        else:
+            st = _torch_loop(problem, xi_prior.detach(), p_prior.detach(), p_target, lo, hi, eta, max_iters, tol,
+                             select, bounds, hessian, linear_solver)
         polish_res = _polish(st, problem, p_target, polish, hessian, polish_tol,
-                             POLISH_CAP if polish_cap is None else polish_cap) if polish else None
+                             POLISH_CAP if polish_cap is None else polish_cap, engine) if polish else None
         p_reached = problem.achieved(st.xi)
     res = ordinary(AdaptResult(st.xi, p_reached, st.f, st.iters, st.reason, st.eta_hist, st.cost_hist,
-                               st.clipped, st.damped, polish_res, info={"candidates": st.candidates}))
+                               st.clipped, st.damped, polish_res, info={"candidates": st.candidates, "engine": which}))
     res.seconds = time.perf_counter() - t0
     return res
+
+
+def _torch_loop(problem, xi_prior, p_prior, p_target, lo, hi, eta, max_iters, tol, select, bounds, hessian,
+                linear_solver):
+    """Algorithm 1 on the torch engine, the batch's running problems stepping together."""
+    st, run = _start(problem, xi_prior, p_prior, p_target, lo, hi, max_iters)
+    for it in range(max_iters):
+        run = _stop_reached(st, run, p_target, tol)
+        if run.numel() == 0:
+            break
+        run = _step(st, problem, run, it, p_target, lo, hi, eta, select, bounds, hessian, linear_solver)
+    # a problem whose last allowed step reached the target has "reached", not "max_iters"
+    _stop_reached(st, run, p_target, tol)
+    return st
 
 
 @dataclass
@@ -274,11 +296,12 @@ def _step(st: _State, problem, run, it, p_target, lo, hi, eta, select, bounds, h
     return acc
 
 
-def _polish(st: _State, problem, p_target, polish, hessian, tol, cap):
+def _polish(st: _State, problem, p_target, polish, hessian, tol, cap, engine="auto"):
     """Newton steps of :func:`solve` from the adapted trajectories (``polish`` steps at most, or
     until convergence within ``cap`` steps, to the projected-gradient tolerance ``tol``); a
     problem keeps the lower of the two costs."""
-    res = solve(problem, p_target, st.xi, tol=tol, max_iters=cap if polish == "converge" else polish, hessian=hessian)
+    res = solve(problem, p_target, st.xi, tol=tol, max_iters=cap if polish == "converge" else polish, hessian=hessian,
+                engine=engine)
     better = res.cost <= st.f
     st.xi = torch.where(better.reshape(-1, *[1] * (st.xi.dim() - 1)), res.xi, st.xi)
     st.f = torch.where(better, res.cost, st.f)

@@ -95,6 +95,7 @@ def _arr(t: torch.Tensor) -> np.ndarray:
     return np.ascontiguousarray(t.detach().to("cpu", torch.float64).numpy())
 
 
+@functools.lru_cache(maxsize=1)
 def _newton_constants():
     from . import _newton
     from .derivatives import linalg
@@ -105,24 +106,49 @@ def _newton_constants():
     return consts, lc
 
 
-def newton(form, xi: torch.Tensor, lo: torch.Tensor, hi: torch.Tensor, tol: float, max_iters: int,
-           gauss_newton: bool):
-    """The Newton solve of every problem of ``xi (B, T, d)`` (inside ``lo``, ``hi``) by the
-    compiled kernels: a :class:`~torch_argmin._newton.NewtonOutput` in the dtype of ``xi``."""
+def newton(form, xi: torch.Tensor, tol: float, max_iters: int, gauss_newton: bool, active_tol: float):
+    """The Newton solve of every problem of ``xi (B, T, d)`` (inside the form's box) by the
+    compiled kernels: a :class:`~torch_argmin._newton.NewtonOutput` in the dtype of ``xi``, the
+    projected gradient's infinity norm ``(B,)`` and the active set ``(B, T, d)`` bool."""
     from . import _kernels as K
     from ._newton import NewtonOutput
 
     dt, dev = xi.dtype, xi.device
-    shape = xi.shape[1:]
     consts, lc = _newton_constants()
     eps = float(torch.finfo(dt).eps)
-    x, g, f, iters, status, rounds, damped = K.newton_batch(
-        _arr(xi), _arr(lo.expand(shape)), _arr(hi.expand(shape)), *form.chain(), form.band, form.rho_s,
+    x, g, f, iters, status, rounds, damped, pg, active = K.newton_batch(
+        _arr(xi), form.lower, form.upper, *form.chain(), form.band, form.rho_s,
         form.a_way, form.a_rho, form.a_tgt, form.orient, form.p_way, form.p_rho, form.p_tgt,
-        bool(gauss_newton), float(tol), int(max_iters), eps, consts, lc)
+        bool(gauss_newton), float(tol), int(max_iters), eps, consts, lc, float(active_tol))
     t = lambda a, dtype=dt: torch.from_numpy(a).to(dtype=dtype, device=dev)
-    return NewtonOutput(t(x), t(f), t(g), t(iters, torch.long), [STATUS_NAMES[s] for s in status.tolist()],
-                        t(damped, torch.bool), t(rounds, torch.long))
+    out = NewtonOutput(t(x), t(f), t(g), t(iters, torch.long), [STATUS_NAMES[s] for s in status.tolist()],
+                       t(damped, torch.bool), t(rounds, torch.long))
+    return out, t(pg), t(active, torch.bool)
 
 
-__all__ = ["ENGINES", "resolve", "compiled_available", "newton"]
+def algorithm1(problem, form, xi_prior: torch.Tensor, p_prior: torch.Tensor, p_target: torch.Tensor,
+               eta: torch.Tensor, max_iters: int, tol: float, select: str, bounds: str, linear_solver: str) -> dict:
+    """Algorithm 1 of every problem of ``xi_prior (B, T, d)`` (clipped into the box here) from
+    ``p_prior`` to ``p_target (B, m)`` by the compiled kernels: the fields of ``adapt``'s state
+    (xi, p, f, eta_hist, cost_hist, iters, damped, clipped, reason, candidates) in the dtype of
+    ``xi_prior``."""
+    from . import _kernels as K
+
+    dt, dev = xi_prior.dtype, xi_prior.device
+    a_base, a_map, p_base, p_map = problem.kernel_parametrisation(p_prior)
+    x0 = np.minimum(np.maximum(_arr(xi_prior), form.lower), form.upper)
+    clipped = torch.from_numpy((x0 != _arr(xi_prior)).reshape(x0.shape[0], -1).any(1)).to(dev)
+    order = np.argsort(-_arr(eta), kind="stable") if select == "max-eta" else np.arange(eta.numel())
+    _, lc = _newton_constants()
+    x, p, f, iters, codes, damped, eta_hist, cost_hist, scored = K.adapt_batch(
+        x0, _arr(p_prior), _arr(p_target), form.lower, form.upper, *form.chain(), form.band, form.rho_s,
+        form.a_way, form.a_rho, a_base, a_map, form.orient, form.p_way, form.p_rho, p_base, p_map,
+        problem.kernel_achieved(), np.ascontiguousarray(_arr(eta)[order]), int(max_iters), float(tol),
+        select == "min-cost", bounds == "ignore", linear_solver == "lu", lc)
+    t = lambda a, dtype=dt: torch.from_numpy(a).to(dtype=dtype, device=dev)
+    return dict(xi=t(x), p=t(p), f=t(f), eta_hist=t(eta_hist), cost_hist=t(cost_hist), iters=t(iters, torch.long),
+                damped=t(damped, torch.bool), clipped=clipped, reason=[modes.STOP_REASONS[c] for c in codes.tolist()],
+                candidates=int(scored))
+
+
+__all__ = ["ENGINES", "algorithm1", "resolve", "compiled_available", "newton"]

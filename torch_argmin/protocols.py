@@ -10,6 +10,8 @@ on a :class:`SecondOrderRobot`.
 """
 from __future__ import annotations
 
+import functools
+
 from typing import Any, Protocol, runtime_checkable
 
 import torch
@@ -134,6 +136,7 @@ def has_second_order_robot(obj) -> bool:
     return hasattr(getattr(obj, "robot", None), "fk_second_order")
 
 
+@functools.lru_cache(maxsize=256)
 def _defined_with(cls, terms: str, derivatives: str) -> bool:
     """Whether the class that gives ``cls`` its ``terms`` also gives (or overrides) its
     ``derivatives``: a subclass that redefines a cost term without its derivatives must not get
@@ -168,8 +171,17 @@ def accepts_keyword(fn, name: str) -> bool:
 
 
 def check_takes_names(obj) -> bool:
-    """Whether ``obj.check`` accepts ``names=`` (the caller's argument names for its messages)."""
+    """Whether ``obj.check`` accepts ``names=`` (the caller's argument names for its messages;
+    once per class where ``check`` is the class's own method)."""
+    fn = getattr(type(obj), "check", None)
+    if callable(fn) and getattr(obj.check, "__func__", None) is fn:
+        return _class_check_takes_names(type(obj))
     return accepts_keyword(obj.check, "names")
+
+
+@functools.lru_cache(maxsize=256)
+def _class_check_takes_names(cls) -> bool:
+    return accepts_keyword(cls.check, "names")
 
 
 

@@ -115,14 +115,15 @@ def solve(problem, p: torch.Tensor, xi0: torch.Tensor | None = None, method: mod
         res = _empty(xi0)
         res.seconds = time.perf_counter() - t0
         return res
-    # the Newton arithmetic of closed-form problems runs in inference mode (see _numeric)
-    with numeric(problem, hessian) if method == "newton" else torch.no_grad():
+    which, form = _engine.resolve(problem, p, engine, hessian) if method == "newton" else ("torch", None)
+    # the torch engine's Newton arithmetic of closed-form problems runs in inference mode (see _numeric)
+    with numeric(problem, hessian) if which == "torch" and method == "newton" else torch.no_grad():
         p = p.detach()
         lo, hi = box(problem, xi0)
         xi = clip(xi0.detach(), lo, hi)
         clipped = (xi != xi0.detach()).flatten(1).any(1)
         if method == "newton":
-            res = _newton(problem, p, xi, lo, hi, tol, max_iters, hessian, engine)
+            res = _newton(problem, p, xi, lo, hi, tol, max_iters, hessian, which, form)
         elif method == "ipopt":
             res = _ipopt(problem, p, xi, lo, hi, max_iters, options or {})
         else:
@@ -151,17 +152,18 @@ def _finish(problem, p, xi, lo, hi, iterations, status, damped):
                        torch.zeros_like(converged), damped)
 
 
-def _newton(problem, p, xi, lo, hi, tol, max_iters, hessian_method, engine="auto"):
-    which, form = _engine.resolve(problem, p, engine, hessian_method)
+def _newton(problem, p, xi, lo, hi, tol, max_iters, hessian_method, which="torch", form=None):
+    """Newton on the engine ``which`` (``form``: the problem's KernelForm for the compiled one)."""
     if which == "compiled":
-        out = _engine.newton(form, xi, lo, hi, tol, max_iters, D.gauss_newton_available(problem, hessian_method))
+        out, pg, active = _engine.newton(form, xi, tol, max_iters, D.gauss_newton_available(problem, hessian_method),
+                                         D.ACTIVE_TOL)
     else:
         out = newton(problem, p, xi, lo, hi, tol, max_iters, hessian_method)
-    g = out.gradient
-    pg = D.projected_gradient(out.xi, g, lo, hi).flatten(1).abs().amax(1)
+        pg = D.projected_gradient(out.xi, out.gradient, lo, hi).flatten(1).abs().amax(1)
+        active = D.active_set(out.xi, out.gradient, lo, hi)
     converged = torch.tensor([s == "converged" for s in out.status], device=xi.device)
-    return SolveResult(out.xi, out.cost, out.iterations, converged, out.status, pg,
-                       D.active_set(out.xi, g, lo, hi), torch.zeros_like(converged), out.damped,
+    return SolveResult(out.xi, out.cost, out.iterations, converged, out.status, pg, active,
+                       torch.zeros_like(converged), out.damped,
                        info={"factorisations": out.qp_rounds, "engine": which})
 
 

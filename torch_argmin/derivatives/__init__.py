@@ -127,8 +127,11 @@ def linearisation(problem, xi: torch.Tensor, p: torch.Tensor, dp: torch.Tensor, 
     return grad, hess, cross_jvp(problem, xi, p, dp, method)
 
 
+ACTIVE_TOL = 1e-9  # how near a bound a variable counts as at it
+
+
 def active_set(xi: torch.Tensor, grad: torch.Tensor, lower: torch.Tensor, upper: torch.Tensor,
-               tol: float = 1e-9) -> torch.Tensor:
+               tol: float = ACTIVE_TOL) -> torch.Tensor:
     """Variables at a bound with the gradient pushing outward: bool, same shape as ``xi``.
 
     A variable within ``tol`` of its lower bound with ``grad > 0`` (descent would leave the box), or

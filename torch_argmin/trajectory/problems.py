@@ -329,18 +329,52 @@ class TrajectoryProblem:
         if not self._library_cost() or not P.provides(self.robot, "folded_chain"):
             return None
         b = p.shape[0]
-        chain = self.robot.folded_chain()
-        anchors, positions = self.anchor_terms(p), self.position_terms(p)
-        arr = lambda t: t.detach().to("cpu", torch.float64).numpy()
-        a_way, a_rho, a_tgt = self._kernel_terms(anchors, b, self.dof)
-        p_way, p_rho, p_tgt = self._kernel_terms(positions, b, 3)
-        o = self._orient
-        orient = np.array([float(o.rho.detach()), float(o.roll.detach()), float(o.pitch.detach()),
-                           1.0 if o.wrap_roll else 0.0])
-        rho_s = np.array([float(r.detach()) for r in self._smooth.rho])
-        return KernelForm(chain.k, chain.u, chain.w, chain.tail, np.array(chain.revolute, dtype=np.float64),
-                          arr(self.band()), rho_s, a_way, a_rho, a_tgt, orient, p_way, p_rho, p_tgt,
-                          arr(self.lower), arr(self.upper))
+        key = ("kernel form",) + tuple(float(w.detach()) for w in self.weights.values()) + (
+            float(self.roll.detach()), float(self.pitch.detach()), self.wrap_roll, id(self.lower), id(self.upper))
+        static = self._band_cache.get(key)
+        if static is None:  # what does not depend on p or the context, once per weights
+            chain = self.robot.folded_chain()
+            arr = lambda t: np.ascontiguousarray(t.detach().to("cpu", torch.float64).numpy())
+            o = self._orient
+            static = dict(k=chain.k, u=chain.u, w=chain.w, tail=chain.tail,
+                          rev=np.array(chain.revolute, dtype=np.float64), band=arr(self.band()),
+                          rho_s=np.array([float(r.detach()) for r in self._smooth.rho]),
+                          orient=np.array([float(o.rho.detach()), float(o.roll.detach()), float(o.pitch.detach()),
+                                           1.0 if o.wrap_roll else 0.0]),
+                          lower=arr(self.lower), upper=arr(self.upper))
+            self._band_cache[key] = static
+        a_way, a_rho, a_tgt = self._kernel_terms(self.anchor_terms(p), b, self.dof)
+        p_way, p_rho, p_tgt = self._kernel_terms(self.position_terms(p), b, 3)
+        return KernelForm(a_way=a_way, a_rho=a_rho, a_tgt=a_tgt, p_way=p_way, p_rho=p_rho, p_tgt=p_tgt, **static)
+
+    def kernel_achieved(self) -> np.ndarray:
+        """:meth:`achieved` as rows ``(kind, way-point)`` ``(K, 2)`` int64, the parameter being
+        their values in order: kind 0 the joints ``(d,)`` at the way-point, kind 1 its end-effector
+        position ``(3,)``."""
+        raise NotImplementedError
+
+    def kernel_parametrisation(self, p: torch.Tensor) -> tuple:
+        """How the terms' targets follow the parameter (they are linear in it): ``a_base (B, A, d)``,
+        ``a_map (A, d, m)``, ``p_base (B, P, 3)``, ``p_map (P, 3, m)`` with the targets of
+        :meth:`kernel_form` at ``p'`` ``a_base + a_map p'`` and ``p_base + p_map p'``; the
+        context's rows are those of ``p (B, m)``."""
+        m = self.param_dim
+        eye = torch.eye(m, dtype=self.dtype, device=self.device)
+        anchors_t, positions_t = self.target_tangents(eye)
+        form = self.kernel_form(p)
+        pn = p.detach().to("cpu", torch.float64).numpy()
+        maps = []
+        for terms, moving, width in ((self.anchor_terms(p), anchors_t, self.dof),
+                                     (self.position_terms(p), positions_t, 3)):
+            mp = np.zeros((len(terms), width, m))
+            for i, (term, _) in enumerate(terms):
+                for other, dy in moving:
+                    if other is term:
+                        mp[i] = dy.detach().to("cpu", torch.float64).numpy().T
+            maps.append(mp)
+        a_base = form.a_tgt - np.einsum("adm,bm->bad", maps[0], pn)
+        p_base = form.p_tgt - np.einsum("adm,bm->bad", maps[1], pn)
+        return np.ascontiguousarray(a_base), maps[0], np.ascontiguousarray(p_base), maps[1]
 
     def kernel_tangents(self, dp: torch.Tensor) -> tuple:
         """:meth:`target_tangents` as arrays: ``(a_way (A,), a_rho (A,), a_dy (B, A, d), p_way (P,),
@@ -352,10 +386,10 @@ class TrajectoryProblem:
     def _kernel_terms(self, terms, b: int, width: int) -> tuple:
         way = np.array([t.waypoint % self.T for t, _ in terms], dtype=np.int64)
         rho = np.array([float(t.rho.detach()) for t, _ in terms], dtype=np.float64)
-        tgt = np.zeros((b, len(terms), width))
-        for i, (_, y) in enumerate(terms):
-            tgt[:, i] = y.detach().to("cpu", torch.float64).expand(b, width).numpy()
-        return way, rho, tgt
+        if not terms:
+            return way, rho, np.zeros((b, 0, width))
+        ys = torch.stack([y.detach().to("cpu", torch.float64).expand(b, width) for _, y in terms], 1)
+        return way, rho, np.ascontiguousarray(ys.numpy())
 
     def _library_cost(self) -> bool:
         """Whether every member that defines this cost is the library class's own."""
@@ -428,6 +462,9 @@ class FinalConfiguration(TrajectoryProblem):
     def achieved(self, xi):
         return torch.cat((xi[:, 0], xi[:, -1]), dim=-1)
 
+    def kernel_achieved(self):
+        return np.array([[0, 0], [0, self.T - 1]], dtype=np.int64)
+
     def initial_guess(self, p):
         s = torch.linspace(0.0, 1.0, self.T, dtype=p.dtype, device=p.device)[None, :, None]
         d = self.dof
@@ -482,6 +519,9 @@ class ViaPoint(TrajectoryProblem):
     def achieved(self, xi):
         return self.robot.fk(xi[:, self.mid]).position
 
+    def kernel_achieved(self):
+        return np.array([[1, self.mid]], dtype=np.int64)
+
     def initial_guess(self, p):
         q = self.context["q_start"].expand(p.shape[0], self.dof)
         return self.clip(q[:, None, :].expand(p.shape[0], self.T, self.dof).clone())
@@ -530,11 +570,14 @@ class FinalPosition(TrajectoryProblem):
     def achieved(self, xi):
         return self.robot.fk(xi[:, -1]).position
 
+    def kernel_achieved(self):
+        return np.array([[1, self.T - 1]], dtype=np.int64)
+
 
 _LIBRARY_PROBLEMS = (FinalConfiguration, ViaPoint, FinalPosition)
 # the members a subclass may not redefine for the compiled kernels to compute its cost
 _COST_MEMBERS = ("cost", "terms", "joint_cost", "waypoint_cost", "joint_terms", "waypoint_terms",
                  "pose_terms", "pose_cost", "anchor_terms", "position_terms", "joint_derivatives",
-                 "pose_derivatives", "target_tangents", "band", "achieved", "_build_terms")
+                 "pose_derivatives", "target_tangents", "band", "achieved", "kernel_achieved", "_build_terms")
 
 __all__ = ["KernelForm", "TrajectoryProblem", "PoseDerivatives", "FinalConfiguration", "ViaPoint", "FinalPosition", "BAND_WIDTH"]
