@@ -1,8 +1,9 @@
 """``python -m experiments bench-solve``: warm re-solves by Newton, IPOPT and SLSQP, in one run.
 
 On the reproduction's data sets (``--data``, one ``.npz`` per benchmark): every perturbation of a
-band is re-solved warm from its prior by IPOPT (CasADi, exact Hessian; one problem at a time),
-by our Newton one problem at a time (B=1) and as one batch, and by SciPy SLSQP on a small sample.
+band is re-solved warm from its prior by IPOPT (CasADi, exact Hessian; one problem at a time;
+with interpreted and with JIT-compiled CasADi functions), by our Newton on each engine (compiled
+and torch) one problem at a time (B=1) and as one batch, and by SciPy SLSQP on a small sample.
 "Best" is the lower of the Newton and IPOPT costs; a solve has converged when its projected
 gradient is <= 1e-8 and its cost within 1e-8 (relative) of the best.
 
@@ -23,6 +24,7 @@ import torch
 import robots
 import torch_argmin as ta
 
+from torch_argmin import ipopt
 from torch_argmin.ipopt import COLD_START
 
 from . import _cli, datasets, registry
@@ -40,7 +42,9 @@ def band_batch(bench: str, band: str, robot, n: int, seed: int = 0, folder="resu
 
 
 def _one_at_a_time(problem, p, xi, **kw):
-    """Each problem solved alone; returns (results, seconds per problem)."""
+    """Each problem solved alone (after one untimed warm-up call); returns (results, seconds per
+    problem)."""
+    ta.solve(problem.take(torch.tensor([0])), p[:1], xi[:1], **kw)
     out, secs = [], []
     for i in range(xi.shape[0]):
         idx = torch.tensor([i])
@@ -67,24 +71,83 @@ def _within(ok, iterations, cap: int) -> str:
     return f"{_share(int((ok & (iterations <= cap)).sum()), ok.numel())} (within {cap})"
 
 
-def _compare(prob, p, xi0, ipopt_options=None):
-    """IPOPT (one problem at a time), Newton B=1 and Newton batched from ``xi0``, with what the
-    tables need: the results, the seconds per problem and of the batch, the best cost, and
-    which solves reached it."""
+def _ipopt_runs(prob, p, xi0, ipopt_options, jit: bool) -> dict:
+    """IPOPT one problem at a time: interpreted CasADi functions and, with ``jit`` (and a C
+    compiler), CasADi's compiled ones (built once, before the timed calls)."""
     one = torch.tensor([0])
-    ta.solve(prob.take(one), p[:1], xi0[:1], method="ipopt", options=ipopt_options)  # build the NLP once
-    ip = ta.solve(prob, p, xi0, method="ipopt", options=ipopt_options)  # one problem at a time inside
-    nw1, nw1_s = _one_at_a_time(prob, p, xi0)
-    t0 = time.perf_counter()
-    nwb = ta.solve(prob, p, xi0)
-    tb = time.perf_counter() - t0
-    best = torch.minimum(ip.cost, torch.minimum(nwb.cost, _cat(nw1, "cost")))
-    return dict(ip=ip, ip_s=ip.info["solver_seconds"], nw1=nw1, nw1_s=nw1_s, nwb=nwb, tb=tb, best=best,
-                ip_ok=(ip.cost - best) <= 1e-8 * best.abs(),  # an interior point: judged on its cost
-                nw1_ok=_good(_cat(nw1, "cost"), _cat(nw1, "projected_gradient"), best),
-                nwb_ok=_good(nwb.cost, nwb.projected_gradient, best),
-                worse=int((nwb.cost > ip.cost * (1 + 1e-8) + 1e-12).sum()),
-                nw1_iters=_cat(nw1, "iterations"))
+    variants = {"interpreted": dict(ipopt_options or {})}
+    if jit and ipopt.jit_available():
+        variants["jit"] = dict(ipopt_options or {}, **ipopt.JIT)
+    out = {}
+    for name, opts in variants.items():
+        ta.solve(prob.take(one), p[:1], xi0[:1], method="ipopt", options=opts)  # build the NLP once
+        out[name] = ta.solve(prob, p, xi0, method="ipopt", options=opts)
+    return out
+
+
+def _compare(prob, p, xi0, ipopt_options=None, jit: bool = True):
+    """IPOPT (one problem at a time; interpreted and JIT), Newton B=1 and Newton batched on each
+    engine from ``xi0``, with what the tables need: the results, the seconds per problem and of
+    the batch, the best cost, and which solves reached it. ``ip`` is the faster IPOPT (by its
+    median), which the ratios use."""
+    ips = _ipopt_runs(prob, p, xi0, ipopt_options, jit)
+    ip = min(ips.values(), key=lambda r: statistics.median(r.info["solver_seconds"]))
+    nw1, nw1_s, nwb, tb = {}, {}, {}, {}
+    for engine in ta.modes.ENGINES[1:]:  # compiled, torch
+        nw1[engine], nw1_s[engine] = _one_at_a_time(prob, p, xi0, engine=engine)
+        t0 = time.perf_counter()
+        nwb[engine] = ta.solve(prob, p, xi0, engine=engine)
+        tb[engine] = time.perf_counter() - t0
+    best = ip.cost
+    for r in ips.values():
+        best = torch.minimum(best, r.cost)
+    for engine in nw1:
+        best = torch.minimum(best, torch.minimum(nwb[engine].cost, _cat(nw1[engine], "cost")))
+    c = dict(ips=ips, ip=ip, ip_s=ip.info["solver_seconds"], nw1=nw1["compiled"], nw1_s=nw1_s["compiled"],
+             nwb=nwb["compiled"], tb=tb["compiled"], best=best, engines=(nw1, nw1_s, nwb, tb),
+             ip_ok=(ip.cost - best) <= 1e-8 * best.abs(),  # an interior point: judged on its cost
+             nw1_ok=_good(_cat(nw1["compiled"], "cost"), _cat(nw1["compiled"], "projected_gradient"), best),
+             nwb_ok=_good(nwb["compiled"].cost, nwb["compiled"].projected_gradient, best),
+             worse=int((nwb["compiled"].cost > ip.cost * (1 + 1e-8) + 1e-12).sum()),
+             nw1_iters=_cat(nw1["compiled"], "iterations"))
+    return c
+
+
+def _per_iteration_ms(seconds, iterations) -> float:
+    """Median over problems of seconds per iteration, in ms (problems with no iteration left out)."""
+    vals = [1e3 * s / int(i) for s, i in zip(seconds, iterations) if int(i) > 0]
+    return statistics.median(vals) if vals else float("nan")
+
+
+def engine_rows(bench: str, band: str, prob, p, xi0, c: dict) -> list:
+    """Both Newton engines and both IPOPTs side by side on one band: per problem at B=1, per
+    iteration, per problem batched; whether the engines took the same iterations, and how far
+    apart their converged solutions are; the compiled evaluation alone."""
+    nw1, nw1_s, nwb, tb = c["engines"]
+    n = xi0.shape[0]
+    it_c, it_t = _cat(nw1["compiled"], "iterations"), _cat(nw1["torch"], "iterations")
+    conv = _cat(nw1["torch"], "converged") & _cat(nw1["compiled"], "converged")
+    dx = (_cat(nw1["compiled"], "xi") - _cat(nw1["torch"], "xi"))[conv].abs()
+    ips = c["ips"]
+    ip_cells = []
+    for name in ("interpreted", "jit"):
+        r = ips.get(name)
+        ip_cells += ["-", "-"] if r is None else [
+            f"{1e3 * statistics.median(r.info['solver_seconds']):.2f}",
+            f"{_per_iteration_ms(r.info['solver_seconds'], r.iterations):.3f}"]
+    form = prob.take(torch.tensor([0])).kernel_form(p[:1])
+    eval_us = 1e6 * ta.engine.evaluation_seconds(form, xi0[:1])
+    return [bench, band, n, *ip_cells,
+            f"{1e3 * statistics.median(nw1_s['compiled']):.2f}", f"{_per_iteration_ms(nw1_s['compiled'], it_c):.3f}",
+            f"{1e3 * statistics.median(nw1_s['torch']):.2f}", f"{_per_iteration_ms(nw1_s['torch'], it_t):.3f}",
+            f"{1e3 * tb['compiled'] / n:.2f}", f"{1e3 * tb['torch'] / n:.2f}",
+            f"{int((it_c == it_t).sum())}/{n}", f"{float(dx.max()) if dx.numel() else 0.0:.1e}", f"{eval_us:.0f}"]
+
+
+ENGINE_HEADERS = ["benchmark", "band", "n", "IPOPT ms", "IPOPT ms/iter", "IPOPT-JIT ms", "IPOPT-JIT ms/iter",
+                  "compiled B=1 ms", "compiled ms/iter", "torch B=1 ms", "torch ms/iter",
+                  "compiled batched ms/problem", "torch batched ms/problem", "same iterations",
+                  "max |xi diff| (converged)", "compiled evaluation us"]
 
 
 def run_cold(robot, n: int, seed: int = 0, T: int = 50, bounds: str = "paper") -> tuple[list, list]:
@@ -94,7 +157,7 @@ def run_cold(robot, n: int, seed: int = 0, T: int = 50, bounds: str = "paper") -
     rows, ratio_rows = [], []
     for bench in datasets.BENCHMARKS:
         prob, p, line, _ = registry.task_problem(bench, robot, qs, qg, T, bounds)
-        c = _compare(prob, p, line, COLD_START)
+        c = _compare(prob, p, line, COLD_START, jit=False)
         ip_med, nw1_med = statistics.median(c["ip_s"]), statistics.median(c["nw1_s"])
         ok = int(c["nw1_ok"].sum())  # Newton stops at 100 iterations: converged means within 100
         rows.append([bench, n, f"{ip_med * 1e3:.1f}", f"{float(c['ip'].iterations.double().median()):.0f}",
@@ -107,8 +170,8 @@ def run_cold(robot, n: int, seed: int = 0, T: int = 50, bounds: str = "paper") -
     return rows, ratio_rows
 
 
-def run(data: Path, bands, slsqp: int, limit: int | None = None) -> tuple[list, list]:
-    rows, ratio_rows = [], []
+def run(data: Path, bands, slsqp: int, limit: int | None = None, jit: bool = True) -> tuple[list, list, list]:
+    rows, ratio_rows, eng_rows = [], [], []
     for bench in datasets.BENCHMARKS:
         path = Path(data) / f"{bench}.npz"
         ds = datasets.load(path)
@@ -122,7 +185,8 @@ def run(data: Path, bands, slsqp: int, limit: int | None = None) -> tuple[list, 
                 idx = torch.arange(min(limit, xi_prior.shape[0]))
                 prob, xi_prior, p_target = prob.take(idx), xi_prior[idx], p_target[idx]
             n = xi_prior.shape[0]
-            c = _compare(prob, p_target, xi_prior)
+            c = _compare(prob, p_target, xi_prior, jit=jit)
+            eng_rows.append(engine_rows(bench, band, prob, p_target, xi_prior, c))
             ip, ip_s, nw1, nw1_s, tb, best = c["ip"], c["ip_s"], c["nw1"], c["nw1_s"], c["tb"], c["best"]
             ip_ok, nw1_ok, nwb_ok, worse = c["ip_ok"], c["nw1_ok"], c["nwb_ok"], c["worse"]
             sl = [ta.solve(prob.take(torch.tensor([i])), p_target[i:i + 1], xi_prior[i:i + 1], method="slsqp")
@@ -145,7 +209,7 @@ def run(data: Path, bands, slsqp: int, limit: int | None = None) -> tuple[list, 
             ratio_rows.append([bench, band, f"{nw1_med / ip_med:.2f}", f"{ip_med / (tb / n):.1f}",
                                _within(nw1_ok, c["nw1_iters"], 30), _share(worse, n),
                                _within(ip_ok, ip.iterations, 30)])
-    return rows, ratio_rows
+    return rows, ratio_rows, eng_rows
 
 
 def parser() -> argparse.ArgumentParser:
@@ -161,6 +225,8 @@ def parser() -> argparse.ArgumentParser:
                     help="SLSQP re-solves per band (one problem each), >= 0 (default 2)")
     ap.add_argument("--limit", type=_cli.positive_int, default=None,
                     help="use only the first N perturbations of a band, >= 1 (default: all)")
+    ap.add_argument("--no-jit", dest="jit", action="store_false",
+                    help="skip IPOPT with CasADi's compiled functions (about 45 s of C compilation per benchmark)")
     ap.add_argument("--cold", type=_cli.nonnegative_int, default=60,
                     help="fresh tasks per benchmark solved cold from the straight line, >= 0 (default 60; "
                          "0 skips them)")
@@ -175,9 +241,10 @@ def main(argv=None) -> int:
     if missing:
         ap.error(f"--data: {args.data} lacks {missing}; expected a folder with the data sets of a reproduction "
                  "(`python -m experiments reproduce --out DIR` writes them to DIR/data)")
-    rows, ratios = run(args.data, args.bands, args.slsqp, args.limit)
+    rows, ratios, eng_rows = run(args.data, args.bands, args.slsqp, args.limit, args.jit)
     print(f"Warm re-solves from the prior (the data sets' arm and T), float64, {torch.get_num_threads()} torch thread(s). "
-          "IPOPT: its own call time, median over the band; Newton B=1: median over the band; batched: one call "
+          "IPOPT: its own call time, median over the band, the faster of interpreted and JIT CasADi functions; "
+          "Newton (the compiled engine) B=1: median over the band; batched: one call "
           "for the whole band. ok = projected gradient <= 1e-8 and cost within 1e-8 of the best found (IPOPT, an "
           "interior-point method that stays off the bounds: its cost only; SLSQP, on a sample of the band: its "
           "cost only, its median iterations and its worst cost above the best).")
@@ -185,6 +252,12 @@ def main(argv=None) -> int:
                  "Newton iters", "Newton ok", "<= 30 iters", "batched s", "batched ms/problem", "batched ok",
                  "Newton worse than IPOPT", "SLSQP s", "SLSQP iters", "SLSQP at best", "SLSQP worst cost vs best"],
                 rows))
+    print()
+    print("Engines side by side (medians over the band; per iteration: each problem's time over its iterations). "
+          "IPOPT-JIT: CasADi's functions compiled to C. Same iterations: problems where the compiled and the torch "
+          "engine took as many Newton iterations; the compiled evaluation (cost, gradient, Hessian blocks) of one "
+          "prior, timed inside compiled code.")
+    print(table(ENGINE_HEADERS, eng_rows))
     if args.cold:
         robot = robots.load(datasets.load(args.data / f"{datasets.BENCHMARKS[0]}.npz").robot)
         cold_rows, cold_ratios = run_cold(robot, args.cold)

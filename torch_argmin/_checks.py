@@ -140,6 +140,7 @@ def contract(problem, xi: torch.Tensor | None, p: torch.Tensor | None, names=("x
     if xi is None:
         return
     shape = tuple(xi.shape[1:])
+    box = []
     for attr in ("lower", "upper"):
         try:
             b = torch.as_tensor(getattr(problem, attr))
@@ -150,10 +151,12 @@ def contract(problem, xi: torch.Tensor | None, p: torch.Tensor | None, names=("x
         if not ok:
             raise ValueError(f"problem.{attr}: expected a shape that broadcasts to {shape} (that of {names[0]} "
                              f"without its batch dimension), got {tuple(b.shape)}")
-        if torch.isnan(b).any():
-            raise ValueError(f"problem.{attr}: expected no NaN")
-    lo, hi = torch.as_tensor(problem.lower), torch.as_tensor(problem.upper)
-    if bool((lo.to(hi.device) > hi).any()):
+        box.append(b)
+    lo, hi = box[0], box[1].to(box[0].device)
+    if bool(torch.isnan(lo).any() | torch.isnan(hi).any() | (lo > hi).any()):  # one test in the common case
+        for attr, b in (("lower", lo), ("upper", hi)):
+            if torch.isnan(b).any():
+                raise ValueError(f"problem.{attr}: expected no NaN")
         raise ValueError("problem: expected lower <= upper everywhere, got lower > upper")
     if p is not None and not P.provides(problem, "check"):
         with torch.no_grad():

@@ -1086,3 +1086,18 @@ def adapt_batch(x0, p0, p_target, lo, hi, k, u, w, tail, rev, band, rho_s, a_way
             eta_hist[i], cost_hist[i], x[i], p[i])
         scored += s
     return x, p, f, iters, codes, damped, eta_hist, cost_hist, scored
+
+
+@njit(cache=True)
+def evaluate_repeat(reps, x, k, u, w, tail, rev, rho_s, a_way, a_rho, a_tgt, orient, p_way, p_rho, p_tgt):
+    """:func:`evaluate` ``reps`` times at ``x (T, d)`` (for timing the evaluation alone, without
+    the call overhead of Python); returns the sum of the costs."""
+    T, d = x.shape
+    grad = np.empty((T, d))
+    blocks = np.empty((T, d, d))
+    gnb = np.empty((T, d, d))
+    s = 0.0
+    for _ in range(reps):
+        s += evaluate(x, k, u, w, tail, rev, rho_s, a_way, a_rho, a_tgt, orient, p_way, p_rho, p_tgt, grad, blocks,
+                      gnb, False)
+    return s

@@ -126,6 +126,25 @@ def newton(form, xi: torch.Tensor, tol: float, max_iters: int, gauss_newton: boo
     return out, t(pg), t(active, torch.bool)
 
 
+def evaluation_seconds(form, xi: torch.Tensor, reps: int = 200) -> float:
+    """Seconds of one compiled evaluation (cost, gradient, Hessian blocks) of the first problem
+    at ``xi (B, T, d)``, timed inside compiled code (median of 5 runs of ``reps``)."""
+    import statistics
+    import time
+
+    from . import _kernels as K
+
+    x = _arr(xi[0])
+    args = (x, *form.chain(), *form.terms(0))
+    K.evaluate_repeat(1, *args)
+    times = []
+    for _ in range(5):
+        t0 = time.perf_counter()
+        K.evaluate_repeat(reps, *args)
+        times.append((time.perf_counter() - t0) / reps)
+    return statistics.median(times)
+
+
 def algorithm1(problem, form, xi_prior: torch.Tensor, p_prior: torch.Tensor, p_target: torch.Tensor,
                eta: torch.Tensor, max_iters: int, tol: float, select: str, bounds: str, linear_solver: str) -> dict:
     """Algorithm 1 of every problem of ``xi_prior (B, T, d)`` (clipped into the box here) from

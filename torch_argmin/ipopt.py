@@ -47,6 +47,20 @@ OPTIONS = {
     "print_time": False,
 }
 
+# CasADi's compiled functions (cost, gradient and Hessian as generated C, built with the system's
+# C compiler; ``solve(..., method="ipopt", options=JIT)``): measured here on the via-point
+# problem, T = 50, 1.1 ms an IPOPT iteration against 2.9 ms interpreted, after ~45 s of
+# compilation per problem structure (the flags: -O1; -O3 compiles longer for little more)
+JIT = {"jit": True, "compiler": "shell", "jit_options": {"flags": ["-O1"], "verbose": False}}
+
+
+def jit_available() -> bool:
+    """Whether CasADi's JIT can build here (a C compiler on the PATH)."""
+    import shutil
+
+    return any(shutil.which(c) for c in ("gcc", "cc", "clang"))
+
+
 # for a start without multipliers (a straight line, say): IPOPT's own defaults for the barrier
 # start and no warm start, over OPTIONS (``solve(..., method="ipopt", options=COLD_START)``)
 COLD_START = {"ipopt.mu_init": 0.1, "ipopt.warm_start_init_point": "no"}

@@ -129,7 +129,7 @@ def solve(problem, p: torch.Tensor, xi0: torch.Tensor | None = None, method: mod
         else:
             res = _scipy(problem, p, xi, lo, hi, method, max_iters, options or {})
     res.clipped_start = clipped
-    res = ordinary(res)
+    res = ordinary(res) if which == "torch" else res  # (the compiled engine makes no inference tensors)
     res.seconds = time.perf_counter() - t0
     return res
 
@@ -155,8 +155,10 @@ def _finish(problem, p, xi, lo, hi, iterations, status, damped):
 def _newton(problem, p, xi, lo, hi, tol, max_iters, hessian_method, which="torch", form=None):
     """Newton on the engine ``which`` (``form``: the problem's KernelForm for the compiled one)."""
     if which == "compiled":
-        out, pg, active = _engine.newton(form, xi, tol, max_iters, D.gauss_newton_available(problem, hessian_method),
-                                         D.ACTIVE_TOL)
+        gn = form.derived.get("gauss_newton")
+        if gn is None:  # a property of the problem's constants: once per weights
+            gn = form.derived["gauss_newton"] = D.gauss_newton_available(problem, hessian_method)
+        out, pg, active = _engine.newton(form, xi, tol, max_iters, gn, D.ACTIVE_TOL)
     else:
         out = newton(problem, p, xi, lo, hi, tol, max_iters, hessian_method)
         pg = D.projected_gradient(out.xi, out.gradient, lo, hi).flatten(1).abs().amax(1)

@@ -18,7 +18,9 @@ class KernelForm:
     (the lower band of ``Q``), ``rho_s (3,)`` smoothness weights, anchors ``a_way (A,)`` int64,
     ``a_rho (A,)``, ``a_tgt (B, A, d)``. The way-point terms: ``orient (4,)`` = (rho, roll,
     pitch, wrap), positions ``p_way (P,)`` int64, ``p_rho (P,)``, ``p_tgt (B, P, 3)``. The box
-    ``lower``, ``upper (T, d)``."""
+    ``lower``, ``upper (T, d)``. ``derived``: a dict for what a caller derives from these
+    constants alone (shared by every form of the same weights and bounds; e.g. the engine's
+    Gauss-Newton test), so that it is derived once."""
 
     k: np.ndarray
     u: np.ndarray
@@ -36,6 +38,7 @@ class KernelForm:
     p_tgt: np.ndarray
     lower: np.ndarray
     upper: np.ndarray
+    derived: dict
 
     @property
     def batch(self) -> int:

@@ -329,10 +329,14 @@ class TrajectoryProblem:
         if not self._library_cost() or not P.provides(self.robot, "folded_chain"):
             return None
         b = p.shape[0]
-        key = ("kernel form",) + tuple(float(w.detach()) for w in self.weights.values()) + (
-            float(self.roll.detach()), float(self.pitch.detach()), self.wrap_roll, id(self.lower), id(self.upper))
+        # the tensors by identity and version (an in-place change bumps the version): cheap to build
+        ts = (*self.weights.values(), self.roll, self.pitch, self.lower, self.upper)
+        key = ("kernel form", self.wrap_roll) + tuple((id(t), t._version) for t in ts)
         static = self._band_cache.get(key)
         if static is None:  # what does not depend on p or the context, once per weights
+            stale = [k for k in self._band_cache if k[0] == "kernel form"]
+            if len(stale) >= 8:  # weights being learnt: keep the newest few
+                self._band_cache.pop(stale[0])
             chain = self.robot.folded_chain()
             arr = lambda t: np.ascontiguousarray(t.detach().to("cpu", torch.float64).numpy())
             o = self._orient
@@ -341,7 +345,7 @@ class TrajectoryProblem:
                           rho_s=np.array([float(r.detach()) for r in self._smooth.rho]),
                           orient=np.array([float(o.rho.detach()), float(o.roll.detach()), float(o.pitch.detach()),
                                            1.0 if o.wrap_roll else 0.0]),
-                          lower=arr(self.lower), upper=arr(self.upper))
+                          lower=arr(self.lower), upper=arr(self.upper), derived={})
             self._band_cache[key] = static
         a_way, a_rho, a_tgt = self._kernel_terms(self.anchor_terms(p), b, self.dof)
         p_way, p_rho, p_tgt = self._kernel_terms(self.position_terms(p), b, 3)
