@@ -1,8 +1,9 @@
 """``python -m experiments bench-adapt``: adaptation against exact re-solves, in one run.
 
 On the reproduction's data sets (``--data``, one ``.npz`` per benchmark), every band: IPOPT
-(CasADi, exact Hessian, warm from the prior, one problem at a time), our Newton re-solve, the
-faithful Algorithm 1 and each variant of ours (``registry.METHODS``), at B=1 (each of a sample of
+(CasADi, exact Hessian, warm from the prior, one problem at a time; interpreted and JIT-compiled
+CasADi functions), our Newton re-solve, the faithful Algorithm 1 and each variant of ours
+(``registry.METHODS``), each on both engines (compiled and torch), at B=1 (each of a sample of
 perturbations alone) and as one batch of the whole band. The reference of the cost gap and of the
 paper's three shares is the best re-solve (the lower cost of Newton and IPOPT). Prints the table,
 the targets side by side, and draws one figure per benchmark: time against cost gap.
@@ -19,6 +20,8 @@ import torch
 
 import robots
 import torch_argmin as ta
+
+from torch_argmin import ipopt as ipopt_module
 
 from . import _cli, datasets, metrics
 from ._timing import table
@@ -46,41 +49,59 @@ def _row(name, b1, batch_s, n, cost, best, shares, candidates=None, per_ms=None)
                 candidates=float("nan") if candidates is None else candidates / n, **shares)
 
 
-def bench_band(bench: str, ds, band: str, robot, sample: int) -> list[dict]:
+ENGINES = ("compiled", "torch")
+TORCH_TAG = " [torch]"  # the methods' rows on the torch engine (the unmarked rows: the compiled one)
+
+
+def bench_band(bench: str, ds, band: str, robot, sample: int, jit: bool = True) -> list[dict]:
     """One row per method on one band (see the module docstring)."""
     prob, xi_prior, p_prior, p_target = ds.inputs(band, robot)
     n = xi_prior.shape[0]
     one = lambda i: torch.tensor([i])
     rows = []
+    ta.solve(prob.take(one(0)), p_target[:1], xi_prior[:1], engine="compiled")  # (a warm-up call)
     t0 = time.perf_counter()
-    newton = ta.solve(prob, p_target, xi_prior)
+    newton = ta.solve(prob, p_target, xi_prior, engine="compiled")
     newton_s = time.perf_counter() - t0
     best, ref = newton.cost.clone(), newton.xi.clone()
-    ipopt = None
+    ipopts = {}
     if ipopt_available():
-        ta.solve(prob.take(one(0)), p_target[:1], xi_prior[:1], method="ipopt")  # build the NLP once
-        ipopt = ta.solve(prob, p_target, xi_prior, method="ipopt")
-        better = ipopt.cost < best
-        best = torch.where(better, ipopt.cost, best)
-        ref[better] = ipopt.xi[better]
+        variants = {"IPOPT re-solve": None}
+        if jit and ipopt_module.jit_available():
+            variants["IPOPT-JIT re-solve"] = ipopt_module.JIT
+        for name, opts in variants.items():
+            ta.solve(prob.take(one(0)), p_target[:1], xi_prior[:1], method="ipopt", options=opts)  # build once
+            ipopts[name] = r = ta.solve(prob, p_target, xi_prior, method="ipopt", options=opts)
+            better = r.cost < best
+            best = torch.where(better, r.cost, best)
+            ref[better] = r.xi[better]
 
     def shares(xi):
         m = metrics.within(metrics.compare(bench, robot, xi, ref, p_target))
         return {k: float(np.mean(m[k])) for k in SHARES}
 
-    if ipopt is not None:
+    for name, r in ipopts.items():
         # one problem at a time (no batched form): its B=1 time over the same problems as the
         # others' B=1 timings, its time per problem over the whole band
-        secs = ipopt.info["solver_seconds"]
-        rows.append(_row("IPOPT re-solve", secs[:sample], float("nan"), n, ipopt.cost, best, shares(ipopt.xi),
+        secs = r.info["solver_seconds"]
+        rows.append(_row(name, secs[:sample], float("nan"), n, r.cost, best, shares(r.xi),
                          per_ms=1e3 * statistics.median(secs)))
-    b1 = _b1_times(lambda i: ta.solve(prob.take(one(i)), p_target[one(i)], xi_prior[one(i)]), n, sample)
-    rows.append(_row("Newton re-solve", b1, newton_s, n, newton.cost, best, shares(newton.xi)))
-    for name, opts in METHODS.items():
-        b1 = _b1_times(lambda i: ta.adapt(prob.take(one(i)), xi_prior[one(i)], p_prior[one(i)],
-                                          p_target[one(i)], **opts), n, sample)
-        a = ta.adapt(prob, xi_prior, p_prior, p_target, **opts)
-        rows.append(_row(name, b1, a.seconds, n, a.cost, best, shares(a.xi), a.info["candidates"]))
+    for engine in ENGINES:
+        tag = "" if engine == "compiled" else TORCH_TAG
+        b1 = _b1_times(lambda i: ta.solve(prob.take(one(i)), p_target[one(i)], xi_prior[one(i)], engine=engine),
+                       n, sample)
+        if engine == "compiled":
+            nb = newton
+        else:
+            t0 = time.perf_counter()
+            nb = ta.solve(prob, p_target, xi_prior, engine=engine)
+            newton_s = time.perf_counter() - t0
+        rows.append(_row("Newton re-solve" + tag, b1, newton_s, n, nb.cost, best, shares(nb.xi)))
+        for name, opts in METHODS.items():
+            b1 = _b1_times(lambda i: ta.adapt(prob.take(one(i)), xi_prior[one(i)], p_prior[one(i)],
+                                              p_target[one(i)], engine=engine, **opts), n, sample)
+            a = ta.adapt(prob, xi_prior, p_prior, p_target, engine=engine, **opts)
+            rows.append(_row(name + tag, b1, a.seconds, n, a.cost, best, shares(a.xi), a.info["candidates"]))
     for r in rows:
         r.update(benchmark=bench, band=band, n=n)
     return rows
@@ -93,7 +114,8 @@ def targets(rows: list[dict]) -> list[list]:
     cells = sorted({(r["benchmark"], r["band"]) for r in rows}, key=lambda c: (list(datasets.BENCHMARKS).index(c[0]), list(datasets.BANDS).index(c[1])))
     for bench, band in cells:
         by = {r["method"]: r for r in rows if r["benchmark"] == bench and r["band"] == band}
-        ip = by.get("IPOPT re-solve")
+        ips = [by[k] for k in ("IPOPT re-solve", "IPOPT-JIT re-solve") if k in by]
+        ip = min(ips, key=lambda r: r["per_ms"]) if ips else None  # the faster IPOPT
         ip_ms = ip["per_ms"] if ip else float("nan")  # the whole band's median: the batched ratios
         ip_1 = ip["b1_ms"] if ip else float("nan")  # the B=1 sample's: the B=1 ratios
         f, e = by[FAITHFUL], by[EXACT]
@@ -111,7 +133,7 @@ def fastest_passing(rows: list[dict], band: str = "medium") -> list[list]:
     for name in METHODS:
         if name == FAITHFUL:
             continue
-        rs = [r for r in rows if r["method"] == name and r["band"] == band]
+        rs = [r for r in rows if r["method"] == name and r["band"] == band]  # (the compiled engine's)
         if not rs:
             continue
         ok = all(r["orientation_gap"] >= 0.99 and r["residual_ratio"] >= 0.97 for r in rs)
@@ -133,7 +155,8 @@ def _nice_limits(lo: float, hi: float) -> tuple[float, float]:
 
 def figure(rows: list[dict], bench: str, band: str, path: Path) -> Path:
     """Time per problem against the median cost gap, one point per method (B=1 filled, batched
-    per problem hollow), log axes."""
+    per problem hollow), log axes: the compiled engine's methods, the torch engine's Newton and
+    faithful Algorithm 1 beside them."""
     from . import figures  # (headless matplotlib)
 
     plt = figures.plt
@@ -141,9 +164,12 @@ def figure(rows: list[dict], bench: str, band: str, path: Path) -> Path:
 
     fig, ax = plt.subplots(figsize=(6.4, 4.4))
     floor = 1e-12
-    rs = [r for r in rows if r["benchmark"] == bench and r["band"] == band]
+    keep_torch = ("Newton re-solve" + TORCH_TAG, FAITHFUL + TORCH_TAG)  # the torch engine's reference rows
+    rs = [r for r in rows if r["benchmark"] == bench and r["band"] == band
+          and (not r["method"].endswith(TORCH_TAG) or r["method"] in keep_torch)]
+    cmap = plt.get_cmap("tab20")
     for k, r in enumerate(rs):
-        color = f"C{k % 10}"
+        color = cmap(k % 20)
         g = max(r["gap_median"], floor)
         ax.scatter([r["b1_ms"]], [g], color=color, marker="o", label=r["method"], zorder=3)
         if np.isfinite(r["batch_s"]):
@@ -176,6 +202,8 @@ def parser() -> argparse.ArgumentParser:
                     default=list(datasets.BENCHMARKS), help="comma-separated benchmarks to run (default: all)")
     ap.add_argument("--sample", type=_cli.positive_int, default=20,
                     help="perturbations timed one at a time per band, >= 1 (default 20)")
+    ap.add_argument("--no-jit", dest="jit", action="store_false",
+                    help="skip IPOPT with CasADi's compiled functions (about 45 s of C compilation per benchmark)")
     ap.add_argument("--figures", type=_cli.path, default=Path("results/full/figures"),
                     help="folder for the figures time-vs-gap-<benchmark>.png (default results/full/figures)")
     ap.add_argument("--figure-band", default="medium", choices=list(datasets.BANDS),
@@ -200,8 +228,10 @@ def main(argv=None) -> int:
         ds = datasets.load(args.data / f"{bench}.npz")
         robot = robots.load(ds.robot)  # the arm the data set was drawn for
         for band in args.bands:
-            rows += bench_band(bench, ds, band, robot, args.sample)
+            rows += bench_band(bench, ds, band, robot, args.sample, args.jit)
     print(f"Adaptation vs exact re-solves, {robot.name}, T={ds.T}, float64, {torch.get_num_threads()} torch thread(s). "
+          f"Methods on the compiled engine, and on the torch engine where marked{TORCH_TAG}; IPOPT with interpreted "
+          "and with JIT-compiled CasADi functions (the targets use the faster). "
           f"B=1: median over the first {args.sample} perturbations of a band, each alone (IPOPT: its own call "
           "time, median over the same perturbations; its ms/problem: median over the band); batched: the whole "
           "band in one call. Gap: relative cost above the best "

@@ -247,6 +247,103 @@ def cost(x, k, u, w, tail, rev, rho_s, a_way, a_rho, a_tgt, orient, p_way, p_rho
 
 
 @njit(cache=True)
+def _last_row_trig(c, s, k, tail, rev, row, scratch):
+    """:func:`_last_row` from the joints' cosines and sines ``c``, ``s (d,)`` (a prismatic joint's
+    are not read: the row does not see it)."""
+    d = c.shape[0]
+    row[0], row[1], row[2] = 0.0, 0.0, 1.0
+    for j in range(d):
+        for m in range(3):
+            scratch[m] = row[0] * k[j, 0, m] + row[1] * k[j, 1, m] + row[2] * k[j, 2, m]
+        if rev[j] > 0.5:
+            row[0] = scratch[0] * c[j] + scratch[1] * s[j]
+            row[1] = scratch[1] * c[j] - scratch[0] * s[j]
+            row[2] = scratch[2]
+        else:
+            row[0], row[1], row[2] = scratch[0], scratch[1], scratch[2]
+    for m in range(3):
+        scratch[m] = row[0] * tail[0, m] + row[1] * tail[1, m] + row[2] * tail[2, m]
+    row[0], row[1], row[2] = scratch[0], scratch[1], scratch[2]
+
+
+@njit(cache=True)
+def line_costs(x, delta, etas, lo, hi, k, u, w, tail, rev, rho_s, a_way, a_rho, a_tgt, orient, p_way, p_rho,
+               p_tgt, out, stop_below):
+    """Costs of the candidates ``clip(x + eta delta)`` ``(T, d)`` for the ``etas (K,)`` in order,
+    ``out (K,)`` written; stops at the first finite cost below ``stop_below`` (-inf: never).
+    Returns how many were scored.
+
+    What a line search spends its time on is the joints' sines and cosines: where the etas are
+    equally spaced (the paper's 0.05, 0.10, ..., 1.00) they advance from one candidate to the
+    next by a rotation (four products a joint) instead of two calls of the math library; the
+    clipped joints, and etas that are not equally spaced, get them directly. The costs are those
+    of :func:`cost` to a few units of round-off."""
+    T, d = x.shape
+    K = etas.shape[0]
+    step = etas[1] - etas[0] if K > 1 else 0.0
+    spaced = K > 2
+    for e in range(K):
+        if abs(etas[e] - (etas[0] + e * step)) > 1e-12 * (1.0 + abs(etas[e])):
+            spaced = False
+    c = np.empty((T, d))
+    s = np.empty((T, d))
+    c1 = np.empty((T, d))
+    s1 = np.empty((T, d))
+    cand = np.empty((T, d))
+    cc = np.empty(d)
+    sc = np.empty(d)
+    row = np.empty(3)
+    scratch = np.empty((7, 3))
+    pos = np.empty(3)
+    rot = np.empty((3, 3))
+    axes = np.empty((d, 3))
+    origins = np.empty((d, 3))
+    for t in range(T):
+        for j in range(d):
+            a = x[t, j] + etas[0] * delta[t, j]
+            c[t, j], s[t, j] = math.cos(a), math.sin(a)
+            if spaced:
+                h = step * delta[t, j]
+                c1[t, j], s1[t, j] = math.cos(h), math.sin(h)
+    scored = 0
+    for e in range(K):
+        eta = etas[e]
+        if e > 0:
+            for t in range(T):
+                for j in range(d):
+                    if spaced:
+                        cn = c[t, j] * c1[t, j] - s[t, j] * s1[t, j]
+                        s[t, j] = s[t, j] * c1[t, j] + c[t, j] * s1[t, j]
+                        c[t, j] = cn
+                    else:
+                        a = x[t, j] + eta * delta[t, j]
+                        c[t, j], s[t, j] = math.cos(a), math.sin(a)
+        f = 0.0
+        for t in range(T):
+            for j in range(d):
+                v = x[t, j] + eta * delta[t, j]
+                q = min(max(v, lo[t, j]), hi[t, j])
+                cand[t, j] = q
+                if q != v:  # clipped: the bound's own sine and cosine
+                    cc[j], sc[j] = math.cos(q), math.sin(q)
+                else:
+                    cc[j], sc[j] = c[t, j], s[t, j]
+            _last_row_trig(cc, sc, k, tail, rev, row, scratch[0])
+            f += _orientation_value(row, orient)
+        f += _joint_terms(cand, rho_s, a_way, a_rho, a_tgt, np.empty((0, 0)))
+        for m in range(p_way.shape[0]):
+            _fk_frames(cand[p_way[m]], k, u, w, tail, rev, pos, rot, axes, origins, scratch)
+            for i in range(3):
+                r = pos[i] - p_tgt[m, i]
+                f += p_rho[m] * r * r
+        out[e] = f
+        scored += 1
+        if math.isfinite(f) and f < stop_below:
+            break
+    return scored
+
+
+@njit(cache=True)
 def evaluate(x, k, u, w, tail, rev, rho_s, a_way, a_rho, a_tgt, orient, p_way, p_rho, p_tgt,
              grad, blocks, gn_blocks, want_gn):
     """Cost of ``x (T, d)``; its gradient ``(T, d)``, exact Hessian blocks ``(T, d, d)`` and
@@ -406,11 +503,13 @@ def band_cholesky(ab):
         inv = 1.0 / ajj
         for i in range(1, kn + 1):
             ab[j, i] *= inv
+        col = ab[j]
         for kk in range(1, kn + 1):  # the trailing triangle: column j + kk, rows j + kk .. j + kn
-            lk = ab[j, kk]
-            row = ab[j + kk]
-            for i in range(kk, kn + 1):
-                row[i - kk] -= ab[j, i] * lk
+            lk = col[kk]
+            dst = ab[j + kk, 0:kn + 1 - kk]
+            src = col[kk:kn + 1]
+            for i in range(kn + 1 - kk):  # (0-based loops over views: vectorised)
+                dst[i] -= src[i] * lk
     return True
 
 
@@ -869,27 +968,33 @@ def band_lu_solve(band, blocks, free, r):
                 big, p = v, i
         if big == 0.0:
             return False
-        right = min(n - 1, k + 2 * kl)
+        span = min(n - 1, k + 2 * kl) - k  # columns k + 1 .. k + span of the pivot row
+        rk = a[k]
         if p != k:
-            for j in range(k, right + 1):
-                t = a[k, j - k + kl]
-                a[k, j - k + kl] = a[p, j - p + kl]
-                a[p, j - p + kl] = t
+            rp = a[p]
+            for j in range(span + 1):  # columns k .. k + span
+                t = rk[j + kl]
+                rk[j + kl] = rp[j + k - p + kl]
+                rp[j + k - p + kl] = t
             t = r[k]
             r[k] = r[p]
             r[p] = t
-        piv = a[k, kl]
+        piv = rk[kl]
+        src = rk[kl + 1:kl + span + 1]  # the pivot row's columns k + 1 .. k + span
         for i in range(k + 1, last + 1):
-            l = a[i, k - i + kl] / piv
+            off = k - i + kl  # row i's offset of column k
+            l = a[i, off] / piv
             if l != 0.0:
-                for j in range(k + 1, right + 1):
-                    a[i, j - i + kl] -= l * a[k, j - k + kl]
+                dst = a[i, off + 1:off + span + 1]
+                for j in range(span):  # (0-based loops over views: no negative-index checks, vectorised)
+                    dst[j] -= l * src[j]
                 r[i] -= l * r[k]
     for k in range(n - 1, -1, -1):
         s = r[k]
-        for j in range(k + 1, min(n - 1, k + 2 * kl) + 1):
-            s -= a[k, j - k + kl] * r[j]
-        r[k] = s / a[k, kl]
+        rk = a[k]
+        for j in range(1, min(n - 1, k + 2 * kl) - k + 1):
+            s -= rk[kl + j] * r[k + j]
+        r[k] = s / rk[kl]
     for i in range(n):
         if not math.isfinite(r[i]):
             return False
@@ -956,8 +1061,8 @@ def adapt_one(x0, p0, p_target, lo, hi, k, u, w, tail, rev, band, rho_s, a_way, 
     dp = np.empty(m)
     free = np.ones(n, dtype=np.bool_)
     ab = np.empty((n, W * d))
-    cand = np.empty((T, d))
     best = np.empty((T, d))
+    fcs = np.empty(etas.shape[0])
     pos = np.empty(3)
     rot = np.empty((3, 3))
     axes = np.empty((d, 3))
@@ -1031,23 +1136,22 @@ def adapt_one(x0, p0, p_target, lo, hi, k, u, w, tail, rev, band, rho_s, a_way, 
                 code = 4 if lu else 3
                 break
             # line search over the etas, every candidate scored on the perturbed problem
+            n_sc = line_costs(x, rhs, etas, lo, hi, k, u, w, tail, rev, rho_s, a_way, a_rho, a_tb, orient, p_way,
+                              p_rho, p_tb, fcs, -np.inf if min_cost else f)
+            scored += n_sc
             fb = np.inf
             eb = np.nan
-            for e in range(etas.shape[0]):
-                eta = etas[e]
-                for t in range(T):
-                    for j in range(d):
-                        cand[t, j] = min(max(x[t, j] + eta * rhs[t, j], lo[t, j]), hi[t, j])
-                fc = cost(cand, k, u, w, tail, rev, rho_s, a_way, a_rho, a_tb, orient, p_way, p_rho, p_tb)
-                scored += 1
+            for e in range(n_sc):
+                fc = fcs[e]
                 if min_cost:
                     if math.isfinite(fc) and fc < fb:
-                        fb, eb = fc, eta
-                        best[:, :] = cand
+                        fb, eb = fc, etas[e]
                 elif math.isfinite(fc) and fc < f:
-                    fb, eb = fc, eta
-                    best[:, :] = cand
-                    break
+                    fb, eb = fc, etas[e]
+            if math.isfinite(fb):
+                for t in range(T):
+                    for j in range(d):
+                        best[t, j] = min(max(x[t, j] + eb * rhs[t, j], lo[t, j]), hi[t, j])
             if not (math.isfinite(fb) and fb < f):
                 code = 0
                 break
@@ -1066,9 +1170,10 @@ def adapt_one(x0, p0, p_target, lo, hi, k, u, w, tail, rev, band, rho_s, a_way, 
 def adapt_batch(x0, p0, p_target, lo, hi, k, u, w, tail, rev, band, rho_s, a_way, a_rho, a_base, a_map, orient,
                 p_way, p_rho, p_base, p_map, parts, etas, max_iters, tol, min_cost, ignore_bounds, lu, lc):
     """:func:`adapt_one` for every problem of ``x0 (B, T, d)``; the etas in the order to try them
-    (largest first for the largest-eta rule). Returns x ``(B, T, d)``, p reached ``(B, m)``,
-    cost, iterations, stop codes, damped, eta and cost histories, candidates scored (over the
-    batch)."""
+    (largest first for the largest-eta rule). Returns x ``(B, T, d)``, the last rolled-forward
+    p ``(B, m)`` (the prior's p where no step was taken), cost, iterations, stop codes, damped,
+    eta and cost histories, candidates scored (over the batch) and the p that x achieves
+    ``(B, m)``."""
     b = x0.shape[0]
     x = np.empty_like(x0)
     p = np.empty_like(p0)
@@ -1085,7 +1190,16 @@ def adapt_batch(x0, p0, p_target, lo, hi, k, u, w, tail, rev, band, rho_s, a_way
             orient, p_way, p_rho, p_base[i], p_map, parts, etas, max_iters, tol, min_cost, ignore_bounds, lu, lc,
             eta_hist[i], cost_hist[i], x[i], p[i])
         scored += s
-    return x, p, f, iters, codes, damped, eta_hist, cost_hist, scored
+    reached = np.empty_like(p0)
+    T, d = x0.shape[1], x0.shape[2]
+    pos = np.empty(3)
+    rot = np.empty((3, 3))
+    axes = np.empty((d, 3))
+    origins = np.empty((d, 3))
+    scratch = np.empty((7, 3))
+    for i in range(b):
+        _achieved(x[i], k, u, w, tail, rev, parts, reached[i], pos, rot, axes, origins, scratch)
+    return x, p, f, iters, codes, damped, eta_hist, cost_hist, scored, reached
 
 
 @njit(cache=True)

@@ -145,29 +145,42 @@ def evaluation_seconds(form, xi: torch.Tensor, reps: int = 200) -> float:
     return statistics.median(times)
 
 
+def _achieved_parts(problem, form):
+    parts = form.derived.get("achieved")
+    if parts is None:
+        parts = form.derived["achieved"] = problem.kernel_achieved()
+    return parts
+
+
 def algorithm1(problem, form, xi_prior: torch.Tensor, p_prior: torch.Tensor, p_target: torch.Tensor,
                eta: torch.Tensor, max_iters: int, tol: float, select: str, bounds: str, linear_solver: str) -> dict:
     """Algorithm 1 of every problem of ``xi_prior (B, T, d)`` (clipped into the box here) from
     ``p_prior`` to ``p_target (B, m)`` by the compiled kernels: the fields of ``adapt``'s state
     (xi, p, f, eta_hist, cost_hist, iters, damped, clipped, reason, candidates) in the dtype of
-    ``xi_prior``."""
+    ``xi_prior``, and the parameter the adapted trajectories achieve ``(B, m)``."""
     from . import _kernels as K
 
     dt, dev = xi_prior.dtype, xi_prior.device
-    a_base, a_map, p_base, p_map = problem.kernel_parametrisation(p_prior)
+    maps = form.derived.get("maps")
+    if maps is None:  # the problem's structure: once per weights
+        maps = form.derived["maps"] = problem.kernel_parametrisation()
+    a_map, p_map = maps
+    pt = _arr(p_target)  # the form is at p_target: the targets' part that does not move with p
+    a_base = np.ascontiguousarray(form.a_tgt - np.einsum("adm,bm->bad", a_map, pt))
+    p_base = np.ascontiguousarray(form.p_tgt - np.einsum("adm,bm->bad", p_map, pt))
     x0 = np.minimum(np.maximum(_arr(xi_prior), form.lower), form.upper)
     clipped = torch.from_numpy((x0 != _arr(xi_prior)).reshape(x0.shape[0], -1).any(1)).to(dev)
     order = np.argsort(-_arr(eta), kind="stable") if select == "max-eta" else np.arange(eta.numel())
     _, lc = _newton_constants()
-    x, p, f, iters, codes, damped, eta_hist, cost_hist, scored = K.adapt_batch(
-        x0, _arr(p_prior), _arr(p_target), form.lower, form.upper, *form.chain(), form.band, form.rho_s,
+    x, p, f, iters, codes, damped, eta_hist, cost_hist, scored, reached = K.adapt_batch(
+        x0, _arr(p_prior), pt, form.lower, form.upper, *form.chain(), form.band, form.rho_s,
         form.a_way, form.a_rho, a_base, a_map, form.orient, form.p_way, form.p_rho, p_base, p_map,
-        problem.kernel_achieved(), np.ascontiguousarray(_arr(eta)[order]), int(max_iters), float(tol),
+        _achieved_parts(problem, form), np.ascontiguousarray(_arr(eta)[order]), int(max_iters), float(tol),
         select == "min-cost", bounds == "ignore", linear_solver == "lu", lc)
     t = lambda a, dtype=dt: torch.from_numpy(a).to(dtype=dtype, device=dev)
     return dict(xi=t(x), p=t(p), f=t(f), eta_hist=t(eta_hist), cost_hist=t(cost_hist), iters=t(iters, torch.long),
                 damped=t(damped, torch.bool), clipped=clipped, reason=[modes.STOP_REASONS[c] for c in codes.tolist()],
-                candidates=int(scored))
+                candidates=int(scored)), t(reached)
 
 
 __all__ = ["ENGINES", "algorithm1", "resolve", "compiled_available", "newton"]

@@ -357,28 +357,24 @@ class TrajectoryProblem:
         position ``(3,)``."""
         raise NotImplementedError
 
-    def kernel_parametrisation(self, p: torch.Tensor) -> tuple:
-        """How the terms' targets follow the parameter (they are linear in it): ``a_base (B, A, d)``,
-        ``a_map (A, d, m)``, ``p_base (B, P, 3)``, ``p_map (P, 3, m)`` with the targets of
-        :meth:`kernel_form` at ``p'`` ``a_base + a_map p'`` and ``p_base + p_map p'``; the
-        context's rows are those of ``p (B, m)``."""
+    def kernel_parametrisation(self) -> tuple:
+        """How the terms' targets in :meth:`kernel_form` follow the parameter (they are linear in
+        it): ``a_map (A, d, m)``, ``p_map (P, 3, m)``, the targets at ``p + dp`` being those at
+        ``p`` plus ``a_map dp`` and ``p_map dp``."""
         m = self.param_dim
         eye = torch.eye(m, dtype=self.dtype, device=self.device)
         anchors_t, positions_t = self.target_tangents(eye)
-        form = self.kernel_form(p)
-        pn = p.detach().to("cpu", torch.float64).numpy()
+        probe = torch.zeros(1, m, dtype=self.dtype, device=self.device)
         maps = []
-        for terms, moving, width in ((self.anchor_terms(p), anchors_t, self.dof),
-                                     (self.position_terms(p), positions_t, 3)):
+        for terms, moving, width in ((self.anchor_terms(probe), anchors_t, self.dof),
+                                     (self.position_terms(probe), positions_t, 3)):
             mp = np.zeros((len(terms), width, m))
             for i, (term, _) in enumerate(terms):
                 for other, dy in moving:
                     if other is term:
                         mp[i] = dy.detach().to("cpu", torch.float64).numpy().T
             maps.append(mp)
-        a_base = form.a_tgt - np.einsum("adm,bm->bad", maps[0], pn)
-        p_base = form.p_tgt - np.einsum("adm,bm->bad", maps[1], pn)
-        return np.ascontiguousarray(a_base), maps[0], np.ascontiguousarray(p_base), maps[1]
+        return maps[0], maps[1]
 
     def kernel_tangents(self, dp: torch.Tensor) -> tuple:
         """:meth:`target_tangents` as arrays: ``(a_way (A,), a_rho (A,), a_dy (B, A, d), p_way (P,),
