@@ -119,9 +119,9 @@ def targets(rows: list[dict]) -> list[list]:
         ip_ms = ip["per_ms"] if ip else float("nan")  # the whole band's median: the batched ratios
         ip_1 = ip["b1_ms"] if ip else float("nan")  # the B=1 sample's: the B=1 ratios
         f, e = by[FAITHFUL], by[EXACT]
-        out.append([bench, band, f"{ip_1:.1f} / {ip_ms:.1f}",
-                    f"{f['b1_ms']:.1f} ({f['b1_ms'] / ip_1 * 3:.2f})", f"{f['batch_s']:.2f}",
-                    f"{100 * e['within_1e6']:.1f}", f"{e['b1_ms']:.1f} ({e['b1_ms'] / ip_1:.2f})",
+        out.append([bench, band, f"{ip_1:.2f} / {ip_ms:.2f}",
+                    f"{f['b1_ms']:.2f} ({f['b1_ms'] / ip_1 * 3:.2f})", f"{f['batch_s']:.3f}",
+                    f"{100 * e['within_1e6']:.1f}", f"{e['b1_ms']:.2f} ({e['b1_ms'] / ip_1:.2f})",
                     f"{e['per_ms']:.2f} ({e['per_ms'] / ip_ms * 5:.2f})"])
     return out
 
@@ -137,7 +137,7 @@ def fastest_passing(rows: list[dict], band: str = "medium") -> list[list]:
         if not rs:
             continue
         ok = all(r["orientation_gap"] >= 0.99 and r["residual_ratio"] >= 0.97 for r in rs)
-        out.append([name, " / ".join(f"{r['b1_ms']:.1f}" for r in rs), " / ".join(f"{r['per_ms']:.2f}" for r in rs),
+        out.append([name, " / ".join(f"{r['b1_ms']:.2f}" for r in rs), " / ".join(f"{r['per_ms']:.2f}" for r in rs),
                     " / ".join(f"{100 * r['orientation_gap']:.1f}" for r in rs),
                     " / ".join(f"{100 * r['residual_ratio']:.1f}" for r in rs), "yes" if ok else "no",
                     max(r["b1_ms"] for r in rs)])
@@ -241,8 +241,8 @@ def main(argv=None) -> int:
           "way-points; the polishing Newton steps come on top).")
     print(table(["benchmark", "band", "method", "B=1 ms", "batched s", "batched ms/problem", "median gap",
                  "gap <= 1e-6 %", "orient. %", "residual %", "smooth. %", "line-search candidates/problem"],
-                [[r["benchmark"], r["band"], r["method"], f"{r['b1_ms']:.1f}",
-                  "-" if not np.isfinite(r["batch_s"]) else f"{r['batch_s']:.2f}", f"{r['per_ms']:.2f}",
+                [[r["benchmark"], r["band"], r["method"], f"{r['b1_ms']:.2f}",
+                  "-" if not np.isfinite(r["batch_s"]) else f"{r['batch_s']:.3f}", f"{r['per_ms']:.2f}",
                   f"{r['gap_median']:.1e}", f"{100 * r['within_1e6']:.1f}", f"{100 * r['orientation_gap']:.1f}",
                   f"{100 * r['residual_ratio']:.1f}", f"{100 * r['smoothness_gap']:.1f}",
                   "-" if not np.isfinite(r["candidates"]) else f"{r['candidates']:.1f}"] for r in rows]))

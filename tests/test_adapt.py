@@ -203,7 +203,8 @@ def test_zero_perturbation_returns_prior(priors, name):
             assert res.iterations.tolist() == [0] * B
             assert all(r in ("reached", "no_decrease") for r in res.stop_reason), res.stop_reason
             assert bool(torch.isnan(res.eta_history).all())
-            torch.testing.assert_close(res.cost, pr.problem.cost(pr.xi, pr.p), rtol=0, atol=0)
+            # the prior's cost (the compiled engine's kernels add its terms in another order)
+            torch.testing.assert_close(res.cost, pr.problem.cost(pr.xi, pr.p), rtol=1e-14, atol=0)
     # a perturbation below tol counts as reached
     res = adapt(pr.problem, pr.xi, pr.p, pr.p + 1e-7, tol=1e-6)
     assert torch.equal(res.xi, pr.xi) and res.stop_reason == ["reached"] * B
@@ -399,7 +400,8 @@ def test_max_eta_one_problem_scores_in_at_most_two_calls(priors):
     calls = []
     # a batch of 64 (each problem 16 times) searches in other stages: 1, then 2 or more etas
     many = torch.arange(B).repeat(16)
-    batch = adapt(pr.problem.take(many), pr.xi[many], pr.p[many], pt[many], select="max-eta", max_iters=5)
+    batch = adapt(pr.problem.take(many), pr.xi[many], pr.p[many], pt[many], select="max-eta", max_iters=5,
+                  engine="torch")  # (the torch engine's staged search, as the counting problem's)
     seen = set()
     for i in range(B):
         idx = torch.tensor([i])

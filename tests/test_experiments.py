@@ -741,10 +741,13 @@ def test_bench_adapt_table_and_figure(reference_run, tmp_path, capsys):
     from experiments import bench_adapt
 
     assert bench_adapt.main(["--data", str(reference_run / "data"), "--benchmark", BENCH, "--bands", "medium",
-                             "--sample", "1", "--figures", str(tmp_path)]) == 0
+                             "--sample", "1", "--figures", str(tmp_path), "--no-jit"]) == 0
     out = capsys.readouterr().out
     for name in ("IPOPT re-solve", "Newton re-solve", *METHODS):
         assert f"| {BENCH} | medium | {name} " in out, name
+        if name != "IPOPT re-solve":  # every method on the torch engine too
+            assert f"| {BENCH} | medium | {name}{bench_adapt.TORCH_TAG} " in out, name
+    assert "IPOPT-JIT" not in out
     assert "faithful B=1 ms" in out and "exact gap <= 1e-6 %" in out and "| passes" in out
     # IPOPT's median over the B=1 sample (the B=1 ratios' reference) beside its band median: the
     # B=1 ratios are against the former, as printed in the main table's IPOPT row
@@ -816,8 +819,14 @@ def test_bench_solve_warm_rows(panda, tmp_path):
 
     for bench in datasets.BENCHMARKS:
         datasets.save(datasets.generate(bench, panda, **SMALL), tmp_path / f"{bench}.npz")
-    rows, ratios = bench_solve.run(tmp_path, ["small"], slsqp=1, limit=1)
+    rows, ratios, engines = bench_solve.run(tmp_path, ["small"], slsqp=1, limit=1, jit=False)
     assert [r[:3] for r in rows] == [[b, "small", 1] for b in datasets.BENCHMARKS]
+    heads = bench_solve.ENGINE_HEADERS
+    for row in engines:  # both engines, the same iterations; no JIT IPOPT asked for
+        cell = dict(zip(heads, row))
+        assert cell["same iterations"] == "1/1" and cell["IPOPT-JIT ms"] == "-", cell
+        assert float(cell["compiled B=1 ms"]) > 0 and float(cell["torch ms/iter"]) > 0
+        assert float(cell["max |xi diff| (converged)"]) <= 1e-7 and float(cell["compiled evaluation us"]) > 0
     for row in rows:
         assert row[5] == row[8] == row[12] == "1/1" and row[13] == 0, row  # IPOPT, Newton, batched at the best
         assert int(row[15]) >= 2, row  # SLSQP's iterations (it starts off the optimum)

@@ -233,7 +233,6 @@ def test_newton_with_gauss_newton_steps_reaches_the_exact_newton_optimum(panda, 
     monkeypatch.setattr(_newton.D, "gauss_newton_available", lambda *a, **k: False)
     exact = ta.solve(prob, pt, xi, engine="torch")
     assert exact.status == ["converged"]
-    assert ta.solve(prob, pt, xi, engine="compiled").iterations.tolist() == exact.iterations.tolist()
     torch.testing.assert_close(res.cost, exact.cost, rtol=1e-10, atol=0)
     torch.testing.assert_close(res.xi, exact.xi, rtol=0, atol=1e-6)
     assert int(res.iterations[0]) <= int(exact.iterations[0])

@@ -25,7 +25,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from numba import njit
+from numba import njit, prange
 
 # status codes of the Newton kernel (the order of engine.STATUS_NAMES)
 MAX_ITERS, CONVERGED, LINE_SEARCH_FAILED, NONFINITE = 0, 1, 2, 3
@@ -907,34 +907,47 @@ def newton_one(x0, lo, hi, k, u, w, tail, rev, band, rho_s, a_way, a_rho, a_tgt,
 
 
 @njit(cache=True)
+def _newton_row(i, x0, lo, hi, k, u, w, tail, rev, band, rho_s, a_way, a_rho, a_tgt, orient, p_way, p_rho, p_tgt,
+                gn_allowed, tol, max_iters, eps, consts, lc, active_tol, x, g, f, iters, status, rounds, damped, pg,
+                active):
+    """Problem ``i`` of :func:`newton_batch`, its outputs written in row ``i``."""
+    T, d = x0.shape[1], x0.shape[2]
+    f[i], iters[i], status[i], damped[i], rounds[i] = newton_one(
+        x0[i], lo, hi, k, u, w, tail, rev, band, rho_s, a_way, a_rho, a_tgt[i], orient, p_way, p_rho,
+        p_tgt[i], gn_allowed, tol, max_iters, eps, consts, lc, x[i], g[i])
+    pg[i] = 0.0
+    for t in range(T):
+        for j in range(d):
+            xv, gv = x[i, t, j], g[i, t, j]
+            pg[i] = max(pg[i], abs(xv - min(max(xv - gv, lo[t, j]), hi[t, j])))
+            active[i, t, j] = (xv <= lo[t, j] + active_tol and gv > 0) or (xv >= hi[t, j] - active_tol and gv < 0)
+
+
+@njit(cache=True)
 def newton_batch(x0, lo, hi, k, u, w, tail, rev, band, rho_s, a_way, a_rho, a_tgt, orient, p_way, p_rho,
-                 p_tgt, gn_allowed, tol, max_iters, eps, consts, lc, active_tol):
+                 p_tgt, gn_allowed, tol, max_iters, eps, consts, lc, active_tol, x, g, f, iters, status, rounds,
+                 damped, pg, active):
     """:func:`newton_one` for every problem of ``x0 (B, T, d)`` (targets ``a_tgt (B, A, d)``,
-    ``p_tgt (B, P, 3)``): x, gradient ``(B, T, d)``, cost ``(B,)``, iterations, status,
-    factorisations ``(B,)`` int64, damped ``(B,)`` bool, the projected gradient's infinity
-    norm ``(B,)`` and the active set ``(B, T, d)`` bool (within ``active_tol`` of a bound with
-    the gradient pushing outward: ``derivatives.active_set``)."""
-    b, T, d = x0.shape
-    x = np.empty_like(x0)
-    g = np.empty_like(x0)
-    f = np.empty(b)
-    iters = np.empty(b, dtype=np.int64)
-    status = np.empty(b, dtype=np.int64)
-    rounds = np.empty(b, dtype=np.int64)
-    damped = np.empty(b, dtype=np.bool_)
-    for i in range(b):
-        f[i], iters[i], status[i], damped[i], rounds[i] = newton_one(
-            x0[i], lo, hi, k, u, w, tail, rev, band, rho_s, a_way, a_rho, a_tgt[i], orient, p_way, p_rho,
-            p_tgt[i], gn_allowed, tol, max_iters, eps, consts, lc, x[i], g[i])
-    pg = np.zeros(b)
-    active = np.zeros((b, T, d), dtype=np.bool_)
-    for i in range(b):
-        for t in range(T):
-            for j in range(d):
-                xv, gv = x[i, t, j], g[i, t, j]
-                pg[i] = max(pg[i], abs(xv - min(max(xv - gv, lo[t, j]), hi[t, j])))
-                active[i, t, j] = (xv <= lo[t, j] + active_tol and gv > 0) or (xv >= hi[t, j] - active_tol and gv < 0)
-    return x, g, f, iters, status, rounds, damped, pg, active
+    ``p_tgt (B, P, 3)``), one after another, into the outputs: x, gradient ``(B, T, d)``, cost
+    ``(B,)``, iterations, status, factorisations ``(B,)`` int64, damped ``(B,)`` bool, the
+    projected gradient's infinity norm ``(B,)`` and the active set ``(B, T, d)`` bool (within
+    ``active_tol`` of a bound with the gradient pushing outward: ``derivatives.active_set``)."""
+    for i in range(x0.shape[0]):
+        _newton_row(i, x0, lo, hi, k, u, w, tail, rev, band, rho_s, a_way, a_rho, a_tgt, orient, p_way, p_rho,
+                    p_tgt, gn_allowed, tol, max_iters, eps, consts, lc, active_tol, x, g, f, iters, status, rounds,
+                    damped, pg, active)
+
+
+@njit(cache=True, parallel=True)
+def newton_batch_threads(x0, lo, hi, k, u, w, tail, rev, band, rho_s, a_way, a_rho, a_tgt, orient, p_way, p_rho,
+                         p_tgt, gn_allowed, tol, max_iters, eps, consts, lc, active_tol, x, g, f, iters, status,
+                         rounds, damped, pg, active):
+    """:func:`newton_batch` with the problems spread over numba's threads (each problem's
+    arithmetic is the same)."""
+    for i in prange(x0.shape[0]):
+        _newton_row(i, x0, lo, hi, k, u, w, tail, rev, band, rho_s, a_way, a_rho, a_tgt, orient, p_way, p_rho,
+                    p_tgt, gn_allowed, tol, max_iters, eps, consts, lc, active_tol, x, g, f, iters, status, rounds,
+                    damped, pg, active)
 
 
 # -- Algorithm 1 ----------------------------------------------------------------------------------
@@ -1167,39 +1180,40 @@ def adapt_one(x0, p0, p_target, lo, hi, k, u, w, tail, rev, band, rho_s, a_way, 
 
 
 @njit(cache=True)
+def _adapt_row(i, x0, p0, p_target, lo, hi, k, u, w, tail, rev, band, rho_s, a_way, a_rho, a_base, a_map, orient,
+               p_way, p_rho, p_base, p_map, parts, etas, max_iters, tol, min_cost, ignore_bounds, lu, lc, x, p, f,
+               iters, codes, damped, eta_hist, cost_hist, scored):
+    """Problem ``i`` of :func:`adapt_batch`, its outputs written in row ``i``."""
+    f[i], iters[i], codes[i], damped[i], scored[i] = adapt_one(
+        x0[i], p0[i], p_target[i], lo, hi, k, u, w, tail, rev, band, rho_s, a_way, a_rho, a_base[i], a_map,
+        orient, p_way, p_rho, p_base[i], p_map, parts, etas, max_iters, tol, min_cost, ignore_bounds, lu, lc,
+        eta_hist[i], cost_hist[i], x[i], p[i])
+
+
+@njit(cache=True)
 def adapt_batch(x0, p0, p_target, lo, hi, k, u, w, tail, rev, band, rho_s, a_way, a_rho, a_base, a_map, orient,
-                p_way, p_rho, p_base, p_map, parts, etas, max_iters, tol, min_cost, ignore_bounds, lu, lc):
-    """:func:`adapt_one` for every problem of ``x0 (B, T, d)``; the etas in the order to try them
-    (largest first for the largest-eta rule). Returns x ``(B, T, d)``, the last rolled-forward
-    p ``(B, m)`` (the prior's p where no step was taken), cost, iterations, stop codes, damped,
-    eta and cost histories, candidates scored (over the batch) and the p that x achieves
-    ``(B, m)``."""
-    b = x0.shape[0]
-    x = np.empty_like(x0)
-    p = np.empty_like(p0)
-    f = np.empty(b)
-    iters = np.empty(b, dtype=np.int64)
-    codes = np.empty(b, dtype=np.int64)
-    damped = np.empty(b, dtype=np.bool_)
-    eta_hist = np.full((b, max_iters), np.nan)
-    cost_hist = np.full((b, max_iters + 1), np.nan)
-    scored = 0
-    for i in range(b):
-        f[i], iters[i], codes[i], damped[i], s = adapt_one(
-            x0[i], p0[i], p_target[i], lo, hi, k, u, w, tail, rev, band, rho_s, a_way, a_rho, a_base[i], a_map,
-            orient, p_way, p_rho, p_base[i], p_map, parts, etas, max_iters, tol, min_cost, ignore_bounds, lu, lc,
-            eta_hist[i], cost_hist[i], x[i], p[i])
-        scored += s
-    reached = np.empty_like(p0)
-    T, d = x0.shape[1], x0.shape[2]
-    pos = np.empty(3)
-    rot = np.empty((3, 3))
-    axes = np.empty((d, 3))
-    origins = np.empty((d, 3))
-    scratch = np.empty((7, 3))
-    for i in range(b):
-        _achieved(x[i], k, u, w, tail, rev, parts, reached[i], pos, rot, axes, origins, scratch)
-    return x, p, f, iters, codes, damped, eta_hist, cost_hist, scored, reached
+                p_way, p_rho, p_base, p_map, parts, etas, max_iters, tol, min_cost, ignore_bounds, lu, lc, x, p, f,
+                iters, codes, damped, eta_hist, cost_hist, scored):
+    """:func:`adapt_one` for every problem of ``x0 (B, T, d)``, one after another; the etas in the
+    order to try them (largest first for the largest-eta rule). Writes x ``(B, T, d)``, the last
+    rolled-forward p ``(B, m)`` (the prior's p where no step was taken), cost, iterations, stop
+    codes, damped, the eta and cost histories (NaN-filled by the caller) and the candidates
+    scored ``(B,)``."""
+    for i in range(x0.shape[0]):
+        _adapt_row(i, x0, p0, p_target, lo, hi, k, u, w, tail, rev, band, rho_s, a_way, a_rho, a_base, a_map, orient,
+                   p_way, p_rho, p_base, p_map, parts, etas, max_iters, tol, min_cost, ignore_bounds, lu, lc, x, p, f,
+                   iters, codes, damped, eta_hist, cost_hist, scored)
+
+
+@njit(cache=True, parallel=True)
+def adapt_batch_threads(x0, p0, p_target, lo, hi, k, u, w, tail, rev, band, rho_s, a_way, a_rho, a_base, a_map,
+                        orient, p_way, p_rho, p_base, p_map, parts, etas, max_iters, tol, min_cost, ignore_bounds, lu,
+                        lc, x, p, f, iters, codes, damped, eta_hist, cost_hist, scored):
+    """:func:`adapt_batch` with the problems spread over numba's threads."""
+    for i in prange(x0.shape[0]):
+        _adapt_row(i, x0, p0, p_target, lo, hi, k, u, w, tail, rev, band, rho_s, a_way, a_rho, a_base, a_map, orient,
+                   p_way, p_rho, p_base, p_map, parts, etas, max_iters, tol, min_cost, ignore_bounds, lu, lc, x, p, f,
+                   iters, codes, damped, eta_hist, cost_hist, scored)
 
 
 @njit(cache=True)

@@ -182,17 +182,15 @@ def adapt(problem, xi_prior: torch.Tensor, p_prior: torch.Tensor, p_target: torc
     # the torch engine runs in inference mode where nothing needs autograd (see _numeric)
     with numeric(problem, hessian) if which == "torch" else torch.no_grad():
         p_target = p_target.detach()
-        reached = None
         if which == "compiled":
-            fields, reached = _engine.algorithm1(problem, form, xi_prior.detach(), p_prior.detach(), p_target, eta,
-                                                 max_iters, tol, select, bounds, linear_solver)
-            st = _State(**fields)
+            st = _State(**_engine.algorithm1(problem, form, xi_prior.detach(), p_prior.detach(), p_target, eta,
+                                             max_iters, tol, select, bounds, linear_solver))
         else:
             st = _torch_loop(problem, xi_prior.detach(), p_prior.detach(), p_target, lo, hi, eta, max_iters, tol,
                              select, bounds, hessian, linear_solver)
         polish_res = _polish(st, problem, p_target, polish, hessian, polish_tol,
                              POLISH_CAP if polish_cap is None else polish_cap, engine) if polish else None
-        p_reached = problem.achieved(st.xi) if reached is None or polish else reached
+        p_reached = problem.achieved(st.xi)  # (exactly the problem's own, on either engine)
     res = ordinary(AdaptResult(st.xi, p_reached, st.f, st.iters, st.reason, st.eta_hist, st.cost_hist,
                                st.clipped, st.damped, polish_res, info={"candidates": st.candidates, "engine": which}))
     res.seconds = time.perf_counter() - t0

@@ -34,6 +34,9 @@ def _numba_reason() -> str | None:
     """None where numba and the kernels import, else why not (once per process)."""
     if os.environ.get("TORCH_ARGMIN_NO_NUMBA"):
         return "TORCH_ARGMIN_NO_NUMBA is set"
+    # numba's own thread pool for the batch loops, unless the user chose a layer: the OpenMP
+    # layer would load a second OpenMP runtime beside torch's
+    os.environ.setdefault("NUMBA_THREADING_LAYER", "workqueue")
     try:
         from . import _kernels  # noqa: F401
     except Exception as exc:  # ImportError, or numba refusing this numpy
@@ -69,7 +72,7 @@ def resolve(problem, p: torch.Tensor, engine: str, hessian: str = "auto"):
     ``engine="compiled"`` raises a ValueError saying why where the compiled engine cannot run
     ``problem``; ``"auto"`` falls back to the torch engine (with one warning where numba is
     missing)."""
-    if engine == "torch":
+    if engine == "torch" or p.shape[0] == 0:  # (an empty batch: nothing to run, the torch engine's empty result)
         return "torch", None
     why = _why_not(problem, p, hessian)
     form = None
@@ -89,6 +92,19 @@ def resolve(problem, p: torch.Tensor, engine: str, hessian: str = "auto"):
     if engine == "compiled":
         raise ValueError(f"engine: 'compiled' does not apply: {why}")
     return "torch", None
+
+
+THREADED_FROM = 2  # problems from which a batch is spread over numba's threads
+
+
+def _threaded(b: int) -> bool:
+    """Whether a batch of ``b`` problems runs on numba's threads (numba.get_num_threads(), by
+    default the machine's cores; ``NUMBA_NUM_THREADS`` or ``numba.set_num_threads`` set it)."""
+    if b < THREADED_FROM:
+        return False
+    import numba
+
+    return numba.get_num_threads() > 1
 
 
 def _arr(t: torch.Tensor) -> np.ndarray:
@@ -116,10 +132,15 @@ def newton(form, xi: torch.Tensor, tol: float, max_iters: int, gauss_newton: boo
     dt, dev = xi.dtype, xi.device
     consts, lc = _newton_constants()
     eps = float(torch.finfo(dt).eps)
-    x, g, f, iters, status, rounds, damped, pg, active = K.newton_batch(
-        _arr(xi), form.lower, form.upper, *form.chain(), form.band, form.rho_s,
-        form.a_way, form.a_rho, form.a_tgt, form.orient, form.p_way, form.p_rho, form.p_tgt,
-        bool(gauss_newton), float(tol), int(max_iters), eps, consts, lc, float(active_tol))
+    x0 = _arr(xi)
+    b = x0.shape[0]
+    out = (np.empty_like(x0), np.empty_like(x0), np.empty(b), np.empty(b, dtype=np.int64), np.empty(b, dtype=np.int64),
+           np.empty(b, dtype=np.int64), np.empty(b, dtype=np.bool_), np.empty(b), np.empty(x0.shape, dtype=np.bool_))
+    kernel = K.newton_batch_threads if _threaded(b) else K.newton_batch
+    kernel(x0, form.lower, form.upper, *form.chain(), form.band, form.rho_s, form.a_way, form.a_rho, form.a_tgt,
+           form.orient, form.p_way, form.p_rho, form.p_tgt, bool(gauss_newton), float(tol), int(max_iters), eps,
+           consts, lc, float(active_tol), *out)
+    x, g, f, iters, status, rounds, damped, pg, active = out
     t = lambda a, dtype=dt: torch.from_numpy(a).to(dtype=dtype, device=dev)
     out = NewtonOutput(t(x), t(f), t(g), t(iters, torch.long), [STATUS_NAMES[s] for s in status.tolist()],
                        t(damped, torch.bool), t(rounds, torch.long))
@@ -157,7 +178,7 @@ def algorithm1(problem, form, xi_prior: torch.Tensor, p_prior: torch.Tensor, p_t
     """Algorithm 1 of every problem of ``xi_prior (B, T, d)`` (clipped into the box here) from
     ``p_prior`` to ``p_target (B, m)`` by the compiled kernels: the fields of ``adapt``'s state
     (xi, p, f, eta_hist, cost_hist, iters, damped, clipped, reason, candidates) in the dtype of
-    ``xi_prior``, and the parameter the adapted trajectories achieve ``(B, m)``."""
+    ``xi_prior``."""
     from . import _kernels as K
 
     dt, dev = xi_prior.dtype, xi_prior.device
@@ -172,15 +193,21 @@ def algorithm1(problem, form, xi_prior: torch.Tensor, p_prior: torch.Tensor, p_t
     clipped = torch.from_numpy((x0 != _arr(xi_prior)).reshape(x0.shape[0], -1).any(1)).to(dev)
     order = np.argsort(-_arr(eta), kind="stable") if select == "max-eta" else np.arange(eta.numel())
     _, lc = _newton_constants()
-    x, p, f, iters, codes, damped, eta_hist, cost_hist, scored, reached = K.adapt_batch(
+    b, m = x0.shape[0], pt.shape[1]
+    out = (np.empty_like(x0), np.empty((b, m)), np.empty(b), np.empty(b, dtype=np.int64), np.empty(b, dtype=np.int64),
+           np.empty(b, dtype=np.bool_), np.full((b, max_iters), np.nan), np.full((b, max_iters + 1), np.nan),
+           np.empty(b, dtype=np.int64))
+    kernel = K.adapt_batch_threads if _threaded(b) else K.adapt_batch
+    kernel(
         x0, _arr(p_prior), pt, form.lower, form.upper, *form.chain(), form.band, form.rho_s,
         form.a_way, form.a_rho, a_base, a_map, form.orient, form.p_way, form.p_rho, p_base, p_map,
         _achieved_parts(problem, form), np.ascontiguousarray(_arr(eta)[order]), int(max_iters), float(tol),
-        select == "min-cost", bounds == "ignore", linear_solver == "lu", lc)
+        select == "min-cost", bounds == "ignore", linear_solver == "lu", lc, *out)
+    x, p, f, iters, codes, damped, eta_hist, cost_hist, scored = out
     t = lambda a, dtype=dt: torch.from_numpy(a).to(dtype=dtype, device=dev)
     return dict(xi=t(x), p=t(p), f=t(f), eta_hist=t(eta_hist), cost_hist=t(cost_hist), iters=t(iters, torch.long),
                 damped=t(damped, torch.bool), clipped=clipped, reason=[modes.STOP_REASONS[c] for c in codes.tolist()],
-                candidates=int(scored)), t(reached)
+                candidates=int(scored.sum()))
 
 
 __all__ = ["ENGINES", "algorithm1", "resolve", "compiled_available", "newton"]
