@@ -94,7 +94,8 @@ def resolve(problem, p: torch.Tensor, engine: str, hessian: str = "auto"):
     return "torch", None
 
 
-THREADED_FROM = 2  # problems from which a batch is spread over numba's threads
+THREADED_FROM = 16  # problems from which a batch is spread over numba's threads (measured: launching
+# them costs ~0.5 ms; (A), 64 problems: 359 -> 246 ms on 2 cores, 8 problems: no gain)
 
 
 def _threaded(b: int) -> bool:
