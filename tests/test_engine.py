@@ -209,3 +209,30 @@ def test_without_numba_the_torch_engine_runs_and_says_so_once(tasks, monkeypatch
     with pytest.raises(ValueError, match="engine: 'compiled' is unavailable here: numba could not"):
         ta.solve(prob, p, xi0, engine="compiled")
     E._warn_unavailable.cache_clear()
+
+
+@pytest.mark.parametrize("bounds", ["active", "ignore"])
+def test_sensitivity_and_layer_gradients_agree_across_engines(tasks, bounds):
+    prob, p, xi0 = tasks["via-point"]
+    res = ta.solve(prob, p, xi0)
+    st = ta.sensitivity(prob, res.xi, p, bounds=bounds, engine="torch")
+    sc = ta.sensitivity(prob, res.xi, p, bounds=bounds, engine="compiled")
+    torch.testing.assert_close(sc, st, rtol=0, atol=1e-10 * float(st.abs().max()))  # round-off of two solves
+    grads = {}
+    for engine in ("torch", "compiled"):
+        pp = p.clone().requires_grad_(True)
+        xi = ta.implicit_grad(prob, res.xi, pp, bounds=bounds, engine=engine)
+        (xi[:, -1] ** 2).sum().backward()
+        grads[engine] = pp.grad
+        layer = ta.ArgminLayer(prob, bounds=bounds, engine=engine)
+        pl = p.clone().requires_grad_(True)
+        (layer(pl, res.xi)[:, 5] ** 2).sum().backward()
+        grads[engine + " layer"] = pl.grad
+        assert layer.last_result.info["engine"] == engine
+    for key in ("", " layer"):
+        ref = grads["torch" + key]
+        torch.testing.assert_close(grads["compiled" + key], ref, rtol=0, atol=1e-10 * float(ref.abs().max()))
+    with pytest.raises(ValueError, match="engine: 'compiled' runs method='newton' only"):
+        ta.ArgminLayer(prob, engine="compiled", method="ipopt")
+    with pytest.raises(ValueError, match="engine: expected one of"):
+        ta.sensitivity(prob, res.xi, p, engine="gpu")

@@ -1229,3 +1229,41 @@ def evaluate_repeat(reps, x, k, u, w, tail, rev, rho_s, a_way, a_rho, a_tgt, ori
         s += evaluate(x, k, u, w, tail, rev, rho_s, a_way, a_rho, a_tgt, orient, p_way, p_rho, p_tgt, grad, blocks,
                       gnb, False)
     return s
+
+
+# -- implicit differentiation -----------------------------------------------------------------------
+@njit(cache=True)
+def hessian_solve_batch(x0, lo, hi, k, u, w, tail, rev, band, rho_s, a_way, a_rho, a_tgt, orient, p_way, p_rho,
+                        p_tgt, ignore_bounds, active_tol, lc, rhs, damping, ok):
+    """``H_FF^{-1} rhs_F`` (zero on the active variables) at every solution ``x0 (B, T, d)``:
+    ``rhs (B, n, K)`` overwritten with the solutions; ``damping``, ``ok (B,)`` written (the
+    damping ladder of :func:`factor` where ``H_FF`` is not positive definite; a total failure
+    gives zeros and ok False). The free variables: all with ``ignore_bounds``, else those not
+    within ``active_tol`` of a bound with the gradient pushing outward
+    (``implicit.free_mask``)."""
+    b, T, d = x0.shape
+    n = T * d
+    W = band.shape[1]
+    grad = np.empty((T, d))
+    blocks = np.empty((T, d, d))
+    gnb = np.empty((T, d, d))
+    free = np.ones(n, dtype=np.bool_)
+    ab = np.empty((n, W * d))
+    col = np.empty(n)
+    for i in range(b):
+        evaluate(x0[i], k, u, w, tail, rev, rho_s, a_way, a_rho, a_tgt[i], orient, p_way, p_rho, p_tgt[i], grad,
+                 blocks, gnb, False)
+        xf = x0[i].reshape(n)
+        gf = grad.reshape(n)
+        lf, hf = lo.reshape(n), hi.reshape(n)
+        for m in range(n):
+            at = (xf[m] <= lf[m] + active_tol and gf[m] > 0) or (xf[m] >= hf[m] - active_tol and gf[m] < 0)
+            free[m] = ignore_bounds or not at
+        ok[i], damping[i] = factor(band, blocks, free, 0.0, True, ab, lc)
+        for c in range(rhs.shape[2]):
+            for m in range(n):
+                col[m] = rhs[i, m, c] if free[m] else 0.0
+            if ok[i]:
+                band_solve(ab, col)
+            for m in range(n):
+                rhs[i, m, c] = col[m] if (free[m] and ok[i]) else 0.0

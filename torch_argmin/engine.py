@@ -148,6 +148,25 @@ def newton(form, xi: torch.Tensor, tol: float, max_iters: int, gauss_newton: boo
     return out, t(pg), t(active, torch.bool)
 
 
+def hessian_solve(form, xi: torch.Tensor, rhs: torch.Tensor, bounds: str, active_tol: float):
+    """``H_FF^{-1} rhs_F`` (zero on the active variables) at the solutions ``xi (B, T, d)`` of
+    the form's problems, ``rhs (B, n, K)``, by the compiled kernels (the torch engine's damping
+    ladder where ``H_FF`` is not positive definite): the solutions ``(B, n, K)`` in the dtype
+    of ``rhs``, the damping used and ok ``(B,)``."""
+    from . import _kernels as K
+
+    x0 = _arr(xi)
+    b = x0.shape[0]
+    sol = np.ascontiguousarray(_arr(rhs))
+    damping, ok = np.zeros(b), np.zeros(b, dtype=np.bool_)
+    _, lc = _newton_constants()
+    K.hessian_solve_batch(x0, form.lower, form.upper, *form.chain(), form.band, form.rho_s, form.a_way, form.a_rho,
+                          form.a_tgt, form.orient, form.p_way, form.p_rho, form.p_tgt, bounds == "ignore",
+                          float(active_tol), lc, sol, damping, ok)
+    t = lambda a, dtype=rhs.dtype: torch.from_numpy(a).to(dtype=dtype, device=rhs.device)
+    return t(sol), t(damping), t(ok, torch.bool)
+
+
 def evaluation_seconds(form, xi: torch.Tensor, reps: int = 200) -> float:
     """Seconds of one compiled evaluation (cost, gradient, Hessian blocks) of the first problem
     at ``xi (B, T, d)``, timed inside compiled code (median of 5 runs of ``reps``)."""
@@ -211,4 +230,4 @@ def algorithm1(problem, form, xi_prior: torch.Tensor, p_prior: torch.Tensor, p_t
                 candidates=int(scored.sum()))
 
 
-__all__ = ["ENGINES", "algorithm1", "resolve", "compiled_available", "newton"]
+__all__ = ["ENGINES", "algorithm1", "hessian_solve", "resolve", "compiled_available", "newton"]

@@ -13,6 +13,7 @@ import torch
 
 from . import _checks, modes
 from . import derivatives as D
+from . import engine as _engine
 from ._problem import box
 
 BOUNDS = modes.BOUNDS
@@ -48,22 +49,34 @@ def _warn_damped(fac, warn: bool, stacklevel: int = 4) -> None:
                       RuntimeWarning, stacklevel=stacklevel)
 
 
+def _hessian_solve(problem, xi, p, rhs, bounds, hessian, engine, warn=True):
+    """``H_FF^{-1} rhs_F`` ``(B, n, K)`` (zero on the active variables) on the engine ``engine``
+    resolves to (:func:`torch_argmin.engine.resolve`); warns about damped problems."""
+    which, form = _engine.resolve(problem, p, engine, hessian)
+    if which == "compiled":
+        sol, damping, _ = _engine.hessian_solve(form, xi, rhs, bounds, D.ACTIVE_TOL)
+        _warn_damped(D.Factor(damping, damping == damping, None), warn, stacklevel=5)
+        return sol
+    return factor(problem, xi, p, bounds, hessian, warn).solve(rhs)
+
+
 def sensitivity(problem, xi: torch.Tensor, p: torch.Tensor, bounds: str = "active",
-                hessian: str = "auto") -> torch.Tensor:
+                hessian: str = "auto", engine: str = "auto") -> torch.Tensor:
     """``d xi* / d p`` at a solution: ``xi (B, T, d)``, ``p (B, m)`` -> ``(B, n, m)``, ``n = T d``.
 
     ``bounds="active"``: rows of active variables are zero and the free block solves with
-    ``H_FF``; ``bounds="ignore"``: the paper's ``-H^{-1} C`` with the full Hessian.
+    ``H_FF``; ``bounds="ignore"``: the paper's ``-H^{-1} C`` with the full Hessian. ``engine``:
+    where the Hessian is built, factored and solved (see :mod:`torch_argmin.engine`).
     """
     _checks.choice("bounds", bounds, BOUNDS)
+    _checks.choice("engine", engine, modes.ENGINES)
     _checks.problem_check(problem, xi, p, ("xi", "p"))
     if xi.shape[0] == 0:  # an empty batch
         return torch.zeros(0, math.prod(xi.shape[1:]), p.shape[1], dtype=xi.dtype, device=xi.device)
     with torch.no_grad():
         xi, p = xi.detach(), p.detach()
-        fac = factor(problem, xi, p, bounds, hessian)
         c = D.cross_hessian(problem, xi, p, method=hessian).to_dense()
-        return -fac.solve(c)
+        return -_hessian_solve(problem, xi, p, c, bounds, hessian, engine)
 
 
 LINEAR_SOLVERS = modes.LINEAR_SOLVERS
@@ -89,9 +102,9 @@ def direction(problem, xi: torch.Tensor, p: torch.Tensor, dp: torch.Tensor, boun
 
 
 def vjp(problem, xi: torch.Tensor, p: torch.Tensor, v: torch.Tensor, bounds: str = "active",
-        hessian: str = "auto") -> torch.Tensor:
+        hessian: str = "auto", engine: str = "auto") -> torch.Tensor:
     """``u = -H_FF^{-1} v_F`` (``u_A = 0``), so that ``v^T d xi*/d theta = d/d theta <grad_xi f, u>``."""
     if xi.shape[0] == 0:  # an empty batch
         return torch.zeros_like(v).reshape(xi.shape)
-    fac = factor(problem, xi, p, bounds, hessian)
-    return -fac.solve(v.reshape(xi.shape[0], -1)).reshape(xi.shape)
+    rhs = v.reshape(xi.shape[0], -1, 1)
+    return -_hessian_solve(problem, xi, p, rhs, bounds, hessian, engine).reshape(xi.shape)

@@ -20,9 +20,9 @@ from .solve import METHODS, SolveResult, solve
 
 class _ImplicitGrad(torch.autograd.Function):
     @staticmethod
-    def forward(ctx, problem, bounds, hessian, xi, p, *tensors):
+    def forward(ctx, problem, bounds, hessian, engine, xi, p, *tensors):
         # the problem and the options as they are now: the backward never reads a live object
-        ctx.problem, ctx.bounds, ctx.hessian = problem, bounds, hessian
+        ctx.problem, ctx.bounds, ctx.hessian, ctx.engine = problem, bounds, hessian, engine
         ctx.n_tensors = len(tensors)
         ctx.save_for_backward(xi.detach(), p.detach(), *tensors)
         return xi.detach().clone()
@@ -32,8 +32,8 @@ class _ImplicitGrad(torch.autograd.Function):
     def backward(ctx, grad_xi):
         xi, p, *tensors = ctx.saved_tensors
         problem = ctx.problem
-        u = implicit.vjp(problem, xi, p, grad_xi, ctx.bounds, ctx.hessian)
-        want_p = ctx.needs_input_grad[4]
+        u = implicit.vjp(problem, xi, p, grad_xi, ctx.bounds, ctx.hessian, ctx.engine)
+        want_p = ctx.needs_input_grad[5]
         with torch.enable_grad():
             x = xi.detach().requires_grad_(True)
             pp = p.detach().requires_grad_(want_p)
@@ -42,11 +42,11 @@ class _ImplicitGrad(torch.autograd.Function):
             grads = list(torch.autograd.grad((g * u).sum(), inputs, allow_unused=True,
                                              materialize_grads=True)) if inputs else []
         grad_p = grads.pop(0) if want_p else None
-        return (None, None, None, None, grad_p, *grads)
+        return (None, None, None, None, None, grad_p, *grads)
 
 
 def implicit_grad(problem, xi: torch.Tensor, p: torch.Tensor, bounds: modes.Bounds = "active",
-                  hessian: modes.Hessian = "auto") -> torch.Tensor:
+                  hessian: modes.Hessian = "auto", engine: modes.Engine = "auto") -> torch.Tensor:
     """``xi (B, T, d)``, a solution of ``problem`` at ``p (B, m)`` computed anywhere, as a tensor
     whose gradient flows to ``p`` and to the tensors of ``problem.tensors()`` that require grad,
     by the implicit function theorem (no re-solve, no unrolled iterations).
@@ -56,27 +56,30 @@ def implicit_grad(problem, xi: torch.Tensor, p: torch.Tensor, bounds: modes.Boun
     any ``theta`` is ``d/d theta <grad_xi f(xi, p; theta), u>``. Only as exact as ``xi`` is a
     solution: at a point that is not optimal (an unconverged solve, an approximate adaptation)
     it is the gradient of the linearised optimality condition there. A second-order backward
-    raises an error.
+    raises an error. ``engine``: where the backward's Hessian solve runs (the compiled kernels
+    for the library's trajectory problems on the CPU, see :mod:`torch_argmin.engine`); the final
+    autograd call is torch's.
     """
     _checks.choice("bounds", bounds, modes.BOUNDS)
     _checks.choice("hessian", hessian, modes.HESSIANS)
+    _checks.choice("engine", engine, modes.ENGINES)
     _checks.tensor("xi", xi)
     _checks.contract(problem, xi, p, ("xi", "p"))
-    return _attach(problem, xi, p, bounds, hessian)
+    return _attach(problem, xi, p, bounds, hessian, engine)
 
 
-def _attach(problem, xi, p, bounds, hessian):
+def _attach(problem, xi, p, bounds, hessian, engine="auto"):
     """:func:`implicit_grad` on inputs already checked (the layer's, after ``solve``)."""
     try:  # a shallow copy: reassigning the caller's attributes later does not change the backward
         snapshot = copy.copy(problem)
     except Exception:  # noqa: BLE001 - an object that cannot be copied is used as it is
         snapshot = problem
-    return _ImplicitGrad.apply(snapshot, bounds, hessian, xi, p, *P.grad_tensors(problem))
+    return _ImplicitGrad.apply(snapshot, bounds, hessian, engine, xi, p, *P.grad_tensors(problem))
 
 
 def _solver_options(opts: dict) -> None:
     """The options :func:`torch_argmin.solve` takes, checked as it checks them (at construction)."""
-    known = ("method", "tol", "max_iters", "options")
+    known = ("method", "tol", "max_iters", "options", "engine")
     unknown = sorted(set(opts) - set(known))
     if unknown:
         raise ValueError(f"solver_options: expected some of {list(known)} (options of torch_argmin.solve), "
@@ -87,6 +90,10 @@ def _solver_options(opts: dict) -> None:
         _checks.tolerance("tol", opts["tol"])
     if opts.get("max_iters") is not None:
         _checks.count("max_iters", opts["max_iters"])
+    if "engine" in opts:
+        _checks.choice("engine", opts["engine"], modes.ENGINES)
+        if opts["engine"] == "compiled" and opts.get("method", "newton") != "newton":
+            raise ValueError(f"engine: 'compiled' runs method='newton' only, got method={opts['method']!r}")
     if opts.get("options") is not None and not isinstance(opts["options"], dict):
         raise ValueError(f"options: expected a dict of solver options, got {type(opts['options']).__name__}")
 
@@ -105,7 +112,8 @@ class ArgminLayer(nn.Module):
     optimizer yourself; ``layer.parameters()`` does not list it. ``layer.to(dtype/device)``
     converts the problem (``problem.to``) as well.
     ``solver_options`` go to :func:`torch_argmin.solve` (``method``, ``tol``, ``max_iters``,
-    ``options``) and are checked here, at construction; the last :class:`SolveResult` is kept in
+    ``options``, ``engine``: also the backward's Hessian solve's) and are checked here, at
+    construction; the last :class:`SolveResult` is kept in
     ``last_result``.
     """
 
@@ -134,7 +142,8 @@ class ArgminLayer(nn.Module):
             warnings.warn(f"ArgminLayer: problems {bad[:10]}{'...' if len(bad) > 10 else ''} did not "
                           f"converge ({sorted(set(res.status[i] for i in bad))}); their gradients are "
                           "computed at the returned point", RuntimeWarning, stacklevel=3)
-        xi = _attach(self.problem, res.xi, p, self.bounds, self.hessian)  # solve checked the inputs
+        engine = self.solver_options.get("engine", "auto")
+        xi = _attach(self.problem, res.xi, p, self.bounds, self.hessian, engine)  # solve checked the inputs
         return (xi, res) if return_info else xi
 
     def _apply(self, fn, *args, **kwargs):
@@ -148,6 +157,6 @@ class ArgminLayer(nn.Module):
 
 
 def sensitivity(problem, xi: torch.Tensor, p: torch.Tensor, bounds: modes.Bounds = "active",
-                hessian: modes.Hessian = "auto") -> torch.Tensor:
+                hessian: modes.Hessian = "auto", engine: modes.Engine = "auto") -> torch.Tensor:
     """``d xi*/d p (B, T*d, m)`` at a solution ``xi (B, T, d)``; see :func:`implicit.sensitivity`."""
-    return implicit.sensitivity(problem, xi, p, bounds, hessian)
+    return implicit.sensitivity(problem, xi, p, bounds, hessian, engine)
