@@ -41,6 +41,12 @@ def _b1_times(fn, n: int, sample: int) -> list[float]:
     return out
 
 
+def _warm_batch(fn, n: int) -> None:
+    """One untimed call of ``fn(index)`` on a small batch (16 problems: the compiled engine's
+    threaded batch loop), so that no timed batch pays a first call's loading or compilation."""
+    fn(torch.arange(min(n, ta.engine.THREADED_FROM)))
+
+
 def _row(name, b1, batch_s, n, cost, best, shares, candidates=None, per_ms=None):
     gap = ((cost - best) / best.abs()).clamp(min=0.0).numpy()
     return dict(method=name, b1_ms=1e3 * statistics.median(b1), batch_s=batch_s,
@@ -59,7 +65,7 @@ def bench_band(bench: str, ds, band: str, robot, sample: int, jit: bool = True) 
     n = xi_prior.shape[0]
     one = lambda i: torch.tensor([i])
     rows = []
-    ta.solve(prob.take(one(0)), p_target[:1], xi_prior[:1], engine="compiled")  # (a warm-up call)
+    _warm_batch(lambda idx: ta.solve(prob.take(idx), p_target[idx], xi_prior[idx], engine="compiled"), n)
     t0 = time.perf_counter()
     newton = ta.solve(prob, p_target, xi_prior, engine="compiled")
     newton_s = time.perf_counter() - t0
@@ -93,6 +99,7 @@ def bench_band(bench: str, ds, band: str, robot, sample: int, jit: bool = True) 
         if engine == "compiled":
             nb = newton
         else:
+            _warm_batch(lambda idx: ta.solve(prob.take(idx), p_target[idx], xi_prior[idx], engine=engine), n)
             t0 = time.perf_counter()
             nb = ta.solve(prob, p_target, xi_prior, engine=engine)
             newton_s = time.perf_counter() - t0
@@ -100,6 +107,8 @@ def bench_band(bench: str, ds, band: str, robot, sample: int, jit: bool = True) 
         for name, opts in METHODS.items():
             b1 = _b1_times(lambda i: ta.adapt(prob.take(one(i)), xi_prior[one(i)], p_prior[one(i)],
                                               p_target[one(i)], engine=engine, **opts), n, sample)
+            _warm_batch(lambda idx: ta.adapt(prob.take(idx), xi_prior[idx], p_prior[idx], p_target[idx],
+                                             engine=engine, **opts), n)
             a = ta.adapt(prob, xi_prior, p_prior, p_target, engine=engine, **opts)
             rows.append(_row(name + tag, b1, a.seconds, n, a.cost, best, shares(a.xi), a.info["candidates"]))
     for r in rows:
@@ -121,7 +130,7 @@ def targets(rows: list[dict]) -> list[list]:
         f, e = by[FAITHFUL], by[EXACT]
         out.append([bench, band, f"{ip_1:.2f} / {ip_ms:.2f}",
                     f"{f['b1_ms']:.2f} ({f['b1_ms'] / ip_1 * 3:.2f})", f"{f['batch_s']:.3f}",
-                    f"{100 * e['within_1e6']:.1f}", f"{e['b1_ms']:.2f} ({e['b1_ms'] / ip_1:.2f})",
+                    f"{100 * e['within_1e6']:.1f}", f"{e['b1_ms']:.2f} ({e['b1_ms'] / ip_1 * 3:.2f})",
                     f"{e['per_ms']:.2f} ({e['per_ms'] / ip_ms * 5:.2f})"])
     return out
 
@@ -248,7 +257,7 @@ def main(argv=None) -> int:
                   "-" if not np.isfinite(r["candidates"]) else f"{r['candidates']:.1f}"] for r in rows]))
     print()
     print("Targets (ratio to the target in brackets: <= 1 meets it): faithful B=1 <= IPOPT median / 3, "
-          "faithful batch <= 0.25 s; exact (alg1-exact): gap <= 1e-6 in >= 99 %, B=1 <= IPOPT median, "
+          "faithful batch <= 0.25 s; exact (alg1-exact): gap <= 1e-6 in >= 99 %, B=1 <= IPOPT median / 3, "
           "batched per problem <= IPOPT median / 5. The B=1 ratios use IPOPT's median over the same "
           f"perturbations (the first {args.sample} of the band), the batched ones its median over the band.")
     print(table(["benchmark", "band", "IPOPT median ms (B=1 sample / band)", "faithful B=1 ms", "faithful batch s",

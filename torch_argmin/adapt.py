@@ -191,8 +191,9 @@ def adapt(problem, xi_prior: torch.Tensor, p_prior: torch.Tensor, p_target: torc
         polish_res = _polish(st, problem, p_target, polish, hessian, polish_tol,
                              POLISH_CAP if polish_cap is None else polish_cap, engine) if polish else None
         p_reached = problem.achieved(st.xi)  # (exactly the problem's own, on either engine)
-    res = ordinary(AdaptResult(st.xi, p_reached, st.f, st.iters, st.reason, st.eta_hist, st.cost_hist,
-                               st.clipped, st.damped, polish_res, info={"candidates": st.candidates, "engine": which}))
+    res = AdaptResult(st.xi, p_reached, st.f, st.iters, st.reason, st.eta_hist, st.cost_hist, st.clipped, st.damped,
+                      polish_res, info={"candidates": st.candidates, "engine": which})
+    res = ordinary(res) if which == "torch" else res  # (the compiled engine makes no inference tensors)
     res.seconds = time.perf_counter() - t0
     return res
 
