@@ -53,7 +53,8 @@ def test_box_qp_meets_the_kkt_conditions():
         grad = 50.0 * torch.randn(3, n, generator=g, dtype=F64)
         l = -torch.rand(3, n, generator=g, dtype=F64) * 0.05
         u = torch.rand(3, n, generator=g, dtype=F64) * 0.05
-        d, at_lo, at_hi, damping, exact, rounds = box_qp(h, grad, l, u, rounds=20)
+        qp = box_qp(h, grad, l, u, rounds=20)
+        d, at_lo, at_hi, damping, exact, rounds = qp.d, qp.at_lo, qp.at_hi, qp.damping, qp.exact, qp.rounds
         assert bool((damping == 0).all())
         assert bool((d >= l).all()) and bool((d <= u).all())
         assert bool(((grad * d).sum(1) < 0).all())
@@ -65,8 +66,9 @@ def test_box_qp_meets_the_kkt_conditions():
             assert torch.equal(d[i][at_lo[i]], l[i][at_lo[i]]) and torch.equal(d[i][at_hi[i]], u[i][at_hi[i]])
             # the minimiser is unique (H positive definite): the dense form, started from the
             # final active set, must confirm it in one round
-            d2, _, _, _, ex2, r2 = box_qp(DenseSymmetric(h.take(torch.tensor([i])).to_dense()), grad[i:i + 1],
-                                          l[i:i + 1], u[i:i + 1], at_lo[i:i + 1].clone(), at_hi[i:i + 1].clone())
+            q2 = box_qp(DenseSymmetric(h.take(torch.tensor([i])).to_dense()), grad[i:i + 1],
+                        l[i:i + 1], u[i:i + 1], at_lo[i:i + 1].clone(), at_hi[i:i + 1].clone())
+            d2, ex2, r2 = q2.d, q2.exact, q2.rounds
             assert bool(ex2[0]) and int(r2[0]) == 1
             torch.testing.assert_close(d2[0], d[i], rtol=1e-9, atol=1e-12)
         exact_count += int(exact.sum())
@@ -224,7 +226,7 @@ def test_newton_with_gauss_newton_steps_reaches_the_exact_newton_optimum(panda, 
     prob, _, xi, pt = _via_point(panda, T=12, shift=0.2)
     taken = []
     steps = _newton._steps
-    monkeypatch.setattr(_newton, "_steps", lambda *a: (lambda out: (taken.append(bool(out[-1].any())), out)[1])(steps(*a)))
+    monkeypatch.setattr(_newton, "_steps", lambda *a: (lambda out: (taken.append(bool(out.took.any())), out)[1])(steps(*a)))
     res = ta.solve(prob, pt, xi, engine="torch")
     assert any(taken) and res.status == ["converged"] and bool(res.damped[0])
     same = ta.solve(prob, pt, xi, engine="compiled")  # the compiled engine takes the same steps
@@ -246,8 +248,10 @@ def test_box_qp_without_the_damping_ladder():
     h = BlockBanded(h.band, torch.cat((h.blocks[:2], bad.blocks)))
     grad = torch.randn(3, 27, generator=g, dtype=F64)
     l, u = torch.full_like(grad, -0.5), torch.full_like(grad, 0.5)
-    d, lo_s, hi_s, damping, exact, rounds = box_qp(h, grad, l, u, ladder=False)
-    d_ref, _, _, damping_ref, exact_ref, _ = box_qp(h, grad, l, u)
+    qp = box_qp(h, grad, l, u, ladder=False)
+    d, lo_s, hi_s, damping, exact, rounds = qp.d, qp.at_lo, qp.at_hi, qp.damping, qp.exact, qp.rounds
+    ref = box_qp(h, grad, l, u)
+    d_ref, damping_ref, exact_ref = ref.d, ref.damping, ref.exact
     assert torch.isinf(damping[2]) and not bool(exact[2]) and bool((d[2] == 0).all())
     assert float(damping_ref[2]) > 0 and torch.isfinite(damping_ref[2])
     torch.testing.assert_close(d[:2], d_ref[:2], rtol=0, atol=1e-12)

@@ -61,6 +61,20 @@ class NewtonOutput:
     qp_rounds: torch.Tensor
 
 
+@dataclass
+class BoxQPStep:
+    """The box-QP step of every problem: d ``(B, n)``, the sets at_lo / at_hi ``(B, n)`` bool it
+    ended with, the damping used ``(B,)`` (inf where ``ladder=False`` gave up), exact ``(B,)``
+    bool (the active set settled) and the rounds (factorisations) ``(B,)`` long."""
+
+    d: torch.Tensor
+    at_lo: torch.Tensor
+    at_hi: torch.Tensor
+    damping: torch.Tensor
+    exact: torch.Tensor
+    rounds: torch.Tensor
+
+
 def _flat(x):
     return x.reshape(x.shape[0], -1)
 
@@ -80,8 +94,7 @@ def box_qp(h, g, l, u, at_lo=None, at_hi=None, rounds: int = QP_ROUNDS, damping=
     positive definite on the free variables); with ``ladder=False`` only that damping (none
     without it) is tried, and a problem where it is not positive definite stops at once with
     d = 0, damping ``inf`` and exact False.
-    Returns d ``(B, n)``, at_lo, at_hi, the damping used ``(B,)``, exact ``(B,)`` bool and
-    rounds ``(B,)``.
+    Returns a :class:`BoxQPStep`.
     """
     b, n = g.shape
     dev = g.device
@@ -149,7 +162,7 @@ def box_qp(h, g, l, u, at_lo=None, at_hi=None, rounds: int = QP_ROUNDS, damping=
     bad = ~(slope < 0) & torch.isfinite(used_damping)  # (not where ``ladder=False`` gave up)
     if bool(bad.any()):
         d_out = torch.where(bad[:, None], clip(-g / c, l, u), d_out)
-    return d_out, at_lo, at_hi, used_damping, exact, used
+    return BoxQPStep(d_out, at_lo, at_hi, used_damping, exact, used)
 
 
 def _fixed(lam, g):
@@ -175,11 +188,24 @@ def _move(problem, p, method, idx, x_to, x1, f1, g1, h1, gn=False):
     h1.assign(idx, h2)
 
 
-def _line_search(problem, x, p, f, g, d, lo, hi, method, longer, predicted, gn=False):
-    """Armijo search on ``x + alpha d``. Returns accepted ``(R,)`` bool, full ``(R,)`` bool (the
-    whole step was taken), and for the accepted rows in their order the new x, cost, gradient
-    and Hessian. ``longer (R,)``: rows whose step was damped; where their full step lowered the
-    cost by at least 3/4 of ``predicted (R,)``, 2x, 4x and 8x longer steps are tried too."""
+@dataclass
+class LineSearch:
+    """The line search of the running problems: ok ``(R,)`` bool (a step was accepted), full
+    ``(R,)`` bool (the whole step), and for the accepted rows, in their order, the new x, cost
+    f, gradient g and Hessian h (every row where all were accepted)."""
+
+    ok: torch.Tensor
+    full: torch.Tensor
+    x: torch.Tensor
+    f: torch.Tensor
+    g: torch.Tensor
+    h: object
+
+
+def _line_search(problem, x, p, f, g, d, lo, hi, method, longer, predicted, gn=False) -> LineSearch:
+    """Armijo search on ``x + alpha d``: a :class:`LineSearch`. ``longer (R,)``: rows whose step
+    was damped; where their full step lowered the cost by at least 3/4 of ``predicted (R,)``,
+    2x, 4x and 8x longer steps are tried too."""
     b = x.shape[0]
     dev, dt = x.device, x.dtype
     slope = (g * d).flatten(1).sum(1)
@@ -213,13 +239,28 @@ def _line_search(problem, x, p, f, g, d, lo, hi, method, longer, predicted, gn=F
         rej = rej[~found]
     acc = torch.nonzero(ok).flatten()
     if acc.numel() == b:
-        return ok, full, x1, f1, g1, h1
-    return ok, full, x1[acc], f1[acc], g1[acc], h1.take(acc)
+        return LineSearch(ok, full, x1, f1, g1, h1)
+    return LineSearch(ok, full, x1[acc], f1[acc], g1[acc], h1.take(acc))
 
 
-def _convergence(x, f, g, h, f_prev, lo, hi, tol, eps):
-    """The convergence test of every running problem: projected gradient ``pg (R,)``, median
-    curvature ``(R,)``, round-off floor of ``pg`` ``(R,)``, non-finite ``bad (R,)`` and ``done (R,)``.
+@dataclass
+class Convergence:
+    """The convergence test of the running problems: the projected gradient's infinity norm
+    pg ``(R,)``, the median curvature ``(R,)``, the round-off floor of pg ``(R,)``, bad ``(R,)``
+    (non-finite) and done ``(R,)``."""
+
+    pg: torch.Tensor
+    curvature: torch.Tensor
+    floor: torch.Tensor
+    bad: torch.Tensor
+    done: torch.Tensor
+
+    def take(self, rows) -> "Convergence":
+        return Convergence(self.pg[rows], self.curvature[rows], self.floor[rows], self.bad[rows], self.done[rows])
+
+
+def _convergence(x, f, g, h, f_prev, lo, hi, tol, eps) -> Convergence:
+    """The convergence test of every running problem (a :class:`Convergence`).
 
     A problem whose last step no longer lowered the cost beyond round-off, with a projected
     gradient within 10x the round-off floor ``eps * curvature * (1 + max |x|)``, has converged as
@@ -231,7 +272,7 @@ def _convergence(x, f, g, h, f_prev, lo, hi, tol, eps):
     bad = ~(torch.isfinite(f) & torch.isfinite(_flat(g)).all(1))
     stalled = (f_prev - f) <= 10 * eps * (1.0 + f.abs())
     done = ((pg <= tol) | (stalled & (pg <= 10 * floor))) & ~bad
-    return pg, curvature, floor, bad, done
+    return Convergence(pg, curvature, floor, bad, done)
 
 
 def _ratio(ok, f, f_new, predicted):
@@ -279,41 +320,111 @@ def _next_damping(lam_used, ok, full, f, f_new, predicted, curvature, length, x)
     return lam, retry
 
 
-def _steps(h, g, l, u, at_lo, at_hi, lam, gn_on):
+@dataclass
+class Step:
+    """The Newton steps of the running problems: the box-QP result ``qp`` (its ``d`` flat
+    ``(R, n)``), the model each step minimises (a BlockBanded: the exact Hessian, or the
+    Gauss-Newton one where ``took``), took ``(R,)`` bool: the Gauss-Newton step was taken."""
+
+    qp: BoxQPStep
+    model: object
+    took: torch.Tensor
+
+
+def _steps(h, g, l, u, at_lo, at_hi, lam, gn_on) -> Step:
     """The Newton steps of the running problems: the box-QP step of the exact Hessian, and for
     the problems ``gn_on (R,)`` (Gauss-Newton allowed, see :func:`derivatives.gauss_newton_available`)
     the step of the Gauss-Newton model wherever the exact Hessian is not positive definite at
     the least damping ``lam`` (no damping ladder for them: the Gauss-Newton model is positive
-    semi-definite and bounded by the joint terms). Returns the steps, sets, damping used and
-    QP rounds of every row, the model each row's step minimises (a BlockBanded) and where the
-    Gauss-Newton step was taken ``(R,)``."""
+    semi-definite and bounded by the joint terms)."""
     none = torch.zeros_like(gn_on)
     if not bool(gn_on.any()) or getattr(h, "gauss_newton_parts", None) is None:  # (none given: the ladder)
-        step, at_lo, at_hi, lam_used, _, used = box_qp(h, g, l, u, at_lo, at_hi, damping=lam)
-        return step, at_lo, at_hi, lam_used, used, h, none
+        return Step(box_qp(h, g, l, u, at_lo, at_hi, damping=lam), h, none)
     exact = h.with_blocks(h.blocks)  # the QP rounds need not carry the Gauss-Newton parts
     if bool(gn_on.all()):
-        step, at_lo, at_hi, lam_used, _, used = box_qp(exact, g, l, u, at_lo, at_hi, damping=lam, ladder=False)
+        qp = box_qp(exact, g, l, u, at_lo, at_hi, damping=lam, ladder=False)
     else:
-        step, lam_used = torch.zeros_like(g), torch.zeros_like(lam)
-        used = torch.zeros(g.shape[0], dtype=torch.long, device=g.device)
-        guess = (at_lo, at_hi)
-        at_lo, at_hi = torch.zeros_like(g, dtype=torch.bool), torch.zeros_like(g, dtype=torch.bool)
+        qp = BoxQPStep(torch.zeros_like(g), torch.zeros_like(g, dtype=torch.bool), torch.zeros_like(g, dtype=torch.bool),
+                       torch.zeros_like(lam), torch.zeros_like(gn_on), torch.zeros(g.shape[0], dtype=torch.long,
+                                                                                     device=g.device))
         for rows, ladder in ((torch.nonzero(gn_on).flatten(), False), (torch.nonzero(~gn_on).flatten(), True)):
-            lo_g, hi_g = (None, None) if guess[0] is None else (guess[0][rows], guess[1][rows])
-            out = box_qp(exact.take(rows), g[rows], l[rows], u[rows], lo_g, hi_g, damping=lam[rows], ladder=ladder)
-            step[rows], at_lo[rows], at_hi[rows], lam_used[rows], used[rows] = out[0], out[1], out[2], out[3], out[5]
-    took = torch.isinf(lam_used)
+            lo_g, hi_g = (None, None) if at_lo is None else (at_lo[rows], at_hi[rows])
+            part = box_qp(exact.take(rows), g[rows], l[rows], u[rows], lo_g, hi_g, damping=lam[rows], ladder=ladder)
+            _write_qp(qp, rows, part)
+    took = torch.isinf(qp.damping)
     rows = torch.nonzero(took).flatten()
     if rows.numel() == 0:
-        return step, at_lo, at_hi, lam_used, used, h, none
+        return Step(qp, h, none)
     hg = h.take(rows).gauss_newton()
-    s2, lo2, hi2, lam2, _, used2 = box_qp(hg, g[rows], l[rows], u[rows], at_lo[rows], at_hi[rows])
-    step[rows], at_lo[rows], at_hi[rows], lam_used[rows] = s2, lo2, hi2, lam2
-    used[rows] += used2
+    part = box_qp(hg, g[rows], l[rows], u[rows], qp.at_lo[rows], qp.at_hi[rows])
+    part.rounds = part.rounds + qp.rounds[rows]
+    _write_qp(qp, rows, part)
     blocks = h.blocks.clone()
     blocks[rows] = hg.blocks
-    return step, at_lo, at_hi, lam_used, used, h.with_blocks(blocks), took
+    return Step(qp, h.with_blocks(blocks), took)
+
+
+def _write_qp(qp: BoxQPStep, rows, part: BoxQPStep) -> None:
+    """Rows ``rows`` of ``qp`` from ``part`` (in place; ``exact`` as the steps report it)."""
+    qp.d[rows], qp.at_lo[rows], qp.at_hi[rows], qp.damping[rows], qp.rounds[rows] = \
+        part.d, part.at_lo, part.at_hi, part.damping, part.rounds
+
+
+@dataclass
+class NewtonState:
+    """The running problems of a Newton solve, row for row: ``run (R,)`` long, their rows in the
+    batch; ``problem`` (those rows, ``take``); ``p (R, m)``; the iterate ``x (R, *S)``, its cost
+    ``f (R,)``, gradient ``g (R, *S)`` and Hessian ``h``; ``f_prev (R,)`` the cost before the last
+    accepted step; ``lam (R,)`` the next step's least damping; ``gn_on (R,)`` bool, Gauss-Newton
+    steps still allowed; ``at_lo`` / ``at_hi (R, n)`` bool, the last step's active sets (None
+    before the first). Each step of the loop is a function of it."""
+
+    run: torch.Tensor
+    problem: object
+    p: torch.Tensor
+    x: torch.Tensor
+    f: torch.Tensor
+    g: torch.Tensor
+    h: object
+    f_prev: torch.Tensor
+    lam: torch.Tensor
+    gn_on: torch.Tensor
+    at_lo: torch.Tensor | None = None
+    at_hi: torch.Tensor | None = None
+
+    def take(self, rows) -> "NewtonState":
+        """The state of the running problems ``rows`` (positions in ``run``)."""
+        sets = (None, None) if self.at_lo is None else (self.at_lo[rows], self.at_hi[rows])
+        return NewtonState(self.run[rows], take(self.problem, rows), self.p[rows], self.x[rows], self.f[rows],
+                           self.g[rows], self.h.take(rows), self.f_prev[rows], self.lam[rows], self.gn_on[rows], *sets)
+
+    def merge(self, ls: LineSearch) -> None:
+        """Where ``ls`` accepted a step, its iterate (copies: the rejected rows keep theirs)."""
+        acc = torch.nonzero(ls.ok).flatten()
+        self.f_prev = torch.where(ls.ok, self.f, self.f_prev)
+        self.x, self.f, self.g = self.x.clone(), self.f.clone(), self.g.clone()
+        self.x[acc], self.f[acc], self.g[acc] = ls.x, ls.f, ls.g
+        self.h.assign(acc, ls.h)
+
+    def advance(self, ls: LineSearch) -> None:
+        """Every row accepted its step: the line search's iterate is the state's."""
+        self.f_prev = self.f
+        self.x, self.f, self.g, self.h = ls.x, ls.f, ls.g, ls.h
+
+
+def _store(out: NewtonOutput, st: NewtonState) -> None:
+    """The running problems' iterates into the output (the state of the problems that leave)."""
+    out.cost[st.run], out.gradient[st.run], out.xi[st.run] = st.f, st.g, st.x
+
+
+def _start(problem, p, xi, method, gn: bool) -> NewtonState:
+    b = xi.shape[0]
+    dev, dt = xi.device, xi.dtype
+    x = xi.clone()
+    f, g, h = D.evaluate(problem, x, p, method, gauss_newton=gn)
+    return NewtonState(torch.arange(b, device=dev), problem, p, x, f, g, h,
+                       torch.full((b,), float("inf"), dtype=dt, device=dev),
+                       torch.zeros(b, dtype=dt, device=dev), torch.full((b,), gn, dtype=torch.bool, device=dev))
 
 
 def newton(problem, p, xi, lo, hi, tol: float, max_iters: int, method: str = "auto") -> NewtonOutput:
@@ -321,99 +432,75 @@ def newton(problem, p, xi, lo, hi, tol: float, max_iters: int, method: str = "au
     b = xi.shape[0]
     dev, dt = xi.device, xi.dtype
     eps = torch.finfo(dt).eps
-    status = ["max_iters"] * b
-    iterations = torch.zeros(b, dtype=torch.long, device=dev)
-    damped = torch.zeros(b, dtype=torch.bool, device=dev)
-    rounds = torch.zeros(b, dtype=torch.long, device=dev)
-    xi = xi.clone()
-    f_all = torch.zeros(b, dtype=dt, device=dev)
-    g_all = torch.zeros_like(xi)
-    run = torch.arange(b, device=dev)
-    prob = problem
-    x, pr = xi.clone(), p
+    out = NewtonOutput(xi.clone(), torch.zeros(b, dtype=dt, device=dev), torch.zeros_like(xi),
+                       torch.zeros(b, dtype=torch.long, device=dev), ["max_iters"] * b,
+                       torch.zeros(b, dtype=torch.bool, device=dev), torch.zeros(b, dtype=torch.long, device=dev))
     gn = D.gauss_newton_available(problem, method)
-    f, g, h = D.evaluate(prob, x, pr, method, gauss_newton=gn)
-    f_prev = torch.full((b,), float("inf"), dtype=dt, device=dev)
-    at_lo = at_hi = None
-    lam = torch.zeros(b, dtype=dt, device=dev)  # least damping of the next step
-    gn_on = torch.full((b,), gn, dtype=torch.bool, device=dev)  # Gauss-Newton steps still allowed
+    st = _start(problem, p, xi, method, gn)
     for it in range(max_iters + 1):
         # -- convergence test -------------------------------------------------------------------
-        pg, curvature, floor, bad, done = _convergence(x, f, g, h, f_prev, lo, hi, tol, eps)
-        stop = bad | done
+        cv = _convergence(st.x, st.f, st.g, st.h, st.f_prev, lo, hi, tol, eps)
+        stop = cv.bad | cv.done
         n_stop = int(stop.sum())
         if n_stop:
-            for i in run[bad].tolist():
-                status[i] = "nonfinite"
-            for i in run[done].tolist():
-                status[i] = "converged"
+            for i in st.run[cv.bad].tolist():
+                out.status[i] = "nonfinite"
+            for i in st.run[cv.done].tolist():
+                out.status[i] = "converged"
         if n_stop or it == max_iters:  # the state of the problems that leave
-            f_all[run], g_all[run], xi[run] = f, g, x
-        if it == max_iters or n_stop == run.numel():
+            _store(out, st)
+        if it == max_iters or n_stop == st.run.numel():
             break
         if n_stop:
             rows = torch.nonzero(~stop).flatten()
-            run, prob = run[rows], take(prob, rows)
-            x, pr, f, g, h, f_prev, floor, pg = x[rows], pr[rows], f[rows], g[rows], h.take(rows), \
-                f_prev[rows], floor[rows], pg[rows]
-            curvature = curvature[rows]
-            lam, gn_on = lam[rows], gn_on[rows]
-            if at_lo is not None:
-                at_lo, at_hi = at_lo[rows], at_hi[rows]
+            st, cv = st.take(rows), cv.take(rows)
         # -- Newton step: the box-constrained quadratic model ---------------------------------------
-        l, u = _flat(lo - x), _flat(hi - x)
-        gf = _flat(g)
-        step, at_lo, at_hi, lam_used, used, model, took = _steps(h, gf, l, u, at_lo, at_hi, lam, gn_on)
-        modified = took | (lam_used > 0)
-        whole = run.numel() == b  # no problem has left the batch yet: ``run`` is every problem, in order
+        l, u = _flat(lo - st.x), _flat(hi - st.x)
+        gf = _flat(st.g)
+        step = _steps(st.h, gf, l, u, st.at_lo, st.at_hi, st.lam, st.gn_on)
+        qp = step.qp
+        st.at_lo, st.at_hi = qp.at_lo, qp.at_hi
+        modified = step.took | (qp.damping > 0)
+        whole = st.run.numel() == b  # no problem has left the batch yet: ``run`` is every problem, in order
         if whole:
-            damped |= modified
-            rounds += used
+            out.damped |= modified
+            out.qp_rounds += qp.rounds
         else:
-            damped[run] |= modified
-            rounds[run] += used
-        slope, curv = (gf * step).sum(1), (step * model.matvec(step)).sum(1)
+            out.damped[st.run] |= modified
+            out.qp_rounds[st.run] += qp.rounds
+        slope, curv = (gf * qp.d).sum(1), (qp.d * step.model.matvec(qp.d)).sum(1)
         predicted = -(slope + 0.5 * curv)
-        length = step.abs().amax(1)
-        step = step.reshape(x.shape)
+        length = qp.d.abs().amax(1)
         # -- line search -------------------------------------------------------------------------------
         # longer steps are worth scoring where the step was damped and the undamped model's best
         # step along it, -slope / curv, is at least 1.5x as long
-        longer = (lam_used > 0) & ((curv <= 0) | (-slope >= 1.5 * curv))
-        ok, full, x_new, f_new, g_new, h_new = _line_search(prob, x, pr, f, g, step, lo, hi, method,
-                                                            longer=longer, predicted=predicted,
-                                                            gn=gn and bool(gn_on.any()))
+        longer = (qp.damping > 0) & ((curv <= 0) | (-slope >= 1.5 * curv))
+        ls = _line_search(st.problem, st.x, st.p, st.f, st.g, qp.d.reshape(st.x.shape), lo, hi, method,
+                          longer=longer, predicted=predicted, gn=gn and bool(st.gn_on.any()))
         # -- the next step's damping ---------------------------------------------------------------
-        if bool(took.any()):
+        if bool(step.took.any()):
             # a full Gauss-Newton step the model over-predicted: its slow, linear regime near a
             # solution (the residual curvature it leaves out matters there); a rejected one would
             # only be repeated: exact, damped steps from now on
-            gn_on = gn_on & ~(took & ((full & ~_predicted_well(ok, f, f_new, predicted)) | ~ok))
-        lam, retry = _next_damping(lam_used, ok, full, f, f_new, predicted, curvature, length, x)
-        if x_new.shape[0] == run.numel():  # every step accepted (the common case)
+            well = _predicted_well(ls.ok, st.f, ls.f, predicted)
+            st.gn_on = st.gn_on & ~(step.took & ((ls.full & ~well) | ~ls.ok))
+        st.lam, retry = _next_damping(qp.damping, ls.ok, ls.full, st.f, ls.f, predicted, cv.curvature, length, st.x)
+        if ls.x.shape[0] == st.run.numel():  # every step accepted (the common case)
             if whole:
-                iterations += 1
+                out.iterations += 1
             else:
-                iterations[run] += 1
-            f_prev = f
-            x, f, g, h = x_new, f_new, g_new, h_new
+                out.iterations[st.run] += 1
+            st.advance(ls)
             continue
-        for j in torch.nonzero(~ok & ~retry).flatten().tolist():
-            status[int(run[j])] = "converged" if float(pg[j]) <= 10 * float(floor[j]) else "line_search_failed"
-        acc = torch.nonzero(ok).flatten()
-        iterations[run[acc]] += 1
-        # merge the accepted rows into the current state
-        f_prev = torch.where(ok, f, f_prev)
-        x, f, g = x.clone(), f.clone(), g.clone()
-        x[acc], f[acc], g[acc] = x_new, f_new, g_new
-        h.assign(acc, h_new)
-        stay = ok | retry
-        rows = torch.nonzero(stay).flatten()
-        if rows.numel() < run.numel():
-            f_all[run], g_all[run], xi[run] = f, g, x  # the state of the problems that leave
+        for j in torch.nonzero(~ls.ok & ~retry).flatten().tolist():
+            out.status[int(st.run[j])] = "converged" if float(cv.pg[j]) <= 10 * float(cv.floor[j]) else \
+                "line_search_failed"
+        out.iterations[st.run[torch.nonzero(ls.ok).flatten()]] += 1
+        st.merge(ls)
+        rows = torch.nonzero(ls.ok | retry).flatten()
+        if rows.numel() < st.run.numel():
+            _store(out, st)  # the state of the problems that leave
             if rows.numel() == 0:
                 break
-            run, prob, pr = run[rows], take(prob, rows), pr[rows]
-            at_lo, at_hi, lam, f_prev, gn_on = at_lo[rows], at_hi[rows], lam[rows], f_prev[rows], gn_on[rows]
-            x, f, g, h = x[rows], f[rows], g[rows], h.take(rows)
-    return NewtonOutput(xi, f_all, g_all, iterations, status, damped, rounds)
+            st = st.take(rows)
+    return out
