@@ -8,7 +8,8 @@ those arrays (its *compiled form*) and back. The arithmetic mirrors the torch en
 both engines take the same iterates to rounding; where the torch engine's choices are written
 out (damping ladder, box-QP rounds, line search), the constants are passed in from it.
 
-Layouts (one problem; the batch is an outer loop):
+Layouts (one problem; the batch is an outer loop, run without the GIL so that the engine can
+give slices of a batch to several threads):
 
 - a trajectory ``x (T, d)``; flat index ``t * d + j``;
 - the chain (see ``robots.Robot.folded_chain``): ``k (d, 3, 3)``, ``u (d, 3)``, ``w (d, 3)``,
@@ -25,7 +26,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from numba import njit, prange
+from numba import njit
 
 # status codes of the Newton kernel (the order of engine.STATUS_NAMES)
 MAX_ITERS, CONVERGED, LINE_SEARCH_FAILED, NONFINITE = 0, 1, 2, 3
@@ -72,41 +73,6 @@ def _fk_frames(q, k, u, w, tail, rev, pos, rot, axes, origins, scratch):
         pos[i] = t[i] + r[i, 0] * tail[0, 3] + r[i, 1] * tail[1, 3] + r[i, 2] * tail[2, 3]
         for c in range(3):
             rot[i, c] = r[i, 0] * tail[0, c] + r[i, 1] * tail[1, c] + r[i, 2] * tail[2, c]
-
-
-@njit(cache=True)
-def _last_row(q, k, tail, rev, w, row, scratch):
-    """The last row of the end link's rotation, ``row (3,)`` written (what roll and pitch need:
-    one row through the chain, ``row_j = row_{j-1} k_j Rz(q_j)``); ``scratch (3,)``."""
-    d = q.shape[0]
-    row[0], row[1], row[2] = 0.0, 0.0, 1.0
-    for j in range(d):
-        for c in range(3):
-            scratch[c] = row[0] * k[j, 0, c] + row[1] * k[j, 1, c] + row[2] * k[j, 2, c]
-        if rev[j] > 0.5:
-            cq, sq = math.cos(q[j]), math.sin(q[j])
-            row[0] = scratch[0] * cq + scratch[1] * sq
-            row[1] = scratch[1] * cq - scratch[0] * sq
-            row[2] = scratch[2]
-        else:
-            row[0], row[1], row[2] = scratch[0], scratch[1], scratch[2]
-    for c in range(3):
-        scratch[c] = row[0] * tail[0, c] + row[1] * tail[1, c] + row[2] * tail[2, c]
-    row[0], row[1], row[2] = scratch[0], scratch[1], scratch[2]
-
-
-@njit(cache=True)
-def fk_batch(q, k, u, w, tail, rev):
-    """``q (N, d)`` -> positions ``(N, 3)``, rotations ``(N, 3, 3)``."""
-    n, d = q.shape
-    pos = np.empty((n, 3))
-    rot = np.empty((n, 3, 3))
-    axes = np.empty((d, 3))
-    origins = np.empty((d, 3))
-    scratch = np.empty((7, 3))
-    for i in range(n):
-        _fk_frames(q[i], k, u, w, tail, rev, pos[i], rot[i], axes, origins, scratch)
-    return pos, rot
 
 
 # -- the cost terms -----------------------------------------------------------------------------
@@ -235,8 +201,12 @@ def cost(x, k, u, w, tail, rev, rho_s, a_way, a_rho, a_tgt, orient, p_way, p_rho
     origins = np.empty((d, 3))
     scratch = np.empty((7, 3))
     row = np.empty(3)
+    c = np.empty(d)
+    s = np.empty(d)
     for t in range(T):
-        _last_row(x[t], k, tail, rev, w, row, scratch[0])
+        for j in range(d):
+            c[j], s[j] = math.cos(x[t, j]), math.sin(x[t, j])
+        _last_row_trig(c, s, k, tail, rev, row, scratch[0])
         value += _orientation_value(row, orient)
     for m in range(p_way.shape[0]):
         _fk_frames(x[p_way[m]], k, u, w, tail, rev, pos, rot, axes, origins, scratch)
@@ -248,8 +218,10 @@ def cost(x, k, u, w, tail, rev, rho_s, a_way, a_rho, a_tgt, orient, p_way, p_rho
 
 @njit(cache=True)
 def _last_row_trig(c, s, k, tail, rev, row, scratch):
-    """:func:`_last_row` from the joints' cosines and sines ``c``, ``s (d,)`` (a prismatic joint's
-    are not read: the row does not see it)."""
+    """The last row of the end link's rotation (what roll and pitch need: one row through the
+    chain, ``row_j = row_{j-1} k_j Rz(q_j)``), ``row (3,)`` written, from the joints' cosines and
+    sines ``c``, ``s (d,)`` (a prismatic joint's are not read: the row does not see it);
+    ``scratch (3,)``."""
     d = c.shape[0]
     row[0], row[1], row[2] = 0.0, 0.0, 1.0
     for j in range(d):
@@ -923,28 +895,17 @@ def _newton_row(i, x0, lo, hi, k, u, w, tail, rev, band, rho_s, a_way, a_rho, a_
             active[i, t, j] = (xv <= lo[t, j] + active_tol and gv > 0) or (xv >= hi[t, j] - active_tol and gv < 0)
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def newton_batch(x0, lo, hi, k, u, w, tail, rev, band, rho_s, a_way, a_rho, a_tgt, orient, p_way, p_rho,
                  p_tgt, gn_allowed, tol, max_iters, eps, consts, lc, active_tol, x, g, f, iters, status, rounds,
                  damped, pg, active):
     """:func:`newton_one` for every problem of ``x0 (B, T, d)`` (targets ``a_tgt (B, A, d)``,
-    ``p_tgt (B, P, 3)``), one after another, into the outputs: x, gradient ``(B, T, d)``, cost
+    ``p_tgt (B, P, 3)``), one after another, into the outputs (without the GIL: the engine runs
+    slices of a batch on several threads): x, gradient ``(B, T, d)``, cost
     ``(B,)``, iterations, status, factorisations ``(B,)`` int64, damped ``(B,)`` bool, the
     projected gradient's infinity norm ``(B,)`` and the active set ``(B, T, d)`` bool (within
     ``active_tol`` of a bound with the gradient pushing outward: ``derivatives.active_set``)."""
     for i in range(x0.shape[0]):
-        _newton_row(i, x0, lo, hi, k, u, w, tail, rev, band, rho_s, a_way, a_rho, a_tgt, orient, p_way, p_rho,
-                    p_tgt, gn_allowed, tol, max_iters, eps, consts, lc, active_tol, x, g, f, iters, status, rounds,
-                    damped, pg, active)
-
-
-@njit(cache=True, parallel=True)
-def newton_batch_threads(x0, lo, hi, k, u, w, tail, rev, band, rho_s, a_way, a_rho, a_tgt, orient, p_way, p_rho,
-                         p_tgt, gn_allowed, tol, max_iters, eps, consts, lc, active_tol, x, g, f, iters, status,
-                         rounds, damped, pg, active):
-    """:func:`newton_batch` with the problems spread over numba's threads (each problem's
-    arithmetic is the same)."""
-    for i in prange(x0.shape[0]):
         _newton_row(i, x0, lo, hi, k, u, w, tail, rev, band, rho_s, a_way, a_rho, a_tgt, orient, p_way, p_rho,
                     p_tgt, gn_allowed, tol, max_iters, eps, consts, lc, active_tol, x, g, f, iters, status, rounds,
                     damped, pg, active)
@@ -1190,27 +1151,17 @@ def _adapt_row(i, x0, p0, p_target, lo, hi, k, u, w, tail, rev, band, rho_s, a_w
         eta_hist[i], cost_hist[i], x[i], p[i])
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def adapt_batch(x0, p0, p_target, lo, hi, k, u, w, tail, rev, band, rho_s, a_way, a_rho, a_base, a_map, orient,
                 p_way, p_rho, p_base, p_map, parts, etas, max_iters, tol, min_cost, ignore_bounds, lu, lc, x, p, f,
                 iters, codes, damped, eta_hist, cost_hist, scored):
-    """:func:`adapt_one` for every problem of ``x0 (B, T, d)``, one after another; the etas in the
+    """:func:`adapt_one` for every problem of ``x0 (B, T, d)``, one after another (without the
+    GIL, as :func:`newton_batch`); the etas in the
     order to try them (largest first for the largest-eta rule). Writes x ``(B, T, d)``, the last
     rolled-forward p ``(B, m)`` (the prior's p where no step was taken), cost, iterations, stop
     codes, damped, the eta and cost histories (NaN-filled by the caller) and the candidates
     scored ``(B,)``."""
     for i in range(x0.shape[0]):
-        _adapt_row(i, x0, p0, p_target, lo, hi, k, u, w, tail, rev, band, rho_s, a_way, a_rho, a_base, a_map, orient,
-                   p_way, p_rho, p_base, p_map, parts, etas, max_iters, tol, min_cost, ignore_bounds, lu, lc, x, p, f,
-                   iters, codes, damped, eta_hist, cost_hist, scored)
-
-
-@njit(cache=True, parallel=True)
-def adapt_batch_threads(x0, p0, p_target, lo, hi, k, u, w, tail, rev, band, rho_s, a_way, a_rho, a_base, a_map,
-                        orient, p_way, p_rho, p_base, p_map, parts, etas, max_iters, tol, min_cost, ignore_bounds, lu,
-                        lc, x, p, f, iters, codes, damped, eta_hist, cost_hist, scored):
-    """:func:`adapt_batch` with the problems spread over numba's threads."""
-    for i in prange(x0.shape[0]):
         _adapt_row(i, x0, p0, p_target, lo, hi, k, u, w, tail, rev, band, rho_s, a_way, a_rho, a_base, a_map, orient,
                    p_way, p_rho, p_base, p_map, parts, etas, max_iters, tol, min_cost, ignore_bounds, lu, lc, x, p, f,
                    iters, codes, damped, eta_hist, cost_hist, scored)
@@ -1232,7 +1183,7 @@ def evaluate_repeat(reps, x, k, u, w, tail, rev, rho_s, a_way, a_rho, a_tgt, ori
 
 
 # -- implicit differentiation -----------------------------------------------------------------------
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def hessian_solve_batch(x0, lo, hi, k, u, w, tail, rev, band, rho_s, a_way, a_rho, a_tgt, orient, p_way, p_rho,
                         p_tgt, ignore_bounds, active_tol, lc, rhs, damping, ok):
     """``H_FF^{-1} rhs_F`` (zero on the active variables) at every solution ``x0 (B, T, d)``:

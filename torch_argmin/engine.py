@@ -34,9 +34,6 @@ def _numba_reason() -> str | None:
     """None where numba and the kernels import, else why not (once per process)."""
     if os.environ.get("TORCH_ARGMIN_NO_NUMBA"):
         return "TORCH_ARGMIN_NO_NUMBA is set"
-    # numba's own thread pool for the batch loops, unless the user chose a layer: the OpenMP
-    # layer would load a second OpenMP runtime beside torch's
-    os.environ.setdefault("NUMBA_THREADING_LAYER", "workqueue")
     try:
         from . import _kernels  # noqa: F401
     except Exception as exc:  # ImportError, or numba refusing this numpy
@@ -94,18 +91,33 @@ def resolve(problem, p: torch.Tensor, engine: str, hessian: str = "auto"):
     return "torch", None
 
 
-THREADED_FROM = 16  # problems from which a batch is spread over numba's threads (measured: launching
-# them costs ~0.5 ms; (A), 64 problems: 359 -> 246 ms on 2 cores, 8 problems: no gain)
+THREADED_FROM = 16  # problems from which a batch is split over threads
+CHUNK = 8  # problems a thread takes at a time (the slow problems of a batch then even out)
+THREADS = os.cpu_count() or 1  # threads for a batch (set torch_argmin.engine.THREADS = 1 for none)
+_POOL: dict = {}
 
 
-def _threaded(b: int) -> bool:
-    """Whether a batch of ``b`` problems runs on numba's threads (numba.get_num_threads(), by
-    default the machine's cores; ``NUMBA_NUM_THREADS`` or ``numba.set_num_threads`` set it)."""
-    if b < THREADED_FROM:
-        return False
-    import numba
+def _run_batch(kernel, b: int, args: tuple, batched: tuple, outputs: tuple) -> None:
+    """``kernel(*args, *outputs)`` over a batch of ``b`` problems: at once below
+    ``THREADED_FROM`` problems (or with one thread), else in slices of ``CHUNK`` problems taken
+    by ``THREADS`` threads as they come free (the kernels release the GIL). ``batched``: the
+    positions in ``args`` whose leading dimension is the batch (sliced with the outputs)."""
+    threads = min(THREADS, -(-b // CHUNK))
+    if b < THREADED_FROM or threads <= 1:
+        kernel(*args, *outputs)
+        return
+    from concurrent.futures import ThreadPoolExecutor
 
-    return numba.get_num_threads() > 1
+    pool = _POOL.get(threads)
+    if pool is None:
+        pool = _POOL[threads] = ThreadPoolExecutor(max_workers=threads, thread_name_prefix="torch_argmin")
+
+    def part(lo: int, hi: int) -> None:
+        a = tuple(v[lo:hi] if i in batched else v for i, v in enumerate(args))
+        kernel(*a, *(o[lo:hi] for o in outputs))
+
+    for f in [pool.submit(part, lo, min(lo + CHUNK, b)) for lo in range(0, b, CHUNK)]:
+        f.result()
 
 
 def _arr(t: torch.Tensor) -> np.ndarray:
@@ -137,10 +149,10 @@ def newton(form, xi: torch.Tensor, tol: float, max_iters: int, gauss_newton: boo
     b = x0.shape[0]
     out = (np.empty_like(x0), np.empty_like(x0), np.empty(b), np.empty(b, dtype=np.int64), np.empty(b, dtype=np.int64),
            np.empty(b, dtype=np.int64), np.empty(b, dtype=np.bool_), np.empty(b), np.empty(x0.shape, dtype=np.bool_))
-    kernel = K.newton_batch_threads if _threaded(b) else K.newton_batch
-    kernel(x0, form.lower, form.upper, *form.chain(), form.band, form.rho_s, form.a_way, form.a_rho, form.a_tgt,
-           form.orient, form.p_way, form.p_rho, form.p_tgt, bool(gauss_newton), float(tol), int(max_iters), eps,
-           consts, lc, float(active_tol), *out)
+    args = (x0, form.lower, form.upper, *form.chain(), form.band, form.rho_s, form.a_way, form.a_rho, form.a_tgt,
+            form.orient, form.p_way, form.p_rho, form.p_tgt, bool(gauss_newton), float(tol), int(max_iters), eps,
+            consts, lc, float(active_tol))
+    _run_batch(K.newton_batch, b, args, (0, 12, 16), out)
     x, g, f, iters, status, rounds, damped, pg, active = out
     t = lambda a, dtype=dt: torch.from_numpy(a).to(dtype=dtype, device=dev)
     out = NewtonOutput(t(x), t(f), t(g), t(iters, torch.long), [STATUS_NAMES[s] for s in status.tolist()],
@@ -217,12 +229,11 @@ def algorithm1(problem, form, xi_prior: torch.Tensor, p_prior: torch.Tensor, p_t
     out = (np.empty_like(x0), np.empty((b, m)), np.empty(b), np.empty(b, dtype=np.int64), np.empty(b, dtype=np.int64),
            np.empty(b, dtype=np.bool_), np.full((b, max_iters), np.nan), np.full((b, max_iters + 1), np.nan),
            np.empty(b, dtype=np.int64))
-    kernel = K.adapt_batch_threads if _threaded(b) else K.adapt_batch
-    kernel(
-        x0, _arr(p_prior), pt, form.lower, form.upper, *form.chain(), form.band, form.rho_s,
-        form.a_way, form.a_rho, a_base, a_map, form.orient, form.p_way, form.p_rho, p_base, p_map,
-        _achieved_parts(problem, form), np.ascontiguousarray(_arr(eta)[order]), int(max_iters), float(tol),
-        select == "min-cost", bounds == "ignore", linear_solver == "lu", lc, *out)
+    args = (x0, _arr(p_prior), pt, form.lower, form.upper, *form.chain(), form.band, form.rho_s,
+            form.a_way, form.a_rho, a_base, a_map, form.orient, form.p_way, form.p_rho, p_base, p_map,
+            _achieved_parts(problem, form), np.ascontiguousarray(_arr(eta)[order]), int(max_iters), float(tol),
+            select == "min-cost", bounds == "ignore", linear_solver == "lu", lc)
+    _run_batch(K.adapt_batch, b, args, (0, 1, 2, 14, 19), out)
     x, p, f, iters, codes, damped, eta_hist, cost_hist, scored = out
     t = lambda a, dtype=dt: torch.from_numpy(a).to(dtype=dtype, device=dev)
     return dict(xi=t(x), p=t(p), f=t(f), eta_hist=t(eta_hist), cost_hist=t(cost_hist), iters=t(iters, torch.long),
