@@ -11,7 +11,9 @@ The compiled engine applies where the problem gives a :class:`~torch_argmin.traj
 on a robot with ``folded_chain``), the tensors are on the CPU, ``hessian`` is ``"auto"`` or
 ``"structured"`` and numba can be imported (a missing or broken numba falls back to the torch
 engine with one warning naming the reason). It computes in float64; a float32 problem gets its
-results in float32, with the float32 tolerances and round-off floors of the torch engine.
+results in float32, with the float32 tolerances and round-off floors of the torch engine. A
+batch of ``THREADED_FROM`` problems or more is split over ``THREADS`` threads (the kernels
+release the GIL).
 """
 from __future__ import annotations
 
