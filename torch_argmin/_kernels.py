@@ -239,6 +239,20 @@ def _last_row_trig(c, s, k, tail, rev, row, scratch):
 
 
 @njit(cache=True)
+def _first_trig(x, delta, eta, step, spaced, c, s, c1, s1):
+    """``c``, ``s``: cosines and sines of ``x + eta delta``; with ``spaced``, ``c1``, ``s1``: of
+    ``step delta`` (the rotation from one candidate to the next); all ``(T, d)``, written."""
+    T, d = x.shape
+    for t in range(T):
+        for j in range(d):
+            a = x[t, j] + eta * delta[t, j]
+            c[t, j], s[t, j] = math.cos(a), math.sin(a)
+            if spaced:
+                h = step * delta[t, j]
+                c1[t, j], s1[t, j] = math.cos(h), math.sin(h)
+
+
+@njit(cache=True)
 def line_costs(x, delta, etas, lo, hi, k, u, w, tail, rev, rho_s, a_way, a_rho, a_tgt, orient, p_way, p_rho,
                p_tgt, out, stop_below):
     """Costs of the candidates ``clip(x + eta delta)`` ``(T, d)`` for the ``etas (K,)`` in order,
@@ -270,13 +284,7 @@ def line_costs(x, delta, etas, lo, hi, k, u, w, tail, rev, rho_s, a_way, a_rho, 
     rot = np.empty((3, 3))
     axes = np.empty((d, 3))
     origins = np.empty((d, 3))
-    for t in range(T):
-        for j in range(d):
-            a = x[t, j] + etas[0] * delta[t, j]
-            c[t, j], s[t, j] = math.cos(a), math.sin(a)
-            if spaced:
-                h = step * delta[t, j]
-                c1[t, j], s1[t, j] = math.cos(h), math.sin(h)
+    _first_trig(x, delta, etas[0], step, spaced, c, s, c1, s1)
     scored = 0
     for e in range(K):
         eta = etas[e]
@@ -316,11 +324,29 @@ def line_costs(x, delta, etas, lo, hi, k, u, w, tail, rev, rho_s, a_way, a_rho, 
 
 
 @njit(cache=True)
+def _jacobian_columns(pos, rot, axes, origins, rev, dpos, ju):
+    """The position's and the rotation's last row's derivatives in every joint, ``dpos``, ``ju
+    (d, 3)`` written: ``z_j x (x - o_j)`` and ``z_j0 R[1] - z_j1 R[0]`` (revolute), ``z_j`` and 0
+    (prismatic)."""
+    for j in range(axes.shape[0]):
+        z0, z1, z2 = axes[j, 0], axes[j, 1], axes[j, 2]
+        if rev[j] > 0.5:
+            e0, e1, e2 = pos[0] - origins[j, 0], pos[1] - origins[j, 1], pos[2] - origins[j, 2]
+            dpos[j, 0] = z1 * e2 - z2 * e1
+            dpos[j, 1] = z2 * e0 - z0 * e2
+            dpos[j, 2] = z0 * e1 - z1 * e0
+            for c in range(3):
+                ju[j, c] = z0 * rot[1, c] - z1 * rot[0, c]
+        else:
+            dpos[j, 0], dpos[j, 1], dpos[j, 2] = z0, z1, z2
+            ju[j, 0] = ju[j, 1] = ju[j, 2] = 0.0
+
+
+@njit(cache=True)
 def evaluate(x, k, u, w, tail, rev, rho_s, a_way, a_rho, a_tgt, orient, p_way, p_rho, p_tgt,
              grad, blocks, gn_blocks, want_gn):
-    """Cost of ``x (T, d)``; its gradient ``(T, d)``, exact Hessian blocks ``(T, d, d)`` and
-    (``want_gn``) the Gauss-Newton model's blocks ``(T, d, d)``, written. The Hessian is
-    ``kron(Q, I_d) + blockdiag(blocks)`` (``Q`` from the band, not written here)."""
+    """Cost of ``x (T, d)``; gradient, Hessian blocks and (``want_gn``) Gauss-Newton blocks
+    written (the Hessian is ``kron(Q, I_d) + blockdiag(blocks)``)."""
     T, d = x.shape
     value = _joint_terms(x, rho_s, a_way, a_rho, a_tgt, grad)
     pos = np.empty(3)
@@ -339,18 +365,7 @@ def evaluate(x, k, u, w, tail, rev, rho_s, a_way, a_rho, a_tgt, orient, p_way, p
     scratch = np.empty((7, 3))
     for t in range(T):
         _fk_frames(x[t], k, u, w, tail, rev, pos, rot, axes, origins, scratch)
-        for j in range(d):
-            z0, z1, z2 = axes[j, 0], axes[j, 1], axes[j, 2]
-            if rev[j] > 0.5:
-                e0, e1, e2 = pos[0] - origins[j, 0], pos[1] - origins[j, 1], pos[2] - origins[j, 2]
-                dpos[j, 0] = z1 * e2 - z2 * e1
-                dpos[j, 1] = z2 * e0 - z0 * e2
-                dpos[j, 2] = z0 * e1 - z1 * e0
-                for c in range(3):
-                    ju[j, c] = z0 * rot[1, c] - z1 * rot[0, c]
-            else:
-                dpos[j, 0], dpos[j, 1], dpos[j, 2] = z0, z1, z2
-                ju[j, 0] = ju[j, 1] = ju[j, 2] = 0.0
+        _jacobian_columns(pos, rot, axes, origins, rev, dpos, ju)
         value += _orientation(rot[2], orient, g_row, h_row, gn_row, want_gn)
         g_pos[:] = 0.0
         curv = 0.0
@@ -604,6 +619,34 @@ def factor(band, blocks, free, start, ladder, ab, lc):
 
 
 @njit(cache=True)
+def _first_sets(g, l, u, guess_lo, guess_hi, has_guess, lo_s, hi_s):
+    """The box QP's first active sets ``lo_s``, ``hi_s (n,)`` (written): the guess, or the
+    variables at a bound with the gradient pushing outward."""
+    for i in range(g.shape[0]):
+        glo = guess_lo[i] if has_guess else (l[i] >= 0 and g[i] > 0)
+        ghi = guess_hi[i] if has_guess else (u[i] <= 0 and g[i] < 0)
+        lo_s[i] = glo and math.isfinite(l[i])
+        hi_s[i] = ghi and math.isfinite(u[i]) and not glo
+
+
+@njit(cache=True)
+def _finish_qp(dd, g, l, u, c, lo_s, hi_s, fallback, d_out, at_lo, at_hi):
+    """The step clipped into ``[l, u]``, ``d_out``, and the sets it ended with (written); where it
+    does not descend (a cycling active set) and ``fallback``, a scaled projected gradient step."""
+    n = g.shape[0]
+    slope = 0.0
+    for i in range(n):
+        v = min(max(dd[i], l[i]), u[i])
+        d_out[i] = v
+        slope += g[i] * v
+        at_lo[i] = lo_s[i]
+        at_hi[i] = hi_s[i]
+    if not (slope < 0) and fallback:
+        for i in range(n):
+            d_out[i] = min(max(-g[i] / c[i], l[i]), u[i])
+
+
+@njit(cache=True)
 def box_qp(band, blocks, g, l, u, guess_lo, guess_hi, has_guess, damping, ladder, rounds, eps, ab, lc,
            d_out, at_lo, at_hi):
     """``min_d g.d + 1/2 d.H d`` s.t. ``l <= d <= u`` for one problem, by the torch engine's
@@ -625,11 +668,7 @@ def box_qp(band, blocks, g, l, u, guess_lo, guess_hi, has_guess, damping, ladder
     rhs = np.empty(n)
     hd = np.empty(n)
     dd = np.empty(n)
-    for i in range(n):
-        glo = guess_lo[i] if has_guess else (l[i] >= 0 and g[i] > 0)
-        ghi = guess_hi[i] if has_guess else (u[i] <= 0 and g[i] < 0)
-        lo_s[i] = glo and math.isfinite(l[i])
-        hi_s[i] = ghi and math.isfinite(u[i]) and not glo
+    _first_sets(g, l, u, guess_lo, guess_hi, has_guess, lo_s, hi_s)
     used_damping = damping
     exact = False
     used = 0
@@ -676,17 +715,7 @@ def box_qp(band, blocks, g, l, u, guess_lo, guess_hi, has_guess, damping, ladder
             break
         lo_s[:] = new_lo
         hi_s[:] = new_hi
-    slope = 0.0
-    for i in range(n):
-        v = min(max(dd[i], l[i]), u[i])
-        d_out[i] = v
-        slope += g[i] * v
-        at_lo[i] = lo_s[i]
-        at_hi[i] = hi_s[i]
-    if not (slope < 0) and math.isfinite(used_damping):
-        # a step that does not descend (a cycling active set): a scaled projected gradient step
-        for i in range(n):
-            d_out[i] = min(max(-g[i] / c[i], l[i]), u[i])
+    _finish_qp(dd, g, l, u, c, lo_s, hi_s, math.isfinite(used_damping), d_out, at_lo, at_hi)
     return used_damping, exact, used
 
 

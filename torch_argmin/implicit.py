@@ -54,8 +54,8 @@ def _hessian_solve(problem, xi, p, rhs, bounds, hessian, engine, warn=True):
     resolves to (:func:`torch_argmin.engine.resolve`); warns about damped problems."""
     which, form = _engine.resolve(problem, p, engine, hessian)
     if which == "compiled":
-        sol, damping, _ = _engine.hessian_solve(form, xi, rhs, bounds, D.ACTIVE_TOL)
-        _warn_damped(D.Factor(damping, damping == damping, None), warn, stacklevel=5)
+        sol, damping, ok = _engine.hessian_solve(form, xi, rhs, bounds, D.ACTIVE_TOL)
+        _warn_damped(D.Factor(damping, ok, None), warn, stacklevel=5)
         return sol
     return factor(problem, xi, p, bounds, hessian, warn).solve(rhs)
 
