@@ -23,6 +23,7 @@ COMMANDS = {
     "learn": ("experiments.learn", "train a network through ArgminLayer"),
     "learn-weights": ("experiments.learn_weights", "recover hidden cost weights from demonstrations through ArgminLayer"),
     "reproduce": ("experiments.reproduce", "the paper's three benchmarks, metrics, table, figures"),
+    "replan": ("experiments.replan", "re-planning along a moving task: latency and drift of every method vs IPOPT"),
     "sweep": ("experiments.sweep", "a grid of robots x benchmarks x bands x seeds, locally or on Ray"),
     "dataset-stats": ("experiments.dataset_stats", "how planner-like the saved data sets are"),
 }

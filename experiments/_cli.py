@@ -29,6 +29,17 @@ def int_range(lo: int, hi: int | None = None):
     return parse
 
 
+def positive_float(text: str) -> float:
+    """An argparse type: a finite number > 0."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a finite number > 0, got {text!r}") from None
+    if not (value > 0 and value < float("inf")):
+        raise argparse.ArgumentTypeError(f"expected a finite number > 0, got {text!r}")
+    return value
+
+
 positive_int = int_range(1)
 nonnegative_int = int_range(0)
 seed = int_range(0, SEED_MAX)

@@ -31,7 +31,7 @@ def make_problem(name: str, robot, batch: int, seed: int = 0, T: int = 50, orien
     q0 = random_configurations(robot, batch, g)
     q1 = random_configurations(robot, batch, g)
     if orient:
-        from .ik import orient as _orient
+        from torch_argmin.tasks import orient as _orient
 
         q01, _ = _orient(robot, torch.cat((q0, q1)), tol=1e-6, max_iters=60)
         q0, q1 = q01[:batch], q01[batch:]

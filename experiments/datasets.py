@@ -35,10 +35,10 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from torch_argmin import solve
+from torch_argmin import solve, tasks
 from torch_argmin.trajectory import FinalConfiguration
 
-from . import ik, registry
+from . import registry
 from ._files import FileError, UnreadableFile, atomic_write, fault_point, read_npz, warn
 
 FORMAT_VERSION = 3  # 2: planner-like tasks (continuation IK, prior filters); 3: dexterous goals
@@ -135,7 +135,7 @@ def orientation_error(robot, q: torch.Tensor) -> torch.Tensor:
     from torch_argmin.orientation import roll_pitch_yaw
 
     rpy = roll_pitch_yaw(robot.fk(q).rotation)
-    roll_d, pitch_d = registry.orientation(robot)
+    roll_d, pitch_d = tasks.task_orientation(robot)
     return torch.maximum((rpy[..., 0] - roll_d).abs(), (rpy[..., 1] - pitch_d).abs())
 
 
@@ -164,7 +164,7 @@ def _draw_oriented(robot, n, gen, lo, hi, r_max):
     for _ in range(50):
         u = torch.rand(4 * n, robot.dof, generator=gen, dtype=torch.float64).to(robot.dtype) - 0.5
         q = 0.5 * (inner_lo + inner_hi) + SPREAD * (inner_hi - inner_lo) * u
-        q, res = ik.orient(robot, q, tol=1e-9, max_iters=60, lower=inner_lo, upper=inner_hi)
+        q, res = tasks.orient(robot, q, tol=1e-9, max_iters=60, lower=inner_lo, upper=inner_hi)
         x = robot.fk(q).position
         keep = res.converged & (orientation_error(robot, q) < 1e-3) & _in_reach(robot, q, x, r_max)
         out.append(q[keep])
@@ -256,7 +256,7 @@ def _draw_endpoints(robot, n, gen, lo, hi):
         rejected += int((~dexterous).sum())
         qg = qg[dexterous]
         qg, xs = _start_points(robot, qg, gen, r_max)
-        qs, ok = ik.continuation(robot, qg, xs, _STEP, lower=inner_lo, upper=inner_hi)
+        qs, ok = tasks.reach(robot, qg, xs, _STEP, lower=inner_lo, upper=inner_hi)
         reached = (robot.fk(qs).position - xs).norm(dim=1) < 5e-3
         keep = ok & reached & (orientation_error(robot, qs) < 1e-2) & _in_reach(robot, qs, xs, r_max)
         starts.append(qs[keep])
@@ -380,7 +380,7 @@ def _configuration_targets(robot, q_start, q_goal, prior, length, gen, lo, hi, b
         else:
             shift = _unit_vectors(todo.numel(), gen, robot.dtype) * length[todo, None].to(robot.dtype)
         target = robot.fk(qm).position + shift
-        qm_new, ok = ik.continuation(robot, qm, target, 0.02, lower=box_lo, upper=box_hi, w_r=0.1)
+        qm_new, ok = tasks.reach(robot, qm, target, 0.02, lower=box_lo, upper=box_hi, w_r=0.1)
         moved = (robot.fk(qm_new).position - robot.fk(qm).position).norm(dim=1).double()
         miss = (robot.fk(qm_new).position - target).norm(dim=1)
         in_band = (moved >= lo) & (moved <= hi) if fixed_shift is None else torch.ones_like(ok)

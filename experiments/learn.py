@@ -17,9 +17,9 @@ from torch import nn
 
 import robots
 import torch_argmin as ta
+from torch_argmin.tasks import orient
 
 from . import _cli, registry
-from .ik import orient
 
 
 @dataclass

@@ -21,10 +21,10 @@ import torch
 
 import robots
 import torch_argmin as ta
+from torch_argmin.tasks import orient
 from torch_argmin.trajectory.problems import PAPER_SMOOTHNESS
 
 from . import _cli, registry
-from .ik import orient
 
 LEARNED = ("rho_o", "rho_x", "rho_a")
 PAPER = {"rho_o": 1000.0, "rho_x": 1000.0, "rho_a": PAPER_SMOOTHNESS["rho_a"]}  # the start

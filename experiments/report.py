@@ -88,11 +88,16 @@ def summarize(found: dict) -> dict:
             batched = sum(float(e["run"][f"{m}/seconds"]) for e in per_band.values()) / max(n_total, 1)
             lat = np.concatenate([e["run"][f"{m}/latency"] for e in per_band.values()])
             lat_med = float(np.median(lat)) if lat.size else None
-            row = {"batched_s_per_adaptation": batched, "latency_s": lat_med, **_shares(allm)}
+            res_mm = 1e3 * np.concatenate([per_band[b]["metrics"][m]["residual"] for b in share_bands])
+            row = {"batched_s_per_adaptation": batched, "latency_s": lat_med, **_shares(allm),
+                   "residual_mm_median": float(np.median(res_mm)) if res_mm.size else None}
             if t1["slsqp_s"]:
                 row["speedup_latency"] = t1["slsqp_s"] / lat_med if lat_med else None
                 row["speedup_batched"] = t1["slsqp_s"] / batched
             t1["methods"][m] = row
+        # what a residual ratio is a ratio of: the exact re-solve's own miss of the task (mm)
+        ref_mm = 1e3 * np.concatenate([per_band[b]["metrics"][FAITHFUL]["residual_ref"] for b in share_bands])
+        t1["resolve_residual_mm"] = [float(np.percentile(ref_mm, q)) for q in (25, 50, 75)] if ref_mm.size else None
         summary["table1"][bench] = t1
         summary["bands"][bench] = {
             band: {m: {"n": e["n"], **_shares(e["metrics"][m]), "quartiles": _quartiles(e["metrics"][m]),
@@ -114,6 +119,11 @@ def summarize(found: dict) -> dict:
 def _both(m: dict, key: str) -> str:
     """Our share and the authors' definition's share of one metric."""
     return f"{_f(m.get(key), '{:.1f}')} % / {_f(m.get(metrics.AUTHORS[key]), '{:.1f}')} %"
+
+
+def _mm(q) -> str:
+    """A residual's median (quartiles) in mm."""
+    return "-" if not q else f"{q[1]:.1f} ({q[0]:.1f}-{q[2]:.1f})"
 
 
 def _ratio(a, b) -> str:
@@ -157,9 +167,10 @@ def _table1(summary: dict) -> list:
              "| benchmark | method | SLSQP re-solve s (n) | IPOPT re-solve s, median (n) | Newton re-solve s/problem (batched) | "
              "adaptation s, B=1 | adaptation s each, batched | speed-up vs SLSQP, B=1 / batched | "
              "speed-up vs IPOPT, B=1 / batched | orientation gap < 0.1 | "
-             "residual ratio < 1.2, ours / authors' | smoothness gap < 0.05, ours / authors' | "
+             "residual ratio < 1.2, ours / authors' | residual mm, median: adaptation / re-solve (quartiles) | "
+             "smoothness gap < 0.05, ours / authors' | "
              "paper: SLSQP s / Alg. 1 s / orient. / resid. |",
-             "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+             "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for bench, t in summary["table1"].items():
         p = t["paper"]
         for name in TABLE1_METHODS:
@@ -174,6 +185,7 @@ def _table1(summary: dict) -> list:
                 f"{_ratio(t.get('ipopt_s_median'), m['latency_s'])} / "
                 f"{_ratio(t.get('ipopt_s_median'), m['batched_s_per_adaptation'])} | "
                 f"{_f(m['orientation_gap'], '{:.1f}')} % | {_both(m, 'residual_ratio')} | "
+                f"{_f(m.get('residual_mm_median'), '{:.1f}')} / {_mm(t.get('resolve_residual_mm'))} | "
                 f"{_both(m, 'smoothness_gap')} | "
                 + (f"{p['slsqp_s']} / {p['alg1_s']} / {p['orientation']} % / {p['residual']} % |"
                    if name == "alg1-paper" else "- |"))

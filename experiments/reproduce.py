@@ -94,7 +94,7 @@ def parser() -> argparse.ArgumentParser:
     ap.add_argument("--latency-samples", type=_cli.nonnegative_int, default=None,
                     help=f"adaptations timed one at a time (B=1) per band and method, >= 0 (default "
                          f"{FULL['latency_samples']}; {QUICK['latency_samples']} with --quick)")
-    ap.add_argument("--robot", default="panda", choices=["panda", *registry.REFERENCE_CONFIGURATIONS],
+    ap.add_argument("--robot", default="panda", choices=list(registry.ARMS),
                     help="the arm (default panda, the paper's: its bounds and target orientation; another arm "
                          "gets its URDF's limits and the orientation of its reference configuration, see "
                          "experiments/registry.py)")

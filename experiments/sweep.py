@@ -25,7 +25,7 @@ from . import _cli, datasets, registry
 from ._files import atomic_write
 from ._runs import RUN_VERSION
 
-ROBOTS = ("panda", *registry.REFERENCE_CONFIGURATIONS)
+ROBOTS = registry.ARMS
 SUMMARY_METHODS = (registry.FAITHFUL, registry.EXACT)
 
 

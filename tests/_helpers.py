@@ -4,7 +4,7 @@ from __future__ import annotations
 import torch
 
 from experiments import registry
-from experiments.ik import orient
+from torch_argmin.tasks import orient
 from torch_argmin.orientation import roll_pitch_yaw
 from torch_argmin.trajectory import PAPER_PITCH as PITCH_D
 from torch_argmin.trajectory import PAPER_ROLL as ROLL_D

@@ -1,7 +1,7 @@
 """Tests of ``torch_argmin.adapt`` (the paper's Algorithm 1, docs/design.md, section 3).
 
 Priors are real optima: random Panda configurations moved onto the paper's target roll/pitch by a
-small IK solve (``experiments.ik.orient``), paired 10-30 cm apart, and the prior problem solved with
+small IK solve (``torch_argmin.tasks.orient``), paired 10-30 cm apart, and the prior problem solved with
 ``torch_argmin.solve`` from the straight line between them; only converged priors that stay clear of
 the joint limits and of the roll wrap at +-pi are kept. Perturbations follow the paper: the target
 point moves by a few centimetres (via point, final position) or the goal configuration ``q_m`` moves
@@ -18,7 +18,7 @@ import pytest
 import torch
 
 from experiments._problems import random_configurations
-from experiments.ik import orient
+from torch_argmin.tasks import orient
 from torch_argmin import PAPER_ETAS, AdaptResult, SolveResult, adapt, derivatives, roll_pitch_yaw, solve
 from torch_argmin.adapt import STOP_REASONS
 from torch_argmin.trajectory import FinalConfiguration, FinalPosition, ViaPoint

@@ -1,9 +1,10 @@
 """The command line: every ``python -m experiments`` command checks its flags before any work.
 
 1. Bad values (a number out of range, an empty or unknown list, an unusable ``--out``) end the
-   real command (a subprocess) with an argparse error naming the flag and what it accepts, exit
-   code 2, no traceback and nothing written. The start-up of a command (torch, the URDF loader)
-   takes about two seconds, so the cases run two at a time, all started by one fixture.
+   command with an argparse error naming the flag and what it accepts, exit code 2, no traceback
+   and nothing written. The cases run in this process (``experiments.__main__.main``, the
+   command's own entry point); a few run as the real command (a subprocess: the start-up of a
+   command, torch and the URDF loader, takes about two seconds) to show the same there.
 2. ``reproduce --quick``: sizes given explicitly win over the quick defaults.
 3. Every flag of every command has a help text, and help texts name no document outside the
    repository.
@@ -16,7 +17,6 @@ import os
 import re
 import subprocess
 import sys
-from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import pytest
@@ -73,6 +73,13 @@ BAD = [
     ("adapt-no-data", ["bench-adapt", "--data", "{empty}"], r"--data: .* lacks \['final-configuration.npz'"),
     ("stats-out-file", ["dataset-stats", "--out", "{file}"], r"--out: .*file.txt exists and is not a folder"),
     ("stats-no-data", ["dataset-stats", "--out", "{empty}"], r"--out: no data sets in"),
+    ("replan-steps", ["replan", "--steps", "0"], r"argument --steps: expected an integer >= 1, got '0'"),
+    ("replan-batch", ["replan", "--batch", "-3"], r"argument --batch: expected an integer >= 1"),
+    ("replan-step-mm", ["replan", "--step-mm", "-5"], r"argument --step-mm: expected a finite number > 0, got '-5'"),
+    ("replan-radius", ["replan", "--radius", "inf"], r"argument --radius: expected a finite number > 0"),
+    ("replan-benchmarks", ["replan", "--benchmarks", "final-configuration"],
+     r"argument --benchmarks: expected a benchmark from \['via-point', 'final-position'\]"),
+    ("replan-out-file", ["replan", "--out", "{file}"], r"--out: .*file.txt exists and is not a folder"),
 ]
 BAD_IDS = [case[0] for case in BAD]
 
@@ -83,33 +90,36 @@ def _command(args, env=None, timeout=120):
                           timeout=timeout, env={**os.environ, **(env or {})})
 
 
-@pytest.fixture(scope="module")
-def bad_runs(request, tmp_path_factory):
-    """The bad command lines this session runs, started two at a time: id -> (future, folders)."""
-    wanted = {item.callspec.params["case"] for item in request.session.items
-              if item.originalname == "test_a_bad_flag_ends_the_command" and hasattr(item, "callspec")}
-    pool = ThreadPoolExecutor(max_workers=2)
-    runs = {}
-    for case, args, _ in BAD:
-        if case not in wanted:
-            continue
-        root = tmp_path_factory.mktemp(case)
-        (root / "file.txt").write_text("a file where a folder is expected\n")
-        (root / "empty").mkdir()
-        places = {"out": root / "out", "file": root / "file.txt", "empty": root / "empty"}
-        argv = [a.format(**places) for a in args]
-        if args[0] == "reproduce" and "--out" not in args:
-            argv += ["--out", str(places["out"])]
-        runs[case] = (pool.submit(_command, argv), places)
-    yield runs
-    pool.shutdown(wait=True)
+def _places(root: Path) -> dict:
+    (root / "file.txt").write_text("a file where a folder is expected\n")
+    (root / "empty").mkdir()
+    return {"out": root / "out", "file": root / "file.txt", "empty": root / "empty"}
 
 
-@pytest.mark.parametrize("case", BAD_IDS)
-def test_a_bad_flag_ends_the_command(bad_runs, case):
-    _, args, message = BAD[BAD_IDS.index(case)]
-    future, places = bad_runs[case]
-    r = future.result()
+def _argv(args, places) -> list:
+    argv = [a.format(**places) for a in args]
+    if args[0] == "reproduce" and "--out" not in args:
+        argv += ["--out", str(places["out"])]
+    return argv
+
+
+def _in_process(argv) -> subprocess.CompletedProcess:
+    """The command run by its entry point in this process: exit code, stdout, stderr."""
+    import contextlib
+    import io
+
+    from experiments.__main__ import main
+
+    out, err = io.StringIO(), io.StringIO()
+    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+        try:
+            code = main(argv)
+        except SystemExit as exc:  # argparse's exit
+            code = exc.code
+    return subprocess.CompletedProcess(argv, code, out.getvalue(), err.getvalue())
+
+
+def _assert_refused(r, args, message, places) -> None:
     assert r.returncode == 2, (r.returncode, r.stderr)
     assert re.search(message, r.stderr), r.stderr
     assert r.stderr.strip().splitlines()[-1].startswith(f"python -m experiments {args[0]}: error: ")
@@ -117,6 +127,20 @@ def test_a_bad_flag_ends_the_command(bad_runs, case):
     assert r.stdout == ""  # nothing started: reproduce prints its output folder first thing
     assert not places["out"].exists()
     assert sorted(p.name for p in places["empty"].iterdir()) == []  # nothing written there either
+
+
+@pytest.mark.parametrize("case", BAD_IDS)
+def test_a_bad_flag_ends_the_command(tmp_path, case):
+    _, args, message = BAD[BAD_IDS.index(case)]
+    places = _places(tmp_path)
+    _assert_refused(_in_process(_argv(args, places)), args, message, places)
+
+
+@pytest.mark.parametrize("case", ["priors-0", "out-is-a-file", "replan-steps"])
+def test_a_bad_flag_ends_the_real_command(tmp_path, case):
+    _, args, message = BAD[BAD_IDS.index(case)]
+    places = _places(tmp_path)
+    _assert_refused(_command(_argv(args, places)), args, message, places)
 
 
 def test_a_bad_thread_count_ends_the_command():

@@ -24,7 +24,7 @@ import torch
 
 import torch_argmin as ta
 from _helpers import without_timing
-from experiments import datasets, ik, metrics, registry, reproduce
+from experiments import datasets, metrics, registry, reproduce
 
 F64 = torch.float64
 T_SMALL = 8
@@ -403,12 +403,6 @@ def test_start_points_lie_in_reach_at_the_separation(panda):
     assert none.shape == (0, panda.dof) and xs0.shape == (0, 3)
 
 
-def test_continuation_of_an_empty_batch(panda):
-    q, ok = ik.continuation(panda, torch.zeros(0, panda.dof, dtype=torch.float64),
-                            torch.zeros(0, 3, dtype=torch.float64))
-    assert q.shape == (0, panda.dof) and ok.shape == (0,)
-
-
 def test_too_few_dexterous_goals_is_a_clear_error(panda, monkeypatch):
     monkeypatch.setattr(datasets, "goal_motion_limit", lambda robot, lo, hi: 0.0)
     monkeypatch.setattr(datasets, "_ENDPOINT_ROUNDS", 2)
@@ -772,26 +766,18 @@ def test_bench_adapt_table_and_figure(reference_run, tmp_path, capsys):
     assert ipopt.split("|")[12].strip() == "-"
 
 
-def test_every_arm_has_a_documented_task_orientation():
-    # the Panda's is the paper's; each other arm's is its reference configuration's, a comfortable
-    # one (15 degrees inside the limits) whose tool is tilted as in the paper's task
+def test_every_arm_gets_its_task_orientation_and_bounds():
+    # the benchmarks' problems take each arm's task orientation (torch_argmin.tasks) and its
+    # bounds: the paper's for the Panda, the URDF's otherwise
     import robots
-    from torch_argmin.trajectory import PAPER_PITCH, PAPER_ROLL
+    from torch_argmin import tasks
 
-    panda = robots.load("panda")
-    assert registry.orientation(panda) == (PAPER_ROLL, PAPER_PITCH) and registry.bounds(panda) == "paper"
-    for name, q in registry.REFERENCE_CONFIGURATIONS.items():
+    assert registry.bounds(robots.load("panda")) == "paper"
+    for name in registry.ARMS:
         robot = robots.load(name)
-        q = torch.tensor(q, dtype=F64)
-        assert q.shape == (robot.dof,)
-        assert bool((q >= robot.lower + datasets.MARGIN).all() and (q <= robot.upper - datasets.MARGIN).all())
-        roll, pitch = registry.orientation(robot)
-        assert abs(roll - PAPER_ROLL) < math.radians(4) and abs(pitch - PAPER_PITCH) < math.radians(4), name
-        assert registry.bounds(robot) == "urdf"
-        prob = registry.context_problem("final-configuration", robot, 8, "urdf", {})
-        assert (float(prob.roll), float(prob.pitch)) == (roll, pitch)
-    with pytest.raises(ValueError, match="robot: expected one of"):
-        registry.orientation(type("Arm", (), {"name": "iiwa"})())
+        prob = registry.context_problem("final-configuration", robot, 8, registry.bounds(robot), {})
+        assert (float(prob.roll), float(prob.pitch)) == tasks.task_orientation(robot)
+        assert name == "panda" or registry.bounds(robot) == "urdf"
 
 
 def test_cold_endpoints_are_deterministic_and_planner_like(panda):

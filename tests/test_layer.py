@@ -4,7 +4,7 @@ Every derivative is checked against an independent computation in float64: ``gra
 differences of the layer's forward, which re-solves), central finite differences of Newton
 re-solves, and, with active bounds, the restricted system ``-H_FF^{-1} C_F`` written out densely.
 Problems are the paper's three benchmarks on the Panda between configurations on the target
-roll/pitch (``experiments.ik.orient``), far from the roll = +-pi wrap of the orientation cost.
+roll/pitch (``torch_argmin.tasks.orient``), far from the roll = +-pi wrap of the orientation cost.
 """
 from __future__ import annotations
 

@@ -4,6 +4,8 @@ from __future__ import annotations
 import re
 from pathlib import Path
 
+import torch
+
 README = Path(__file__).resolve().parents[1] / "README.md"
 
 
@@ -28,3 +30,14 @@ def test_readme_example_runs(capsys):
     assert adapted.cost[0] <= scope["problem"].cost(prior.xi, scope["p_new"])[0]
     assert p_req.grad is not None and p_req.grad.shape == (1, 14)
     assert bool(p_req.grad.abs().sum() > 0)
+
+
+def test_readme_replanning_example_runs(capsys):
+    blocks = _python_blocks()
+    scope: dict = {}
+    exec(compile(blocks[0], str(README), "exec"), scope)
+    exec(compile(blocks[1], str(README), "exec"), scope)
+    rp = scope["rp"]
+    assert rp.updates == 50 and rp.last.status == ["converged"] and bool(rp.last.ok.all())
+    assert torch.allclose(rp.p, scope["p"] + 50 * scope["step"])
+    assert scope["exact"].stop_reason == ["converged"]

@@ -2,7 +2,7 @@
 
 Test problems are the paper's three benchmarks on the Panda at small T, built between random
 configurations that are first picked near the target roll/pitch and then moved onto it by
-``experiments.ik.orient``: trajectories between them stay far from the roll = +-pi wrap, where the
+``torch_argmin.tasks.orient``: trajectories between them stay far from the roll = +-pi wrap, where the
 orientation cost jumps. Everything in float64 unless said otherwise.
 """
 from __future__ import annotations

@@ -460,11 +460,17 @@ def test_constructor_T4_is_smallest(panda):
     assert prob.cost(xi, p).shape == (2,)
 
 
-@pytest.mark.parametrize("mid", [T_SMALL, T_SMALL + 3, -1, 2.0, None])
+@pytest.mark.parametrize("mid", [T_SMALL, T_SMALL + 3, -1, 2.0, True, "3"])
 def test_constructor_bad_mid(panda, mid):
     ctx = make_data(panda, "B", 1)[2]
     with pytest.raises(ValueError, match="mid"):
         ViaPoint(panda, q_start=ctx["q_start"], x_goal=ctx["x_goal"], mid=mid, T=T_SMALL)
+
+
+@pytest.mark.parametrize("T", [4, 9, 50])
+def test_the_via_way_point_defaults_to_the_middle(panda, T):
+    ctx = make_data(panda, "B", 1)[2]
+    assert ViaPoint(panda, q_start=ctx["q_start"], x_goal=ctx["x_goal"], T=T).mid == T // 2  # 25 at the paper's T
 
 
 def test_constructor_mid_edges(panda):

@@ -28,6 +28,25 @@ POLISH_CAP = 100  # Newton steps at most for polish="converge" unless polish_cap
 STAGE_CANDIDATES = 64
 STOP_REASONS = modes.STOP_REASONS
 
+# The named option sets of adapt(variant=...): one name means one algorithm everywhere (the
+# experiments' methods are "alg1-" + these names). An option passed to adapt overrides its variant's.
+VARIANTS: dict[str, dict] = {
+    # the paper's Algorithm 1 as the authors run it: least-cost eta, full Hessian by undamped LU
+    "paper": dict(select="min-cost", bounds="ignore", max_iters=30, polish=0, linear_solver="lu"),
+    # ours, one change at a time: a damped Cholesky where H is indefinite; the active variables held
+    "damped": dict(select="min-cost", bounds="ignore", max_iters=30, polish=0, linear_solver="damped"),
+    "active": dict(select="min-cost", bounds="active", max_iters=30, polish=0, linear_solver="damped"),
+    # ... and one projected Newton step after it
+    "active-polish1": dict(select="min-cost", bounds="active", max_iters=30, polish=1, linear_solver="damped"),
+    # ... a faster line search: the largest eta that lowers the cost, tried from the largest down
+    "active-maxeta": dict(select="max-eta", bounds="active", max_iters=30, polish=0, linear_solver="damped"),
+    # our exact adaptation: one bound-aware predictor step (Algorithm 1's direction and its 20-eta
+    # line search), then Newton steps until each problem converges (more predictor steps cost more
+    # than the Newton iterations they save: docs/design.md, section 5)
+    "exact": dict(select="min-cost", bounds="active", max_iters=1, polish="converge", linear_solver="damped"),
+}
+assert tuple(VARIANTS) == modes.VARIANT_NAMES  # (the names' Literal type, and these option sets)
+
 
 @dataclass
 class AdaptResult:
@@ -56,6 +75,16 @@ class AdaptResult:
     polish: object = None
     seconds: float = 0.0
     info: dict = field(default_factory=dict)
+
+
+def options(variant: str = "paper", **given) -> dict:
+    """The options ``variant`` runs with (:data:`VARIANTS`), those of ``given`` that are not None
+    overriding it: ``{"max_iters", "select", "bounds", "polish", "linear_solver"}``."""
+    _checks.choice("variant", variant, modes.VARIANT_NAMES)
+    unknown = sorted(set(given) - set(VARIANTS[variant]))
+    if unknown:
+        raise ValueError(f"{unknown[0]}: not an option a variant sets (expected some of {sorted(VARIANTS[variant])})")
+    return {k: v if given.get(k) is None else given[k] for k, v in VARIANTS[variant].items()}
 
 
 def _check(problem, xi_prior, p_prior, p_target, etas, max_iters, select, bounds, polish, tol, hessian,
@@ -139,12 +168,19 @@ def _line_search(prob, x, delta, lo, hi, eta, f_cur, p_t, select):
 
 
 def adapt(problem, xi_prior: torch.Tensor, p_prior: torch.Tensor, p_target: torch.Tensor,
-          etas=PAPER_ETAS, max_iters: int = 30, select: modes.Select = "min-cost",
-          bounds: modes.Bounds = "ignore", polish: int | str = 0, tol: float = 1e-6,
-          hessian: modes.Hessian = "auto", linear_solver: modes.LinearSolver = "lu",
+          etas=PAPER_ETAS, max_iters: int | None = None, select: modes.Select | None = None,
+          bounds: modes.Bounds | None = None, polish: int | str | None = None, tol: float = 1e-6,
+          hessian: modes.Hessian = "auto", linear_solver: modes.LinearSolver | None = None,
           polish_tol: float | None = None, polish_cap: int | None = None,
-          engine: modes.Engine = "auto") -> AdaptResult:
+          engine: modes.Engine = "auto", variant: modes.Variant = "paper") -> AdaptResult:
     """Adapt ``xi_prior (B, T, d)``, optimal for ``p_prior (B, m)``, to ``p_target (B, m)``.
+
+    ``variant`` names an option set of :data:`VARIANTS` (``max_iters``, ``select``, ``bounds``,
+    ``polish``, ``linear_solver``); each of these options left None takes the variant's value, one
+    given overrides it. The default, ``"paper"``, is the authors' algorithm (30 steps, least-cost
+    eta, the full Hessian by undamped LU, no polishing); ``"exact"`` is our exact adaptation (one
+    bound-aware predictor step, then Newton steps until each problem converges).
+    ``info["variant"]`` and ``info["options"]`` say what ran.
 
     ``select="min-cost"`` takes the candidate of least cost (the authors' code), ``"max-eta"`` the
     largest eta that lowers the cost (the paper's text). ``bounds="ignore"`` uses the full Hessian
@@ -161,7 +197,9 @@ def adapt(problem, xi_prior: torch.Tensor, p_prior: torch.Tensor, p_target: torc
     A problem stops when no candidate lowers ``f(xi_k, p_target)`` (``no_decrease``, keeping
     ``xi_k``), when ``|p_target - p_k|_inf <= tol`` (``reached``), after ``max_iters`` steps, on
     a non-finite value, or where the linear system is singular (``singular``); a stopped problem
-    leaves the batch and never changes again.
+    leaves the batch and never changes again. Where polishing steps follow, a problem whose
+    Newton steps converged (their status ``converged``) reports ``converged``;
+    ``info["predictor_stop_reason"]`` keeps Algorithm 1's own stop reasons.
     ``linear_solver="lu"`` (the authors' solve, the default) solves ``H delta = -C dp`` by LU with
     no damping, also where ``H`` is indefinite; ``"damped"`` (ours) damps a Cholesky there
     (``damped`` in the result says where).
@@ -171,6 +209,10 @@ def adapt(problem, xi_prior: torch.Tensor, p_prior: torch.Tensor, p_target: torc
     first that lowers the cost), ``"torch"`` in batched torch operations, ``"auto"`` compiled where
     it applies; ``info["engine"]`` says which ran.
     """
+    opts = options(variant, max_iters=max_iters, select=select, bounds=bounds, polish=polish,
+                   linear_solver=linear_solver)
+    max_iters, select, bounds, polish, linear_solver = (opts[k] for k in ("max_iters", "select", "bounds", "polish",
+                                                                          "linear_solver"))
     etas = _check(problem, xi_prior, p_prior, p_target, etas, max_iters, select, bounds, polish, tol, hessian,
                   polish_tol, polish_cap)
     _checks.choice("linear_solver", linear_solver, implicit.LINEAR_SOLVERS)
@@ -191,8 +233,12 @@ def adapt(problem, xi_prior: torch.Tensor, p_prior: torch.Tensor, p_target: torc
         polish_res = _polish(st, problem, p_target, polish, hessian, polish_tol,
                              POLISH_CAP if polish_cap is None else polish_cap, engine) if polish else None
         p_reached = problem.achieved(st.xi)  # (exactly the problem's own, on either engine)
-    res = AdaptResult(st.xi, p_reached, st.f, st.iters, st.reason, st.eta_hist, st.cost_hist, st.clipped, st.damped,
-                      polish_res, info={"candidates": st.candidates, "engine": which})
+    reason = list(st.reason)
+    if polish_res is not None:
+        reason = ["converged" if s == "converged" else r for r, s in zip(reason, polish_res.status)]
+    res = AdaptResult(st.xi, p_reached, st.f, st.iters, reason, st.eta_hist, st.cost_hist, st.clipped, st.damped,
+                      polish_res, info={"candidates": st.candidates, "engine": which, "variant": variant,
+                                        "options": opts, "predictor_stop_reason": list(st.reason)})
     res = ordinary(res) if which == "torch" else res  # (the compiled engine makes no inference tensors)
     res.seconds = time.perf_counter() - t0
     return res

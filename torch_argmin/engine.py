@@ -122,8 +122,12 @@ def _run_batch(kernel, b: int, args: tuple, batched: tuple, outputs: tuple) -> N
         f.result()
 
 
-def _arr(t: torch.Tensor) -> np.ndarray:
+def arrays(t: torch.Tensor) -> np.ndarray:
+    """A tensor as the kernels' contiguous float64 array (a copy where it is not one already)."""
     return np.ascontiguousarray(t.detach().to("cpu", torch.float64).numpy())
+
+
+
 
 
 @functools.lru_cache(maxsize=1)
@@ -137,29 +141,51 @@ def _newton_constants():
     return consts, lc
 
 
+def gauss_newton(problem, form, hessian: str = "auto") -> bool:
+    """Whether the Newton kernels may take the Gauss-Newton model's step for ``problem``
+    (:func:`torch_argmin.derivatives.gauss_newton_available`): a property of its constants,
+    derived once per weights (kept in ``form.derived``)."""
+    gn = form.derived.get("gauss_newton")
+    if gn is None:
+        from . import derivatives as D
+
+        gn = form.derived["gauss_newton"] = D.gauss_newton_available(problem, hessian)
+    return gn
+
+
 def newton(form, xi: torch.Tensor, tol: float, max_iters: int, gauss_newton: bool, active_tol: float):
     """The Newton solve of every problem of ``xi (B, T, d)`` (inside the form's box) by the
     compiled kernels: a :class:`~torch_argmin._newton.NewtonOutput` in the dtype of ``xi``, the
     projected gradient's infinity norm ``(B,)`` and the active set ``(B, T, d)`` bool."""
-    from . import _kernels as K
     from ._newton import NewtonOutput
 
     dt, dev = xi.dtype, xi.device
-    consts, lc = _newton_constants()
     eps = float(torch.finfo(dt).eps)
-    x0 = _arr(xi)
-    b = x0.shape[0]
-    out = (np.empty_like(x0), np.empty_like(x0), np.empty(b), np.empty(b, dtype=np.int64), np.empty(b, dtype=np.int64),
-           np.empty(b, dtype=np.int64), np.empty(b, dtype=np.bool_), np.empty(b), np.empty(x0.shape, dtype=np.bool_))
-    args = (x0, form.lower, form.upper, *form.chain(), form.band, form.rho_s, form.a_way, form.a_rho, form.a_tgt,
-            form.orient, form.p_way, form.p_rho, form.p_tgt, bool(gauss_newton), float(tol), int(max_iters), eps,
-            consts, lc, float(active_tol))
-    _run_batch(K.newton_batch, b, args, (0, 12, 16), out)
-    x, g, f, iters, status, rounds, damped, pg, active = out
+    x, g, f, iters, status, rounds, damped, pg, active = newton_arrays(
+        form, arrays(xi), form.a_tgt, form.p_tgt, tol, max_iters, gauss_newton, eps, active_tol)
     t = lambda a, dtype=dt: torch.from_numpy(a).to(dtype=dtype, device=dev)
     out = NewtonOutput(t(x), t(f), t(g), t(iters, torch.long), [STATUS_NAMES[s] for s in status.tolist()],
                        t(damped, torch.bool), t(rounds, torch.long))
     return out, t(pg), t(active, torch.bool)
+
+
+def newton_arrays(form, x0: np.ndarray, a_tgt: np.ndarray, p_tgt: np.ndarray, tol: float, max_iters: int,
+                  gauss_newton: bool, eps: float, active_tol: float) -> tuple:
+    """:func:`newton` on arrays: from ``x0 (B, T, d)`` float64 (inside the box) with the targets
+    ``a_tgt (B, A, d)``, ``p_tgt (B, P, 3)`` in place of the form's; ``eps``: the round-off of
+    the caller's dtype. Returns arrays: x, gradient, cost, iterations, status codes
+    (:data:`STATUS_NAMES`), factorisations, damped, projected gradient, active set."""
+    from . import _kernels as K
+
+    consts, lc = _newton_constants()
+    b = x0.shape[0]
+    out = (np.empty_like(x0), np.empty_like(x0), np.empty(b), np.empty(b, dtype=np.int64), np.empty(b, dtype=np.int64),
+           np.empty(b, dtype=np.int64), np.empty(b, dtype=np.bool_), np.empty(b), np.empty(x0.shape, dtype=np.bool_))
+    args = (x0, form.lower, form.upper, *form.chain(), form.band, form.rho_s, form.a_way, form.a_rho, a_tgt,
+            form.orient, form.p_way, form.p_rho, p_tgt, bool(gauss_newton), float(tol), int(max_iters), float(eps),
+            consts, lc, float(active_tol))
+    _run_batch(K.newton_batch, b, args, (0, 12, 16), out)
+    return out
 
 
 def hessian_solve(form, xi: torch.Tensor, rhs: torch.Tensor, bounds: str, active_tol: float):
@@ -169,9 +195,9 @@ def hessian_solve(form, xi: torch.Tensor, rhs: torch.Tensor, bounds: str, active
     of ``rhs``, the damping used and ok ``(B,)``."""
     from . import _kernels as K
 
-    x0 = _arr(xi)
+    x0 = arrays(xi)
     b = x0.shape[0]
-    sol = np.ascontiguousarray(_arr(rhs))
+    sol = np.ascontiguousarray(arrays(rhs))
     damping, ok = np.zeros(b), np.zeros(b, dtype=np.bool_)
     _, lc = _newton_constants()
     K.hessian_solve_batch(x0, form.lower, form.upper, *form.chain(), form.band, form.rho_s, form.a_way, form.a_rho,
@@ -189,7 +215,7 @@ def evaluation_seconds(form, xi: torch.Tensor, reps: int = 200) -> float:
 
     from . import _kernels as K
 
-    x = _arr(xi[0])
+    x = arrays(xi[0])
     args = (x, *form.chain(), *form.terms(0))
     K.evaluate_repeat(1, *args)
     times = []
@@ -200,11 +226,57 @@ def evaluation_seconds(form, xi: torch.Tensor, reps: int = 200) -> float:
     return statistics.median(times)
 
 
-def _achieved_parts(problem, form):
-    parts = form.derived.get("achieved")
-    if parts is None:
-        parts = form.derived["achieved"] = problem.kernel_achieved()
-    return parts
+class Prepared:
+    """A batch of the form's problems prepared once for many compiled calls at changing ``p``
+    (the steps of a re-planning stream): the targets split into the part the problem fixes and
+    the part linear in ``p`` (``problem.kernel_parametrisation()``), so that a call at a new
+    ``p (B, m)`` costs two small products instead of a new form. ``p``: the parameter the form
+    was built at."""
+
+    def __init__(self, problem, form, p: torch.Tensor):
+        maps = form.derived.get("maps")
+        if maps is None:  # the problem's structure: once per weights
+            maps = form.derived["maps"] = problem.kernel_parametrisation()
+        self.form = form
+        self.a_map, self.p_map = maps
+        pn = arrays(p)
+        self.a_base = np.ascontiguousarray(form.a_tgt - np.einsum("adm,bm->bad", self.a_map, pn))
+        self.p_base = np.ascontiguousarray(form.p_tgt - np.einsum("adm,bm->bad", self.p_map, pn))
+        parts = form.derived.get("achieved")
+        if parts is None:
+            parts = form.derived["achieved"] = problem.kernel_achieved()
+        self.achieved = parts
+
+    def targets(self, p: np.ndarray) -> tuple:
+        """The form's targets ``a_tgt (B, A, d)``, ``p_tgt (B, P, 3)`` at ``p (B, m)``."""
+        return (self.a_base + np.einsum("adm,bm->bad", self.a_map, p),
+                self.p_base + np.einsum("adm,bm->bad", self.p_map, p))
+
+    def algorithm1(self, x0: np.ndarray, p_prior: np.ndarray, p_target: np.ndarray, eta: np.ndarray,
+                   max_iters: int, tol: float, select: str, bounds: str, linear_solver: str) -> tuple:
+        """Algorithm 1 on arrays from ``x0 (B, T, d)`` float64 (inside the box), the step scales
+        ``eta`` in the order they are tried (largest first for ``"max-eta"``). Returns arrays: x,
+        p reached, cost, iterations, stop codes (``modes.STOP_REASONS``), damped, eta history,
+        cost history, candidates scored."""
+        from . import _kernels as K
+
+        form = self.form
+        _, lc = _newton_constants()
+        b, m = x0.shape[0], p_target.shape[1]
+        out = (np.empty_like(x0), np.empty((b, m)), np.empty(b), np.empty(b, dtype=np.int64),
+               np.empty(b, dtype=np.int64), np.empty(b, dtype=np.bool_), np.full((b, max_iters), np.nan),
+               np.full((b, max_iters + 1), np.nan), np.empty(b, dtype=np.int64))
+        args = (x0, p_prior, p_target, form.lower, form.upper, *form.chain(), form.band, form.rho_s,
+                form.a_way, form.a_rho, self.a_base, self.a_map, form.orient, form.p_way, form.p_rho, self.p_base,
+                self.p_map, self.achieved, eta, int(max_iters), float(tol), select == "min-cost", bounds == "ignore",
+                linear_solver == "lu", lc)
+        _run_batch(K.adapt_batch, b, args, (0, 1, 2, 14, 19), out)
+        return out
+
+
+def eta_order(eta: np.ndarray, select: str) -> np.ndarray:
+    """The step scales in the order Algorithm 1's kernel tries them (largest first for ``"max-eta"``)."""
+    return np.ascontiguousarray(eta[np.argsort(-eta, kind="stable")] if select == "max-eta" else eta)
 
 
 def algorithm1(problem, form, xi_prior: torch.Tensor, p_prior: torch.Tensor, p_target: torch.Tensor,
@@ -213,34 +285,18 @@ def algorithm1(problem, form, xi_prior: torch.Tensor, p_prior: torch.Tensor, p_t
     ``p_prior`` to ``p_target (B, m)`` by the compiled kernels: the fields of ``adapt``'s state
     (xi, p, f, eta_hist, cost_hist, iters, damped, clipped, reason, candidates) in the dtype of
     ``xi_prior``."""
-    from . import _kernels as K
-
     dt, dev = xi_prior.dtype, xi_prior.device
-    maps = form.derived.get("maps")
-    if maps is None:  # the problem's structure: once per weights
-        maps = form.derived["maps"] = problem.kernel_parametrisation()
-    a_map, p_map = maps
-    pt = _arr(p_target)  # the form is at p_target: the targets' part that does not move with p
-    a_base = np.ascontiguousarray(form.a_tgt - np.einsum("adm,bm->bad", a_map, pt))
-    p_base = np.ascontiguousarray(form.p_tgt - np.einsum("adm,bm->bad", p_map, pt))
-    x0 = np.minimum(np.maximum(_arr(xi_prior), form.lower), form.upper)
-    clipped = torch.from_numpy((x0 != _arr(xi_prior)).reshape(x0.shape[0], -1).any(1)).to(dev)
-    order = np.argsort(-_arr(eta), kind="stable") if select == "max-eta" else np.arange(eta.numel())
-    _, lc = _newton_constants()
-    b, m = x0.shape[0], pt.shape[1]
-    out = (np.empty_like(x0), np.empty((b, m)), np.empty(b), np.empty(b, dtype=np.int64), np.empty(b, dtype=np.int64),
-           np.empty(b, dtype=np.bool_), np.full((b, max_iters), np.nan), np.full((b, max_iters + 1), np.nan),
-           np.empty(b, dtype=np.int64))
-    args = (x0, _arr(p_prior), pt, form.lower, form.upper, *form.chain(), form.band, form.rho_s,
-            form.a_way, form.a_rho, a_base, a_map, form.orient, form.p_way, form.p_rho, p_base, p_map,
-            _achieved_parts(problem, form), np.ascontiguousarray(_arr(eta)[order]), int(max_iters), float(tol),
-            select == "min-cost", bounds == "ignore", linear_solver == "lu", lc)
-    _run_batch(K.adapt_batch, b, args, (0, 1, 2, 14, 19), out)
-    x, p, f, iters, codes, damped, eta_hist, cost_hist, scored = out
+    prep = Prepared(problem, form, p_target)
+    x0 = np.minimum(np.maximum(arrays(xi_prior), form.lower), form.upper)
+    clipped = torch.from_numpy((x0 != arrays(xi_prior)).reshape(x0.shape[0], -1).any(1)).to(dev)
+    x, p, f, iters, codes, damped, eta_hist, cost_hist, scored = prep.algorithm1(
+        x0, arrays(p_prior), arrays(p_target), eta_order(arrays(eta), select), max_iters, tol, select, bounds,
+        linear_solver)
     t = lambda a, dtype=dt: torch.from_numpy(a).to(dtype=dtype, device=dev)
     return dict(xi=t(x), p=t(p), f=t(f), eta_hist=t(eta_hist), cost_hist=t(cost_hist), iters=t(iters, torch.long),
                 damped=t(damped, torch.bool), clipped=clipped, reason=[modes.STOP_REASONS[c] for c in codes.tolist()],
                 candidates=int(scored.sum()))
 
 
-__all__ = ["ENGINES", "algorithm1", "hessian_solve", "resolve", "compiled_available", "newton"]
+__all__ = ["ENGINES", "Prepared", "algorithm1", "eta_order", "hessian_solve", "resolve", "compiled_available", "newton",
+           "newton_arrays"]

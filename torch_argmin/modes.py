@@ -8,6 +8,7 @@ tuple of its values (``get_args``) that the argument checks use.
 ``Select``         Algorithm 1's candidate rule: least cost (authors' code) / largest eta
 ``LinearSolver``   Algorithm 1's direction solve: undamped exact (authors') / damped
 ``Engine``         what runs the arithmetic: compiled kernels where they apply, or torch
+``Variant``        a named option set of :func:`torch_argmin.adapt` (``adapt.VARIANTS``)
 ``Status``         per-problem result of :func:`torch_argmin.solve`
 ``StopReason``     per-problem result of :func:`torch_argmin.adapt`
 =================  =====================================================================
@@ -22,8 +23,9 @@ Bounds = Literal["active", "ignore"]
 Select = Literal["min-cost", "max-eta"]
 LinearSolver = Literal["lu", "damped"]
 Engine = Literal["auto", "compiled", "torch"]
+Variant = Literal["paper", "damped", "active", "active-polish1", "active-maxeta", "exact"]
 Status = Literal["converged", "max_iters", "line_search_failed", "nonfinite", "failed"]
-StopReason = Literal["no_decrease", "reached", "max_iters", "nonfinite", "singular"]
+StopReason = Literal["no_decrease", "reached", "max_iters", "nonfinite", "singular", "converged"]
 
 METHODS: tuple = get_args(Method)
 HESSIANS: tuple = get_args(Hessian)
@@ -31,8 +33,9 @@ BOUNDS: tuple = get_args(Bounds)
 SELECT: tuple = get_args(Select)
 LINEAR_SOLVERS: tuple = get_args(LinearSolver)
 ENGINES: tuple = get_args(Engine)
+VARIANT_NAMES: tuple = get_args(Variant)
 STATUSES: tuple = get_args(Status)
 STOP_REASONS: tuple = get_args(StopReason)
 
-__all__ = ["Method", "Hessian", "Bounds", "Select", "LinearSolver", "Engine", "Status", "StopReason", "METHODS",
-           "HESSIANS", "BOUNDS", "SELECT", "LINEAR_SOLVERS", "ENGINES", "STATUSES", "STOP_REASONS"]
+__all__ = ["Method", "Hessian", "Bounds", "Select", "LinearSolver", "Engine", "Variant", "Status", "StopReason", "METHODS",
+           "HESSIANS", "BOUNDS", "SELECT", "LINEAR_SOLVERS", "ENGINES", "VARIANT_NAMES", "STATUSES", "STOP_REASONS"]

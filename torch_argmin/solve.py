@@ -155,9 +155,7 @@ def _finish(problem, p, xi, lo, hi, iterations, status, damped):
 def _newton(problem, p, xi, lo, hi, tol, max_iters, hessian_method, which="torch", form=None):
     """Newton on the engine ``which`` (``form``: the problem's KernelForm for the compiled one)."""
     if which == "compiled":
-        gn = form.derived.get("gauss_newton")
-        if gn is None:  # a property of the problem's constants: once per weights
-            gn = form.derived["gauss_newton"] = D.gauss_newton_available(problem, hessian_method)
+        gn = _engine.gauss_newton(problem, form, hessian_method)
         out, pg, active = _engine.newton(form, xi, tol, max_iters, gn, D.ACTIVE_TOL)
     else:
         out = newton(problem, p, xi, lo, hi, tol, max_iters, hessian_method)

@@ -476,15 +476,18 @@ class ViaPoint(TrajectoryProblem):
 
     ``f = f_s + rho_b |q_1 - q_start|^2 + rho_o * orient + rho_x (|x(q_T) - x_goal|^2 +
     |x(q_mid) - x_via|^2)``, ``p = x_via (B, 3)``; ``q_start (B|1, d)``, ``x_goal (B|1, 3)`` fixed.
-    Paper: rho_b = 1000, rho_o = 1000, rho_x = 1000, mid = 25.
+    ``mid``: the via way-point, ``T // 2`` when None. Paper: rho_b = 1000, rho_o = 1000,
+    rho_x = 1000, mid = 25 (= T // 2 at T = 50).
     """
 
     param_dim = 3
 
-    def __init__(self, robot, q_start: torch.Tensor, x_goal: torch.Tensor, mid: int = 25,
+    def __init__(self, robot, q_start: torch.Tensor, x_goal: torch.Tensor, mid: int | None = None,
                  T: int = PAPER_T, preset: str = "paper", bounds="urdf", roll=PAPER_ROLL,
                  pitch=PAPER_PITCH, wrap_roll: bool = False, **weights):
-        if not isinstance(mid, int) or not 0 <= mid < _check_T(T):
+        T = _check_T(T)
+        mid = T // 2 if mid is None else mid
+        if not isinstance(mid, int) or isinstance(mid, bool) or not 0 <= mid < T:
             raise ValueError(f"mid: expected a way-point index in [0, {T}), got {mid!r}")
         self.mid = mid
         w = _preset_weights(preset, dict(rho_b=1000.0, rho_o=1000.0, rho_x=1000.0), weights)

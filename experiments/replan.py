@@ -1,0 +1,294 @@
+"""``python -m experiments replan``: re-planning while the task moves, every method side by side.
+
+A Panda task of the reproduction (start at the arm's reference configuration, a goal at the task
+orientation) whose task parameter (the via point of (B), the final position of (C)) moves along a
+closed curve (a circle of radius ``--radius`` tilted in 3-D, ``--step-mm`` per control step) for
+``--steps`` steps. Each method follows the stream with :class:`torch_argmin.Replanner`, each update
+from the previous one: the warm Newton re-solve, the exact adaptation, the faithful Algorithm 1
+open loop and with its drift corrector, the bound-aware largest-eta variant with the corrector;
+beside them IPOPT (CasADi, exact Hessian) warm-started from its own previous step. At B=1 and for
+a batch of ``--batch`` arms (each its own task and phase on the curve), one update per step for
+the whole batch.
+
+Per method: the latency of each update (first, median, p99, max), and the cost gap to the best
+known cost at every step (relative: ``(f - f_best) / |f_best|``; ``f_best`` the lowest of every
+method's cost and of a tight solve warm from the exact chain). A fresh tight solve from the
+straight line at every step tells where another local minimum is lower than the chains' basin. Writes ``replan.txt`` (the table and
+the targets), ``replan.json`` (the per-step series) and ``replan-<benchmark>.png`` (latency over
+time, latency histogram, cost gap over time) to ``--out``.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+import robots
+import torch_argmin as ta
+from torch_argmin import ipopt as ipopt_module
+from torch_argmin import tasks
+
+from . import _cli, registry
+from ._files import atomic_write
+from ._timing import table
+
+BENCHMARKS = ("via-point", "final-position")
+T = 50
+# (label, Replanner method, correct_every, options); IPOPT is the row "ipopt-warm". "1step": one
+# Algorithm 1 step an update (max_iters=1: in a stream the next update goes on from here), where the
+# paper's loop goes on until no candidate lowers the cost (its last step scores 20 candidates to
+# find that none does).
+METHODS = (("solve", "solve", None, {}), ("exact", "exact", None, {}),
+           ("paper-open-loop", "paper", 0, {}), ("paper-corrected", "paper", None, {}),
+           ("paper-1step-open-loop", "paper", 0, {"max_iters": 1}),
+           ("paper-1step-corrected", "paper", None, {"max_iters": 1}),
+           ("paper-1step-corrected-2", "paper", 2, {"max_iters": 1}),
+           ("active-maxeta-1step-corrected", "active-maxeta", None, {"max_iters": 1}))
+IPOPT = "ipopt-warm"
+EXACT_LABELS = ("solve", "exact")
+FAITHFUL_LABELS = {"paper-corrected": "paper-open-loop", "paper-1step-corrected": "paper-1step-open-loop",
+                   "paper-1step-corrected-2": "paper-1step-open-loop"}  # corrected -> its open loop
+
+
+def parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(prog="python -m experiments replan", description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--benchmarks", type=_cli.names(BENCHMARKS, "benchmark"), default=list(BENCHMARKS),
+                    help=f"comma-separated, from {list(BENCHMARKS)} (default both)")
+    ap.add_argument("--steps", type=_cli.positive_int, default=500, help="control steps, >= 1 (default 500)")
+    ap.add_argument("--batch", type=_cli.positive_int, default=16,
+                    help="arms in the batched run, >= 1 (default 16; 1 runs B=1 only)")
+    ap.add_argument("--step-mm", type=_cli.positive_float, default=5.0,
+                    help="how far the task parameter moves a step, in mm, > 0 (default 5)")
+    ap.add_argument("--radius", type=_cli.positive_float, default=0.08,
+                    help="the curve's radius in m, > 0 (default 0.08)")
+    ap.add_argument("--no-ipopt", action="store_true", help="leave out IPOPT")
+    ap.add_argument("--no-jit", action="store_true",
+                    help="IPOPT with interpreted CasADi functions (default: JIT-compiled where a C compiler is found)")
+    ap.add_argument("--quick", action="store_true", help="60 steps, a batch of 4")
+    ap.add_argument("--out", type=_cli.path, default=Path("results/replan"), help="output folder (default results/replan)")
+    return ap
+
+
+def curve(p0: torch.Tensor, steps: int, step_m: float, radius: float, phase: torch.Tensor) -> torch.Tensor:
+    """``(steps + 1, B, 3)``: from ``p0 (B, 3)`` along a circle of ``radius`` through it, tilted
+    out of the horizontal plane, ``step_m`` of arc a step, each problem from its own ``phase (B,)``
+    (the circle turned about the vertical; position 0 is ``p0``)."""
+    k = torch.arange(steps + 1, dtype=p0.dtype)[:, None]
+    th = k * (step_m / radius)
+    c, s = torch.cos(phase)[None], torch.sin(phase)[None]
+    u = torch.stack((radius * (torch.cos(th) - 1.0), radius * torch.sin(th), 0.4 * radius * torch.sin(th)), -1)
+    rot = torch.stack((c * u[..., 0] - s * u[..., 1], s * u[..., 0] + c * u[..., 1], u[..., 2].expand(-1, c.shape[1])), -1)
+    return p0[None] + rot
+
+
+def tasks_for(robot, benchmark: str, b: int, seed: int = 0):
+    """``b`` tasks of ``benchmark``: start at the reference configuration (perturbed for b > 1),
+    goal 0.2-0.35 m forward and 0.25 m lower, at the task orientation. Returns (problem, p (b, 3), straight line, prior xi)."""
+    g = torch.Generator().manual_seed(seed)
+    q_ref = tasks.reference_configuration(robot)[None].expand(b, -1).clone()
+    if b > 1:
+        q_ref[1:] += 0.15 * (2 * torch.rand(b - 1, robot.dof, generator=g, dtype=q_ref.dtype) - 1)
+        q_ref = torch.minimum(torch.maximum(q_ref, robot.lower + 0.2), robot.upper - 0.2)
+    q_start, _ = tasks.orient(robot, q_ref)
+    x0 = robot.fk(q_start).position
+    ang = math.pi * (torch.rand(b, generator=g, dtype=x0.dtype) - 0.5)  # forward, away from the base
+    dist = 0.2 + 0.15 * torch.rand(b, generator=g, dtype=x0.dtype)
+    x_goal = x0 + torch.stack((dist * torch.cos(ang), dist * torch.sin(ang), torch.full_like(ang, -0.25)), -1)
+    q_goal, ok = tasks.reach(robot, q_start, x_goal)
+    if not bool(ok.all()):
+        raise RuntimeError(f"{int((~ok).sum())} of {b} goal configurations out of reach (seed {seed})")
+    problem, p, line, _ = registry.task_problem(benchmark, robot, q_start, q_goal, T, bounds=registry.bounds(robot))
+    prior = ta.solve(problem, p, line, tol=1e-10)
+    return problem, p, line, prior.xi
+
+
+def _follow_ipopt(problem, stream, xi0, jit: bool):
+    """IPOPT warm from its own previous step, one problem at a time: (seconds (S,), cost (S, B), ok (S, B))."""
+    opts = ipopt_module.JIT if jit else None
+    n, b = stream.shape[0] - 1, stream.shape[1]
+    secs, costs, oks = np.zeros(n), np.zeros((n, b)), np.zeros((n, b), dtype=bool)
+    xi = xi0.clone()
+    for k in range(n):
+        t0 = time.perf_counter()
+        for i in range(b):
+            res = ta.solve(problem.take(torch.tensor([i])), stream[k + 1, i:i + 1], xi[i:i + 1], method="ipopt",
+                           options=opts)
+            xi[i] = res.xi[0]
+            costs[k, i], oks[k, i] = float(res.cost[0]), bool(res.converged[0])
+        secs[k] = time.perf_counter() - t0
+    return secs, costs, oks
+
+
+def _follow(problem, stream, xi0, method: str, correct_every, options):
+    """One Replanner over the stream: (seconds (S,), cost (S, B), ok (S, B), corrected (S,), xi at each step)."""
+    rp = ta.Replanner(problem, xi0, stream[0], method=method, correct_every=correct_every, **options)
+    n = stream.shape[0] - 1
+    secs, costs, oks, corr, xis = np.zeros(n), np.zeros((n, stream.shape[1])), None, np.zeros(n, dtype=bool), []
+    oks = np.zeros_like(costs, dtype=bool)
+    for k in range(n):
+        t0 = time.perf_counter()
+        rp.update(stream[k + 1])
+        secs[k] = time.perf_counter() - t0
+        costs[k], oks[k], corr[k] = rp.last.cost.numpy(), rp.last.ok.numpy(), rp.last.corrected
+        xis.append(rp.xi)
+    return secs, costs, oks, corr, xis
+
+
+def _references(problem, stream, line, exact_xis, costs: dict):
+    """At each step ``(S, B)``: the best cost of the chains' basin (the lowest of every method's and
+    of a tight solve warm from the exact chain's trajectory), and the cost of a fresh tight solve
+    from the straight line (inf where it does not converge): it may land in another local minimum."""
+    best = np.min(np.stack(list(costs.values())), 0)
+    fresh = np.full_like(best, np.inf)
+    for k in range(stream.shape[0] - 1):
+        p = stream[k + 1]
+        warm = ta.solve(problem, p, exact_xis[k], tol=1e-10, max_iters=200)
+        best[k] = np.minimum(best[k], np.where(warm.converged.numpy(), warm.cost.numpy(), np.inf))
+        cold = ta.solve(problem, p, line, tol=1e-10, max_iters=200)
+        fresh[k] = np.where(cold.converged.numpy(), cold.cost.numpy(), np.inf)
+    return best, fresh
+
+
+def _stats(secs: np.ndarray) -> dict:
+    rest = secs[1:] if secs.size > 1 else secs
+    return dict(first_ms=1e3 * secs[0], median_ms=1e3 * float(np.median(rest)),
+                p99_ms=1e3 * float(np.percentile(rest, 99)), max_ms=1e3 * float(rest.max()))
+
+
+def run_case(robot, benchmark: str, b: int, steps: int, step_m: float, radius: float, ipopt: bool, jit: bool):
+    """Every method on one stream of ``b`` problems: {label: series and statistics}."""
+    problem, p0, line, xi0 = tasks_for(robot, benchmark, b)
+    phase = torch.linspace(0, 2 * math.pi, b + 1, dtype=p0.dtype)[:-1]
+    stream = curve(p0, steps, step_m, radius, phase)
+    out, costs, exact_xis = {}, {}, None
+    for label, method, every, opts in METHODS:
+        secs, cost, ok, corr, xis = _follow(problem, stream, xi0, method, every, opts)
+        costs[label] = cost
+        exact_xis = xis if label == "exact" else exact_xis
+        out[label] = dict(seconds=secs, cost=cost, ok=ok, corrected=corr)
+    if ipopt:
+        secs, cost, ok = _follow_ipopt(problem, stream, xi0, jit)
+        costs[IPOPT] = cost
+        out[IPOPT] = dict(seconds=secs, cost=cost, ok=ok, corrected=np.zeros(steps, dtype=bool))
+    best, fresh = _references(problem, stream, line, exact_xis, costs)
+    for label, e in out.items():
+        gap = np.clip((e["cost"] - best) / np.abs(best), 0.0, None)
+        e.update(gap=gap, **_stats(e["seconds"]))
+    lower = (best - fresh) / np.abs(best)  # > 0 where the fresh solve found a lower minimum
+    return out, dict(steps_fresh_lower=int((lower > 1e-6).any(1).sum()), fresh_lower_max=float(max(lower.max(), 0.0)))
+
+
+def _rows(benchmark, b, res, steps):
+    rows = []
+    for label, e in res.items():
+        gap = e["gap"].max(1)  # the worst problem of the batch at each step
+        rows.append([benchmark, b, label, f"{e['first_ms']:.2f}", f"{e['median_ms']:.3f}", f"{e['p99_ms']:.3f}",
+                     f"{e['max_ms']:.2f}", f"{e['median_ms'] / b:.3f}", f"{gap.max():.1e}", f"{gap[-1]:.1e}",
+                     f"{float(e['ok'].mean()) * 100:.1f}", int(e["corrected"].sum())])
+    return rows
+
+
+def _targets(results: dict, steps: int) -> list[str]:
+    lines = []
+    for (bench, b), res in results.items():
+        if b != 1:
+            continue
+        best_exact = min(EXACT_LABELS, key=lambda m: res[m]["median_ms"])
+        e = res[best_exact]
+        worst = float(e["gap"].max())
+        if IPOPT in res:
+            ratio = res[IPOPT]["median_ms"] / e["median_ms"]
+            lines.append(f"{bench}: exact re-plan ({best_exact}) median {e['median_ms']:.3f} ms, IPOPT-warm "
+                         f"{res[IPOPT]['median_ms']:.3f} ms: IPOPT / ours = {ratio:.1f} (target >= 3): "
+                         f"{'met' if ratio >= 3 else 'missed'}")
+        lines.append(f"{bench}: exact re-plan worst gap along the stream {worst:.1e} (target <= 1e-6): "
+                     f"{'met' if worst <= 1e-6 else 'missed'}")
+        for label, loop in FAITHFUL_LABELS.items():
+            f, open_loop = res[label], res[loop]
+            every = next(m[2] for m in METHODS if m[0] == label) or ta.replan.CORRECT_EVERY
+            end = float(f["gap"][-1].max())
+            lines.append(f"{bench}: faithful re-plan {label} (a corrector step every {every}) "
+                         f"median {f['median_ms']:.3f} ms (target <= 1 ms): {'met' if f['median_ms'] <= 1.0 else 'missed'};"
+                         f" gap after {steps} steps {end:.1e}, worst along the way {float(f['gap'].max()):.1e} "
+                         f"(target <= 1e-3 after the steps): {'met' if end <= 1e-3 else 'missed'}; open loop "
+                         f"{float(open_loop['gap'][-1].max()):.1e} after the steps")
+    return lines
+
+
+def _figure(path: Path, bench: str, by_b: dict) -> Path:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from .figures import save
+
+    fig, axes = plt.subplots(len(by_b), 3, figsize=(15, 3.8 * len(by_b)), squeeze=False)
+    for row, (b, res) in zip(axes, by_b.items()):
+        for label, e in res.items():
+            ms = 1e3 * e["seconds"]
+            row[0].plot(np.arange(1, ms.size + 1), ms, lw=0.8, label=label)
+            row[1].hist(ms[1:] if ms.size > 1 else ms, bins=np.geomspace(max(ms.min(), 1e-2), ms.max() * 1.01, 40),
+                        histtype="step", label=label)
+            row[2].plot(np.arange(1, ms.size + 1), np.maximum(e["gap"].max(1), 1e-16), lw=0.8, label=label)
+        row[0].set(yscale="log", xlabel="step", ylabel="update latency (ms)", title=f"{bench}, B={b}: latency")
+        row[1].set(xscale="log", xlabel="update latency (ms)", ylabel="steps", title="latency histogram (after the first)")
+        row[2].set(yscale="log", xlabel="step", ylabel="relative cost gap (worst of the batch)",
+                   title="cost gap to the best known")
+        row[0].legend(fontsize=7)
+    return save(fig, path, dpi=110)
+
+
+def main(argv=None) -> int:
+    ap = parser()
+    args = ap.parse_args(argv)
+    _cli.check_output_folder(ap, args.out)
+    outputs = [args.out / "replan.txt", args.out / "replan.json",
+               *(args.out / f"replan-{b}.png" for b in args.benchmarks)]
+    for path in outputs:  # every file it will write, checked before the work
+        if path.exists() and not path.is_file():
+            ap.error(f"--out: {path} exists and is not a file; expected a folder whose output files can be written")
+    steps, batch = (60, min(args.batch, 4)) if args.quick else (args.steps, args.batch)
+    ipopt = not args.no_ipopt and registry.ipopt_available()
+    jit = ipopt and not args.no_jit and ipopt_module.jit_available()
+    robot = robots.load("panda")
+    results, basins = {}, {}
+    for bench in args.benchmarks:
+        for b in dict.fromkeys((1, batch)):
+            t0 = time.perf_counter()
+            results[(bench, b)], basins[(bench, b)] = run_case(robot, bench, b, steps, args.step_mm / 1e3, args.radius,
+                                                               ipopt, jit)
+            print(f"{bench}, B={b}: {time.perf_counter() - t0:.1f} s", flush=True)
+    rows = [r for (bench, b), res in results.items() for r in _rows(bench, b, res, steps)]
+    head = (f"Re-planning along a moving task: Panda, T={T}, {steps} steps of {args.step_mm:g} mm on a circle of "
+            f"radius {args.radius:g} m, float64, {torch.get_num_threads()} torch thread(s), the compiled engine. "
+            f"Latency: one update of the whole batch; first = the first update, the others over the steps after it. "
+            f"Gap: (f - f_best) / |f_best|, the worst problem of the batch, f_best the lowest "
+            f"cost found in the chains' basin (every method's, and a tight Newton solve warm from the exact chain). "
+            + (f"IPOPT: {'JIT-compiled' if jit else 'interpreted'} CasADi functions, warm from its own previous step, "
+               "one problem after another." if ipopt else "IPOPT: not run."))
+    text = "\n".join([head, "", table(["benchmark", "B", "method", "first ms", "median ms", "p99 ms", "max ms",
+                                       "median ms/problem", "max gap", "final gap", "ok %", "corrections"], rows),
+                      "", "Other local minima: steps where a fresh solve from the straight line found a cost lower "
+                      "than every chain's (by > 1e-6, relative; the chains, IPOPT's included, stay in the basin "
+                      "they start in):",
+                      *[f"{bench}, B={b}: {v['steps_fresh_lower']} of {steps} steps, by up to "
+                        f"{100 * v['fresh_lower_max']:.1f} %" for (bench, b), v in basins.items()],
+                      "", "Targets (B=1):", *_targets(results, steps)])
+    print(text)
+    args.out.mkdir(parents=True, exist_ok=True)
+    atomic_write(args.out / "replan.txt", lambda fh: fh.write((text + "\n").encode()))
+    series = {f"{bench}/B={b}/{label}": {k: np.asarray(v).tolist() for k, v in e.items()
+                                         if k in ("seconds", "gap", "ok", "corrected")}
+              for (bench, b), res in results.items() for label, e in res.items()}
+    atomic_write(args.out / "replan.json", lambda fh: fh.write(json.dumps(series).encode()))
+    for bench in args.benchmarks:
+        path = _figure(args.out / f"replan-{bench}.png", bench, {b: r for (bb, b), r in results.items() if bb == bench})
+        print(f"wrote {path}")
+    return 0

@@ -1,0 +1,201 @@
+"""Re-planning (torch_argmin.Replanner) and the named adaptation variants (adapt(variant=...)).
+
+The stream: a Panda via-point task (T = 20) from the arm's reference configuration to a goal at
+the task orientation, its via point moving 5 mm a step along a circle."""
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+
+import torch_argmin as ta
+from torch_argmin import VARIANTS, Replanner, adapt, modes, solve, tasks
+from torch_argmin.trajectory import ViaPoint
+
+F64 = torch.float64
+T, STEPS = 20, 25
+
+
+@pytest.fixture(scope="module")
+def task(panda):
+    q0 = tasks.reference_configuration(panda)[None].repeat(2, 1)
+    q0[1, 0] += 0.2
+    q_start, _ = tasks.orient(panda, q0)
+    x0 = panda.fk(q_start).position
+    q_goal, ok = tasks.reach(panda, q_start, x0 + torch.tensor([[0.25, 0.1, -0.25], [0.2, -0.15, -0.25]], dtype=F64))
+    assert ok.all()
+    line = tasks.straight_line(q_start, q_goal, T)
+    prob = ViaPoint(panda, q_start=q_start, x_goal=panda.fk(q_goal).position, T=T, bounds="paper")
+    p0 = panda.fk(line[:, T // 2]).position
+    prior = solve(prob, p0, line, tol=1e-10)
+    assert all(prior.converged)
+    th = torch.arange(STEPS + 1, dtype=F64)[:, None, None] * (0.005 / 0.08)
+    stream = p0 + 0.08 * torch.cat((torch.cos(th) - 1, torch.sin(th), 0.4 * torch.sin(th)), -1)
+    return prob, prior.xi, stream
+
+
+def _gap(prob, p, xi, cost):
+    """Relative gap of ``cost`` to a tight Newton solve warm from ``xi`` (the optimum of its basin)."""
+    best = solve(prob, p, xi, tol=1e-10).cost
+    return ((cost - torch.minimum(best, cost)) / best.abs()).max().item()
+
+
+# ---- variants -------------------------------------------------------------------------------
+
+def test_variant_names_are_one_source():
+    assert tuple(VARIANTS) == modes.VARIANT_NAMES
+    assert VARIANTS["paper"] == dict(select="min-cost", bounds="ignore", max_iters=30, polish=0, linear_solver="lu")
+    assert VARIANTS["exact"]["polish"] == "converge" and VARIANTS["exact"]["max_iters"] == 1
+
+
+@pytest.mark.parametrize("variant", modes.VARIANT_NAMES)
+def test_a_variant_is_its_options(task, variant):
+    prob, xi, stream = task
+    named = adapt(prob, xi, stream[0], stream[3], variant=variant)
+    spelled = adapt(prob, xi, stream[0], stream[3], **VARIANTS[variant])
+    assert torch.equal(named.xi, spelled.xi) and named.stop_reason == spelled.stop_reason
+    assert named.info["variant"] == variant and named.info["options"] == VARIANTS[variant]
+
+
+def test_the_default_is_the_paper_and_an_option_overrides_its_variant(task):
+    prob, xi, stream = task
+    assert torch.equal(adapt(prob, xi, stream[0], stream[3]).xi,
+                       adapt(prob, xi, stream[0], stream[3], variant="paper").xi)
+    res = adapt(prob, xi, stream[0], stream[3], variant="exact", max_iters=2)
+    assert res.info["options"]["max_iters"] == 2 and res.info["options"]["polish"] == "converge"
+    with pytest.raises(ValueError, match="variant: expected one of"):
+        adapt(prob, xi, stream[0], stream[3], variant="fast")
+
+
+def test_a_converged_corrector_says_converged(task):
+    prob, xi, stream = task
+    res = adapt(prob, xi, stream[0], stream[3], variant="exact")
+    assert res.polish.status == ["converged"] * 2
+    assert res.stop_reason == ["converged"] * 2
+    assert res.info["predictor_stop_reason"] == ["max_iters"] * 2  # Algorithm 1's own: its one step
+    capped = adapt(prob, xi, stream[0], stream[10], variant="exact", polish_cap=1)
+    for s, ps in zip(capped.stop_reason, capped.polish.status):
+        assert (s == "converged") == (ps == "converged")
+
+
+# ---- the stream -----------------------------------------------------------------------------
+
+@pytest.mark.parametrize("method", ["exact", "solve"])
+def test_an_exact_stream_is_at_the_optimum_at_every_step(task, method):
+    prob, xi, stream = task
+    rp = Replanner(prob, xi, stream[0], method=method)
+    for k in range(1, STEPS + 1):
+        out = rp.update(stream[k])
+        step = rp.last
+        assert step.index == k and step.status == ["converged"] * 2 and bool(step.ok.all())
+        assert torch.equal(out, rp.xi) and torch.equal(rp.p, stream[k])
+        assert _gap(prob, stream[k], out, step.cost) <= 1e-6, k
+        assert torch.allclose(step.cost, prob.cost(out, stream[k]), rtol=1e-12)
+
+
+def test_the_faithful_stream_drifts_and_the_corrector_bounds_it(task):
+    prob, xi, stream = task
+    open_loop = Replanner(prob, xi, stream[0], method="paper", correct_every=0)
+    corrected = Replanner(prob, xi, stream[0], method="paper", correct_every=5)
+    gaps_open, gaps_corr = [], []
+    for k in range(1, STEPS + 1):
+        open_loop.update(stream[k])
+        corrected.update(stream[k])
+        assert corrected.last.corrected == (k % 5 == 0) and not open_loop.last.corrected
+        gaps_open.append(_gap(prob, stream[k], open_loop.xi, open_loop.last.cost))
+        gaps_corr.append(_gap(prob, stream[k], corrected.xi, corrected.last.cost))
+        if k % 5 == 0:  # a corrector step: one Newton step from near the optimum
+            assert gaps_corr[-1] <= 1e-6, (k, gaps_corr[-1])
+    assert max(gaps_corr) < 0.2 * gaps_open[-1], (max(gaps_corr), gaps_open[-1])
+    assert gaps_open[-1] > 1e-4  # the open loop does drift (else this test shows nothing)
+
+
+def test_the_prior_parameter_is_the_previous_target(task):
+    # by hand: each adaptation from the previous one, p_prior = the previous target
+    prob, xi, stream = task
+    rp = Replanner(prob, xi, stream[0], method="paper", correct_every=0)
+    x = xi
+    for k in range(1, 6):
+        rp.update(stream[k])
+        x = adapt(prob, x, stream[k - 1], stream[k]).xi
+        assert torch.allclose(rp.xi, x, atol=1e-12, rtol=0)
+
+
+@pytest.mark.parametrize("method, every", [("exact", None), ("solve", None), ("paper", 3), ("active-maxeta", 3)])
+def test_both_engines_follow_the_same_stream(task, method, every):
+    prob, xi, stream = task
+    a = Replanner(prob, xi, stream[0], method=method, correct_every=every, engine="compiled")
+    b = Replanner(prob, xi, stream[0], method=method, correct_every=every, engine="torch")
+    for k in range(1, 8):
+        a.update(stream[k])
+        b.update(stream[k])
+        assert a.last.status == b.last.status and torch.equal(a.last.iterations, b.last.iterations)
+        assert torch.allclose(a.xi, b.xi, atol=1e-8, rtol=0), (k, (a.xi - b.xi).abs().max())
+
+
+def test_options_reach_the_adaptation(task):
+    prob, xi, stream = task
+    rp = Replanner(prob, xi, stream[0], method="paper", correct_every=0, max_iters=1, select="max-eta")
+    for k in range(1, 4):
+        rp.update(stream[k])
+        assert bool((rp.last.iterations <= 1).all())
+        ref = adapt(prob, xi if k == 1 else ref.xi, stream[k - 1], stream[k], max_iters=1, select="max-eta")
+        assert torch.allclose(rp.xi, ref.xi, atol=1e-12, rtol=0)
+
+
+def test_float32_stream(task):
+    prob, xi, stream = task
+    p32 = ViaPoint(prob.robot.to(torch.float32), q_start=prob.context["q_start"].float(),
+                   x_goal=prob.context["x_goal"].float(), T=T, bounds="paper")
+    rp = Replanner(p32, xi.float(), stream[0].float(), method="exact")
+    for k in range(1, 4):
+        out = rp.update(stream[k].float())
+        assert out.dtype == torch.float32 and rp.last.cost.dtype == torch.float32 and bool(rp.last.ok.all())
+        assert _gap(prob, stream[k], out.double(), prob.cost(out.double(), stream[k])) <= 1e-4
+
+
+def test_gradients_flow_through_an_update(task):
+    prob, xi, stream = task
+    rp = Replanner(prob, xi, stream[0], method="exact")
+    p = stream[1].clone().requires_grad_(True)
+    out = rp.update(p)
+    out[:, T // 2].sum().backward()
+    ref_p = stream[1].clone().requires_grad_(True)
+    ta.implicit_grad(prob, rp.xi, ref_p)[:, T // 2].sum().backward()
+    assert p.grad is not None and torch.allclose(p.grad, ref_p.grad)
+    assert not rp.xi.requires_grad  # the state stays detached
+
+
+def test_bad_input_is_named(task):
+    prob, xi, stream = task
+    with pytest.raises(ValueError, match="method: expected one of"):
+        Replanner(prob, xi, stream[0], method="ipopt")
+    with pytest.raises(ValueError, match="correct_every: expected None or 0 with method='exact'"):
+        Replanner(prob, xi, stream[0], method="exact", correct_every=5)
+    with pytest.raises(ValueError, match="correct_every"):
+        Replanner(prob, xi, stream[0], method="paper", correct_every=-1)
+    with pytest.raises(ValueError, match="options: method='solve' takes none"):
+        Replanner(prob, xi, stream[0], method="solve", select="max-eta")
+    with pytest.raises(ValueError, match="hessian: not an option of a Replanner"):
+        Replanner(prob, xi, stream[0], method="paper", hessian="dense")
+    with pytest.raises(ValueError, match="xi"):
+        Replanner(prob, xi[:, :5], stream[0])
+    with pytest.raises(ValueError, match="select"):
+        Replanner(prob, xi, stream[0], method="paper", select="best")
+    rp = Replanner(prob, xi, stream[0])
+    with pytest.raises(ValueError, match=r"p_new: expected shape \(2, 3\)"):
+        rp.update(stream[1][:1])
+    with pytest.raises(ValueError, match="p_new"):
+        rp.update(stream[1].float())
+    with pytest.raises(ValueError, match="p_new"):
+        rp.update(torch.full_like(stream[1], math.nan))
+    assert rp.updates == 0 and rp.last is None  # a refused update changes nothing
+
+
+def test_a_step_prints_compactly(task):
+    prob, xi, stream = task
+    rp = Replanner(prob, xi, stream[0])
+    rp.update(stream[1])
+    text = repr(rp.last)
+    assert text.startswith("ReplanStep(index=1, B=2, status={'converged': 2}") and "\n" not in text
