@@ -70,6 +70,8 @@ def parser() -> argparse.ArgumentParser:
     ap.add_argument("--no-ipopt", action="store_true", help="leave out IPOPT")
     ap.add_argument("--no-jit", action="store_true",
                     help="IPOPT with interpreted CasADi functions (default: JIT-compiled where a C compiler is found)")
+    ap.add_argument("--cold-runs", type=_cli.nonnegative_int, default=3,
+                    help="fresh processes timed from start to their first adapted trajectory, >= 0 (default 3)")
     ap.add_argument("--quick", action="store_true", help="60 steps, a batch of 4")
     ap.add_argument("--out", type=_cli.path, default=Path("results/replan"), help="output folder (default results/replan)")
     return ap
@@ -153,6 +155,50 @@ def _references(problem, stream, line, exact_xis, costs: dict):
         cold = ta.solve(problem, p, line, tol=1e-10, max_iters=200)
         fresh[k] = np.where(cold.converged.numpy(), cold.cost.numpy(), np.inf)
     return best, fresh
+
+
+# A fresh process from nothing to its first adapted trajectory: the phases' seconds as JSON
+_COLD = """
+import json, time
+t = [time.perf_counter()]
+import torch
+t.append(time.perf_counter())
+import robots
+import torch_argmin as ta
+from torch_argmin import tasks
+t.append(time.perf_counter())
+panda = robots.load("panda")
+t.append(time.perf_counter())
+q0 = tasks.reference_configuration(panda)[None]
+q1 = q0 + 0.1
+problem = ta.FinalConfiguration(panda, T=50)
+p = torch.cat([q0, q1], 1)
+prior = ta.solve(problem, p, tasks.straight_line(q0, q1, 50))
+t.append(time.perf_counter())
+p_new = p.clone()
+p_new[:, 7] += 0.05
+adapted = ta.adapt(problem, prior.xi, p, p_new)
+t.append(time.perf_counter())
+print(json.dumps({"engine": adapted.info["engine"], "phases": [b - a for a, b in zip(t, t[1:])]}))
+"""
+COLD_PHASES = ("import torch", "import torch_argmin and robots", "robots.load", "first solve", "first adapt")
+
+
+def cold_start(runs: int) -> dict:
+    """Median seconds of each phase of :data:`_COLD` over ``runs`` fresh processes."""
+    import subprocess
+    import sys
+
+    phases = []
+    for _ in range(runs):
+        r = subprocess.run([sys.executable, "-c", _COLD], capture_output=True, text=True, timeout=600)
+        if r.returncode != 0:
+            raise RuntimeError(f"the cold-start process failed: {r.stderr[-2000:]}")
+        out = json.loads(r.stdout.strip().splitlines()[-1])
+        phases.append(out["phases"])
+    med = np.median(np.array(phases), 0)
+    return {"engine": out["engine"], **dict(zip(COLD_PHASES, med.tolist())), "total": float(med.sum()),
+            "after import torch": float(med[1:].sum())}
 
 
 def _stats(secs: np.ndarray) -> dict:
@@ -265,6 +311,7 @@ def main(argv=None) -> int:
             results[(bench, b)], basins[(bench, b)] = run_case(robot, bench, b, steps, args.step_mm / 1e3, args.radius,
                                                                ipopt, jit)
             print(f"{bench}, B={b}: {time.perf_counter() - t0:.1f} s", flush=True)
+    cold = cold_start(args.cold_runs) if args.cold_runs else None
     rows = [r for (bench, b), res in results.items() for r in _rows(bench, b, res, steps)]
     head = (f"Re-planning along a moving task: Panda, T={T}, {steps} steps of {args.step_mm:g} mm on a circle of "
             f"radius {args.radius:g} m, float64, {torch.get_num_threads()} torch thread(s), the compiled engine. "
@@ -280,7 +327,14 @@ def main(argv=None) -> int:
                       "they start in):",
                       *[f"{bench}, B={b}: {v['steps_fresh_lower']} of {steps} steps, by up to "
                         f"{100 * v['fresh_lower_max']:.1f} %" for (bench, b), v in basins.items()],
-                      "", "Targets (B=1):", *_targets(results, steps)])
+                      "", "Targets (B=1):", *_targets(results, steps),
+                      *([] if cold is None else [
+                          "", f"Cold start (a fresh process to its first adapted trajectory, {args.cold_runs} runs, "
+                          f"medians; the {cold['engine']} engine; FinalConfiguration, T=50): "
+                          + ", ".join(f"{k} {1e3 * cold[k]:.0f} ms" for k in COLD_PHASES)
+                          + f"; total {1e3 * cold['total']:.0f} ms, after import torch {1e3 * cold['after import torch']:.0f} "
+                          f"ms (target < 500 ms on the compiled engine: "
+                          f"{'met' if cold['after import torch'] < 0.5 else 'missed'})"])])
     print(text)
     args.out.mkdir(parents=True, exist_ok=True)
     atomic_write(args.out / "replan.txt", lambda fh: fh.write((text + "\n").encode()))

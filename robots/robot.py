@@ -9,7 +9,7 @@ from pathlib import Path
 import torch
 
 from . import _registry
-from ._chain import SerialChainData, load_urdf, serial_chain
+from ._chain import SerialChainData, cached_chain
 from . import _fk
 from ._fk import FastKinematics
 
@@ -238,11 +238,11 @@ def load(name: str = "panda", ee_link: str | None = None, dtype=torch.float64,
     """Load a robot of example-robot-data by name (see :func:`available`).
 
     ``ee_link`` defaults to the robot's flange (``panda_link8`` for the Panda); any link below the
-    root may be chosen. Joint names and limits are read with yourdfpy in float64.
+    root may be chosen. Joint names and limits are read with yourdfpy in float64, once: the chain
+    is cached on disk (see :mod:`robots._chain`), so a later process loads it without the parser.
     """
     spec = _registry.spec(name)
     _check_dtype(dtype)
     path = _registry.urdf_path(name)
-    urdf = load_urdf(path)
-    chain = serial_chain(urdf, spec.root_link, spec.ee_link if ee_link is None else ee_link)
+    chain = cached_chain(path, spec.root_link, spec.ee_link if ee_link is None else ee_link)
     return Robot(name, path, chain, dtype, device)

@@ -685,3 +685,52 @@ def test_planar_layout_in_slices_equals_whole(all_robots, name, monkeypatch):
     g_whole = torch.autograd.grad(sum(a.sum() for a in whole), q)[0]
     g_sliced = torch.autograd.grad(sum(b.sum() for b in sliced), q)[0]
     torch.testing.assert_close(g_sliced, g_whole, atol=1e-13, rtol=0)
+
+
+# -- the chain cache ------------------------------------------------------------------------------
+
+def _same_chain(a, b):
+    """Two robots with the same chain, bit for bit: joints, limits, kinematics."""
+    assert a.joint_names == b.joint_names and a.ee_link == b.ee_link
+    assert torch.equal(a.lower, b.lower) and torch.equal(a.upper, b.upper)
+    q = torch.rand(5, a.dof, dtype=torch.float64, generator=torch.Generator().manual_seed(0))
+    pa, pb = a.fk(q), b.fk(q)
+    assert torch.equal(pa.position, pb.position) and torch.equal(pa.rotation, pb.rotation)
+
+
+def test_a_loaded_chain_is_cached_exactly_and_read_without_the_parser(tmp_path, monkeypatch):
+    from robots import _chain
+
+    monkeypatch.setenv(_chain.CACHE_ENV, str(tmp_path))
+    first = robots.load("panda")
+    files = list((tmp_path / "chains").glob("*.json"))
+    assert len(files) == 1
+
+    def no_parser(path):
+        raise AssertionError("the URDF was parsed although the chain is cached")
+
+    monkeypatch.setattr(_chain, "load_urdf", no_parser)
+    second = robots.load("panda")
+    _same_chain(first, second)
+    # another end link is another entry (and a link that does not exist is still refused by name)
+    monkeypatch.undo()
+    monkeypatch.setenv(_chain.CACHE_ENV, str(tmp_path))
+    robots.load("panda", ee_link="panda_link7")
+    assert len(list((tmp_path / "chains").glob("*.json"))) == 2
+    with pytest.raises(ValueError, match="ee_link: expected a link of the URDF"):
+        robots.load("panda", ee_link="nope")
+
+
+def test_a_damaged_or_unwritable_cache_is_skipped(tmp_path, monkeypatch):
+    from robots import _chain
+
+    monkeypatch.setenv(_chain.CACHE_ENV, str(tmp_path))
+    ref = robots.load("panda")
+    (file,) = (tmp_path / "chains").glob("*.json")
+    file.write_text('{"joints": [')  # a killed writer cannot leave this (os.replace), a disk error can
+    _same_chain(robots.load("panda"), ref)
+    assert file.read_text().startswith('{"root_link"')  # rewritten whole
+    blocker = tmp_path / "file"
+    blocker.write_text("")
+    monkeypatch.setenv(_chain.CACHE_ENV, str(blocker))  # the cache folder cannot be made
+    _same_chain(robots.load("panda"), ref)
