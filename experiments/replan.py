@@ -111,35 +111,39 @@ def tasks_for(robot, benchmark: str, b: int, seed: int = 0):
 
 
 def _follow_ipopt(problem, stream, xi0, jit: bool):
-    """IPOPT warm from its own previous step, one problem at a time: (seconds (S,), cost (S, B), ok (S, B))."""
+    """IPOPT warm from its own previous step, one problem at a time: (seconds (S,), cost (S, B),
+    ok (S, B), iterations (S, B)). The seconds are IPOPT's own calls (``info["solver_seconds"]``,
+    as bench-solve counts them): a user calling CasADi directly pays no more; our ``solve``
+    wrapper adds ~8 ms a call around them (the warm start's multipliers, the conversions)."""
     opts = ipopt_module.JIT if jit else None
     n, b = stream.shape[0] - 1, stream.shape[1]
-    secs, costs, oks = np.zeros(n), np.zeros((n, b)), np.zeros((n, b), dtype=bool)
+    secs, costs, oks, iters = np.zeros(n), np.zeros((n, b)), np.zeros((n, b), dtype=bool), np.zeros((n, b))
     xi = xi0.clone()
     for k in range(n):
-        t0 = time.perf_counter()
         for i in range(b):
             res = ta.solve(problem.take(torch.tensor([i])), stream[k + 1, i:i + 1], xi[i:i + 1], method="ipopt",
                            options=opts)
             xi[i] = res.xi[0]
-            costs[k, i], oks[k, i] = float(res.cost[0]), bool(res.converged[0])
-        secs[k] = time.perf_counter() - t0
-    return secs, costs, oks
+            costs[k, i], oks[k, i], iters[k, i] = float(res.cost[0]), bool(res.converged[0]), int(res.iterations[0])
+            secs[k] += sum(res.info["solver_seconds"])  # IPOPT's own call, not our wrapper's set-up around it
+    return secs, costs, oks, iters
 
 
 def _follow(problem, stream, xi0, method: str, correct_every, options):
-    """One Replanner over the stream: (seconds (S,), cost (S, B), ok (S, B), corrected (S,), xi at each step)."""
+    """One Replanner over the stream: (seconds (S,), cost (S, B), ok (S, B), corrected (S,),
+    iterations (S, B), xi at each step)."""
     rp = ta.Replanner(problem, xi0, stream[0], method=method, correct_every=correct_every, **options)
     n = stream.shape[0] - 1
-    secs, costs, oks, corr, xis = np.zeros(n), np.zeros((n, stream.shape[1])), None, np.zeros(n, dtype=bool), []
-    oks = np.zeros_like(costs, dtype=bool)
+    secs, costs, corr, xis = np.zeros(n), np.zeros((n, stream.shape[1])), np.zeros(n, dtype=bool), []
+    oks, iters = np.zeros_like(costs, dtype=bool), np.zeros_like(costs)
     for k in range(n):
         t0 = time.perf_counter()
         rp.update(stream[k + 1])
         secs[k] = time.perf_counter() - t0
         costs[k], oks[k], corr[k] = rp.last.cost.numpy(), rp.last.ok.numpy(), rp.last.corrected
+        iters[k] = rp.last.iterations.numpy()
         xis.append(rp.xi)
-    return secs, costs, oks, corr, xis
+    return secs, costs, oks, corr, iters, xis
 
 
 def _references(problem, stream, line, exact_xis, costs: dict):
@@ -214,14 +218,14 @@ def run_case(robot, benchmark: str, b: int, steps: int, step_m: float, radius: f
     stream = curve(p0, steps, step_m, radius, phase)
     out, costs, exact_xis = {}, {}, None
     for label, method, every, opts in METHODS:
-        secs, cost, ok, corr, xis = _follow(problem, stream, xi0, method, every, opts)
+        secs, cost, ok, corr, iters, xis = _follow(problem, stream, xi0, method, every, opts)
         costs[label] = cost
         exact_xis = xis if label == "exact" else exact_xis
-        out[label] = dict(seconds=secs, cost=cost, ok=ok, corrected=corr)
+        out[label] = dict(seconds=secs, cost=cost, ok=ok, corrected=corr, iterations=iters)
     if ipopt:
-        secs, cost, ok = _follow_ipopt(problem, stream, xi0, jit)
+        secs, cost, ok, iters = _follow_ipopt(problem, stream, xi0, jit)
         costs[IPOPT] = cost
-        out[IPOPT] = dict(seconds=secs, cost=cost, ok=ok, corrected=np.zeros(steps, dtype=bool))
+        out[IPOPT] = dict(seconds=secs, cost=cost, ok=ok, corrected=np.zeros(steps, dtype=bool), iterations=iters)
     best, fresh = _references(problem, stream, line, exact_xis, costs)
     for label, e in out.items():
         gap = np.clip((e["cost"] - best) / np.abs(best), 0.0, None)
@@ -235,7 +239,8 @@ def _rows(benchmark, b, res, steps):
     for label, e in res.items():
         gap = e["gap"].max(1)  # the worst problem of the batch at each step
         rows.append([benchmark, b, label, f"{e['first_ms']:.2f}", f"{e['median_ms']:.3f}", f"{e['p99_ms']:.3f}",
-                     f"{e['max_ms']:.2f}", f"{e['median_ms'] / b:.3f}", f"{gap.max():.1e}", f"{gap[-1]:.1e}",
+                     f"{e['max_ms']:.2f}", f"{e['median_ms'] / b:.3f}", f"{np.median(e['iterations']):.0f}",
+                     f"{gap.max():.1e}", f"{gap[-1]:.1e}",
                      f"{float(e['ok'].mean()) * 100:.1f}", int(e["corrected"].sum())])
     return rows
 
@@ -277,13 +282,15 @@ def _figure(path: Path, bench: str, by_b: dict) -> Path:
 
     fig, axes = plt.subplots(len(by_b), 3, figsize=(15, 3.8 * len(by_b)), squeeze=False)
     for row, (b, res) in zip(axes, by_b.items()):
+        rest = np.concatenate([1e3 * e["seconds"][1:] for e in res.values()])
+        bins = np.geomspace(max(rest.min(), 1e-2) if rest.size else 1e-2, rest.max() * 1.01 if rest.size else 1.0, 50)
         for label, e in res.items():
             ms = 1e3 * e["seconds"]
-            row[0].plot(np.arange(1, ms.size + 1), ms, lw=0.8, label=label)
-            row[1].hist(ms[1:] if ms.size > 1 else ms, bins=np.geomspace(max(ms.min(), 1e-2), ms.max() * 1.01, 40),
-                        histtype="step", label=label)
+            row[0].plot(np.arange(2, ms.size + 1), ms[1:], lw=0.8, label=label)
+            row[1].hist(ms[1:], bins=bins, histtype="step", label=label)
             row[2].plot(np.arange(1, ms.size + 1), np.maximum(e["gap"].max(1), 1e-16), lw=0.8, label=label)
-        row[0].set(yscale="log", xlabel="step", ylabel="update latency (ms)", title=f"{bench}, B={b}: latency")
+        row[0].set(yscale="log", xlabel="step", ylabel="update latency (ms)",
+                   title=f"{bench}, B={b}: latency (from the second update; the first is in the table)")
         row[1].set(xscale="log", xlabel="update latency (ms)", ylabel="steps", title="latency histogram (after the first)")
         row[2].set(yscale="log", xlabel="step", ylabel="relative cost gap (worst of the batch)",
                    title="cost gap to the best known")
@@ -316,12 +323,15 @@ def main(argv=None) -> int:
     head = (f"Re-planning along a moving task: Panda, T={T}, {steps} steps of {args.step_mm:g} mm on a circle of "
             f"radius {args.radius:g} m, float64, {torch.get_num_threads()} torch thread(s), the compiled engine. "
             f"Latency: one update of the whole batch; first = the first update, the others over the steps after it. "
+            f"Iterations: the median per problem and update (Algorithm 1's steps plus Newton's; IPOPT's). "
             f"Gap: (f - f_best) / |f_best|, the worst problem of the batch, f_best the lowest "
             f"cost found in the chains' basin (every method's, and a tight Newton solve warm from the exact chain). "
             + (f"IPOPT: {'JIT-compiled' if jit else 'interpreted'} CasADi functions, warm from its own previous step, "
-               "one problem after another." if ipopt else "IPOPT: not run."))
+               "one problem after another, its own call time (without building the NLP, which the JIT "
+               "compiles once before the first call)." if ipopt else "IPOPT: not run."))
     text = "\n".join([head, "", table(["benchmark", "B", "method", "first ms", "median ms", "p99 ms", "max ms",
-                                       "median ms/problem", "max gap", "final gap", "ok %", "corrections"], rows),
+                                       "median ms/problem", "iterations", "max gap", "final gap", "ok %",
+                                       "corrections"], rows),
                       "", "Other local minima: steps where a fresh solve from the straight line found a cost lower "
                       "than every chain's (by > 1e-6, relative; the chains, IPOPT's included, stay in the basin "
                       "they start in):",
@@ -339,7 +349,7 @@ def main(argv=None) -> int:
     args.out.mkdir(parents=True, exist_ok=True)
     atomic_write(args.out / "replan.txt", lambda fh: fh.write((text + "\n").encode()))
     series = {f"{bench}/B={b}/{label}": {k: np.asarray(v).tolist() for k, v in e.items()
-                                         if k in ("seconds", "gap", "ok", "corrected")}
+                                         if k in ("seconds", "gap", "ok", "corrected", "iterations")}
               for (bench, b), res in results.items() for label, e in res.items()}
     atomic_write(args.out / "replan.json", lambda fh: fh.write(json.dumps(series).encode()))
     for bench in args.benchmarks:
