@@ -50,6 +50,7 @@ METHODS = (("solve", "solve", None, {}), ("exact", "exact", None, {}),
            ("paper-1step-corrected-2", "paper", 2, {"max_iters": 1}),
            ("active-maxeta-1step-corrected", "active-maxeta", None, {"max_iters": 1}))
 IPOPT = "ipopt-warm"
+DRIFT_WINDOW = 10  # the faithful targets' gap: the worst over the last steps (a whole correction cycle)
 EXACT_LABELS = ("solve", "exact")
 FAITHFUL_LABELS = {"paper-corrected": "paper-open-loop", "paper-1step-corrected": "paper-1step-open-loop",
                    "paper-1step-corrected-2": "paper-1step-open-loop"}  # corrected -> its open loop
@@ -263,12 +264,13 @@ def _targets(results: dict, steps: int) -> list[str]:
         for label, loop in FAITHFUL_LABELS.items():
             f, open_loop = res[label], res[loop]
             every = next(m[2] for m in METHODS if m[0] == label) or ta.replan.CORRECT_EVERY
-            end = float(f["gap"][-1].max())
-            lines.append(f"{bench}: faithful re-plan {label} (a corrector step every {every}) "
-                         f"median {f['median_ms']:.3f} ms (target <= 1 ms): {'met' if f['median_ms'] <= 1.0 else 'missed'};"
-                         f" gap after {steps} steps {end:.1e}, worst along the way {float(f['gap'].max()):.1e} "
-                         f"(target <= 1e-3 after the steps): {'met' if end <= 1e-3 else 'missed'}; open loop "
-                         f"{float(open_loop['gap'][-1].max()):.1e} after the steps")
+            cycle = max(every, DRIFT_WINDOW)
+            end = float(f["gap"][-cycle:].max())  # the drift's bound once it has settled, corrections included
+            lines.append(f"{bench}: faithful re-plan {label} (a corrector step every {every}) median "
+                         f"{f['median_ms']:.3f} ms (target <= 1 ms): {'met' if f['median_ms'] <= 1.0 else 'missed'}; "
+                         f"worst gap over the last {cycle} steps {end:.1e} (target <= 1e-3): "
+                         f"{'met' if end <= 1e-3 else 'missed'}, worst along the way {float(f['gap'].max()):.1e}; "
+                         f"open loop {float(open_loop['gap'][-cycle:].max()):.1e} over the last {cycle} steps")
     return lines
 
 

@@ -325,15 +325,29 @@ def test_layer_in_sequential_training_step(panda, configs):
     assert after < float(loss.detach()), (after, float(loss.detach()))
 
 
-def test_second_order_backward_raises(panda, configs):
+def test_second_order_backward_matches_finite_differences(panda, configs):
+    # a penalty on the gradient (create_graph=True), backpropagated: the implicit backward built
+    # from differentiable operations, against central differences of the first-order gradient
     model, _ = via_model(panda, configs)
     layer = model[1]
-    p = model[0].bias.detach()[None].repeat(2, 1).requires_grad_(True)
+    p0 = model[0].bias.detach()[None].repeat(2, 1)
     w = torch.randn(2, T_GRADCHECK, 7, generator=torch.Generator().manual_seed(6), dtype=F64)
-    (gp,) = torch.autograd.grad((w * layer(p)).sum(), p, create_graph=True)
-    assert gp.shape == p.shape and bool(torch.isfinite(gp).all())
-    with pytest.raises(RuntimeError):
-        gp.square().sum().backward()
+
+    def penalty(p):
+        p = p.clone().requires_grad_(True)
+        (gp,) = torch.autograd.grad((w * layer(p)).sum(), p, create_graph=True)
+        return gp.square().sum(), p
+
+    loss, p = penalty(p0)
+    assert loss.requires_grad  # not silently detached
+    loss.backward()
+    fd = torch.zeros_like(p0)
+    for i in range(p0.numel()):
+        e = torch.zeros_like(p0).flatten()
+        e[i] = 1e-6
+        e = e.reshape(p0.shape)
+        fd.view(-1)[i] = (penalty(p0 + e)[0].detach() - penalty(p0 - e)[0].detach()) / 2e-6
+    assert torch.allclose(p.grad, fd, rtol=1e-4, atol=1e-6), (p.grad, fd)
 
 
 def test_non_converged_problems_warn_with_indices(panda, configs, panda_cases):

@@ -159,8 +159,24 @@ def contract(problem, xi: torch.Tensor | None, p: torch.Tensor | None, names=("x
                 raise ValueError(f"problem.{attr}: expected no NaN")
         raise ValueError("problem: expected lower <= upper everywhere, got lower > upper")
     if p is not None and not P.provides(problem, "check"):
+        tensors_match(problem, p, names[1])
         with torch.no_grad():
             f = problem.cost(xi.detach(), p.detach())
         if not isinstance(f, torch.Tensor) or tuple(f.shape) != (xi.shape[0],):
             raise ValueError(f"problem.cost: expected a tensor of shape ({xi.shape[0]},) (one cost per "
                              f"problem of the batch), got {_shape(f)}")
+
+
+def tensors_match(problem, p: torch.Tensor, name: str = "p") -> None:
+    """The floating tensors ``problem`` holds have the dtype and the device of ``p`` (else its cost
+    would fail deep inside, or silently compute in another precision)."""
+    from . import _tensors
+
+    held = _tensors.named(problem)  # (the box is converted to the inputs' dtype and device: not checked)
+    other = {k: t for k, t in held.items() if isinstance(t, torch.Tensor) and t.is_floating_point()
+             and k not in ("lower", "upper") and (t.dtype != p.dtype or t.device != p.device)}
+    if other:
+        k, t = next(iter(other.items()))
+        raise ValueError(f"{name}: {p.dtype} on {p.device}, but the {type(problem).__name__} problem holds "
+                         f"{sorted(other)[:5]} as {t.dtype} on {t.device}; convert one of them (p.to(...), or the "
+                         f"problem's tensors: ArgminLayer.to(...) converts them)")

@@ -12,7 +12,7 @@ from dataclasses import dataclass, field
 
 import torch
 
-from . import _checks, modes
+from . import _checks, _repr, modes
 from . import engine as _engine
 from . import implicit
 from ._numeric import numeric, ordinary
@@ -75,6 +75,12 @@ class AdaptResult:
     polish: object = None
     seconds: float = 0.0
     info: dict = field(default_factory=dict)
+
+    def __repr__(self) -> str:
+        polish = "None" if self.polish is None else _repr.counts(self.polish.status)
+        return _repr.line("AdaptResult", xi=_repr.shape(self.xi), stop_reason=_repr.counts(self.stop_reason),
+                          iterations=_repr.spread(self.iterations), polish=polish, seconds=f"{self.seconds:.3g}",
+                          variant=self.info.get("variant", "-"), engine=self.info.get("engine", "-"))
 
 
 def options(variant: str = "paper", **given) -> dict:

@@ -11,9 +11,8 @@ import warnings
 
 import torch
 from torch import nn
-from torch.autograd.function import once_differentiable
 
-from . import _checks, implicit, modes
+from . import _checks, _tensors, implicit, modes
 from . import protocols as P
 from .solve import METHODS, SolveResult, solve
 
@@ -23,17 +22,24 @@ class _ImplicitGrad(torch.autograd.Function):
     def forward(ctx, problem, bounds, hessian, engine, xi, p, *tensors):
         # the problem and the options as they are now: the backward never reads a live object
         ctx.problem, ctx.bounds, ctx.hessian, ctx.engine = problem, bounds, hessian, engine
-        ctx.n_tensors = len(tensors)
-        ctx.save_for_backward(xi.detach(), p.detach(), *tensors)
-        return xi.detach().clone()
+        ctx.tensors = tensors  # (the objects themselves: a second-order backward names them)
+        out = xi.detach().clone()
+        ctx.save_for_backward(out, p, *tensors)  # out: the output, so a second order follows it
+        return out
 
     @staticmethod
-    @once_differentiable
     def backward(ctx, grad_xi):
         xi, p, *tensors = ctx.saved_tensors
         problem = ctx.problem
-        u = implicit.vjp(problem, xi, p, grad_xi, ctx.bounds, ctx.hessian, ctx.engine)
         want_p = ctx.needs_input_grad[5]
+        if torch.is_grad_enabled():  # create_graph=True: a backward that is itself differentiable
+            from . import _higher_order
+
+            names = _higher_order.names(problem, ctx.tensors)
+            grads = list(_higher_order.vjp(problem, names, xi, p, tensors, grad_xi, ctx.bounds, ctx.hessian, want_p))
+            grad_p = grads.pop(0)
+            return (None, None, None, None, None, grad_p, *grads)
+        u = implicit.vjp(problem, xi.detach(), p.detach(), grad_xi, ctx.bounds, ctx.hessian, ctx.engine)
         with torch.enable_grad():
             x = xi.detach().requires_grad_(True)
             pp = p.detach().requires_grad_(want_p)
@@ -55,10 +61,16 @@ def implicit_grad(problem, xi: torch.Tensor, p: torch.Tensor, bounds: modes.Boun
     with ``bounds="active"``; the full Hessian with ``"ignore"``), the gradient with respect to
     any ``theta`` is ``d/d theta <grad_xi f(xi, p; theta), u>``. Only as exact as ``xi`` is a
     solution: at a point that is not optimal (an unconverged solve, an approximate adaptation)
-    it is the gradient of the linearised optimality condition there. A second-order backward
-    raises an error. ``engine``: where the backward's Hessian solve runs (the compiled kernels
-    for the library's trajectory problems on the CPU, see :mod:`torch_argmin.engine`); the final
-    autograd call is torch's.
+    it is the gradient of the linearised optimality condition there. ``theta``: the tensors of
+    the problem that require grad, found as ``nn.Module`` finds its parameters (``tensors()``
+    where the problem defines it, an ``nn.Module`` problem's parameters, else its tensor
+    attributes, containers and sub-objects: :mod:`torch_argmin._tensors`). Higher orders: a
+    backward with ``create_graph=True`` is built from differentiable operations (the dense
+    Hessian by ``torch.func``, a differentiable solve), so gradient penalties and bilevel loops
+    get exact second derivatives (checked by ``gradgradcheck``); it needs a cost that
+    ``torch.func`` can transform and says so where it cannot. ``engine``: where the first-order
+    backward's Hessian solve runs (the compiled kernels for the library's trajectory problems on
+    the CPU, see :mod:`torch_argmin.engine`); the final autograd call is torch's.
     """
     _checks.choice("bounds", bounds, modes.BOUNDS)
     _checks.choice("hessian", hessian, modes.HESSIANS)
@@ -103,14 +115,19 @@ class ArgminLayer(nn.Module):
 
     ``forward(p (B, m), xi0 (B, T, d) | None) -> xi* (B, T, d)`` (with ``return_info=True``:
     ``(xi*, SolveResult)``). It is :func:`torch_argmin.solve` then :func:`implicit_grad`:
-    gradients flow to ``p`` and to every tensor of ``problem.tensors()`` that requires grad (cost
-    weights, targets, context), by the implicit function theorem: one Hessian solve on the free
-    variables and one autograd call (``bounds="active"``, the default; ``"ignore"`` uses the
-    full Hessian as the paper does). The solve itself builds no graph.
-    The problem's tensors stay the caller's: to learn a cost weight, create it with
-    ``requires_grad=True`` (or as an ``nn.Parameter`` owned by your model) and give it to the
-    optimizer yourself; ``layer.parameters()`` does not list it. ``layer.to(dtype/device)``
-    converts the problem (``problem.to``) as well.
+    gradients flow to ``p`` and to every tensor the problem holds that requires grad (cost
+    weights, targets, context: found as ``nn.Module`` finds its parameters, see
+    :func:`implicit_grad`), and to tensors given with the call (``params``), by the implicit
+    function theorem: one Hessian solve on the free variables and one autograd call
+    (``bounds="active"``, the default; ``"ignore"`` uses the full Hessian as the paper does).
+    The solve itself builds no graph; a backward with ``create_graph=True`` gives exact second
+    derivatives. A problem that is an ``nn.Module`` is a submodule: ``layer.parameters()`` lists
+    its parameters. Other problems' tensors stay the caller's: to learn one, create it with
+    ``requires_grad=True`` (or as an ``nn.Parameter`` of your model) and give it to the
+    optimizer, or pass it with each call (``layer(p, params={"lam": lam})``).
+    ``layer.to(dtype/device)`` converts the problem as well (``problem.to``, or its tensors,
+    with a warning naming those that require grad: the converted copies are not your
+    optimizer's).
     ``solver_options`` go to :func:`torch_argmin.solve` (``method``, ``tol``, ``max_iters``,
     ``options``, ``engine``: also the backward's Hessian solve's) and are checked here, at
     construction; the last :class:`SolveResult` is kept in
@@ -130,12 +147,21 @@ class ArgminLayer(nn.Module):
         self.solver_options = dict(solver_options, hessian=hessian)
         self.last_result: SolveResult | None = None
 
-    def forward(self, p: torch.Tensor, xi0: torch.Tensor | None = None, return_info: bool = False):
+    def forward(self, p: torch.Tensor, xi0: torch.Tensor | None = None, return_info: bool = False,
+                params: dict | None = None):
         """``p (B, m)``, optional start ``xi0 (B, T, d)`` -> ``xi* (B, T, d)``, and the
-        :class:`SolveResult` with ``return_info=True``."""
+        :class:`SolveResult` with ``return_info=True``. ``params``: tensors by name (the names of
+        the problem's tensors: ``problem.tensors()``, an ``nn.Module``'s parameter names, or
+        attribute paths such as ``"lam"`` or ``"weights.rho"``) used in place of the problem's own
+        for this call only (the problem is not changed); gradients flow to them."""
         if not isinstance(return_info, bool):
             raise ValueError(f"return_info: expected True or False, got {return_info!r}")
-        res = solve(self.problem, p, xi0, **self.solver_options)  # validates; builds no graph
+        problem = self.problem
+        if params is not None:
+            if not isinstance(params, dict):
+                raise ValueError(f"params: expected a dict of tensors by name, got {type(params).__name__}")
+            problem = _tensors.with_tensors(problem, params)
+        res = solve(problem, p, xi0, **self.solver_options)  # validates; builds no graph
         self.last_result = res
         if not bool(res.converged.all()):
             bad = torch.nonzero(~res.converged).flatten().tolist()
@@ -143,16 +169,31 @@ class ArgminLayer(nn.Module):
                           f"converge ({sorted(set(res.status[i] for i in bad))}); their gradients are "
                           "computed at the returned point", RuntimeWarning, stacklevel=3)
         engine = self.solver_options.get("engine", "auto")
-        xi = _attach(self.problem, res.xi, p, self.bounds, self.hessian, engine)  # solve checked the inputs
+        xi = _attach(problem, res.xi, p, self.bounds, self.hessian, engine)  # solve checked the inputs
         return (xi, res) if return_info else xi
 
     def _apply(self, fn, *args, **kwargs):
-        # nn.Module.to / .double() / .cuda() call _apply: convert the problem's tensors too
+        # nn.Module.to / .double() / .cuda() call _apply: convert the problem's tensors too (an
+        # nn.Module problem is a submodule: nn.Module converts it)
         out = super()._apply(fn, *args, **kwargs)
+        if isinstance(self.problem, nn.Module):
+            return out
         if P.provides(self.problem, "to"):
             probe = fn(torch.zeros((), dtype=getattr(self.problem, "dtype", torch.float64),
                                    device=getattr(self.problem, "device", "cpu")))
             self.problem = self.problem.to(dtype=probe.dtype, device=probe.device)
+            return out
+        held = _tensors.walk(self.problem)
+        with torch.no_grad():
+            converted = {k: fn(t).requires_grad_(t.requires_grad) for k, t in held.items()}
+        changed = {k: t for k, t in converted.items() if t is not held[k]}
+        learnable = sorted(k for k in changed if held[k].requires_grad)
+        if learnable:
+            warnings.warn(f"ArgminLayer.to: the {type(self.problem).__name__} problem's {learnable} require grad; "
+                          "they are converted to new tensors, which your optimizer does not hold (create them in "
+                          "the new dtype/device, or give them with the call: layer(p, params={...}))",
+                          RuntimeWarning, stacklevel=3)
+        self.problem = _tensors.with_tensors(self.problem, changed) if changed else self.problem
         return out
 
 

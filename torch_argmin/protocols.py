@@ -184,22 +184,14 @@ def _class_check_takes_names(cls) -> bool:
     return accepts_keyword(cls.check, "names")
 
 
+def grad_tensors(obj, warn: bool = True) -> list:
+    """The tensors of ``obj`` that require grad, each once: those of ``obj.tensors()`` where it
+    defines it, else an ``nn.Module``'s parameters, else those its attributes hold (see
+    :mod:`torch_argmin._tensors`; a warning names a tensor that requires grad that an explicit
+    ``tensors()`` leaves out)."""
+    from . import _tensors
 
-
-
-
-
-
-def grad_tensors(obj) -> list:
-    """The tensors of ``obj.tensors()`` that require grad, each once (none without ``tensors``)."""
-    if not provides(obj, "tensors"):
-        return []
-    seen, out = set(), []
-    for t in obj.tensors().values():
-        if isinstance(t, torch.Tensor) and t.requires_grad and id(t) not in seen:
-            seen.add(id(t))
-            out.append(t)
-    return out
+    return _tensors.requiring_grad(obj, warn)
 
 
 __all__ = ["Problem", "AdaptableProblem", "Robot", "SecondOrderRobot", "StructuredProblem",

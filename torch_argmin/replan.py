@@ -25,7 +25,7 @@ import torch
 
 import numpy as np
 
-from . import _checks
+from . import _checks, _repr
 from . import engine as _engine
 from . import protocols as P
 from .adapt import PAPER_ETAS, POLISH_CAP, STOP_REASONS, VARIANTS, adapt, options
@@ -60,10 +60,9 @@ class ReplanStep:
     index: int
 
     def __repr__(self) -> str:
-        counts = {s: self.status.count(s) for s in dict.fromkeys(self.status)}
-        return (f"ReplanStep(index={self.index}, B={self.xi.shape[0]}, status={counts}, "
-                f"ok={int(self.ok.sum())}/{self.ok.numel()}, corrected={self.corrected}, "
-                f"seconds={self.seconds:.3g})")
+        return _repr.line("ReplanStep", index=self.index, B=self.xi.shape[0], status=_repr.counts(self.status),
+                          ok=f"{int(self.ok.sum())}/{self.ok.numel()}", corrected=self.corrected,
+                          seconds=f"{self.seconds:.3g}")
 
 
 class Replanner:
@@ -141,7 +140,7 @@ class Replanner:
         self._p = target.clone()
         self.updates += 1
         self.last = ReplanStep(xi, self._p, cost, status, ok, iters, corrected, time.perf_counter() - t0, self.updates)
-        wants_grad = p_new.requires_grad or any(t.requires_grad for t in P.grad_tensors(self.problem))
+        wants_grad = p_new.requires_grad or bool(P.grad_tensors(self.problem, warn=False))
         return implicit_grad(self.problem, xi, p_new, engine=self.engine) if wants_grad else xi
 
     def _torch_update(self, xi, p_prior, target, corrected, tol):

@@ -12,7 +12,7 @@ from dataclasses import dataclass, field
 
 import torch
 
-from . import _checks, modes
+from . import _checks, _repr, modes
 from . import engine as _engine
 from ._numeric import numeric, ordinary
 from . import protocols as P
@@ -46,6 +46,11 @@ class SolveResult:
     damped: torch.Tensor
     seconds: float = 0.0
     info: dict = field(default_factory=dict)
+
+    def __repr__(self) -> str:
+        return _repr.line("SolveResult", xi=_repr.shape(self.xi), status=_repr.counts(self.status),
+                          iterations=_repr.spread(self.iterations), seconds=f"{self.seconds:.3g}",
+                          engine=self.info.get("engine", "-"))
 
 
 def default_tol(dtype) -> float:

@@ -182,6 +182,32 @@ class TrajectoryProblem:
         out.update(self.context)
         return out
 
+    def with_tensors(self, mapping: dict) -> "TrajectoryProblem":
+        """A copy whose tensors named in ``mapping`` (the names of :meth:`tensors`) are the given
+        ones, each of the shape, dtype and device of the one it replaces; the terms are rebuilt,
+        this problem is unchanged."""
+        names = self.tensors()
+        for k, t in mapping.items():
+            if k not in names:
+                raise ValueError(f"params: {k!r} is not a tensor of {type(self).__name__} (its tensors: "
+                                 f"{sorted(names)})")
+            old = names[k]
+            if not isinstance(t, torch.Tensor) or t.shape != old.shape or t.dtype != old.dtype or t.device != old.device:
+                got = f"{tuple(t.shape)} {t.dtype} on {t.device}" if isinstance(t, torch.Tensor) else type(t).__name__
+                raise ValueError(f"params: expected {k!r} of shape {tuple(old.shape)}, {old.dtype} on {old.device} "
+                                 f"(that of the problem's), got {got}")
+        new = copy.copy(self)
+        new.weights, new.context = dict(self.weights), dict(self.context)
+        for k, t in mapping.items():
+            if k.startswith("weight:"):
+                new.weights[k[len("weight:"):]] = t
+            elif k in ("roll", "pitch"):
+                setattr(new, k, t)
+            else:
+                new.context[k] = t
+        new._build_terms()
+        return new
+
     # -- checks -----------------------------------------------------------------------------
     def check(self, xi: torch.Tensor | None = None, p: torch.Tensor | None = None,
               names: tuple[str, str] = ("xi", "p")) -> int:
