@@ -249,3 +249,20 @@ def test_results_print_in_one_line():
     ad = ta.adapt(prob, res.xi, p, p + 0.01)
     text = repr(ad)
     assert "\n" not in text and len(text) < 300 and text.startswith("AdaptResult(xi=(40, 6) float64, stop_reason={")
+
+
+def test_the_walk_finds_tensors_by_path_once_and_skips_robots_caches_and_cycles(panda):
+    from torch_argmin import _tensors
+
+    t1, t2, t3 = (torch.ones(2, dtype=F64) * k for k in (1, 2, 3))
+    obj = type("Obj", (), {})()
+    obj.a, obj.again = t1, t1  # the same tensor twice: found once
+    obj.terms = {"x": t2, "list": [t3, 4.0, "s"]}
+    obj.robot = panda  # not walked
+    obj.band_cache = {"k": torch.zeros(1)}  # not walked
+    obj.me = obj  # a cycle
+    found = _tensors.walk(obj)
+    assert list(found) == ["a", "terms.x", "terms.list.0"] and found["terms.x"] is t2
+    new = _tensors.replace(obj, "terms.list.0", t1)
+    assert new.terms["list"][0] is t1 and obj.terms["list"][0] is t3  # a copy along the path only
+    assert new.a is obj.a and new.robot is obj.robot

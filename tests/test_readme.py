@@ -36,8 +36,19 @@ def test_readme_replanning_example_runs(capsys):
     blocks = _python_blocks()
     scope: dict = {}
     exec(compile(blocks[0], str(README), "exec"), scope)
-    exec(compile(blocks[1], str(README), "exec"), scope)
+    exec(compile(next(b for b in blocks if "Replanner" in b), str(README), "exec"), scope)
     rp = scope["rp"]
     assert rp.updates == 50 and rp.last.status == ["converged"] and bool(rp.last.ok.all())
     assert torch.allclose(rp.p, scope["p"] + 50 * scope["step"])
     assert scope["exact"].stop_reason == ["converged"]
+
+
+def test_readme_custom_problem_example_runs(capsys):
+    block = next(b for b in _python_blocks() if "class Ridge(nn.Module)" in b)
+    scope: dict = {}
+    exec(compile(block, str(README), "exec"), scope)
+    assert scope["loss"].item() < 0.5 * scope["first"]  # the model learnt through the layer
+    xi = scope["model"](scope["x"])
+    assert bool((xi.abs() >= 0.5 - 1e-9).any()) and bool((xi.abs() < 0.5 - 1e-3).any())  # bounds active and not
+    assert scope["model"].argmin.problem.log_lam.grad is not None
+    assert capsys.readouterr().out.strip().endswith("True")  # gradcheck
