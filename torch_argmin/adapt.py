@@ -194,11 +194,8 @@ def adapt(problem, xi_prior: torch.Tensor, p_prior: torch.Tensor, p_target: torc
     Newton steps of :func:`solve` until each problem converges (projected gradient <=
     ``polish_tol``, the solver's default when None: 1e-8 in float64, 1e-3 in float32, where a
     tolerance below round-off ends at the cap; at most ``polish_cap`` steps, ``POLISH_CAP`` when
-    None; the
-    per-problem status is in ``result.polish.status``): predictor, then corrector, our exact
-    adaptation (fastest with a single predictor step, ``max_iters=1``: more steps cost more than
-    the Newton iterations they save). ``polish=k`` adds k projected
-    Newton steps on the perturbed problem at the end (ours; 0 is the paper's algorithm; they stop
+    None; the per-problem status is in ``result.polish.status``): predictor, then corrector.
+    ``polish=k`` adds k projected Newton steps on the perturbed problem at the end (they stop
     early where the projected gradient reaches ``polish_tol``).
     A problem stops when no candidate lowers ``f(xi_k, p_target)`` (``no_decrease``, keeping
     ``xi_k``), when ``|p_target - p_k|_inf <= tol`` (``reached``), after ``max_iters`` steps, on
@@ -239,15 +236,21 @@ def adapt(problem, xi_prior: torch.Tensor, p_prior: torch.Tensor, p_target: torc
         polish_res = _polish(st, problem, p_target, polish, hessian, polish_tol,
                              POLISH_CAP if polish_cap is None else polish_cap, engine) if polish else None
         p_reached = problem.achieved(st.xi)  # (exactly the problem's own, on either engine)
-    reason = list(st.reason)
-    if polish_res is not None:
-        reason = ["converged" if s == "converged" else r for r, s in zip(reason, polish_res.status)]
-    res = AdaptResult(st.xi, p_reached, st.f, st.iters, reason, st.eta_hist, st.cost_hist, st.clipped, st.damped,
-                      polish_res, info={"candidates": st.candidates, "engine": which, "variant": variant,
-                                        "options": opts, "predictor_stop_reason": list(st.reason)})
+    res = _result(st, p_reached, polish_res, {"candidates": st.candidates, "engine": which, "variant": variant,
+                                               "options": opts})
     res = ordinary(res) if which == "torch" else res  # (the compiled engine makes no inference tensors)
     res.seconds = time.perf_counter() - t0
     return res
+
+
+def _result(st: "_State", p_reached, polish_res, info: dict) -> AdaptResult:
+    """The result of the state: a problem whose polishing Newton steps converged says
+    ``converged``; Algorithm 1's own stop reasons go to ``info["predictor_stop_reason"]``."""
+    reason = list(st.reason)
+    if polish_res is not None:
+        reason = ["converged" if s == "converged" else r for r, s in zip(reason, polish_res.status)]
+    return AdaptResult(st.xi, p_reached, st.f, st.iters, reason, st.eta_hist, st.cost_hist, st.clipped, st.damped,
+                       polish_res, info={**info, "predictor_stop_reason": list(st.reason)})
 
 
 def _torch_loop(problem, xi_prior, p_prior, p_target, lo, hi, eta, max_iters, tol, select, bounds, hessian,

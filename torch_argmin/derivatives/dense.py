@@ -1,13 +1,34 @@
 """Generic derivatives of any problem ``f(xi, p)`` by autograd: what a user-defined problem gets.
 
 A problem here is anything with ``cost(xi (B, *S), p (B, m)) -> (B,)``; problems in a batch are
-independent. Hessians are assembled row by row from vectorised Hessian-vector products.
+independent. Hessians: by ``torch.func``, forward over reverse (``jvp`` of ``grad``) vectorised
+over the basis vectors with ``vmap`` (each basis vector is given to every problem of the batch
+at once: their costs are independent, so one product gives a column of every problem's
+Hessian); where ``torch.func`` cannot transform the cost, from vectorised vector-Jacobian
+products of the gradient, row by row (``VIA`` chooses; ``bench-generic`` measures both).
 """
 from __future__ import annotations
+
+import contextlib
 
 import torch
 
 _CHUNK = 64  # Hessian rows per vectorised backward
+VIA = "auto"  # "auto": torch.func, else the batched products; "func" or "vjp" only (benchmarks)
+_FUNC_ELEMENTS = 2 ** 24  # basis vectors per vmap chunk: at most this many (B, n) entries at once
+
+
+@contextlib.contextmanager
+def via(method: str):
+    """Within: :func:`hessian` computed by ``method`` (``"auto"``, ``"func"`` or ``"vjp"``)."""
+    global VIA
+    if method not in ("auto", "func", "vjp"):
+        raise ValueError(f"via: expected 'auto', 'func' or 'vjp', got {method!r}")
+    old, VIA = VIA, method
+    try:
+        yield
+    finally:
+        VIA = old
 
 
 def _flat(problem, xi, p):
@@ -57,10 +78,29 @@ def _rows(out: torch.Tensor, wrt: torch.Tensor, count: int) -> torch.Tensor:
 
 def hessian(problem, xi: torch.Tensor, p: torch.Tensor) -> torch.Tensor:
     """Dense ``d2f/dxi2`` of each problem: ``(B, n, n)``, ``n = prod(S)``."""
+    if VIA != "vjp":
+        try:
+            return _func_hessian(problem, xi, p)
+        except Exception:  # noqa: BLE001 - a cost torch.func cannot transform: the batched products
+            if VIA == "func":
+                raise
     with torch.enable_grad():
         x, _, f = _flat(problem, xi, p)
         (g,) = torch.autograd.grad(f(x).sum(), x, create_graph=True)
         return _rows(g, x, x.shape[1]).detach()
+
+
+def _func_hessian(problem, xi: torch.Tensor, p: torch.Tensor) -> torch.Tensor:
+    """:func:`hessian` by ``torch.func``: ``jvp`` of ``grad`` along each basis vector, ``vmap``-ed."""
+    b, n = xi.shape[0], xi[0].numel()
+    shape = xi.shape
+    x, pd = xi.detach().reshape(b, n), p.detach()
+    grad_f = torch.func.grad(lambda xx: problem.cost(xx.reshape(shape), pd).sum())
+    basis = torch.eye(n, dtype=xi.dtype, device=xi.device)[:, None, :].expand(n, b, n)
+    chunk = max(1, min(n, _FUNC_ELEMENTS // max(b * n, 1)))
+    with torch.enable_grad():
+        cols = torch.func.vmap(lambda v: torch.func.jvp(grad_f, (x,), (v,))[1], chunk_size=chunk)(basis)
+    return cols.permute(1, 2, 0).detach()  # (B, n, n): column j of every problem's Hessian
 
 
 def cross_hessian(problem, xi: torch.Tensor, p: torch.Tensor) -> torch.Tensor:
