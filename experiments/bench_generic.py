@@ -3,8 +3,8 @@
 A box-constrained nonlinear least-squares problem, ``f(xi, p) = |tanh(A xi) - p|^2 + lam |xi|^2``
 with ``-0.5 <= xi <= 0.5`` (some variables at a bound), ``n`` variables, a batch of ``B``: what a
 user's problem without derivatives of its own gets. For each size, side by side in one run: the
-dense Hessian by ``torch.func`` (forward over reverse, ``vmap``-ed: the default) and by vectorised
-vector-Jacobian products row by row (the former default), then a whole Newton solve with each, and
+dense Hessian by vectorised vector-Jacobian products row by row (the default) and by
+``torch.func`` (forward over reverse, ``vmap``-ed over the basis), then a whole Newton solve with each, and
 the layer's backward (one Hessian solve). Times are medians of ``--repeats`` calls after one
 warm-up; the two Hessians are checked equal.
 """
@@ -90,10 +90,10 @@ def main(argv=None) -> int:
     for n in args.sizes:
         for b in args.batches:
             rows.append(_case(n, b, args.repeats))
-            print(f"n={n}, B={b} done", flush=True)
+            print(f"n={n}, B={b}: " + " | ".join(str(c) for c in rows[-1]), flush=True)
     print(f"The generic path (autograd derivatives of a user's cost), float64, {torch.get_num_threads()} torch "
           "thread(s): Hessian ms (torch.func: jvp of grad, vmap-ed over the basis; vjp: vectorised vector-Jacobian "
-          "products row by row, the former default), a whole Newton solve from zero with each, the layer's backward "
+          "products row by row, the default), a whole Newton solve from zero with each, the layer's backward "
           "(its Hessian and solve), the Hessians' largest relative difference, the share of variables at a bound.")
     print(table(["n", "B", "Hessian ms, func", "Hessian ms, vjp", "solve ms, func", "solve ms, vjp",
                  "solve vjp / func", "Newton iterations", "converged %", "backward ms, func", "backward ms, vjp",

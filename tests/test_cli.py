@@ -73,6 +73,7 @@ BAD = [
     ("adapt-no-data", ["bench-adapt", "--data", "{empty}"], r"--data: .* lacks \['final-configuration.npz'"),
     ("stats-out-file", ["dataset-stats", "--out", "{file}"], r"--out: .*file.txt exists and is not a folder"),
     ("stats-no-data", ["dataset-stats", "--out", "{empty}"], r"--out: no data sets in"),
+    ("generic-sizes", ["bench-generic", "--sizes", "50,0"], r"argument --sizes: expected an integer >= 1, got '0'"),
     ("replan-steps", ["replan", "--steps", "0"], r"argument --steps: expected an integer >= 1, got '0'"),
     ("replan-batch", ["replan", "--batch", "-3"], r"argument --batch: expected an integer >= 1"),
     ("replan-step-mm", ["replan", "--step-mm", "-5"], r"argument --step-mm: expected a finite number > 0, got '-5'"),

@@ -1,5 +1,5 @@
-"""The generic path's Hessians: torch.func (the default) and the vectorised products agree; a cost
-that torch.func cannot transform falls back; the bench command runs."""
+"""The generic path's Hessians: the vectorised products (the default) and torch.func agree; with
+"auto", a cost that torch.func cannot transform falls back to the products; the bench command runs."""
 from __future__ import annotations
 
 import numpy as np
@@ -62,7 +62,8 @@ def test_a_cost_torch_func_cannot_transform_falls_back():
         dense.hessian(prob, xi, p)
     with dense.via("vjp"):
         ref = dense.hessian(prob, xi, p)
-    assert torch.allclose(dense.hessian(prob, xi, p), ref)  # "auto": the products
+    with dense.via("auto"):
+        assert torch.allclose(dense.hessian(prob, xi, p), ref)  # "auto": torch.func fails, the products
     assert ta.solve(prob, p).converged.all()
     with pytest.raises(ValueError, match="via: expected"):
         with dense.via("other"):

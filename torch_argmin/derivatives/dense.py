@@ -1,11 +1,12 @@
 """Generic derivatives of any problem ``f(xi, p)`` by autograd: what a user-defined problem gets.
 
 A problem here is anything with ``cost(xi (B, *S), p (B, m)) -> (B,)``; problems in a batch are
-independent. Hessians: by ``torch.func``, forward over reverse (``jvp`` of ``grad``) vectorised
-over the basis vectors with ``vmap`` (each basis vector is given to every problem of the batch
-at once: their costs are independent, so one product gives a column of every problem's
-Hessian); where ``torch.func`` cannot transform the cost, from vectorised vector-Jacobian
-products of the gradient, row by row (``VIA`` chooses; ``bench-generic`` measures both).
+independent. Hessians are assembled row by row from vectorised vector-Jacobian products of the
+gradient (reverse over reverse; each row given to every problem of the batch at once: their
+costs are independent, so one product gives a row of every problem's Hessian). ``via("func")``
+computes them by ``torch.func`` instead (forward over reverse: ``jvp`` of ``grad``, ``vmap``-ed
+over the basis vectors); measured by ``python -m experiments bench-generic``, it is 1.3x faster
+at n = 1000, B = 1 and 2-3x slower at n <= 200, so it is not the default.
 """
 from __future__ import annotations
 
@@ -14,13 +15,14 @@ import contextlib
 import torch
 
 _CHUNK = 64  # Hessian rows per vectorised backward
-VIA = "auto"  # "auto": torch.func, else the batched products; "func" or "vjp" only (benchmarks)
+VIA = "vjp"  # "vjp": the batched products; "func": torch.func; "auto": torch.func, else the products
 _FUNC_ELEMENTS = 2 ** 24  # basis vectors per vmap chunk: at most this many (B, n) entries at once
 
 
 @contextlib.contextmanager
 def via(method: str):
-    """Within: :func:`hessian` computed by ``method`` (``"auto"``, ``"func"`` or ``"vjp"``)."""
+    """Within: :func:`hessian` computed by ``method``: ``"vjp"`` (the default), ``"func"``, or
+    ``"auto"`` (torch.func, falling back to the products where it cannot transform the cost)."""
     global VIA
     if method not in ("auto", "func", "vjp"):
         raise ValueError(f"via: expected 'auto', 'func' or 'vjp', got {method!r}")
