@@ -603,3 +603,13 @@ def test_overridden_pose_terms_get_the_full_pose(panda):
     want = roll_pitch_yaw(panda.fk(xi).rotation)[..., 2].square().sum(-1)
     torch.testing.assert_close(terms["yaw"], want, rtol=0, atol=0)
     torch.testing.assert_close(prob.cost(xi, p), sum(terms.values()), rtol=1e-14, atol=0)
+
+
+@pytest.mark.parametrize("robot", ["panda", None, 3.0])
+def test_a_problem_built_without_a_robot_names_robot(robot):
+    match = r"robot: expected a robot model such as robots.load\(name\)" + (r" \(robots.load\('panda'\)" if robot == "panda" else "")
+    for make in (lambda: FinalConfiguration(robot, T=8),
+                 lambda: FinalPosition(robot, x_start=torch.zeros(1, 3, dtype=F64), T=8),
+                 lambda: ViaPoint(robot, q_start=torch.zeros(1, 7, dtype=F64), x_goal=torch.zeros(1, 3, dtype=F64), T=8)):
+        with pytest.raises(TypeError, match=match):
+            make()

@@ -75,7 +75,7 @@ class TrajectoryProblem:
         if not isinstance(wrap_roll, bool):
             raise ValueError(f"wrap_roll: expected True or False, got {wrap_roll!r}")
         self.wrap_roll = wrap_roll
-        self.robot = robot
+        self.robot = _check_robot(robot)
         self.dof = int(robot.dof)
         self.dtype, self.device = robot.dtype, robot.device
         self.T = _check_T(T)
@@ -425,6 +425,16 @@ class TrajectoryProblem:
         return all(getattr(type(self), name) is getattr(base, name) for name in _COST_MEMBERS)
 
 
+def _check_robot(robot):
+    """``robot`` has what the problems read of it (a TypeError naming ``robot`` otherwise)."""
+    missing = [m for m in ("fk", "dof", "dtype", "device", "lower", "upper") if not hasattr(robot, m)]
+    if missing:
+        hint = f" (robots.load({robot!r}) gives one)" if isinstance(robot, str) else ""
+        raise TypeError(f"robot: expected a robot model such as robots.load(name){hint}, got "
+                        f"{type(robot).__name__} without {missing}")
+    return robot
+
+
 def _check_T(T) -> int:
     if not isinstance(T, int) or isinstance(T, bool) or T < 4:
         raise ValueError(f"T: expected an int >= 4 (third differences need four way-points), got {T!r}")
@@ -452,7 +462,7 @@ class FinalConfiguration(TrajectoryProblem):
 
     def __init__(self, robot, T: int = PAPER_T, preset: str = "paper", bounds="urdf",
                  roll=PAPER_ROLL, pitch=PAPER_PITCH, wrap_roll: bool = False, **weights):
-        self.param_dim = 2 * int(robot.dof)
+        self.param_dim = 2 * int(_check_robot(robot).dof)
         w = _preset_weights(preset, dict(rho_b=1000.0, rho_o=10.0), weights)
         super().__init__(robot, T, w, bounds, roll, pitch, {}, wrap_roll)
 
