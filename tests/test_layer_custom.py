@@ -266,3 +266,11 @@ def test_the_walk_finds_tensors_by_path_once_and_skips_robots_caches_and_cycles(
     new = _tensors.replace(obj, "terms.list.0", t1)
     assert new.terms["list"][0] is t1 and obj.terms["list"][0] is t3  # a copy along the path only
     assert new.a is obj.a and new.robot is obj.robot
+
+
+def test_sensitivity_names_a_bad_hessian():
+    A, p = _data(b=1)
+    prob = Ridge(A, torch.tensor(0.5, dtype=F64))
+    xi = ta.solve(prob, p).xi
+    with pytest.raises(ValueError, match=r"hessian: expected one of \['auto', 'structured', 'dense'\], got 'fast'"):
+        ta.sensitivity(prob, xi, p, hessian="fast")

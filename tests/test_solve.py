@@ -428,3 +428,24 @@ def test_band_cache_keeps_no_graph(cases):
         solve(g, p, xi0, max_iters=2)
     band, q = _band(g)
     assert not band.requires_grad and not q.requires_grad and band.grad_fn is None
+
+
+@pytest.mark.parametrize("method", ["slsqp", "lbfgsb"])
+def test_a_nonfinite_cost_stops_a_scipy_solve_at_once(method):
+    # the cost turns NaN once a variable passes 0.5: reported at once, at the last finite point
+    class Cliff:
+        lower, upper = -2.0, 2.0
+
+        def cost(self, xi, p):
+            f = ((xi - p) ** 2).sum(-1)
+            return torch.where((xi > 0.5).any(-1), torch.full_like(f, float("nan")), f)
+
+        def initial_guess(self, p):
+            return torch.zeros_like(p)
+
+    p = torch.tensor([[1.5, 1.5], [0.2, 0.1]], dtype=torch.float64)
+    res = solve(Cliff(), p, method=method)
+    assert res.status[0] == "nonfinite" and res.converged.tolist() == [False, True]
+    assert int(res.iterations[0]) < 20  # not all its 600 iterations
+    assert bool(torch.isfinite(res.xi).all()) and bool((res.xi[0] <= 0.5).all())
+    assert "non-finite" in res.info["messages"][0]

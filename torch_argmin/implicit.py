@@ -69,6 +69,7 @@ def sensitivity(problem, xi: torch.Tensor, p: torch.Tensor, bounds: str = "activ
     where the Hessian is built, factored and solved (see :mod:`torch_argmin.engine`).
     """
     _checks.choice("bounds", bounds, BOUNDS)
+    _checks.choice("hessian", hessian, modes.HESSIANS)
     _checks.choice("engine", engine, modes.ENGINES)
     _checks.problem_check(problem, xi, p, ("xi", "p"))
     if xi.shape[0] == 0:  # an empty batch

@@ -10,6 +10,7 @@ import contextlib
 import time
 from dataclasses import dataclass, field
 
+import numpy as np
 import torch
 
 from . import _checks, _repr, modes
@@ -89,7 +90,9 @@ def solve(problem, p: torch.Tensor, xi0: torch.Tensor | None = None, method: mod
     and reported). ``method``: ``"newton"`` (batched Newton with exact, structured Hessians and
     box-QP steps, see :mod:`torch_argmin._newton`), ``"ipopt"`` (IPOPT through CasADi, exact
     Hessian, warm start; the optional ``baselines`` extra, see :mod:`torch_argmin.ipopt`),
-    ``"slsqp"`` or ``"lbfgsb"`` (SciPy, one problem at a time, exact gradient). For ``"ipopt"``
+    ``"slsqp"`` or ``"lbfgsb"`` (SciPy, one problem at a time, exact gradient; a non-finite cost
+    or gradient stops the problem at once with status ``nonfinite`` at its last finite point, its
+    ``iterations`` then the evaluations before it). For ``"ipopt"``
     ``options`` are IPOPT options in CasADi's naming (``{"ipopt.tol": 1e-8}``), and
     ``info["solver_seconds"]`` holds IPOPT's own time per problem.
     ``tol``: tolerance on the infinity norm of the projected gradient (default 1e-8 in float64,
@@ -198,6 +201,10 @@ def _one_thread():
         torch.set_num_threads(n)
 
 
+class _NonFinite(Exception):
+    """A SciPy objective met a non-finite cost or gradient."""
+
+
 def _scipy(problem, p, xi, lo, hi, method, max_iters, options):
     from scipy.optimize import minimize
 
@@ -215,18 +222,31 @@ def _scipy(problem, p, xi, lo, hi, method, max_iters, options):
             prob = take(problem, idx)
             pi = p[i:i + 1]
 
+            seen = {"finite": xi[i].reshape(-1).double().cpu().numpy(), "evaluations": 0}
+
             def fun(z):
                 x = torch.as_tensor(z, dtype=xi.dtype, device=xi.device).reshape(1, *shape)
                 with torch.enable_grad():
                     x.requires_grad_(True)
                     f = prob.cost(x, pi).sum()
                     (g,) = torch.autograd.grad(f, x)
-                return float(f), g.reshape(-1).double().cpu().numpy()
+                f, g = float(f), g.reshape(-1).double().cpu().numpy()
+                if not (np.isfinite(f) and np.isfinite(g).all()):
+                    raise _NonFinite  # stop at once, as Newton does (SciPy would run all its iterations)
+                seen["finite"], seen["evaluations"] = np.array(z, dtype=np.float64), seen["evaluations"] + 1
+                return f, g
 
             opts = {"maxiter": max_iters, **options}
-            res = minimize(fun, xi[i].reshape(-1).double().cpu().numpy(), jac=True,
-                           method="SLSQP" if method == "slsqp" else "L-BFGS-B", bounds=bounds,
-                           options=opts)
+            try:
+                res = minimize(fun, xi[i].reshape(-1).double().cpu().numpy(), jac=True,
+                               method="SLSQP" if method == "slsqp" else "L-BFGS-B", bounds=bounds,
+                               options=opts)
+            except _NonFinite:
+                out[i] = torch.as_tensor(seen["finite"], dtype=xi.dtype, device=xi.device).reshape(shape)
+                iters[i] = seen["evaluations"]
+                status.append("nonfinite")
+                info["messages"].append("a non-finite cost or gradient: stopped at the last finite point")
+                continue
             out[i] = torch.as_tensor(res.x, dtype=xi.dtype, device=xi.device).reshape(shape)
             iters[i] = int(res.nit)
             if res.success:
