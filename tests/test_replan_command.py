@@ -39,7 +39,7 @@ def test_the_command_writes_the_table_series_and_figures(tmp_path, ipopt):
     assert "Targets (B=1):" in text and "exact re-plan worst gap along the stream" in text
     series = json.loads((out / "replan.json").read_text())
     e = series["via-point/B=1/exact"]
-    assert len(e["seconds"]) == 3 and len(e["gap"]) == 3 and all(g[0] <= 1e-6 for g in e["gap"])
+    assert len(e["iterations"]) == 3 and len(e["gap"]) == 3 and all(g[0] <= 1e-6 for g in e["gap"])
     assert (out / "replan-via-point.png").stat().st_size > 1000
 
 
