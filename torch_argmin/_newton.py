@@ -113,26 +113,8 @@ def box_qp(h, g, l, u, at_lo=None, at_hi=None, rounds: int = QP_ROUNDS, damping=
     todo = None  # None: every problem of the batch is still in the loop
     hh, gg, ll, uu, cc, tt, fl, fu, lam_s = h, g, l, u, c, tiny, fin_l, fin_u, damping
     for r in range(rounds):
-        fixed = lo_s | hi_s
-        if bool(fixed.any()):
-            dfix = torch.where(lo_s, ll, torch.where(hi_s, uu, torch.zeros_like(gg)))
-            fac = hh.factor(~fixed, start=lam_s) if ladder else hh.factor(~fixed, damping=_fixed(lam_s, gg))
-            d = torch.where(fixed, dfix, -fac.solve(gg + hh.matvec(dfix)))
-            lam = torch.where(fixed, gg + hh.matvec(d), torch.zeros_like(gg))
-            new_lo = (lam + cc * (ll - d) > tt) & fl
-            new_hi = (lam + cc * (uu - d) < -tt) & fu & ~new_lo
-            stable = ((new_lo == lo_s) & (new_hi == hi_s)).all(1)
-        else:  # nothing held at a bound (the common case): no multipliers, the sets are empty
-            fac = hh.factor(None, start=lam_s) if ladder else hh.factor(None, damping=_fixed(lam_s, gg))
-            d = -fac.solve(gg)
-            new_lo = (cc * (ll - d) > tt) & fl
-            new_hi = (cc * (uu - d) < -tt) & fu & ~new_lo
-            stable = ~(new_lo | new_hi).any(1)
-        failed = ~fac.ok if not ladder else None
-        if failed is not None and bool(failed.any()):  # not positive definite at the given damping
-            d = torch.where(failed[:, None], torch.zeros_like(d), d)
-            stable = stable & ~failed
-            fac.damping = torch.where(failed, torch.full_like(fac.damping, float("inf")), fac.damping)
+        d, new_lo, new_hi, stable, fac, failed = _qp_round(hh, gg, ll, uu, cc, tt, fl, fu, lo_s, hi_s, lam_s,
+                                                           ladder)
         same = stable | (r == rounds - 1) | (failed if failed is not None else False)
         if todo is None:
             used += 1
@@ -155,14 +137,43 @@ def box_qp(h, g, l, u, at_lo=None, at_hi=None, rounds: int = QP_ROUNDS, damping=
             fl[keep], fu[keep]
         lam_s = None if lam_s is None else lam_s[keep]
         lo_s, hi_s = new_lo[keep], new_hi[keep]
-    d_out = clip(d_out, l, u)
-    # a step that does not descend (cap reached on a cycling active set): a scaled projected
-    # gradient step, always a descent direction where the projected gradient is not zero
-    slope = (g * d_out).sum(1)
-    bad = ~(slope < 0) & torch.isfinite(used_damping)  # (not where ``ladder=False`` gave up)
-    if bool(bad.any()):
-        d_out = torch.where(bad[:, None], clip(-g / c, l, u), d_out)
+    d_out = _descending(clip(d_out, l, u), g, l, u, c, used_damping)
     return BoxQPStep(d_out, at_lo, at_hi, used_damping, exact, used)
+
+
+def _qp_round(hh, gg, ll, uu, cc, tt, fl, fu, lo_s, hi_s, lam_s, ladder: bool):
+    """One round of :func:`box_qp` on the problems still in its loop: the step with the sets
+    ``lo_s`` / ``hi_s`` held, the next sets, whether they repeat, the factor, and (``ladder=False``)
+    where the given damping failed (d = 0 there, damping ``inf``)."""
+    fixed = lo_s | hi_s
+    if bool(fixed.any()):
+        dfix = torch.where(lo_s, ll, torch.where(hi_s, uu, torch.zeros_like(gg)))
+        fac = hh.factor(~fixed, start=lam_s) if ladder else hh.factor(~fixed, damping=_fixed(lam_s, gg))
+        d = torch.where(fixed, dfix, -fac.solve(gg + hh.matvec(dfix)))
+        lam = torch.where(fixed, gg + hh.matvec(d), torch.zeros_like(gg))
+        new_lo = (lam + cc * (ll - d) > tt) & fl
+        new_hi = (lam + cc * (uu - d) < -tt) & fu & ~new_lo
+        stable = ((new_lo == lo_s) & (new_hi == hi_s)).all(1)
+    else:  # nothing held at a bound (the common case): no multipliers, the sets are empty
+        fac = hh.factor(None, start=lam_s) if ladder else hh.factor(None, damping=_fixed(lam_s, gg))
+        d = -fac.solve(gg)
+        new_lo = (cc * (ll - d) > tt) & fl
+        new_hi = (cc * (uu - d) < -tt) & fu & ~new_lo
+        stable = ~(new_lo | new_hi).any(1)
+    failed = ~fac.ok if not ladder else None
+    if failed is not None and bool(failed.any()):  # not positive definite at the given damping
+        d = torch.where(failed[:, None], torch.zeros_like(d), d)
+        stable = stable & ~failed
+        fac.damping = torch.where(failed, torch.full_like(fac.damping, float("inf")), fac.damping)
+    return d, new_lo, new_hi, stable, fac, failed
+
+
+def _descending(d, g, l, u, c, used_damping):
+    """``d``, or where it does not descend (the cap reached on a cycling active set) a scaled
+    projected gradient step, always a descent direction where the projected gradient is not zero
+    (not where ``ladder=False`` gave up: damping ``inf``)."""
+    bad = ~((g * d).sum(1) < 0) & torch.isfinite(used_damping)
+    return torch.where(bad[:, None], clip(-g / c, l, u), d) if bool(bad.any()) else d
 
 
 def _fixed(lam, g):
@@ -427,6 +438,26 @@ def _start(problem, p, xi, method, gn: bool) -> NewtonState:
                        torch.zeros(b, dtype=dt, device=dev), torch.full((b,), gn, dtype=torch.bool, device=dev))
 
 
+def _mark_stopped(out: NewtonOutput, st, cv) -> int:
+    """The running problems that stop here (non-finite, converged) get their status; how many."""
+    for i in st.run[cv.bad].tolist():
+        out.status[i] = "nonfinite"
+    for i in st.run[cv.done].tolist():
+        out.status[i] = "converged"
+    return int((cv.bad | cv.done).sum())
+
+
+def _count_step(out: NewtonOutput, run, whole: bool, modified, rounds) -> None:
+    """Add a step's damping flags and box-QP rounds to the running problems ``run`` (all of them,
+    in order, where ``whole``)."""
+    if whole:
+        out.damped |= modified
+        out.qp_rounds += rounds
+    else:
+        out.damped[run] |= modified
+        out.qp_rounds[run] += rounds
+
+
 def newton(problem, p, xi, lo, hi, tol: float, max_iters: int, method: str = "auto") -> NewtonOutput:
     """Minimise every problem of the batch from ``xi (B, *S)`` (inside ``[lo, hi]``)."""
     b = xi.shape[0]
@@ -441,12 +472,7 @@ def newton(problem, p, xi, lo, hi, tol: float, max_iters: int, method: str = "au
         # -- convergence test -------------------------------------------------------------------
         cv = _convergence(st.x, st.f, st.g, st.h, st.f_prev, lo, hi, tol, eps)
         stop = cv.bad | cv.done
-        n_stop = int(stop.sum())
-        if n_stop:
-            for i in st.run[cv.bad].tolist():
-                out.status[i] = "nonfinite"
-            for i in st.run[cv.done].tolist():
-                out.status[i] = "converged"
+        n_stop = _mark_stopped(out, st, cv)
         if n_stop or it == max_iters:  # the state of the problems that leave
             _store(out, st)
         if it == max_iters or n_stop == st.run.numel():
@@ -462,12 +488,7 @@ def newton(problem, p, xi, lo, hi, tol: float, max_iters: int, method: str = "au
         st.at_lo, st.at_hi = qp.at_lo, qp.at_hi
         modified = step.took | (qp.damping > 0)
         whole = st.run.numel() == b  # no problem has left the batch yet: ``run`` is every problem, in order
-        if whole:
-            out.damped |= modified
-            out.qp_rounds += qp.rounds
-        else:
-            out.damped[st.run] |= modified
-            out.qp_rounds[st.run] += qp.rounds
+        _count_step(out, st.run, whole, modified, qp.rounds)
         slope, curv = (gf * qp.d).sum(1), (qp.d * step.model.matvec(qp.d)).sum(1)
         predicted = -(slope + 0.5 * curv)
         length = qp.d.abs().amax(1)
