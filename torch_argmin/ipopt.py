@@ -19,6 +19,7 @@ the bound multipliers estimated from the gradient there (``-g`` on variables at 
 """
 from __future__ import annotations
 
+import re
 import time
 
 import numpy as np
@@ -73,6 +74,90 @@ def _casadi():
         raise ValueError("method: 'ipopt' needs CasADi, the optional 'baselines' extra: "
                          "pip install -e '.[baselines]' (or pip install casadi)") from None
     return casadi
+
+
+def check_options(options: dict) -> dict:
+    """The user's IPOPT ``options`` as one flat dict (``{"ipopt": {"tol": t}}`` becomes
+    ``{"ipopt.tol": t}``), checked by CasADi and IPOPT themselves on a two-variable problem with
+    :data:`OPTIONS` under them, before any work: an unknown name, a value of the wrong type or one
+    IPOPT refuses is a ``ValueError`` naming the option and saying what CasADi or IPOPT said.
+    (``jit`` is taken as False for the check, so nothing is compiled.)"""
+    flat = {}
+    for name, value in options.items():
+        if name == "ipopt" and isinstance(value, dict):
+            flat.update({f"ipopt.{k}": v for k, v in value.items()})
+        else:
+            flat[name] = value
+    key = repr(sorted(flat.items(), key=lambda kv: kv[0]))
+    if key in _CHECKED:
+        return dict(flat)
+    if _refusal(flat) is not None:
+        for name, value in flat.items():  # the first option refused on its own is the one to name
+            said = _refusal({name: value})
+            if said is not None:
+                raise ValueError(f"options[{name!r}]: {said}, got {value!r}")
+        raise ValueError(f"options: CasADi refuses these options together: {_refusal(flat)}")
+    _CHECKED.add(key)
+    return dict(flat)
+
+
+_CHECKED: set = set()
+
+
+def _refusal(options: dict) -> str | None:
+    """What CasADi / IPOPT say against ``options`` over :data:`OPTIONS` (None: accepted)."""
+    import contextlib
+    import io
+    import os
+    import sys
+    import tempfile
+
+    ca = _casadi()
+    x = ca.SX.sym("x", 2)
+    trial = dict(OPTIONS, **options)
+    if trial.get("jit"):
+        trial["jit"] = False
+    # IPOPT writes the documentation of a refused value through CasADi to Python's sys.stdout (or,
+    # without CasADi's redirection, to C's): keep it for the message, show nothing
+    sys.stdout.flush()
+    out = os.dup(1)
+    with tempfile.TemporaryFile(mode="w+") as printed, contextlib.redirect_stdout(io.StringIO()) as echoed:
+        os.dup2(printed.fileno(), 1)
+        try:
+            ca.nlpsol("check_options", "ipopt", {"x": x, "f": ca.sumsqr(x)}, trial)
+            said = None
+        except RuntimeError as e:
+            said = str(e)
+        finally:
+            _flush_c_stdout()  # (C's stdout is buffered: flush it while it still goes to the file)
+            os.dup2(out, 1)
+            os.close(out)
+        printed.seek(0)
+        text = printed.read() + echoed.getvalue()
+    if said is None:
+        return None
+    for test, kind in _EXPECTED.items():
+        if f'"{test}()" failed' in said:
+            return f"expected {kind}"
+    said = re.sub(r"\.\.\./\S+:\d+:\s*|Error calling \w+::\w+ for 'check_options':\s*|Assertion \"[^\"]*\" failed:\s*",
+                  "", said + " " + text)
+    said = " ".join(said.split())
+    if "Did you mean" in said:  # CasADi's suggestions: their names only
+        said = said.split(" Did you mean")[0] + " (IPOPT's own options are named 'ipopt.<name>'; near: " + \
+            ", ".join(re.findall(r'> "(\w+)"', said)) + ")"
+    return said[:600]
+
+
+def _flush_c_stdout() -> None:
+    import ctypes
+
+    try:
+        ctypes.CDLL(None).fflush(None)
+    except (OSError, AttributeError):  # no C library to ask: IPOPT's text may then reach the terminal
+        pass
+
+
+_EXPECTED = {"is_double": "a number", "is_int": "an int", "is_string": "a string", "is_bool": "True or False"}
 
 
 def fk(ca, chain, q):
@@ -154,7 +239,7 @@ def symbolic_cost(ca, problem, x, p, context: dict):
 def _build(problem, max_iters: int = 3000, options: dict | None = None):
     """(solver, cost function, names) for the problem's structure and options, cached.
     ``options``: IPOPT options over :data:`OPTIONS` (CasADi names, e.g. ``"ipopt.tol"``)."""
-    opts = dict(OPTIONS, **{"ipopt.max_iter": int(max_iters)}, **(options or {}))
+    opts = {**OPTIONS, "ipopt.max_iter": int(max_iters), **(options or {})}  # the user's value wins
     key = _key(problem) + (tuple(sorted((k, str(v)) for k, v in opts.items())),)
     if key in _CACHE:
         return _CACHE[key]

@@ -12,9 +12,9 @@ import warnings
 import torch
 from torch import nn
 
-from . import _checks, _tensors, implicit, modes
+from . import _checks, _options, _tensors, implicit, modes
 from . import protocols as P
-from .solve import METHODS, SolveResult, solve
+from .solve import SolveResult, solve
 
 
 class _ImplicitGrad(torch.autograd.Function):
@@ -89,25 +89,15 @@ def _attach(problem, xi, p, bounds, hessian, engine="auto"):
     return _ImplicitGrad.apply(snapshot, bounds, hessian, engine, xi, p, *P.grad_tensors(problem))
 
 
-def _solver_options(opts: dict) -> None:
+def _solver_options(opts: dict, hessian) -> None:
     """The options :func:`torch_argmin.solve` takes, checked as it checks them (at construction)."""
     known = ("method", "tol", "max_iters", "options", "engine")
     unknown = sorted(set(opts) - set(known))
     if unknown:
         raise ValueError(f"solver_options: expected some of {list(known)} (options of torch_argmin.solve), "
                          f"got {unknown}")
-    if "method" in opts:
-        _checks.choice("method", opts["method"], METHODS)
-    if opts.get("tol") is not None:
-        _checks.tolerance("tol", opts["tol"])
-    if opts.get("max_iters") is not None:
-        _checks.count("max_iters", opts["max_iters"])
-    if "engine" in opts:
-        _checks.choice("engine", opts["engine"], modes.ENGINES)
-        if opts["engine"] == "compiled" and opts.get("method", "newton") != "newton":
-            raise ValueError(f"engine: 'compiled' runs method='newton' only, got method={opts['method']!r}")
-    if opts.get("options") is not None and not isinstance(opts["options"], dict):
-        raise ValueError(f"options: expected a dict of solver options, got {type(opts['options']).__name__}")
+    _options.check(opts.get("method", "newton"), opts.get("tol"), opts.get("max_iters"), opts.get("options"),
+                   opts.get("engine", "auto"), hessian)
 
 
 class ArgminLayer(nn.Module):
@@ -138,8 +128,7 @@ class ArgminLayer(nn.Module):
                  **solver_options):
         super().__init__()
         _checks.choice("bounds", bounds, modes.BOUNDS)
-        _checks.choice("hessian", hessian, modes.HESSIANS)
-        _solver_options(solver_options)
+        _solver_options(solver_options, hessian)
         _checks.members(problem)
         self.problem = problem
         self.bounds = bounds

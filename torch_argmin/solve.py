@@ -13,7 +13,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
-from . import _checks, _repr, modes
+from . import _checks, _options, _repr, modes
 from . import engine as _engine
 from ._numeric import numeric, ordinary
 from . import protocols as P
@@ -92,32 +92,23 @@ def solve(problem, p: torch.Tensor, xi0: torch.Tensor | None = None, method: mod
     Hessian, warm start; the optional ``baselines`` extra, see :mod:`torch_argmin.ipopt`),
     ``"slsqp"`` or ``"lbfgsb"`` (SciPy, one problem at a time, exact gradient; a non-finite cost
     or gradient stops the problem at once with status ``nonfinite`` at its last finite point, its
-    ``iterations`` then the evaluations before it). For ``"ipopt"``
-    ``options`` are IPOPT options in CasADi's naming (``{"ipopt.tol": 1e-8}``), and
-    ``info["solver_seconds"]`` holds IPOPT's own time per problem.
+    ``iterations`` then the evaluations before it).
+    ``options``: the method's own options, checked before any work (:mod:`torch_argmin._options`):
+    for ``"ipopt"`` IPOPT's in CasADi's naming (``{"ipopt.tol": 1e-8}``; ``info["solver_seconds"]``
+    holds IPOPT's own time per problem), for ``"slsqp"`` / ``"lbfgsb"`` SciPy's, none for
+    ``"newton"``; the user's value overrides the baseline's default.
     ``tol``: tolerance on the infinity norm of the projected gradient (default 1e-8 in float64,
     1e-3 in float32); IPOPT and the SciPy methods use their own criteria (``options``) and report
-    the projected gradient reached. ``max_iters``: default 100 (Newton), 3000 (IPOPT), 600 (SciPy).
+    the projected gradient reached. ``max_iters``: default 100 (Newton), 3000 (IPOPT), 600 (SciPy);
+    ``options["ipopt.max_iter"]`` / ``options["maxiter"]`` is its other name.
     ``engine`` (Newton only): ``"compiled"`` runs the whole solve in compiled CPU kernels (the
     library's trajectory problems; see :mod:`torch_argmin.engine`), ``"torch"`` in torch
     operations, ``"auto"`` compiled where it applies; ``info["engine"]`` says which ran.
     """
-    _checks.choice("method", method, METHODS)
-    _checks.choice("hessian", hessian, modes.HESSIANS)
-    _checks.choice("engine", engine, modes.ENGINES)
-    if engine == "compiled" and method != "newton":
-        raise ValueError(f"engine: 'compiled' runs method='newton' only, got method={method!r}")
-    if tol is not None:
-        _checks.tolerance("tol", tol)
-    if max_iters is not None:
-        _checks.count("max_iters", max_iters)
-    if options is not None and not isinstance(options, dict):
-        raise ValueError(f"options: expected a dict of solver options, got {type(options).__name__}")
+    max_iters, options = _options.check(method, tol, max_iters, options, engine, hessian)
     xi0 = check_inputs(problem, p, xi0)
     if tol is None:
         tol = default_tol(xi0.dtype)
-    if max_iters is None:
-        max_iters = {"newton": 100, "ipopt": 3000}.get(method, 600)
     t0 = time.perf_counter()
     if xi0.shape[0] == 0:  # an empty batch: an empty result, every field with its shape
         res = _empty(xi0)
@@ -133,9 +124,9 @@ def solve(problem, p: torch.Tensor, xi0: torch.Tensor | None = None, method: mod
         if method == "newton":
             res = _newton(problem, p, xi, lo, hi, tol, max_iters, hessian, which, form)
         elif method == "ipopt":
-            res = _ipopt(problem, p, xi, lo, hi, max_iters, options or {})
+            res = _ipopt(problem, p, xi, lo, hi, max_iters, options)
         else:
-            res = _scipy(problem, p, xi, lo, hi, method, max_iters, options or {})
+            res = _scipy(problem, p, xi, lo, hi, method, max_iters, options)
     res.clipped_start = clipped
     res = ordinary(res) if which == "torch" else res  # (the compiled engine makes no inference tensors)
     res.seconds = time.perf_counter() - t0
@@ -236,7 +227,7 @@ def _scipy(problem, p, xi, lo, hi, method, max_iters, options):
                 seen["finite"], seen["evaluations"] = np.array(z, dtype=np.float64), seen["evaluations"] + 1
                 return f, g
 
-            opts = {"maxiter": max_iters, **options}
+            opts = {**options, "maxiter": max_iters}  # (the options' own maxiter is max_iters by now)
             try:
                 res = minimize(fun, xi[i].reshape(-1).double().cpu().numpy(), jac=True,
                                method="SLSQP" if method == "slsqp" else "L-BFGS-B", bounds=bounds,
