@@ -160,11 +160,36 @@ def contract(problem, xi: torch.Tensor | None, p: torch.Tensor | None, names=("x
         raise ValueError("problem: expected lower <= upper everywhere, got lower > upper")
     if p is not None and not P.provides(problem, "check"):
         tensors_match(problem, p, names[1])
-        with torch.no_grad():
-            f = problem.cost(xi.detach(), p.detach())
-        if not isinstance(f, torch.Tensor) or tuple(f.shape) != (xi.shape[0],):
-            raise ValueError(f"problem.cost: expected a tensor of shape ({xi.shape[0]},) (one cost per "
-                             f"problem of the batch), got {_shape(f)}")
+        outputs(problem, xi, p, names, achieved)
+
+
+def outputs(problem, xi: torch.Tensor, p: torch.Tensor, names=("xi", "p"), achieved: bool = False) -> None:
+    """What a problem's callables return, checked once on the inputs before any work: ``cost`` a
+    floating tensor ``(B,)`` differentiable in ``xi`` (every method differentiates it), and with
+    ``achieved`` (for ``adapt``) ``achieved(xi)`` a floating tensor of the shape, dtype and device
+    of ``p``. (Non-finite values are not errors here: they end in an honest status.)"""
+    x = xi.detach().requires_grad_(True)
+    with torch.enable_grad():
+        f = problem.cost(x, p.detach())
+    if not isinstance(f, torch.Tensor) or tuple(f.shape) != (xi.shape[0],):
+        raise ValueError(f"problem.cost: expected a tensor of shape ({xi.shape[0]},) (one cost per "
+                         f"problem of the batch), got {_shape(f)}")
+    if not f.is_floating_point():
+        raise ValueError(f"problem.cost: expected a floating-point tensor, got {f.dtype}")
+    if not f.requires_grad:
+        raise ValueError(f"problem.cost: expected a cost differentiable in {names[0]} (torch operations on "
+                         "the xi it is given), got one without a gradient: computed on a detached copy, "
+                         "through NumPy or .item()?")
+    if not achieved:
+        return
+    with torch.no_grad():
+        a = problem.achieved(xi.detach())
+    if not isinstance(a, torch.Tensor) or tuple(a.shape) != tuple(p.shape):
+        raise ValueError(f"problem.achieved: expected a tensor of shape {tuple(p.shape)} (that of {names[1]}: the "
+                         f"parameter each trajectory achieves), got {_shape(a)}")
+    if a.dtype != p.dtype or a.device != p.device:
+        raise ValueError(f"problem.achieved: expected {p.dtype} on {p.device} (that of {names[1]}), got "
+                         f"{a.dtype} on {a.device}")
 
 
 def tensors_match(problem, p: torch.Tensor, name: str = "p") -> None:

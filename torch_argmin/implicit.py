@@ -71,7 +71,7 @@ def sensitivity(problem, xi: torch.Tensor, p: torch.Tensor, bounds: str = "activ
     _checks.choice("bounds", bounds, BOUNDS)
     _checks.choice("hessian", hessian, modes.HESSIANS)
     _checks.choice("engine", engine, modes.ENGINES)
-    _checks.problem_check(problem, xi, p, ("xi", "p"))
+    _checks.contract(problem, xi, p, ("xi", "p"))
     if xi.shape[0] == 0:  # an empty batch
         return torch.zeros(0, math.prod(xi.shape[1:]), p.shape[1], dtype=xi.dtype, device=xi.device)
     with torch.no_grad():
