@@ -1,13 +1,36 @@
-"""Problem construction shared by the solver and layer tests."""
+"""Problem construction shared by the library's tests, from the library alone.
+
+Only ``torch_argmin`` (its task helpers in :mod:`torch_argmin.tasks` and the trajectory problems)
+and ``robots`` are used here: the library's tests build their problems without the ``experiments``
+package (whose tests, in ``tests/experiments_tests/``, may use it).
+
+- :func:`random_configurations`: configurations around the middle of the joint range;
+- :func:`oriented_configurations`: random configurations moved onto the paper's target roll/pitch;
+- :func:`build`: a benchmark problem between two batches of configurations, its parameter and the
+  straight line between them;
+- :class:`LeastSquares`: a generic (autograd) box-constrained nonlinear least-squares problem.
+"""
 from __future__ import annotations
 
 import torch
 
-from experiments import registry
-from torch_argmin.tasks import orient
+from torch_argmin import tasks
 from torch_argmin.orientation import roll_pitch_yaw
+from torch_argmin.tasks import orient
 from torch_argmin.trajectory import PAPER_PITCH as PITCH_D
 from torch_argmin.trajectory import PAPER_ROLL as ROLL_D
+from torch_argmin.trajectory import FinalConfiguration, FinalPosition, ViaPoint
+
+F64 = torch.float64
+BENCHMARKS = ("final-configuration", "via-point", "final-position")
+
+
+def random_configurations(robot, n: int, generator: torch.Generator | None = None, spread: float = 0.35):
+    """``(n, dof)`` configurations around the middle of the joint range (``spread`` of its width),
+    uniform, in the robot's dtype."""
+    mid = 0.5 * (robot.lower + robot.upper)
+    u = torch.rand(n, robot.dof, generator=generator, dtype=robot.dtype).to(robot.device)
+    return mid + spread * (robot.upper - robot.lower) * (u - 0.5)
 
 
 def oriented_configurations(robot, n, seed, spread=0.5, pool=4000, window=0.6):
@@ -25,12 +48,46 @@ def oriented_configurations(robot, n, seed, spread=0.5, pool=4000, window=0.6):
     return q
 
 
-def build(name, robot, q0, q1, T, **kwargs):
+def build(name, robot, q0, q1, T, bounds="urdf", **kwargs):
     """``(problem, p, xi0)`` of benchmark ``name`` between start ``q0 (B, d)`` and goal ``q1 (B, d)``
-    (in the robot's dtype), as the experiments' registry builds it; the via point is moved 3 cm
-    off the straight line, whose way-points are ``xi0`` (clipped by the solver)."""
-    prob, p, line, _ = registry.task_problem(name, robot, q0, q1, T, **kwargs)
-    return prob, (p + 0.03 if name == "via-point" else p), line
+    (in the robot's dtype), ``kwargs`` the problem's options (weights, ``roll``/``pitch``, ...):
+
+    - final configuration: ``p = (q0, q1)``;
+    - via point: the context is ``q0`` and the goal's end-effector position, ``p`` the end-effector
+      position of the line's via way-point moved 3 cm off it;
+    - final position: the context is the start's end-effector position, ``p`` the goal's.
+
+    An arm with a task orientation (``torch_argmin.tasks``) is held at it unless ``roll`` or
+    ``pitch`` is given. ``xi0`` is the straight line from ``q0`` to ``q1`` (clipped by the solver)."""
+    if name not in BENCHMARKS:
+        raise ValueError(f"name: expected one of {list(BENCHMARKS)}, got {name!r}")
+    if "roll" not in kwargs and "pitch" not in kwargs and getattr(robot, "name", None) in tasks.REFERENCE_CONFIGURATIONS:
+        kwargs["roll"], kwargs["pitch"] = tasks.task_orientation(robot)
+    line = tasks.straight_line(q0, q1, T)
+    if name == "final-configuration":
+        return FinalConfiguration(robot, T=T, bounds=bounds, **kwargs), torch.cat((q0, q1), 1), line
+    if name == "via-point":
+        prob = ViaPoint(robot, q_start=q0, x_goal=robot.fk(q1).position, T=T, bounds=bounds, **kwargs)
+        return prob, robot.fk(line[:, prob.mid]).position + 0.03, line
+    prob = FinalPosition(robot, x_start=robot.fk(q0).position, T=T, bounds=bounds, **kwargs)
+    return prob, robot.fk(q1).position, line
+
+
+class LeastSquares:
+    """``f(xi, p) = |tanh(xi A^T) - p|^2 + lam |xi|^2`` within ``[-0.5, 0.5]``; ``xi (B, n)``, ``p (B, n)``:
+    a user's problem without derivatives of its own (the generic, autograd path)."""
+
+    def __init__(self, n: int, seed: int = 0):
+        g = torch.Generator().manual_seed(seed)
+        self.A = torch.randn(n, n, generator=g, dtype=F64) * (2.0 / n ** 0.5)
+        self.lam = torch.tensor(0.05, dtype=F64)
+        self.lower, self.upper = -0.5, 0.5
+
+    def cost(self, xi, p):
+        return ((torch.tanh(xi @ self.A.T) - p) ** 2).sum(-1) + self.lam * (xi ** 2).sum(-1)
+
+    def initial_guess(self, p):
+        return torch.zeros(p.shape[0], self.A.shape[0], dtype=p.dtype, device=p.device)
 
 
 # Fields of summary.json and of the run files that are wall times: they differ from run to run.

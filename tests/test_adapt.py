@@ -17,7 +17,7 @@ from dataclasses import dataclass
 import pytest
 import torch
 
-from experiments._problems import random_configurations
+from _helpers import random_configurations
 from torch_argmin.tasks import orient
 from torch_argmin import PAPER_ETAS, AdaptResult, SolveResult, adapt, derivatives, roll_pitch_yaw, solve
 from torch_argmin.adapt import STOP_REASONS
