@@ -14,7 +14,9 @@ from .. import protocols as P
 from .._problem import clip
 from . import dense as _dense
 from . import structured as _structured
-from .linalg import BlockBanded, DenseSymmetric, Factor
+from .banded import BlockBanded
+from .dense_matrix import DenseSymmetric
+from .factor import Factor
 from .structured import BlockSparseCross
 
 _METHODS = modes.HESSIANS

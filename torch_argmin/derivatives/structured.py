@@ -15,7 +15,7 @@ import torch
 from .. import protocols as P
 from .dense import batched_vjp
 from .dense import cross_hessian as _dense_cross_hessian
-from .linalg import BlockBanded, dense_band
+from .banded import BlockBanded, dense_band
 
 
 def closed_form(problem) -> bool:
