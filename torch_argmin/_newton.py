@@ -164,7 +164,7 @@ def _qp_round(hh, gg, ll, uu, cc, tt, fl, fu, lo_s, hi_s, lam_s, ladder: bool):
     if failed is not None and bool(failed.any()):  # not positive definite at the given damping
         d = torch.where(failed[:, None], torch.zeros_like(d), d)
         stable = stable & ~failed
-        fac.damping = torch.where(failed, torch.full_like(fac.damping, float("inf")), fac.damping)
+        fac = fac.failed_where(failed)  # a new factor: damping inf there (a Factor is never changed)
     return d, new_lo, new_hi, stable, fac, failed
 
 

@@ -15,7 +15,7 @@ Rules of one factorisation, per problem of the batch (``_damped_retry``):
    variables get an identity row and column). Floors are relative to it.
 2. *Fixed damping.* With ``damping=`` given, only that damping is tried; where it fails the
    factor says ``ok`` False and nothing is retried. (The Newton solve's Gauss-Newton steps use
-   this: it marks those problems with damping ``inf``.)
+   this: a new factor marks those problems with damping ``inf``, ``Factor.failed_where``.)
 3. *First attempt.* Undamped, or at ``start`` where given. Where it succeeds that is the damping
    (0 where plain Cholesky succeeded: nothing is damped silently).
 4. *Least retry.* Every later damping is at least ``RETRY_ABOVE_START x start`` (a retry must
@@ -35,7 +35,8 @@ Rules of one factorisation, per problem of the batch (``_damped_retry``):
    where none is. The first that works is kept.
 7. *Failure.* Where every try failed: ``ok`` False, the damping stays at its first attempt's (0
    or ``start``), and the factor's solution is zero there.
-8. *Reported.* The factor carries the damping per problem (``Factor.damping``, ``damped``).
+8. *Reported.* The factor carries the damping per problem (``Factor.damping``, ``damped``); a
+   factor is never changed afterwards (``Factor`` is frozen: a changed report is a new factor).
 
 Rules of the Newton solve across its steps (``_newton.box_qp`` and ``_newton._next_damping``;
 the numbers are typed in ``_newton.py`` and ``_kernels.py``, not named here):

@@ -16,7 +16,7 @@ from .banded import BlockBanded, dense_band
 from .damping import (DAMPING_GROWTH, DAMPING_START, DAMPING_TRIES, LADDER, RETRY_ABOVE_START, SAFETY,
                       SCALE_OFFSET, _damped_retry)
 from .dense_matrix import DenseSymmetric
-from .factor import Factor
+from .factor import GAVE_UP, Factor
 
 __all__ = ["DAMPING_START", "DAMPING_GROWTH", "DAMPING_TRIES", "LADDER", "SAFETY", "RETRY_ABOVE_START",
-           "SCALE_OFFSET", "Factor", "DenseSymmetric", "BlockBanded", "dense_band"]
+           "SCALE_OFFSET", "GAVE_UP", "Factor", "DenseSymmetric", "BlockBanded", "dense_band"]
