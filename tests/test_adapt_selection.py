@@ -1,0 +1,135 @@
+"""The line search of ``torch_argmin.adapt``: the two selection rules (``select="min-cost"``: the
+least cost over the eta grid; ``"max-eta"``: the largest eta that lowers the cost) against
+candidates scored here from a dense direction, their independence of the grid's order, and how
+few candidates ``max-eta`` scores (counted through a problem whose cost calls are recorded), on
+the Panda priors of ``_adapt_helpers.py``.
+"""
+from __future__ import annotations
+
+import copy
+
+import pytest
+import torch
+
+from _adapt_helpers import B, ETAS, NAMES, candidate_costs, dense_direction, perturb
+from torch_argmin import PAPER_ETAS, adapt
+
+
+@pytest.mark.parametrize("name", NAMES)
+def test_selection_rules_by_hand(priors, name):
+    """One step of each rule against candidates scored here from a dense direction: min-cost takes
+    the least cost, max-eta the largest eta that lowers the cost."""
+    pr = priors[name]
+    pt = perturb(name, pr.p, 0.2)
+    delta = dense_direction(pr.problem, pr.xi, pr.p, pt - pr.p)
+    costs, cand = candidate_costs(pr.problem, pr.xi, delta, pt)
+    f0 = pr.problem.cost(pr.xi, pt)
+    lower = costs < f0[:, None]
+    assert bool(lower.any(1).all())
+    want_min = costs.argmin(1)
+    want_max = torch.where(lower, torch.arange(len(ETAS)), -1).amax(1)
+    # the decisions are not near ties
+    scale = f0[:, None]
+    gap = costs.sort(1).values
+    assert bool(((gap[:, 1] - gap[:, 0]) / f0 > 1e-8).all())
+    assert bool(((costs - scale).abs() / scale > 1e-8).all())
+    for select, want in (("min-cost", want_min), ("max-eta", want_max)):
+        res = adapt(pr.problem, pr.xi, pr.p, pt, select=select, max_iters=1)
+        assert res.eta_history[:, 0].tolist() == ETAS[want].tolist(), select
+        rows = torch.arange(B)
+        torch.testing.assert_close(res.xi, cand[rows, want], rtol=0, atol=1e-7)
+        torch.testing.assert_close(res.cost, costs[rows, want], rtol=1e-7, atol=0)
+    if name != "final-configuration":  # the two rules differ on these problems
+        assert bool((want_min != want_max).any())
+
+
+def test_min_cost_ignores_eta_order(priors):
+    pr = priors["final-position"]
+    pt = perturb("final-position", pr.p, 0.2)
+    a = adapt(pr.problem, pr.xi, pr.p, pt, max_iters=1)
+    b = adapt(pr.problem, pr.xi, pr.p, pt, max_iters=1, etas=PAPER_ETAS[::-1])
+    assert a.eta_history.tolist() == b.eta_history.tolist()
+    torch.testing.assert_close(a.xi, b.xi, rtol=0, atol=0)
+
+
+def test_max_eta_ignores_eta_order(priors):
+    pr = priors["via-point"]
+    pt = perturb("via-point", pr.p, 0.2)
+    a = adapt(pr.problem, pr.xi, pr.p, pt, max_iters=1, select="max-eta")
+    b = adapt(pr.problem, pr.xi, pr.p, pt, max_iters=1, select="max-eta", etas=PAPER_ETAS[::-1])
+    assert a.eta_history.tolist() == b.eta_history.tolist()
+
+
+def _counting(problem, rows):
+    """A copy of ``problem`` whose cost calls append their batch size to ``rows``."""
+    cost = type(problem).cost
+
+    class Counting(type(problem)):
+        def cost(self, xi, p):
+            rows.append(xi.shape[0])
+            return cost(self, xi, p)
+
+    counting = copy.copy(problem)
+    counting.__class__ = Counting
+    return counting
+
+
+def test_max_eta_scores_few_candidates(priors):
+    # max-eta tries the etas from the largest down, only where no larger one lowered the cost:
+    # the same steps as scoring the whole grid, for a fraction of the candidates.
+    pr = priors["via-point"]
+    pt = perturb("via-point", pr.p, 0.05)
+    rows = []
+    counting = _counting(pr.problem, rows)
+    res = adapt(counting, pr.xi, pr.p, pt, select="max-eta", max_iters=3)
+    lazy = sum(rows[1:])  # rows[0]: the priors' costs
+    # line searches: the accepted steps and the one that found no decrease
+    searches = int(res.iterations.sum()) + sum(r == "no_decrease" for r in res.stop_reason)
+    rows.clear()
+    grid = adapt(counting, pr.xi, pr.p, pt, select="min-cost", max_iters=3)
+    grid_searches = int(grid.iterations.sum()) + sum(r == "no_decrease" for r in grid.stop_reason)
+    assert sum(rows[1:]) == len(ETAS) * grid_searches
+    assert lazy < len(ETAS) * searches
+    # the result reports the candidates its line searches scored
+    assert res.info["candidates"] == lazy and grid.info["candidates"] == sum(rows[1:])
+    # where the largest eta lowers every cost, one candidate per problem is scored
+    rows.clear()
+    one = adapt(counting, pr.xi, pr.p, pt, select="max-eta", max_iters=1)
+    assert bool((one.eta_history[:, 0] == 1.0).all())
+    assert rows[1:] == [B]
+    # the same choice as the largest lowering eta of the full grid, step by step
+    x, p_k = pr.xi.clone(), pr.p.clone()
+    for it in range(int(res.iterations.max())):
+        live = res.iterations > it
+        delta = dense_direction(pr.problem, x, p_k, pt - p_k)
+        costs, cand = candidate_costs(pr.problem, x, delta, pt)
+        lower = costs < pr.problem.cost(x, pt)[:, None]
+        want = torch.where(lower, torch.arange(len(ETAS)), -1).amax(1)
+        assert res.eta_history[live, it].tolist() == ETAS[want[live]].tolist()
+        x = torch.where(live[:, None, None], cand[torch.arange(B), want], x)
+        p_k = pr.problem.achieved(x)
+
+
+def test_max_eta_one_problem_scores_in_at_most_two_calls(priors):
+    """For a single problem a cost call's overhead outweighs its candidates: after the largest
+    eta, the rest are scored at once (at most two calls a step), with the same choice as the
+    whole grid's largest lowering eta."""
+    pr = priors["via-point"]
+    pt = perturb("via-point", pr.p, 0.2)
+    calls = []
+    # a batch of 64 (each problem 16 times) searches in other stages: 1, then 2 or more etas
+    many = torch.arange(B).repeat(16)
+    batch = adapt(pr.problem.take(many), pr.xi[many], pr.p[many], pt[many], select="max-eta", max_iters=5,
+                  engine="torch")  # (the torch engine's staged search, as the counting problem's)
+    seen = set()
+    for i in range(B):
+        idx = torch.tensor([i])
+        counting = _counting(pr.problem.take(idx), calls)
+        calls.clear()
+        res = adapt(counting, pr.xi[idx], pr.p[idx], pt[idx], select="max-eta", max_iters=5)
+        searches = int(res.iterations[0]) + (res.stop_reason[0] == "no_decrease")
+        assert len(calls[1:]) <= 2 * searches and set(calls[1:]) <= {1, len(ETAS) - 1}, calls
+        seen.update(calls[1:])
+        torch.testing.assert_close(res.eta_history, batch.eta_history[idx], rtol=0, atol=0, equal_nan=True)
+        torch.testing.assert_close(res.xi, batch.xi[idx], rtol=0, atol=1e-12)
+    assert len(ETAS) - 1 in seen  # some search went past the largest eta
