@@ -1,7 +1,12 @@
 """Derivatives of ``f(xi, p)``: gradient, Hessian, cross-Hessian, active sets, safe solves.
 
 ``method="auto"`` uses the structured path for trajectory problems (block-banded Hessian,
-block-sparse cross-Hessian) and the dense torch.func/autograd path for any other problem.
+block-sparse cross-Hessian) and the dense torch.func/autograd path for any other problem. One
+function, ``_path``, decides which path a problem takes (``"own"``, ``"closed-form"``,
+``"structured"``, ``"dense"``); every function here asks it.
+
+The matrices and their factorisations: :mod:`.dense_matrix`, :mod:`.banded` (with :mod:`.lapack`
+and :mod:`.block_cholesky`), the damping policy :mod:`.damping`; :mod:`.linalg` re-exports them.
 """
 from __future__ import annotations
 
@@ -38,21 +43,38 @@ class DenseCross:
         return self.matrix
 
 
-def _use_structured(problem, method: str) -> bool:
+def _path(problem, method: str, own: bool = True) -> str:
+    """Which derivatives serve ``problem`` under ``method``, decided here once for every function
+    of this module:
+
+    - ``"own"``: the problem's own ``derivatives(xi, p)`` (``method="auto"`` and the problem has
+      them; cost, gradient and Hessian only);
+    - ``"closed-form"``: the structured path with closed-form derivatives (a trajectory problem
+      that has them: one kinematics pass, no autograd);
+    - ``"structured"``: the structured path by autograd (block-banded Hessian, block-sparse
+      cross-Hessian);
+    - ``"dense"``: torch.func / autograd, dense matrices.
+
+    ``own=False``: the path as if the problem had no derivatives of its own, which
+    :func:`hessian`, :func:`cross_hessian` and :func:`cross_jvp` take, and :func:`linearisation`
+    before it falls back to :func:`evaluate` (which asks with them). Raises ValueError for an unknown ``method`` and for ``"structured"`` on a
+    problem without the trajectory structure."""
     if method not in _METHODS:
         raise ValueError(f"method: expected one of {list(_METHODS)}, got {method!r}")
     if method == "structured" and not _structured.supports(problem):
         raise ValueError("method: 'structured' needs a trajectory problem (band, waypoint_cost)")
-    return method == "structured" or (method == "auto" and _structured.supports(problem))
+    if own and method == "auto" and P.provides(problem, "derivatives"):
+        return "own"
+    if method == "structured" or (method == "auto" and _structured.supports(problem)):
+        return "closed-form" if _structured.closed_form(problem) else "structured"
+    return "dense"
 
 
 def autograd_free(problem, method: str = "auto") -> bool:
     """Whether :func:`evaluate`, :func:`linearisation` and the problem's cost need no autograd at
     all for ``problem`` (the structured path with closed-form derivatives; a problem's own
     ``derivatives`` may use autograd, so it does not count)."""
-    if method == "auto" and P.provides(problem, "derivatives"):
-        return False
-    return _use_structured(problem, method) and _structured.closed_form(problem)
+    return _path(problem, method) == "closed-form"
 
 
 def gauss_newton_available(problem, method: str = "auto") -> bool:
@@ -75,10 +97,11 @@ def hessian(problem, xi: torch.Tensor, p: torch.Tensor, method: str = "auto"):
 
     A trajectory problem with closed-form derivatives gets its blocks from them (one kinematics
     pass, no autograd; equal to the autograd blocks to rounding)."""
-    if _use_structured(problem, method):
-        if _structured.closed_form(problem):
-            h = _structured.evaluate(problem, xi.detach(), p.detach())[2]
-            return BlockBanded(h.band, 0.5 * (h.blocks + h.blocks.transpose(-1, -2)), h.q)
+    path = _path(problem, method, own=False)
+    if path == "closed-form":
+        h = _structured.evaluate(problem, xi.detach(), p.detach())[2]
+        return BlockBanded(h.band, 0.5 * (h.blocks + h.blocks.transpose(-1, -2)), h.q)
+    if path == "structured":
         return _structured.hessian(problem, xi, p)
     return DenseSymmetric(_dense.hessian(problem, xi, p))
 
@@ -92,17 +115,18 @@ def evaluate(problem, xi: torch.Tensor, p: torch.Tensor, method: str = "auto", g
     with its own
     ``derivatives(xi, p) -> (cost (B,), gradient (B, *S), hessian (B, n, n))`` uses those (with
     ``method`` "auto"); other problems get autograd."""
-    if method == "auto" and P.provides(problem, "derivatives"):
+    path = _path(problem, method)
+    if path == "own":
         cost, grad, hess = problem.derivatives(xi, p)
         return cost, grad, DenseSymmetric(hess)
-    if _use_structured(problem, method) and _structured.closed_form(problem):
+    if path == "closed-form":
         return _structured.evaluate(problem, xi, p, gauss_newton=gauss_newton)
     return problem.cost(xi, p), gradient(problem, xi, p), hessian(problem, xi, p, method)
 
 
 def cross_hessian(problem, xi: torch.Tensor, p: torch.Tensor, method: str = "auto"):
     """``C = d2f/(dxi dp)``: a :class:`BlockSparseCross` or :class:`DenseCross` ``(B, n, m)``."""
-    if _use_structured(problem, method):
+    if _path(problem, method, own=False) in ("closed-form", "structured"):
         return _structured.cross_hessian(problem, xi, p)
     return DenseCross(_dense.cross_hessian(problem, xi, p))
 
@@ -110,7 +134,7 @@ def cross_hessian(problem, xi: torch.Tensor, p: torch.Tensor, method: str = "aut
 def cross_jvp(problem, xi: torch.Tensor, p: torch.Tensor, dp: torch.Tensor, method: str = "auto") -> torch.Tensor:
     """``C dp`` (flat ``(B, n)``) without forming ``C`` (in closed form for trajectory problems
     that have it, else by autograd)."""
-    if _use_structured(problem, method) and _structured.closed_form(problem):
+    if _path(problem, method, own=False) == "closed-form":
         return _structured.cross_jvp(problem, xi.detach(), p.detach(), dp.detach()).reshape(xi.shape[0], -1)
     return _dense.cross_jvp(problem, xi, p, dp).reshape(xi.shape[0], -1)
 
@@ -119,7 +143,7 @@ def linearisation(problem, xi: torch.Tensor, p: torch.Tensor, dp: torch.Tensor, 
     """Gradient (shape of ``xi``), Hessian (as :func:`hessian`) and ``C dp`` (flat ``(B, n)``) at
     once: what a predictor step ``H delta = -C dp`` needs (one kinematics pass for trajectory
     problems with closed-form derivatives)."""
-    if _use_structured(problem, method) and _structured.closed_form(problem):
+    if _path(problem, method, own=False) == "closed-form":
         xi, p = xi.detach(), p.detach()
         exp = problem.robot.fk_second_order(xi)
         _, grad, hess = _structured.evaluate(problem, xi, p, exp)
