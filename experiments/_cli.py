@@ -2,6 +2,9 @@
 
 The ``type=`` helpers raise :class:`argparse.ArgumentTypeError`, so that a bad value ends the
 command at parse time with ``error: argument --flag: expected ..., got ...`` and exit code 2.
+Each carries ``refuses``: values it must refuse (the command-line tests try every flag with them).
+A command that writes files has ``outputs(args)`` (every file it will write, checked by
+:func:`check_output_files` before the work) and ``OUTPUT_FLAG``, the flag that places them.
 """
 from __future__ import annotations
 
@@ -26,6 +29,7 @@ def int_range(lo: int, hi: int | None = None):
             raise argparse.ArgumentTypeError(f"expected {expected}, got {text!r}")
         return value
 
+    parse.refuses = [str(lo - 1), "one", "1.5", ""] + ([] if hi is None else [str(hi + 1)])
     return parse
 
 
@@ -40,6 +44,7 @@ def positive_float(text: str) -> float:
     return value
 
 
+positive_float.refuses = ["0", "-1", "inf", "nan", "x", ""]
 positive_int = int_range(1)
 nonnegative_int = int_range(0)
 seed = int_range(0, SEED_MAX)
@@ -51,6 +56,21 @@ def path(text: str) -> Path:
         raise argparse.ArgumentTypeError(f"expected a path, got {text!r}")
     return Path(text)
 
+
+path.refuses = ["", " "]
+
+
+
+def ray_address(text: str) -> str:
+    """An argparse type: a Ray cluster's address, ``auto``, ``host:port`` or ``ray://host:port``."""
+    body = text.strip().removeprefix("ray://")
+    host, _, port = body.rpartition(":")
+    if text.strip() == "auto" or (host and " " not in body and port.isdigit() and 0 < int(port) < 65536):
+        return text.strip()
+    raise argparse.ArgumentTypeError(f"expected a Ray address (auto, host:port or ray://host:port), got {text!r}")
+
+
+ray_address.refuses = ["", "localhost", "host:port", "host:70000", "a b:1"]
 
 def _items(text: str, what: str) -> list:
     """The non-empty items of a comma-separated list; an empty list is an error."""
@@ -75,6 +95,7 @@ def names(choices, what: str = "name"):
             raise argparse.ArgumentTypeError(f"expected each {what} at most once, got {twice[0]!r} twice")
         return items
 
+    parse.refuses = ["", ",", "no-such-" + what, f"{choices[0]},{choices[0]}"]
     return parse
 
 
@@ -85,6 +106,7 @@ def int_list(lo: int = 1):
     def parse(text: str) -> list:
         return [one(s) for s in _items(text, f"integers >= {lo}")]
 
+    parse.refuses = ["", ",", str(lo - 1), f"{lo},x"]
     return parse
 
 
@@ -117,3 +139,39 @@ def check_output_folder(ap: argparse.ArgumentParser, path: Path, flag: str = "--
     problem = folder_problem(path)
     if problem:
         ap.error(f"{flag}: {problem}; expected a folder that can be written (or a path where one can be made)")
+
+
+def check_output_files(ap: argparse.ArgumentParser, flag: str, paths) -> None:
+    """End the command with an argparse error naming ``flag`` when one of the files it will write
+    (``paths``, every one, listed before the work) cannot be written: a folder in its place, or a
+    folder above it that cannot take it. Run before any work, so that nothing is computed in vain."""
+    parents = []
+    for path in map(Path, paths):
+        if path.is_dir():
+            ap.error(f"{flag}: {path} is a folder where the command writes a file; expected a path it can write "
+                     "(move the folder away or choose another output)")
+        if path.parent not in parents:
+            parents.append(path.parent)
+    for folder in parents:
+        problem = folder_problem(folder)
+        if problem:
+            ap.error(f"{flag}: {problem}; expected a folder that can be written (or a path where one can be made)")
+
+
+def data_sets(ap: argparse.ArgumentParser, folder: Path, benchmarks, bands, flag: str = "--data") -> dict:
+    """The data sets ``folder/<benchmark>.npz`` a bench command reads, loaded before any work;
+    a missing file, or a band a data set lacks, ends the command naming ``flag`` (and ``--bands``)."""
+    from . import datasets
+
+    missing = [f"{b}.npz" for b in benchmarks if not (folder / f"{b}.npz").is_file()]
+    if missing:
+        ap.error(f"{flag}: {folder} lacks {missing}; expected a folder with the data sets of a reproduction "
+                 "(`python -m experiments reproduce --out DIR` writes them to DIR/data)")
+    found = {b: datasets.load(folder / f"{b}.npz") for b in benchmarks}
+    for bench, ds in found.items():
+        lacking = [b for b in bands if b not in ds.bands]
+        if lacking:
+            ap.error(f"--bands: {folder / (bench + '.npz')} has the bands {sorted(ds.bands)}, not {lacking}; "
+                     "choose among them, or write the data sets with those bands (`python -m experiments "
+                     "reproduce --bands ...`)")
+    return found

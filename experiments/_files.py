@@ -3,7 +3,9 @@
 - :func:`atomic_write`: a file appears whole or not at all (a temporary file beside it, fsynced,
   then renamed), with the mode ``open()`` gives a new file (0644 under the usual umask; the
   temporary file of ``tempfile.mkstemp`` is 0600).
-- :func:`remove_stale_temporaries`: the temporary files a killed writer left behind.
+- :func:`remove_stale_temporaries`: the temporary files a killed writer left behind;
+  ``atomic_write`` runs it on every folder it first writes into, so each store (a reproduction's
+  folders, a sweep's cells, a re-planning run's, the figures) is cleaned on the next run.
 - :func:`read_npz`: every array of an ``.npz`` file, or :class:`UnreadableFile` naming the file.
 - :func:`fault_point`: does nothing unless the environment variable ``EXPERIMENTS_FAULT`` names
   the point; the fault tests (``tests/test_files.py``) use it to kill a run at a chosen place.
@@ -60,6 +62,8 @@ def atomic_write(path: Path, write) -> None:
     """Write ``path`` through ``write(binary file)``: whole or not at all, fsynced, mode of a new file."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
+    if path.parent.resolve() not in _CLEANED:  # the first write of this process into the folder
+        remove_stale_temporaries(path.parent)
     # the writer's pid in the name tells remove_stale_temporaries whose file it is
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f"{path.name}.{os.getpid()}.", suffix=_TEMP_SUFFIX)
     try:
@@ -103,6 +107,9 @@ def _writer_alive(pid: int) -> bool:
     return True
 
 
+_CLEANED: set = set()  # folders this process has cleaned (atomic_write cleans each on its first write)
+
+
 def remove_stale_temporaries(folder: Path) -> list:
     """Delete the temporary files of :func:`atomic_write` in ``folder`` whose writer is no longer
     running (it was killed before its rename); returns their paths. Files of live writers (another
@@ -111,6 +118,7 @@ def remove_stale_temporaries(folder: Path) -> list:
     folder = Path(folder)
     if not folder.is_dir():
         return removed
+    _CLEANED.add(folder.resolve())
     for p in folder.glob(f"*{_TEMP_SUFFIX}"):
         parts = p.name.split(".")
         pid = parts[-3] if len(parts) >= 4 else ""

@@ -220,21 +220,30 @@ def parser() -> argparse.ArgumentParser:
     return ap
 
 
+OUTPUT_FLAG = "--figures"
+
+
+def outputs(args) -> list:
+    """Every file the command writes: a figure per benchmark when ``--figure-band`` is among ``--bands``."""
+    if args.figure_band not in args.bands:
+        return []
+    return [figure_path(args.figures, b) for b in args.benchmark]
+
+
+def figure_path(folder: Path, bench: str) -> Path:
+    return folder / f"time-vs-gap-{bench}.png"
+
+
 def main(argv=None) -> int:
     ap = parser()
     args = ap.parse_args(argv)
     args.bands = [b for b in datasets.BANDS if b in args.bands]  # the standard order
     args.benchmark = [b for b in datasets.BENCHMARKS if b in args.benchmark]
-    missing = [f"{b}.npz" for b in args.benchmark if not (args.data / f"{b}.npz").is_file()]
-    if missing:
-        ap.error(f"--data: {args.data} lacks {missing}; expected a folder with the data sets of a reproduction "
-                 "(`python -m experiments reproduce --out DIR` writes them to DIR/data)")
-    problem = _cli.folder_problem(args.figures) if args.figure_band in args.bands else None
-    if problem:
-        ap.error(f"--figures: {problem}")
+    _cli.check_output_files(ap, OUTPUT_FLAG, outputs(args))
+    found = _cli.data_sets(ap, args.data, args.benchmark, args.bands)
     rows = []
     for bench in args.benchmark:
-        ds = datasets.load(args.data / f"{bench}.npz")
+        ds = found[bench]
         robot = robots.load(ds.robot)  # the arm the data set was drawn for
         for band in args.bands:
             rows += bench_band(bench, ds, band, robot, args.sample, args.jit)
@@ -270,5 +279,5 @@ def main(argv=None) -> int:
                     fastest_passing(rows)))
     if args.figure_band in args.bands:
         for bench in args.benchmark:
-            print(f"figure: {figure(rows, bench, args.figure_band, args.figures / f'time-vs-gap-{bench}.png')}")
+            print(f"figure: {figure(rows, bench, args.figure_band, figure_path(args.figures, bench))}")
     return 0

@@ -237,10 +237,7 @@ def main(argv=None) -> int:
     ap = parser()
     args = ap.parse_args(argv)
     args.bands = list(dict.fromkeys(args.bands))  # a band given twice is re-solved once
-    missing = [f"{b}.npz" for b in datasets.BENCHMARKS if not (args.data / f"{b}.npz").is_file()]
-    if missing:
-        ap.error(f"--data: {args.data} lacks {missing}; expected a folder with the data sets of a reproduction "
-                 "(`python -m experiments reproduce --out DIR` writes them to DIR/data)")
+    _cli.data_sets(ap, args.data, datasets.BENCHMARKS, args.bands)
     rows, ratios, eng_rows = run(args.data, args.bands, args.slsqp, args.limit, args.jit)
     print(f"Warm re-solves from the prior (the data sets' arm and T), float64, {torch.get_num_threads()} torch thread(s). "
           "IPOPT: its own call time, median over the band, the faster of interpreted and JIT CasADi functions; "

@@ -86,10 +86,19 @@ def parser() -> argparse.ArgumentParser:
     return ap
 
 
+OUTPUT_FLAG = "--out"
+
+
+def outputs(args) -> list:
+    """Every file the command writes."""
+    return [args.out / "dataset_stats.md", args.out / "dataset_stats.json"]
+
+
 def main(argv=None) -> int:
     ap = parser()
     args = ap.parse_args(argv)
     _cli.check_output_folder(ap, args.out, "--out")
+    _cli.check_output_files(ap, OUTPUT_FLAG, outputs(args))
     files = [args.out / "data" / f"{b}.npz" for b in datasets.BENCHMARKS]
     found = [f for f in files if f.is_file()]
     if not found:
@@ -98,7 +107,8 @@ def main(argv=None) -> int:
     all_stats = {name: stats(ds, robots.load(ds.robot)) for name, ds in sets.items()}
     text = markdown(all_stats)
     print(text)
-    atomic_write(args.out / "dataset_stats.md", lambda fh: fh.write(text.encode()))
-    atomic_write(args.out / "dataset_stats.json", lambda fh: fh.write(json.dumps(all_stats, indent=1).encode()))
+    md, js = outputs(args)
+    atomic_write(md, lambda fh: fh.write(text.encode()))
+    atomic_write(js, lambda fh: fh.write(json.dumps(all_stats, indent=1).encode()))
     print(f"written: {args.out / 'dataset_stats.md'}, {args.out / 'dataset_stats.json'}")
     return 0

@@ -108,8 +108,20 @@ def draw(folder: Path, robot, found: dict, methods) -> list:
     folder.mkdir(parents=True, exist_ok=True)
     written = []
     for bench, per_band in found.items():
-        band = "medium" if "medium" in per_band else next(iter(per_band))
-        written.append(_hist(folder / f"{bench}-histograms-{band}.png", bench, band, per_band[band], methods))
-        written.append(_quartiles(folder / f"{bench}-quartiles.png", bench, per_band, methods))
-        written.append(_paths3d(folder / f"{bench}-paths.png", bench, band, per_band[band], robot))
+        band = shown_band(per_band)
+        hist, quartiles, paths = files(folder, bench, band)
+        written.append(_hist(hist, bench, band, per_band[band], methods))
+        written.append(_quartiles(quartiles, bench, per_band, methods))
+        written.append(_paths3d(paths, bench, band, per_band[band], robot))
     return written
+
+
+def shown_band(bands) -> str:
+    """The band a benchmark's histograms and paths show: medium where it is among ``bands``."""
+    return "medium" if "medium" in bands else next(iter(bands))
+
+
+def files(folder: Path, bench: str, band: str) -> list:
+    """The figures :func:`draw` writes for ``bench``: histograms and paths of ``band``, quartiles."""
+    folder = Path(folder)
+    return [folder / f"{bench}-histograms-{band}.png", folder / f"{bench}-quartiles.png", folder / f"{bench}-paths.png"]

@@ -129,12 +129,18 @@ def parser() -> argparse.ArgumentParser:
     return ap
 
 
+OUTPUT_FLAG = "--figure"
+
+
+def outputs(args) -> list:
+    """Every file the command writes: its figure."""
+    return [args.figure]
+
+
 def main(argv=None) -> int:
     ap = parser()
     args = ap.parse_args(argv)
-    problem = _cli.folder_problem(args.figure.parent)
-    if problem:
-        ap.error(f"--figure: {problem}")
+    _cli.check_output_files(ap, OUTPUT_FLAG, outputs(args))
     r = learn(args.T, args.demos, args.steps, seed=args.seed)
     err = r.errors()
     print(f"{len(r.losses) - 1} steps in {r.seconds:.1f} s; loss {r.losses[0]:.3e} -> {r.losses[-1]:.3e}")

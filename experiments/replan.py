@@ -300,15 +300,19 @@ def _figure(path: Path, bench: str, by_b: dict) -> Path:
     return save(fig, path, dpi=110)
 
 
+OUTPUT_FLAG = "--out"
+
+
+def outputs(args) -> list:
+    """Every file the command writes."""
+    return [args.out / "replan.txt", args.out / "replan.json", *(args.out / f"replan-{b}.png" for b in args.benchmarks)]
+
+
 def main(argv=None) -> int:
     ap = parser()
     args = ap.parse_args(argv)
     _cli.check_output_folder(ap, args.out)
-    outputs = [args.out / "replan.txt", args.out / "replan.json",
-               *(args.out / f"replan-{b}.png" for b in args.benchmarks)]
-    for path in outputs:  # every file it will write, checked before the work
-        if path.exists() and not path.is_file():
-            ap.error(f"--out: {path} exists and is not a file; expected a folder whose output files can be written")
+    _cli.check_output_files(ap, OUTPUT_FLAG, outputs(args))
     steps, batch = (60, min(args.batch, 4)) if args.quick else (args.steps, args.batch)
     ipopt = not args.no_ipopt and registry.ipopt_available()
     jit = ipopt and not args.no_jit and ipopt_module.jit_available()

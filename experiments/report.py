@@ -298,6 +298,11 @@ def per_perturbation_csv(found: dict) -> str:
     return buf.getvalue()
 
 
+def summary_files(out: Path) -> list:
+    """The report's summary.md, summary.json and per_perturbation.csv in ``out``."""
+    return [out / "summary.md", out / "summary.json", out / "per_perturbation.csv"]
+
+
 def build(out: Path, robot, benchmarks, bands, figures: bool = True) -> list:
     """Write summary.md, summary.json, per_perturbation.csv and figures; returns their paths."""
     out = Path(out)
@@ -313,7 +318,7 @@ def build(out: Path, robot, benchmarks, bands, figures: bool = True) -> list:
             settings[bench]["robot"] = e["ds"].robot
     summary["settings"] = settings
     md = markdown(summary, settings)
-    paths = [out / "summary.md", out / "summary.json", out / "per_perturbation.csv"]
+    paths = summary_files(out)
     atomic_write(paths[0], lambda fh: fh.write(md.encode()))
     fault_point("report")
     atomic_write(paths[1], lambda fh: fh.write(json.dumps(summary, indent=1).encode()))

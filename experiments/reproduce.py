@@ -135,7 +135,28 @@ def parse(argv):
     arm = "" if args.robot == "panda" else f"-{args.robot}"
     args.out = args.out or Path(("results/quick" if args.quick else "results/full") + arm)
     _cli.check_output_folder(ap, args.out, "--out")
+    _cli.check_output_files(ap, OUTPUT_FLAG, outputs(args))
     return args
+
+
+OUTPUT_FLAG = "--out"
+
+
+def outputs(args) -> list:
+    """Every file the reproduction writes: data sets, run files, SLSQP samples, the report's files
+    and figures."""
+    from . import figures, report
+
+    out = args.out
+    files = [out / "data" / f"{b}.npz" for b in args.benchmark]
+    files += [out / "runs" / f"{b}-{band}.npz" for b in args.benchmark for band in args.bands]
+    if args.slsqp_sample > 0:
+        files += [out / "runs" / f"{b}-{band}-slsqp.jsonl" for b in args.benchmark for band in args.slsqp_bands]
+    files += report.summary_files(out)
+    if not args.no_figures:
+        band = figures.shown_band(args.bands)
+        files += [f for b in args.benchmark for f in figures.files(out / "figures", b, band)]
+    return files
 
 
 def _run_band(out: Path, ds, bench: str, band: str, robot, args) -> None:

@@ -22,7 +22,7 @@ from pathlib import Path
 import numpy as np
 
 from . import _cli, datasets, registry
-from ._files import atomic_write
+from ._files import atomic_write, remove_stale_temporaries
 from ._runs import RUN_VERSION
 
 ROBOTS = registry.ARMS
@@ -214,6 +214,8 @@ def run(cells, store, executor: str = "local", workers: int | None = None, addre
     """Run the cells not yet in ``store``; returns ``(summaries by cell, errors by cell)`` for the
     whole grid (stored cells included) and writes the grid's summary."""
     store = Path(store)
+    for folder in (store, *sorted((store / "cells").glob("*/"))):  # a killed run's temporary files, every cell's
+        remove_stale_temporaries(folder)
     results = {c: s for c in cells if (s := _stored(c, store)) is not None}
     todo = [c for c in cells if c not in results]
     log(f"{len(cells)} cells: {len(results)} stored, {len(todo)} to run ({executor})")
@@ -281,11 +283,24 @@ def parser() -> argparse.ArgumentParser:
                     help="local: a process pool on this machine (default); ray: each cell a Ray task")
     ap.add_argument("--workers", type=_cli.positive_int, default=None,
                     help="processes of the local executor, >= 1 (default: the machine's cores)")
-    ap.add_argument("--address", default=None,
+    ap.add_argument("--address", type=_cli.ray_address, default=None,
                     help="the Ray cluster to join (e.g. ray://head:10001 or auto; default: start Ray on this machine)")
     ap.add_argument("--retries", type=_cli.nonnegative_int, default=1,
                     help="times a failed cell is run again before it is reported, >= 0 (default 1)")
     return ap
+
+
+OUTPUT_FLAG = "--store"
+
+
+def outputs(args, cells=None) -> list:
+    """Every file the sweep of ``cells`` (default: the grid ``args`` asks for) may write."""
+    store = args.store
+    if cells is None:
+        cells = grid(args.robots, args.benchmark, args.bands, args.seeds, priors=args.priors, per_band=args.per_band,
+                     T=args.T, latency_samples=args.latency_samples)
+    per_cell = [store / "cells" / c.folder / name for c in cells for name in ("run.npz", "summary.json")]
+    return [store / "sweep.md", store / "sweep.json", *per_cell]
 
 
 def main(argv=None) -> int:
@@ -296,6 +311,7 @@ def main(argv=None) -> int:
     _cli.check_output_folder(ap, args.store, "--store")
     cells = grid(args.robots, args.benchmark, args.bands, args.seeds, priors=args.priors, per_band=args.per_band,
                  T=args.T, latency_samples=args.latency_samples)
+    _cli.check_output_files(ap, OUTPUT_FLAG, outputs(args, cells))
     t0 = time.perf_counter()
     results, failed = run(cells, args.store, args.executor, args.workers, args.address, args.retries)
     print(f"{len(results)}/{len(cells)} cells in {time.perf_counter() - t0:.0f} s; summary: {args.store / 'sweep.md'}")
