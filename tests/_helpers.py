@@ -1,4 +1,5 @@
-"""Problem construction shared by the library's tests, from the library alone.
+"""Helpers shared by the test files: the library's problems built from the library alone, and a
+folder computed once per test run.
 
 Only ``torch_argmin`` (its task helpers in :mod:`torch_argmin.tasks` and the trajectory problems)
 and ``robots`` are used here: the library's tests build their problems without the ``experiments``
@@ -8,11 +9,17 @@ package (whose tests, in ``tests/experiments_tests/``, may use it).
 - :func:`oriented_configurations`: random configurations moved onto the paper's target roll/pitch;
 - :func:`build`: a benchmark problem between two batches of configurations, its parameter and the
   straight line between them;
-- :class:`LeastSquares`: a generic (autograd) box-constrained nonlinear least-squares problem.
+- :class:`LeastSquares`: a generic (autograd) box-constrained nonlinear least-squares problem;
+- :func:`shared_folder`: a folder computed once per test run for all pytest-xdist workers (for
+  session fixtures that several test files share).
 """
 from __future__ import annotations
 
+import os
+import shutil
+
 import torch
+from filelock import FileLock
 
 from torch_argmin import tasks
 from torch_argmin.orientation import roll_pitch_yaw
@@ -90,15 +97,21 @@ class LeastSquares:
         return torch.zeros(p.shape[0], self.A.shape[0], dtype=p.dtype, device=p.device)
 
 
-# Fields of summary.json and of the run files that are wall times: they differ from run to run.
-TIMING_KEYS = {"seconds", "batched_s_per_adaptation", "latency_s", "speedup_latency", "speedup_batched",
-               "slsqp_s", "newton_s_per_problem", "ipopt_ms_median", "ipopt_s_median"}
-
-
-def without_timing(obj):
-    """A summary (nested dicts and lists) without its wall-time fields, for comparing two runs."""
-    if isinstance(obj, dict):
-        return {k: without_timing(v) for k, v in obj.items() if k not in TIMING_KEYS}
-    if isinstance(obj, list):
-        return [without_timing(v) for v in obj]
-    return obj
+def shared_folder(tmp_path_factory, name: str, fill):
+    """The folder ``name``, filled by ``fill(folder)`` once per test run: the first pytest-xdist
+    worker to ask fills it (the others wait for it, under a file lock) and every worker gets the same
+    folder. Without workers (``-n 0``), a fresh temporary folder filled at once. Users read it,
+    never change it (copy it first)."""
+    if os.environ.get("PYTEST_XDIST_WORKER") is None:
+        folder = tmp_path_factory.mktemp(name)
+        fill(folder)
+        return folder
+    folder = tmp_path_factory.getbasetemp().parent / name  # the run's temporary folder, shared by its workers
+    with FileLock(str(folder) + ".lock"):
+        if not (folder / ".done").is_file():
+            if folder.exists():  # a worker that failed to fill it
+                shutil.rmtree(folder)
+            folder.mkdir()
+            fill(folder)
+            (folder / ".done").touch()
+    return folder

@@ -7,41 +7,18 @@
   import of pytorch_kinematics).
 - ``priors``: the Panda priors of the ``test_adapt_*.py`` files (``_adapt_helpers.py``), solved
   once per test run.
-- :func:`shared_folder`: a folder filled once per test run and shared by every pytest-xdist worker,
-  for fixtures that are expensive to compute and used by several test files (the suite runs with
-  ``--dist loadfile``: a module-scoped fixture is computed once per file, a session-scoped one once
-  per worker).
+
+Fixtures that are expensive and used by several test files are session-scoped over
+``_helpers.shared_folder`` (the suite runs with ``--dist loadfile``: a module-scoped fixture is
+computed once per file, a session-scoped one once per worker, a shared folder once per run).
 """
 from __future__ import annotations
 
-import os
-import shutil
-
 import pytest
 import torch
-from filelock import FileLock
 
 import robots
-
-
-def shared_folder(tmp_path_factory, name: str, fill):
-    """The folder ``name``, filled by ``fill(folder)`` once per test run: the first pytest-xdist
-    worker to ask fills it (the others wait for it, under a file lock) and every worker gets the same
-    folder. Without workers (``-n 0``), a fresh temporary folder filled at once. Users read it,
-    never change it (copy it first)."""
-    if os.environ.get("PYTEST_XDIST_WORKER") is None:
-        folder = tmp_path_factory.mktemp(name)
-        fill(folder)
-        return folder
-    folder = tmp_path_factory.getbasetemp().parent / name  # the run's temporary folder, shared by its workers
-    with FileLock(str(folder) + ".lock"):
-        if not (folder / ".done").is_file():
-            if folder.exists():  # a worker that failed to fill it
-                shutil.rmtree(folder)
-            folder.mkdir()
-            fill(folder)
-            (folder / ".done").touch()
-    return folder
+from _helpers import shared_folder
 
 
 @pytest.fixture(scope="session", autouse=True)

@@ -1,5 +1,7 @@
-"""The generic path's Hessians: the vectorised products (the default) and torch.func agree; with
-"auto", a cost that torch.func cannot transform falls back to the products; the bench command runs."""
+"""The generic path's Hessians (``torch_argmin.derivatives.dense``): the vectorised products (the
+default) and torch.func agree; with "auto", a cost that torch.func cannot transform falls back to
+the products. On ``_helpers.LeastSquares``, a user's problem without derivatives of its own (a copy
+of the ``bench-generic`` command's, whose test is ``experiments_tests/test_bench_generic.py``)."""
 from __future__ import annotations
 
 import numpy as np
@@ -7,9 +9,8 @@ import pytest
 import torch
 
 import torch_argmin as ta
+from _helpers import LeastSquares
 from torch_argmin.derivatives import dense
-
-from experiments import bench_generic
 
 F64 = torch.float64
 
@@ -29,7 +30,7 @@ class _Square(torch.autograd.Function):
         return 2.0 * x * g
 
 
-class NumpyCost(bench_generic.LeastSquares):
+class NumpyCost(LeastSquares):
     """The same cost with a step torch.func cannot transform."""
 
     def cost(self, xi, p):
@@ -38,7 +39,7 @@ class NumpyCost(bench_generic.LeastSquares):
 
 @pytest.mark.parametrize("shape", [(3, 12), (2, 3, 4)])
 def test_both_hessians_agree(shape):
-    prob = bench_generic.LeastSquares(int(np.prod(shape[1:])))
+    prob = LeastSquares(int(np.prod(shape[1:])))
     g = torch.Generator().manual_seed(0)
     xi = 0.2 * torch.randn(*shape, generator=g, dtype=F64)
     p = 0.5 * torch.randn(shape[0], int(np.prod(shape[1:])), generator=g, dtype=F64)
@@ -69,12 +70,3 @@ def test_a_cost_torch_func_cannot_transform_falls_back():
         with dense.via("other"):
             pass
 
-
-def test_the_bench_command_runs(capsys):
-    assert bench_generic.main(["--sizes", "8", "--batches", "1,3", "--repeats", "1"]) == 0
-    out = capsys.readouterr().out
-    rows = [line for line in out.splitlines() if line.startswith("| 8 ")]
-    assert len(rows) == 2
-    for row in rows:
-        cells = [c.strip() for c in row.strip("|").split("|")]
-        assert float(cells[11]) <= 1e-10 and cells[8] == "100"  # the Hessians agree; every solve converged

@@ -68,9 +68,9 @@ def test_orient_moves_configurations_onto_the_task_orientation(panda):
 
 
 def test_orient_checks_its_tensors(panda):
-    with pytest.raises(ValueError, match=r"q: expected a tensor of shape \(B, 7\)"):
+    with pytest.raises(ValueError, match=r"q: expected 2 dimensions \(B, 7\)"):
         tasks.orient(panda, torch.zeros(7, dtype=F64))
-    with pytest.raises(ValueError, match=r"x_target: expected a tensor of shape \(2, 3\)"):
+    with pytest.raises(ValueError, match=r"x_target: expected 2 dimensions \(B, 3\)"):
         tasks.orient(panda, torch.zeros(2, 7, dtype=F64), x_target=torch.zeros(3, dtype=F64))
 
 

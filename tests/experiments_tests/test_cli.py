@@ -24,7 +24,7 @@ import pytest
 from experiments import reproduce
 from experiments.__main__ import COMMANDS
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[2]
 SEED_RANGE = r"\[0, 4294967295\]"
 
 # (id, command line, the message expected on stderr). {out} is a fresh folder that does not exist

@@ -30,15 +30,16 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from _helpers import without_timing
 from experiments import _files, datasets, reproduce
 from experiments._files import FileError, FileWarning
 
-REPO = Path(__file__).resolve().parents[1]
+from ._reproduction import without_timing
+
+REPO = Path(__file__).resolve().parents[2]
 BENCH = "final-position"
 TINY = ["--benchmark", BENCH, "--priors", "1", "--per-band", "2", "--slsqp-sample", "1",
         "--latency-samples", "0", "--T", "8", "--no-figures"]
-# columns of per_perturbation.csv that are wall times (the summary's: _helpers.TIMING_KEYS)
+# columns of per_perturbation.csv that are wall times (the summary's: _reproduction.TIMING_KEYS)
 TIMING_COLUMNS = {"batch_seconds_per_item"}
 DAMAGE = ("truncated", "empty", "corrupted", "text", "npy", "foreign-npz")
 
