@@ -30,6 +30,8 @@ def roll_pitch_yaw(rotation: torch.Tensor) -> torch.Tensor:
     if not isinstance(rotation, torch.Tensor) or rotation.ndim < 2 or rotation.shape[-2:] != (3, 3):
         shape = tuple(rotation.shape) if isinstance(rotation, torch.Tensor) else type(rotation).__name__
         raise ValueError(f"rotation: expected a tensor of shape (..., 3, 3), got {shape}")
+    if not rotation.is_floating_point():
+        raise ValueError(f"rotation: expected a floating-point tensor, got {rotation.dtype}")
     r11, r21 = rotation[..., 0, 0], rotation[..., 1, 0]
     roll, pitch = roll_pitch(rotation[..., 2, :])
     y2 = r11 * r11 + r21 * r21

@@ -96,6 +96,7 @@ class Replanner:
         if unknown:
             raise ValueError(f"{unknown[0]}: not an option of a Replanner's adaptation (expected some of "
                              f"{sorted(STREAM_OPTIONS)})")
+        _checks.contract(problem, xi, p, ("xi", "p"), achieved=method != "solve")  # named as the caller named them
         self.problem, self.method, self.engine, self.options = problem, method, engine, dict(options)
         self.correct_every = (0 if method in EXACT_METHODS else CORRECT_EVERY) if correct_every is None \
             else correct_every

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import torch
 
+from . import _checks
 from .orientation import roll_pitch, roll_pitch_yaw
 from .solve import SolveResult, solve
 from .trajectory import PAPER_PITCH, PAPER_ROLL, Orientation
@@ -48,6 +49,18 @@ def _arm(robot) -> str:
     return name
 
 
+def _configurations(name: str, q, robot) -> None:
+    """``q``: configurations ``(B, d)`` of ``robot``, finite, in its dtype and on its device."""
+    _checks.tensor(name, q, ndim=2, last=(robot.dof,), dtype=robot.dtype, device=robot.device)
+
+
+def _targets(x_target, q) -> None:
+    """``x_target``: one end-effector position ``(B, 3)`` per configuration of ``q``."""
+    _checks.tensor("x_target", x_target, ndim=2, last=(3,), dtype=q.dtype, device=q.device)
+    if x_target.shape[0] != q.shape[0]:
+        raise ValueError(f"x_target: expected batch size {q.shape[0]} (that of q), got {x_target.shape[0]}")
+
+
 def reference_configuration(robot) -> torch.Tensor:
     """The arm's reference configuration ``(d,)`` (:data:`REFERENCE_CONFIGURATIONS`), in the robot's
     dtype and on its device."""
@@ -66,9 +79,14 @@ def task_orientation(robot) -> tuple[float, float]:
 def straight_line(q_start: torch.Tensor, q_goal: torch.Tensor, T: int) -> torch.Tensor:
     """The straight line in joint space from ``q_start (B, d)`` to ``q_goal (B, d)``: ``(B, T, d)``,
     both ends included."""
-    if q_start.shape != q_goal.shape or q_start.ndim != 2:
-        raise ValueError(f"q_goal: expected the shape of q_start, (B, d), got {tuple(q_goal.shape)} "
-                         f"and {tuple(q_start.shape)}")
+    _checks.tensor("q_start", q_start, ndim=2)
+    _checks.tensor("q_goal", q_goal, ndim=2)
+    if (q_goal.dtype, q_goal.device) != (q_start.dtype, q_start.device):
+        raise ValueError(f"q_goal: expected {q_start.dtype} on {q_start.device} (that of q_start), got "
+                         f"{q_goal.dtype} on {q_goal.device}")
+    if q_start.shape != q_goal.shape:
+        raise ValueError(f"q_goal: expected the shape of q_start, {tuple(q_start.shape)}, got {tuple(q_goal.shape)}")
+    _checks.count("T", T, minimum=2)
     s = torch.linspace(0.0, 1.0, T, dtype=q_start.dtype, device=q_start.device)[None, :, None]
     return q_start[:, None] + s * (q_goal - q_start)[:, None]
 
@@ -83,6 +101,8 @@ class OrientationIK:
 
     def __init__(self, robot, q_ref: torch.Tensor, w_x: float = 0.0, w_r: float = 1e-3,
                  roll: float | None = None, pitch: float | None = None, lower=None, upper=None):
+        _arm(robot)
+        _configurations("q_ref", q_ref, robot)
         self.robot, self.q_ref, self.w_x, self.w_r = robot, q_ref, w_x, w_r
         if roll is None or pitch is None:
             roll_d, pitch_d = task_orientation(robot)
@@ -145,12 +165,9 @@ def orient(robot, q: torch.Tensor, x_target: torch.Tensor | None = None, w_x: fl
     ``result.converged`` tells which succeeded (a target out of reach converges to the nearest
     compromise: check the position reached)."""
     _arm(robot)
-    if not isinstance(q, torch.Tensor) or q.ndim != 2 or q.shape[-1] != robot.dof:
-        raise ValueError(f"q: expected a tensor of shape (B, {robot.dof}), got "
-                         f"{tuple(q.shape) if isinstance(q, torch.Tensor) else type(q).__name__}")
-    if x_target is not None and (not isinstance(x_target, torch.Tensor) or x_target.shape != (q.shape[0], 3)):
-        raise ValueError(f"x_target: expected a tensor of shape ({q.shape[0]}, 3), got "
-                         f"{tuple(x_target.shape) if isinstance(x_target, torch.Tensor) else type(x_target).__name__}")
+    _configurations("q", q, robot)
+    if x_target is not None:
+        _targets(x_target, q)
     p = torch.zeros(q.shape[0], 3, dtype=q.dtype, device=q.device) if x_target is None else x_target
     prob = OrientationIK(robot, q, w_x if x_target is not None else 0.0, w_r, lower=lower, upper=upper)
     res = solve(prob, p, q, tol=tol, max_iters=max_iters)
@@ -165,6 +182,12 @@ def reach(robot, q: torch.Tensor, x_target: torch.Tensor, step: float = 0.03, lo
     least). A configuration whose step does not converge or ends more than ``max_miss`` from its
     intermediate target is given up at once (the target is out of reach). Returns
     ``(q (B, d), ok (B,) bool)``: every step converged."""
+    _arm(robot)
+    _configurations("q", q, robot)
+    _targets(x_target, q)
+    _checks.tolerance("step", step)
+    if not step > 0:
+        raise ValueError(f"step: expected a length > 0 in metres, got {step!r}")
     if q.shape[0] == 0:
         return q.clone(), torch.ones(0, dtype=torch.bool, device=q.device)
     x0 = robot.fk(q).position

@@ -80,6 +80,9 @@ class TrajectoryProblem:
         self.dtype, self.device = robot.dtype, robot.device
         self.T = _check_T(T)
         self.weights = {k: self._scalar(k, v) for k, v in weights.items()}
+        negative = [k for k, w in self.weights.items() if bool(w < 0)]
+        if negative:  # a negative weight rewards what the term penalises: a problem without a minimum
+            raise ValueError(f"{negative[0]}: expected a weight >= 0, got {float(self.weights[negative[0]])!r}")
         self.roll = self._scalar("roll", roll)
         self.pitch = self._scalar("pitch", pitch)
         self.lower, self.upper = self._bounds(bounds)
@@ -88,6 +91,8 @@ class TrajectoryProblem:
             want = 3 if name.startswith("x_") else self.dof
             v = _checks.tensor(name, value, last=(want,), dtype=self.dtype, device=self.device)
             self.context[name] = v.reshape(1, want) if v.ndim == 1 else _checks.tensor(name, v, ndim=2)
+            if self.context[name].shape[0] == 0:
+                raise ValueError(f"{name}: expected ({want},) or a batch of at least one, (B, {want}), got an empty batch")
         sizes = {v.shape[0] for v in self.context.values()} - {1}
         if len(sizes) > 1:
             raise ValueError(f"context: expected batch sizes 1 or one common B, got "
