@@ -19,7 +19,7 @@ import torch
 
 from _helpers import random_configurations
 from torch_argmin import PAPER_ETAS, AdaptResult, derivatives, roll_pitch_yaw, solve
-from torch_argmin.adapt import STOP_REASONS
+from torch_argmin.modes import STOP_REASONS
 from torch_argmin.tasks import orient
 from torch_argmin.trajectory import FinalConfiguration, FinalPosition, ViaPoint
 

@@ -21,8 +21,7 @@ import shutil
 import torch
 from filelock import FileLock
 
-from torch_argmin import tasks
-from torch_argmin.orientation import roll_pitch_yaw
+from torch_argmin import roll_pitch_yaw, tasks
 from torch_argmin.tasks import orient
 from torch_argmin.trajectory import PAPER_PITCH as PITCH_D
 from torch_argmin.trajectory import PAPER_ROLL as ROLL_D

@@ -9,10 +9,9 @@ import math
 import pytest
 import torch
 
-from torch_argmin import derivatives
+from torch_argmin import derivatives, roll_pitch_yaw
 from torch_argmin.derivatives import BlockBanded, BlockSparseCross, DenseCross, DenseSymmetric
 from torch_argmin.derivatives.structured import waypoint_blocks
-from torch_argmin.orientation import roll_pitch_yaw
 from torch_argmin.trajectory import FinalConfiguration, FinalPosition, ViaPoint
 
 F64 = torch.float64

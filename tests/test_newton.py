@@ -7,7 +7,7 @@ import torch
 import torch_argmin as ta
 from torch_argmin._newton import box_qp
 from torch_argmin.derivatives import BlockBanded, DenseSymmetric
-from torch_argmin.trajectory.terms import Smoothness
+from torch_argmin.trajectory import Smoothness
 
 from _helpers import build, oriented_configurations
 

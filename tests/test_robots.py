@@ -626,7 +626,7 @@ def test_fast_matches_pk_values_large_batch(panda):
 
 def _expansion(kin, q):
     from robots import _fk
-    from robots.robot import PoseExpansion
+    from robots import PoseExpansion
 
     pos, rot, dpos, axes = _fk.position_first_order(kin, q)
     return PoseExpansion(kin, q.shape[:-1], pos, rot, dpos, axes)

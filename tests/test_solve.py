@@ -13,9 +13,8 @@ import pytest
 import torch
 
 from _helpers import build, oriented_configurations
-from torch_argmin import SolveResult, derivatives, solve
-from torch_argmin.orientation import roll_pitch_yaw
-from torch_argmin.solve import STATUSES
+from torch_argmin import SolveResult, derivatives, roll_pitch_yaw, solve
+from torch_argmin.modes import STATUSES
 
 F64 = torch.float64
 F32 = torch.float32
