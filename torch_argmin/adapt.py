@@ -52,7 +52,10 @@ assert tuple(VARIANTS) == modes.VARIANT_NAMES  # (the names' Literal type, and t
 class AdaptResult:
     """Per problem of the batch (leading dimension B).
 
-    xi (B, T, d): adapted trajectory; p_reached (B, m) = ``achieved(xi)``; cost (B,):
+    xi (B, T, d): adapted trajectory; p_reached (B, m) = ``achieved(xi)`` (the stop test
+    ``reached`` compares ``p_k`` with the target, ``p_0 = p_prior``: a problem whose ``p_prior`` is
+    already the target stops before any step with ``reached``, its ``p_reached`` then that of the
+    prior, which need not equal ``p_prior`` where the prior does not achieve it exactly); cost (B,):
     ``f(xi, p_target)``; iterations (B,): accepted line-search steps; stop_reason: list of B strings
     (``STOP_REASONS``); eta_history (B, max_iters) and cost_history (B, max_iters + 1), NaN-padded
     (cost_history[:, 0] is the prior's cost on the perturbed problem); clipped_prior (B,) bool;
