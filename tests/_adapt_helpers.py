@@ -5,7 +5,7 @@ Priors are real optima: random Panda configurations moved onto the paper's targe
 small IK solve (``torch_argmin.tasks.orient``), paired 10-30 cm apart, and the prior problem solved with
 ``torch_argmin.solve`` from the straight line between them; only converged priors that stay clear of
 the joint limits and of the roll wrap at +-pi are kept (:func:`solve_priors`). They are solved once
-per test run (the session fixture ``priors`` of ``conftest.py``, through :func:`save_priors` and
+per test run (the session fixture ``adapt_priors`` of ``conftest.py``, through :func:`save_priors` and
 :func:`load_priors`). Perturbations follow the paper (:func:`perturb`): the target point moves by a
 few centimetres (via point, final position) or the goal configuration ``q_m`` moves slightly (final
 configuration, ``p = (q_0, q_m)``).

@@ -5,7 +5,7 @@
   yourdfpy, and the pytorch-kinematics chain behind ``robot.pk_chain`` is built lazily and cached on
   the robot, so reusing the same objects also avoids rebuilding it (the first build pays the slow
   import of pytorch_kinematics).
-- ``priors``: the Panda priors of the ``test_adapt_*.py`` files (``_adapt_helpers.py``), solved
+- ``adapt_priors``: the Panda priors of the ``test_adapt_*.py`` files (``_adapt_helpers.py``), solved
   once per test run.
 
 Fixtures that are expensive and used by several test files are session-scoped over
@@ -44,7 +44,7 @@ def all_robots():
 
 
 @pytest.fixture(scope="session")
-def priors(tmp_path_factory, one_thread):
+def adapt_priors(tmp_path_factory, one_thread):
     """``{benchmark: Prior}``: B = 4 Panda prior optima per benchmark, T = 10 (``_adapt_helpers``),
     solved once per test run and shared by the ``test_adapt_*.py`` files."""
     from _adapt_helpers import load_priors, save_priors

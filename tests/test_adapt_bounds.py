@@ -14,10 +14,10 @@ from torch_argmin.trajectory import FinalConfiguration
 
 
 @pytest.fixture(scope="module")
-def bounded(panda, priors):
+def bounded(panda, adapt_priors):
     """A final-configuration prior whose most moving joint is capped below its peak, re-solved:
     some way-points of that joint sit at the cap with the gradient pushing outward."""
-    pr = priors["final-configuration"]
+    pr = adapt_priors["final-configuration"]
     xi = pr.xi[:1]
     j = int((xi[0].amax(0) - xi[0].amin(0)).argmax())
     top, bottom = float(xi[0, :, j].max()), float(xi[0, :, j].min())
@@ -62,17 +62,17 @@ def test_active_mode_holds_active_variables(bounded):
 
 
 @pytest.mark.parametrize("name", NAMES)
-def test_bound_modes_agree_without_active_bounds(priors, name):
+def test_bound_modes_agree_without_active_bounds(adapt_priors, name):
     """Priors clear of the limits have no active variable: both modes take the same first step."""
-    pr = priors[name]
+    pr = adapt_priors[name]
     pt = perturb(name, pr.p, 0.1, seed=4)
     a = adapt(pr.problem, pr.xi, pr.p, pt, bounds="ignore", max_iters=1)
     b = adapt(pr.problem, pr.xi, pr.p, pt, bounds="active", max_iters=1)
     assert_same(a, b, atol=1e-10)
 
 
-def test_prior_outside_bounds_is_clipped(priors):
-    pr = priors["via-point"]
+def test_prior_outside_bounds_is_clipped(adapt_priors):
+    pr = adapt_priors["via-point"]
     prob = pr.problem
     bad = pr.xi.clone()
     bad[1, 3, 0] = prob.upper[3, 0] + 0.01

@@ -13,8 +13,8 @@ from torch_argmin import SolveResult, adapt, solve
 
 
 @pytest.mark.parametrize("name", NAMES)
-def test_polish(priors, name):
-    pr = priors[name]
+def test_polish(adapt_priors, name):
+    pr = adapt_priors[name]
     pt = perturb(name, pr.p, 0.1, seed=6)
     plain = adapt(pr.problem, pr.xi, pr.p, pt)
     polished = adapt(pr.problem, pr.xi, pr.p, pt, polish=1)
@@ -33,14 +33,14 @@ def test_polish(priors, name):
 
 @pytest.mark.parametrize("name", NAMES)
 @pytest.mark.parametrize("steps", [30, 1])
-def test_polish_converge_is_the_exact_re_solve(priors, name, steps):
+def test_polish_converge_is_the_exact_re_solve(adapt_priors, name, steps):
     """Predictor (bound-aware Algorithm 1, up to 30 steps or the single step of the experiments'
     exact adaptation) then corrector (Newton to convergence): the result is an optimum of the
     perturbed problem that a warm re-solve from the prior also finds, by our Newton or by IPOPT
     (the problems are not convex: on one final-position case the two re-solves end in different
     local optima, 0.935 and 1.134, and the adaptation in IPOPT's)."""
     pytest.importorskip("casadi")
-    pr = priors[name]
+    pr = adapt_priors[name]
     pt = perturb(name, pr.p, 0.1, seed=6)
     res = adapt(pr.problem, pr.xi, pr.p, pt, bounds="active", linear_solver="damped", polish="converge",
                 max_iters=steps)
@@ -52,11 +52,11 @@ def test_polish_converge_is_the_exact_re_solve(priors, name, steps):
     assert bool((same(newton) | same(ipopt)).all()), (res.cost, newton.cost, ipopt.cost)
 
 
-def test_polish_tolerance_and_cap(priors):
+def test_polish_tolerance_and_cap(adapt_priors):
     """The corrector's tolerance and cap are the caller's: a loose tolerance stops earlier (every
     problem within it), a cap of one step stops the problems that need more with ``max_iters``,
     and the default tolerance is the solver's (1e-8 in float64)."""
-    pr = priors["via-point"]
+    pr = adapt_priors["via-point"]
     pt = perturb("via-point", pr.p, 0.1, seed=6)
     kw = dict(bounds="active", linear_solver="damped", polish="converge", max_iters=1)
     tight = adapt(pr.problem, pr.xi, pr.p, pt, **kw)

@@ -1,5 +1,5 @@
 """Properties of ``torch_argmin.adapt`` (the paper's Algorithm 1, docs/design.md, section 3) on
-real Panda priors of the three benchmarks (``_adapt_helpers.py``; the ``priors`` fixture of
+real Panda priors of the three benchmarks (``_adapt_helpers.py``; the ``adapt_priors`` fixture of
 ``conftest.py``): the cost never increases and the inputs are left unchanged; a tiny perturbation
 gives the warm Newton re-solve and a zero one the prior; a batch equals its problems one at a time
 and stopped problems never change; batched and broadcast contexts (via point); float32.
@@ -18,8 +18,8 @@ from torch_argmin.trajectory import ViaPoint
 
 @pytest.mark.parametrize("select", ["min-cost", "max-eta"])
 @pytest.mark.parametrize("name", NAMES)
-def test_cost_never_increases(priors, name, select):
-    pr = priors[name]
+def test_cost_never_increases(adapt_priors, name, select):
+    pr = adapt_priors[name]
     pt = perturb(name, pr.p, MIXED)
     inputs = (pr.xi.clone(), pr.p.clone(), pt.clone())
     xi_grad = pr.xi.clone().requires_grad_(True)
@@ -37,10 +37,10 @@ def test_cost_never_increases(priors, name, select):
 # -- small perturbations -----------------------------------------------------------------------
 
 @pytest.mark.parametrize("name", NAMES)
-def test_tiny_perturbation_matches_newton_resolve(priors, name):
+def test_tiny_perturbation_matches_newton_resolve(adapt_priors, name):
     """For a 1e-4 (m or rad) perturbation the first-order step is exact to second order: the
     adapted trajectory is the warm-started Newton re-solve of the perturbed problem."""
-    pr = priors[name]
+    pr = adapt_priors[name]
     pt = perturb(name, pr.p, 1e-4, seed=1)
     res = adapt(pr.problem, pr.xi, pr.p, pt)
     check_result(pr.problem, res, pr.xi, pt, 30)
@@ -56,8 +56,8 @@ def test_tiny_perturbation_matches_newton_resolve(priors, name):
 
 
 @pytest.mark.parametrize("name", NAMES)
-def test_zero_perturbation_returns_prior(priors, name):
-    pr = priors[name]
+def test_zero_perturbation_returns_prior(adapt_priors, name):
+    pr = adapt_priors[name]
     for select in ("min-cost", "max-eta"):
         for bounds in ("ignore", "active"):
             res = adapt(pr.problem, pr.xi, pr.p, pr.p.clone(), select=select, bounds=bounds)
@@ -73,8 +73,8 @@ def test_zero_perturbation_returns_prior(priors, name):
     assert torch.equal(res.xi, pr.xi) and res.stop_reason == ["reached"] * B
 
 
-def test_max_iters_zero_returns_prior(priors):
-    pr = priors["via-point"]
+def test_max_iters_zero_returns_prior(adapt_priors):
+    pr = adapt_priors["via-point"]
     pt = perturb("via-point", pr.p, 0.05)
     res = adapt(pr.problem, pr.xi, pr.p, pt, max_iters=0)
     check_result(pr.problem, res, pr.xi, pt, 0)
@@ -87,8 +87,8 @@ def test_max_iters_zero_returns_prior(priors):
 
 @pytest.mark.parametrize("select", ["min-cost", "max-eta"])
 @pytest.mark.parametrize("name", NAMES)
-def test_batched_equals_one_at_a_time(priors, name, select):
-    pr = priors[name]
+def test_batched_equals_one_at_a_time(adapt_priors, name, select):
+    pr = adapt_priors[name]
     pt = perturb(name, pr.p, MIXED, seed=2)
     full = adapt(pr.problem, pr.xi, pr.p, pt, select=select)
     for i in range(B):
@@ -98,10 +98,10 @@ def test_batched_equals_one_at_a_time(priors, name, select):
 
 
 @pytest.mark.parametrize("name", NAMES)
-def test_stopped_problems_never_change(priors, name):
+def test_stopped_problems_never_change(adapt_priors, name):
     """Running longer only extends the problems still running; a zero perturbation in a batch of
     large ones stays exactly at its prior."""
-    pr = priors[name]
+    pr = adapt_priors[name]
     pt = perturb(name, pr.p, [0.0, 0.03, 0.2, 0.3], seed=5)
     k = 1
     short = adapt(pr.problem, pr.xi, pr.p, pt, max_iters=k)
@@ -128,9 +128,9 @@ def test_stopped_problems_never_change(priors, name):
 
 # -- context batches ---------------------------------------------------------------------------
 
-def test_via_point_batched_context_matches_separate_problems(priors, panda):
+def test_via_point_batched_context_matches_separate_problems(adapt_priors, panda):
     """q_start and x_goal of batch B (one per prior) against B problems built separately."""
-    pr = priors["via-point"]
+    pr = adapt_priors["via-point"]
     assert pr.problem.batch_size == B
     pt = perturb("via-point", pr.p, MIXED, seed=7)
     full = adapt(pr.problem, pr.xi, pr.p, pt)
@@ -141,10 +141,10 @@ def test_via_point_batched_context_matches_separate_problems(priors, panda):
         assert_same(full, one, rows=[i])
 
 
-def test_via_point_broadcast_context(priors, panda):
+def test_via_point_broadcast_context(adapt_priors, panda):
     """One prior (context of batch 1) adapted to several targets at once equals the same with the
     context repeated and each target alone."""
-    pr = priors["via-point"]
+    pr = adapt_priors["via-point"]
     n = 3
     q0, xg = pr.q0[:1], panda.fk(pr.q1[:1]).position
     shared = ViaPoint(panda, q_start=q0, x_goal=xg, mid=MID, T=T)
@@ -164,8 +164,8 @@ def test_via_point_broadcast_context(priors, panda):
 # -- float32 -----------------------------------------------------------------------------------
 
 @pytest.mark.parametrize("name", NAMES)
-def test_float32(priors, panda, name):
-    pr = priors[name]
+def test_float32(adapt_priors, panda, name):
+    pr = adapt_priors[name]
     robot32 = panda.to(dtype=F32)
     prob, _, _ = make_problem(name, robot32, pr.q0.to(F32), pr.q1.to(F32))
     xi, p = pr.xi.to(F32), pr.p.to(F32)

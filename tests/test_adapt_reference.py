@@ -38,7 +38,7 @@ def _dense_algorithm1(problem, xi, p_prior, p_target, etas, max_iters):
     return x, indefinite
 
 
-def test_faithful_default_matches_an_independent_dense_algorithm1(priors):
+def test_faithful_default_matches_an_independent_dense_algorithm1(adapt_priors):
     """The default (LU, no damping) is the authors' Algorithm 1, also where H is indefinite: to
     1e-9 wherever the Hessian's condition number is <= 1e7 (among them at least four runs that
     meet indefinite Hessians); on worse conditioned ones (final position, ~1e8) to the round-off
@@ -46,7 +46,7 @@ def test_faithful_default_matches_an_independent_dense_algorithm1(priors):
     round-off, which a solve amplifies by the condition number."""
     strict_indefinite, cases = [], []
     for name in NAMES:
-        pr = priors[name]
+        pr = adapt_priors[name]
         p_target = perturb(name, pr.p, {"final-configuration": 1.5, "via-point": 0.3}.get(name, 0.2), seed=3)
         for i in range(B):
             idx = torch.tensor([i])

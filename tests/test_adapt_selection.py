@@ -16,10 +16,10 @@ from torch_argmin import PAPER_ETAS, adapt
 
 
 @pytest.mark.parametrize("name", NAMES)
-def test_selection_rules_by_hand(priors, name):
+def test_selection_rules_by_hand(adapt_priors, name):
     """One step of each rule against candidates scored here from a dense direction: min-cost takes
     the least cost, max-eta the largest eta that lowers the cost."""
-    pr = priors[name]
+    pr = adapt_priors[name]
     pt = perturb(name, pr.p, 0.2)
     delta = dense_direction(pr.problem, pr.xi, pr.p, pt - pr.p)
     costs, cand = candidate_costs(pr.problem, pr.xi, delta, pt)
@@ -43,8 +43,8 @@ def test_selection_rules_by_hand(priors, name):
         assert bool((want_min != want_max).any())
 
 
-def test_min_cost_ignores_eta_order(priors):
-    pr = priors["final-position"]
+def test_min_cost_ignores_eta_order(adapt_priors):
+    pr = adapt_priors["final-position"]
     pt = perturb("final-position", pr.p, 0.2)
     a = adapt(pr.problem, pr.xi, pr.p, pt, max_iters=1)
     b = adapt(pr.problem, pr.xi, pr.p, pt, max_iters=1, etas=PAPER_ETAS[::-1])
@@ -52,8 +52,8 @@ def test_min_cost_ignores_eta_order(priors):
     torch.testing.assert_close(a.xi, b.xi, rtol=0, atol=0)
 
 
-def test_max_eta_ignores_eta_order(priors):
-    pr = priors["via-point"]
+def test_max_eta_ignores_eta_order(adapt_priors):
+    pr = adapt_priors["via-point"]
     pt = perturb("via-point", pr.p, 0.2)
     a = adapt(pr.problem, pr.xi, pr.p, pt, max_iters=1, select="max-eta")
     b = adapt(pr.problem, pr.xi, pr.p, pt, max_iters=1, select="max-eta", etas=PAPER_ETAS[::-1])
@@ -74,10 +74,10 @@ def _counting(problem, rows):
     return counting
 
 
-def test_max_eta_scores_few_candidates(priors):
+def test_max_eta_scores_few_candidates(adapt_priors):
     # max-eta tries the etas from the largest down, only where no larger one lowered the cost:
     # the same steps as scoring the whole grid, for a fraction of the candidates.
-    pr = priors["via-point"]
+    pr = adapt_priors["via-point"]
     pt = perturb("via-point", pr.p, 0.05)
     rows = []
     counting = _counting(pr.problem, rows)
@@ -110,11 +110,11 @@ def test_max_eta_scores_few_candidates(priors):
         p_k = pr.problem.achieved(x)
 
 
-def test_max_eta_one_problem_scores_in_at_most_two_calls(priors):
+def test_max_eta_one_problem_scores_in_at_most_two_calls(adapt_priors):
     """For a single problem a cost call's overhead outweighs its candidates: after the largest
     eta, the rest are scored at once (at most two calls a step), with the same choice as the
     whole grid's largest lowering eta."""
-    pr = priors["via-point"]
+    pr = adapt_priors["via-point"]
     pt = perturb("via-point", pr.p, 0.2)
     calls = []
     # a batch of 64 (each problem 16 times) searches in other stages: 1, then 2 or more etas

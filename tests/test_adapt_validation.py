@@ -48,8 +48,8 @@ BAD = _bad_cases()
 
 
 @pytest.mark.parametrize("case", list(BAD))
-def test_bad_arguments_raise(priors, case):
-    pr = priors["via-point"]
+def test_bad_arguments_raise(adapt_priors, case):
+    pr = adapt_priors["via-point"]
     pt = perturb("via-point", pr.p, 0.05)
     make, name = BAD[case]
     kwargs = dict(xi_prior=pr.xi, p_prior=pr.p, p_target=pt)
@@ -60,8 +60,8 @@ def test_bad_arguments_raise(priors, case):
 
 
 @pytest.mark.parametrize("case", ["xi_prior 2-d", "xi_prior T", "p_prior nan"])
-def test_bad_prior_names_the_argument(priors, case):
-    pr = priors["via-point"]
+def test_bad_prior_names_the_argument(adapt_priors, case):
+    pr = adapt_priors["via-point"]
     pt = perturb("via-point", pr.p, 0.05)
     xi, p = pr.xi, pr.p
     if case == "xi_prior 2-d":
