@@ -801,3 +801,20 @@ def test_band_cache_shared_by_take_and_follows_the_weights(panda):
         assert _band(converted)[1].dtype == torch.float32 and len(calls) == 3
     finally:
         type(prob).band = original
+
+
+def test_a_user_problem_is_not_written_to_by_the_derivatives_cache():
+    # a structured user problem gets its band cached beside it (by weak reference), no attribute set on it
+    from torch_argmin.derivatives.structured import _band
+
+    class Banded:
+        T, dof = 4, 1
+        dtype, device = torch.float64, torch.device("cpu")
+
+        def band(self):
+            return torch.ones(self.T, 4, dtype=self.dtype)
+
+    prob = Banded()
+    first, _ = _band(prob)
+    again, _ = _band(prob)
+    assert again is first and vars(prob) == {}

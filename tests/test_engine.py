@@ -74,7 +74,7 @@ def test_newton_engines_agree_with_bounds_active_and_a_start_outside(panda, task
     tight = type(prob).__new__(type(prob))
     tight.__dict__.update(prob.__dict__)
     tight.lower, tight.upper = lo.expand(prob.T, -1).clone(), hi.expand(prob.T, -1).clone()
-    tight._band_cache = {}
+    tight.cache = type(prob.cache)()  # a cache of its own
     start = xi0 + 0.3  # partly outside: clipped and reported
     rt, _ = _same_solve(tight, p, start, _tol(name), max_iters=40)
     assert bool(rt.clipped_start.all()) and int(rt.active.sum()) > 0

@@ -96,3 +96,16 @@ def test_problem_without_casadi_form_raises():
     with pytest.raises(ValueError, match=r"method: 'ipopt' needs a problem with a CasADi form"):
         ta.solve(Quadratic(), torch.zeros(1, 3, dtype=torch.float64), torch.zeros(1, 3, dtype=torch.float64),
                  method="ipopt")
+
+
+def test_a_subclass_that_redefines_the_cost_has_no_casadi_form(panda):
+    # the baseline asks the problem for its CasADi form; it used to dispatch on isinstance and
+    # solve the parent's cost for a subclass whose cost differs
+    class Heavier(ta.ViaPoint):
+        def cost(self, xi, p):
+            return 2.0 * super().cost(xi, p)
+
+    prob, p, xi = _random_problem(panda, "via-point")
+    heavier = Heavier(panda, q_start=prob.context["q_start"], x_goal=prob.context["x_goal"], T=prob.T)
+    with pytest.raises(ValueError, match=r"method: 'ipopt' needs a problem with a CasADi form .*got Heavier"):
+        ta.solve(heavier, p, xi, method="ipopt")

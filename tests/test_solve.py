@@ -421,7 +421,7 @@ def test_band_cache_keeps_no_graph(cases):
 
     g = Graphy.__new__(Graphy)  # the same problem, with the subclass's band()
     g.__dict__.update(prob.__dict__)
-    g._band_cache = {}
+    g.cache = type(prob.cache)()  # a cache of its own
     g.weights = dict(prob.weights, rho_v=prob.weights["rho_v"].clone().requires_grad_(True))
     with torch.no_grad():
         solve(g, p, xi0, max_iters=2)

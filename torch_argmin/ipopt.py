@@ -25,6 +25,8 @@ import time
 import numpy as np
 import torch
 
+from . import protocols as P
+
 _CACHE: dict = {}
 # IPOPT's returns that mean "no further progress possible at this tolerance": with tol 1e-10 it
 # says so at the optimum (its cost agrees with Newton's to ~1e-12 there), so they count as converged
@@ -181,33 +183,35 @@ def _weights(problem):
     return {k: float(v) for k, v in problem.weights.items()}
 
 
+def _terms(problem):
+    """The problem's anchor and position terms (their targets at a zero ``p``: only the terms)."""
+    zero = torch.zeros(1, problem.param_dim, dtype=problem.dtype, device=problem.device)
+    return problem.anchor_terms(zero) + problem.position_terms(zero)
+
+
 def _key(problem):
     robot = problem.robot
+    ways = tuple((type(t).__name__, t.name, t.waypoint % problem.T, float(t.rho)) for t, _ in _terms(problem))
     return (type(problem).__name__, getattr(robot, "name", id(robot)), getattr(robot, "ee_link", None),
             problem.T, problem.dof, tuple(sorted(_weights(problem).items())), float(problem.roll),
-            float(problem.pitch), getattr(problem, "mid", None), getattr(problem, "wrap_roll", False))
+            float(problem.pitch), problem.wrap_roll, ways, tuple(problem.context_sizes().items()))
 
 
-def _context_names(problem) -> list:
-    from .trajectory import FinalConfiguration, FinalPosition, ViaPoint
-
-    if isinstance(problem, FinalConfiguration):
-        return []
-    if isinstance(problem, ViaPoint):
-        return ["q_start", "x_goal"]
-    if isinstance(problem, FinalPosition):
-        return ["x_start"]
-    raise ValueError("method: 'ipopt' needs a problem with a CasADi form (FinalConfiguration, ViaPoint "
-                     f"or FinalPosition), got {type(problem).__name__}")
+def check_problem(problem) -> None:
+    """A ``ValueError`` naming ``method`` where ``problem`` has no CasADi form: a trajectory problem
+    (``symbolic_targets``, ``context_sizes``) whose cost is the library's (``library_cost``)."""
+    if not (P.provides(problem, "symbolic_targets") and P.provides(problem, "context_sizes")
+            and P.provides(problem, "library_cost") and problem.library_cost()):
+        raise ValueError("method: 'ipopt' needs a problem with a CasADi form (FinalConfiguration, ViaPoint or "
+                         f"FinalPosition, their cost not redefined), got {type(problem).__name__}")
 
 
 def symbolic_cost(ca, problem, x, p, context: dict):
     """The problem's cost as a CasADi expression: ``x (T, d)``, ``p (m, 1)`` and the context
-    (name -> column) symbolic."""
-    from .trajectory import FinalConfiguration, FinalPosition, ViaPoint
-
+    (name -> column) symbolic. The smoothness and the orientation from the problem's weights and
+    targets; its task terms from :meth:`~torch_argmin.trajectory.TrajectoryProblem.symbolic_targets`."""
     w = _weights(problem)
-    T, d = problem.T, problem.dof
+    T = problem.T
     chain = problem.robot.folded_chain()
     roll_d, pitch_d = float(problem.roll), float(problem.pitch)
     f = 0
@@ -221,18 +225,15 @@ def symbolic_cost(ca, problem, x, p, context: dict):
         roll = ca.atan2(rot[2, 1], rot[2, 2])
         pitch = -ca.atan2(rot[2, 0], ca.sqrt(rot[2, 1] ** 2 + rot[2, 2] ** 2))
         er = roll - roll_d
-        if getattr(problem, "wrap_roll", False):
+        if problem.wrap_roll:
             er = ca.atan2(ca.sin(er), ca.cos(er))
         orient = orient + er ** 2 + (pitch - pitch_d) ** 2
     f = f + w["rho_o"] * orient
-    if isinstance(problem, FinalConfiguration):
-        f = f + w["rho_b"] * (ca.sumsqr(x[0, :].T - p[:d]) + ca.sumsqr(x[T - 1, :].T - p[d:]))
-    elif isinstance(problem, ViaPoint):
-        f = f + w["rho_b"] * ca.sumsqr(x[0, :].T - context["q_start"])
-        f = f + w["rho_x"] * (ca.sumsqr(poses[T - 1][0] - context["x_goal"])
-                              + ca.sumsqr(poses[problem.mid][0] - p))
-    elif isinstance(problem, FinalPosition):
-        f = f + w["rho_x"] * (ca.sumsqr(poses[T - 1][0] - p) + ca.sumsqr(poses[0][0] - context["x_start"]))
+    anchors, positions = problem.symbolic_targets(p, context)
+    for term, target in anchors:
+        f = f + float(term.rho) * ca.sumsqr(x[term.waypoint % T, :].T - target)
+    for term, target in positions:
+        f = f + float(term.rho) * ca.sumsqr(poses[term.waypoint % T][0] - target)
     return f
 
 
@@ -244,12 +245,14 @@ def _build(problem, max_iters: int = 3000, options: dict | None = None):
     if key in _CACHE:
         return _CACHE[key]
     ca = _casadi()
-    names = _context_names(problem)
+    check_problem(problem)
+    sizes = problem.context_sizes()
+    names = list(sizes)
     T, d, m = problem.T, problem.dof, problem.param_dim
     xv = ca.SX.sym("xi", T * d)
     x = ca.reshape(xv, d, T).T  # time-major: x[t, j] = xi[t * d + j]
     p = ca.SX.sym("p", m)
-    ctx = {n: ca.SX.sym(n, 3 if n.startswith("x_") else d) for n in names}
+    ctx = {n: ca.SX.sym(n, sizes[n]) for n in names}
     f = symbolic_cost(ca, problem, x, p, ctx)
     params = ca.vertcat(p, *[ctx[n] for n in names])
     solver = ca.nlpsol("ipopt_" + key[0], "ipopt", {"x": xv, "p": params, "f": f}, opts)

@@ -169,7 +169,7 @@ def _newton(problem, p, xi, lo, hi, tol, max_iters, hessian_method, which="torch
 def _ipopt(problem, p, xi, lo, hi, max_iters, options):
     from . import ipopt
 
-    ipopt._context_names(problem)  # a clear error for problems without a CasADi form
+    ipopt.check_problem(problem)  # a clear error for problems without a CasADi form
     g = D.gradient(problem, xi, p)
     with _one_thread():
         out, iters, status, seconds, messages = ipopt.solve_batch(problem, p, xi, lo, hi, g, max_iters, options)

@@ -12,6 +12,7 @@ from dataclasses import dataclass
 
 import torch
 
+from .. import _cache
 from .. import protocols as P
 from .dense import batched_vjp
 from .dense import cross_hessian as _dense_cross_hessian
@@ -105,12 +106,12 @@ def joints_strongly_convex(problem) -> bool:
     differences alone leave a shift of the whole trajectory free). A Gauss-Newton model is then
     bounded by the joint terms alone, whatever the pose terms' Jacobians."""
     band, q = _band(problem)
-    key = ("strongly convex",) + _weights_key(problem)  # beside the band, for the same weights
-    cache = problem._band_cache
-    if key not in cache:
+
+    def convex() -> bool:
         ev = torch.linalg.eigvalsh(q.to(torch.float64))
-        cache[key] = bool(ev[0] > 1e-10 * ev[-1].abs())
-    return cache[key]
+        return bool(ev[0] > 1e-10 * ev[-1].abs())
+
+    return _cache.of(problem).get("strongly convex", _weights_key(problem), convex)  # for the same weights
 
 
 def _weights_key(problem) -> tuple:
@@ -119,23 +120,16 @@ def _weights_key(problem) -> tuple:
 
 
 def _band(problem):
-    """``problem.band()`` and its dense ``Q``, cached for the problem's current weights.
+    """``problem.band()`` and its dense ``Q``, cached for the problem's current weights in the
+    problem's :class:`~torch_argmin._cache.Cache` (``take`` copies share it, so the rows of a
+    batch that a solver takes each step reuse it)."""
 
-    The cache is a dict the problem may carry as ``_band_cache`` (the trajectory problems make
-    one at construction, and their ``take`` copies share it, so the rows of a batch that a solver
-    takes each step reuse it); a problem without one gets one of its own."""
-    key = _weights_key(problem)
-    cache = getattr(problem, "_band_cache", None)
-    if not isinstance(cache, dict):
-        cache = {}
-        problem._band_cache = cache
-    if key not in cache:
-        if len(cache) >= 8:  # weights being learnt: keep the newest few
-            cache.pop(next(iter(cache)))
+    def make():
         with torch.inference_mode(False), torch.no_grad():  # ordinary constants, also when a solve fills it
             band = problem.band()
-            cache[key] = (band, dense_band(band).to(device=problem.device, dtype=problem.dtype))
-    return cache[key]
+            return band, dense_band(band).to(device=problem.device, dtype=problem.dtype)
+
+    return _cache.of(problem).get("band", _weights_key(problem), make)
 
 
 def supports(problem) -> bool:

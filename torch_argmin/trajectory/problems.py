@@ -14,7 +14,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from .. import _checks
+from .. import _cache, _checks
 from .. import protocols as P
 from .._problem import clip
 from .kernel_form import KernelForm
@@ -97,7 +97,7 @@ class TrajectoryProblem:
         if len(sizes) > 1:
             raise ValueError(f"context: expected batch sizes 1 or one common B, got "
                              f"{ {k: v.shape[0] for k, v in self.context.items()} }")
-        self._band_cache = {}  # the joint terms' band by weights, shared with take()'s copies
+        self.cache = _cache.Cache()  # the joint terms' band by weights, ...: shared with take()'s copies
         self._build_terms()
 
     # -- construction helpers -------------------------------------------------------------------
@@ -176,7 +176,7 @@ class TrajectoryProblem:
         new.roll, new.pitch = conv(self.roll), conv(self.pitch)
         new.lower, new.upper = conv(self.lower), conv(self.upper)
         new.context = {k: conv(v) for k, v in self.context.items()}
-        new._band_cache = {}  # another dtype or device: a cache of its own
+        new.cache = _cache.Cache()  # another dtype or device: a cache of its own
         new._build_terms()
         return new
 
@@ -306,6 +306,18 @@ class TrajectoryProblem:
         smoothness ``self._smooth`` they make up the joint terms."""
         raise NotImplementedError
 
+    # -- the CasADi form (the IPOPT baseline, torch_argmin.ipopt) ---------------------------------
+    def context_sizes(self) -> dict[str, int]:
+        """The context's names and widths, in order: the NLP's parameters after ``p``."""
+        return {k: int(v.shape[-1]) for k, v in self.context.items()}
+
+    def symbolic_targets(self, p, context: dict) -> tuple[list, list]:
+        """:meth:`anchor_terms` and :meth:`position_terms` with their targets as expressions of
+        one problem's ``p (m, 1)`` and context (name -> column), CasADi symbols: what the IPOPT
+        baseline writes this problem's task terms from (the smoothness and the orientation are
+        the same in every problem)."""
+        raise NotImplementedError
+
     def _joint_derivatives(self, xi, p):
         """Value ``(B,)`` and gradient ``(B, T, d)`` of the joint terms, in closed form: the
         smoothness plus :meth:`anchor_terms` (each problem's ``joint_derivatives``, defined
@@ -357,27 +369,25 @@ class TrajectoryProblem:
         """This problem at ``p (B, m)`` as plain float64 arrays (:class:`KernelForm`), what the
         compiled engine's kernels take; None where the kernels would not compute this cost: a
         subclass that redefines a term or its derivatives, or a robot without ``folded_chain``."""
-        if not self._library_cost() or not P.provides(self.robot, "folded_chain"):
+        if not self.library_cost() or not P.provides(self.robot, "folded_chain"):
             return None
         b = p.shape[0]
         # the tensors by identity and version (an in-place change bumps the version): cheap to build
         ts = (*self.weights.values(), self.roll, self.pitch, self.lower, self.upper)
-        key = ("kernel form", self.wrap_roll) + tuple((id(t), t._version) for t in ts)
-        static = self._band_cache.get(key)
-        if static is None:  # what does not depend on p or the context, once per weights
-            stale = [k for k in self._band_cache if k[0] == "kernel form"]
-            if len(stale) >= 8:  # weights being learnt: keep the newest few
-                self._band_cache.pop(stale[0])
+        key = (self.wrap_roll,) + tuple((id(t), t._version) for t in ts)
+
+        def make():  # what does not depend on p or the context, once per weights
             chain = self.robot.folded_chain()
             arr = lambda t: np.ascontiguousarray(t.detach().to("cpu", torch.float64).numpy())
             o = self._orient
-            static = dict(k=chain.k, u=chain.u, w=chain.w, tail=chain.tail,
+            return dict(k=chain.k, u=chain.u, w=chain.w, tail=chain.tail,
                           rev=np.array(chain.revolute, dtype=np.float64), band=arr(self.band()),
                           rho_s=np.array([float(r.detach()) for r in self._smooth.rho]),
                           orient=np.array([float(o.rho.detach()), float(o.roll.detach()), float(o.pitch.detach()),
                                            1.0 if o.wrap_roll else 0.0]),
                           lower=arr(self.lower), upper=arr(self.upper), derived={})
-            self._band_cache[key] = static
+
+        static = self.cache.get("kernel form", key, make)
         a_way, a_rho, a_tgt = self._kernel_terms(self.anchor_terms(p), b, self.dof)
         p_way, p_rho, p_tgt = self._kernel_terms(self.position_terms(p), b, 3)
         return KernelForm(a_way=a_way, a_rho=a_rho, a_tgt=a_tgt, p_way=p_way, p_rho=p_rho, p_tgt=p_tgt, **static)
@@ -422,8 +432,9 @@ class TrajectoryProblem:
         ys = torch.stack([y.detach().to("cpu", torch.float64).expand(b, width) for _, y in terms], 1)
         return way, rho, np.ascontiguousarray(ys.numpy())
 
-    def _library_cost(self) -> bool:
-        """Whether every member that defines this cost is the library class's own."""
+    def library_cost(self) -> bool:
+        """Whether every member that defines this cost is the library class's own (so that the
+        compiled kernels and the CasADi form compute this cost)."""
         base = next((c for c in type(self).__mro__ if c in _LIBRARY_PROBLEMS), None)
         if base is None:
             return False
@@ -494,6 +505,10 @@ class FinalConfiguration(TrajectoryProblem):
         d = self.dof
         return [(self._start, p[:, :d]), (self._goal, p[:, d:])]
 
+    def symbolic_targets(self, p, context):
+        d = self.dof
+        return [(self._start, p[:d]), (self._goal, p[d:])], []
+
     def joint_derivatives(self, xi, p):
         return self._joint_derivatives(xi, p)
 
@@ -554,6 +569,9 @@ class ViaPoint(TrajectoryProblem):
     def anchor_terms(self, p):
         return [(self._start, self.context["q_start"])]
 
+    def symbolic_targets(self, p, context):
+        return [(self._start, context["q_start"])], [(self._goal, context["x_goal"]), (self._via, p)]
+
     def joint_derivatives(self, xi, p):
         return self._joint_derivatives(xi, p)
 
@@ -605,6 +623,9 @@ class FinalPosition(TrajectoryProblem):
     def anchor_terms(self, p):
         return []
 
+    def symbolic_targets(self, p, context):
+        return [], [(self._goal, p), (self._first, context["x_start"])]
+
     def joint_derivatives(self, xi, p):
         return self._joint_derivatives(xi, p)
 
@@ -621,7 +642,7 @@ class FinalPosition(TrajectoryProblem):
 _LIBRARY_PROBLEMS = (FinalConfiguration, ViaPoint, FinalPosition)
 # the members a subclass may not redefine for the compiled kernels to compute its cost
 _COST_MEMBERS = ("cost", "terms", "joint_cost", "waypoint_cost", "joint_terms", "waypoint_terms",
-                 "pose_terms", "pose_cost", "anchor_terms", "position_terms", "joint_derivatives",
+                 "pose_terms", "pose_cost", "anchor_terms", "position_terms", "symbolic_targets", "joint_derivatives",
                  "pose_derivatives", "target_tangents", "band", "achieved", "kernel_achieved", "_build_terms")
 
 __all__ = ["KernelForm", "TrajectoryProblem", "PoseDerivatives", "FinalConfiguration", "ViaPoint", "FinalPosition", "BAND_WIDTH"]
