@@ -1,8 +1,10 @@
 """The run store of a reproduction: one ``.npz`` per (benchmark, band) with every method's
 results, and the SLSQP samples, one JSON line each; what the runner writes and the report reads.
 
-Both are keyed by the band's data (:meth:`~experiments.datasets.Dataset.band_key`), so a run file
-or a sample made on other data, by an older version or before a method was added, is recomputed.
+:func:`load_run` reads a run file (None: it is to be computed again), :func:`read_samples` and
+:func:`append_sample` read and add a band's SLSQP samples. Both are keyed by the band's data
+(:meth:`~experiments.datasets.Dataset.band_key`), so a run file or a sample made on other data,
+by an older version or before a method was added, is recomputed.
 """
 from __future__ import annotations
 
@@ -13,10 +15,15 @@ from pathlib import Path
 from ._files import UnreadableFile, read_npz, warn
 from .registry import METHODS
 
-RUN_VERSION = 6  # 2: Newton with box-QP steps as the reference, IPOPT re-solves; 3: + alg1-active-maxeta, alg1-exact; 4: Newton damping rules revised (the reference changes on some (C) problems); 5: alg1-exact with one predictor step; 6: Newton takes Gauss-Newton steps where the exact Hessian needs damping (anchored problems)
+# The version of the run files' contents: a run file of another version is recomputed. Version 6:
+# the reference is the Newton solve with box-QP steps that takes Gauss-Newton steps where the exact
+# Hessian needs damping (anchored problems), the IPOPT re-solves beside it, and every method of
+# registry.METHODS (alg1-exact with one predictor step). The versions before: CHANGELOG.md, "Run
+# file versions".
+RUN_VERSION = 6
 
 
-def _read_jsonl(path: Path, key: str) -> list:
+def read_samples(path: Path, key: str) -> list:
     """The SLSQP samples in ``path`` computed on the band whose :meth:`~datasets.Dataset.band_key`
     is ``key``, by index, one per index: rows are keyed by (band key, index) and the last one
     written wins, so a sample repeated (by a rerun, or by two runs into one folder) counts once."""
@@ -33,7 +40,9 @@ def _read_jsonl(path: Path, key: str) -> list:
     return [rows[i] for i in sorted(rows)]
 
 
-def _append_jsonl(path: Path, row: dict) -> None:
+def append_sample(path: Path, row: dict) -> None:
+    """Append one SLSQP sample ``row`` (a dict with its ``band_key`` and ``index``) to ``path`` as
+    a JSON line, fsynced: :func:`read_samples` reads it back."""
     path.parent.mkdir(parents=True, exist_ok=True)
     cut = path.exists() and path.stat().st_size > 0 and not path.read_bytes().endswith(b"\n")
     with open(path, "a") as fh:
@@ -43,11 +52,11 @@ def _append_jsonl(path: Path, row: dict) -> None:
         os.fsync(fh.fileno())
 
 
-_RUN_FIELDS = ("xi", "seconds", "iterations", "stop", "cost", "latency")  # per method, see run_band
+_RUN_FIELDS = ("xi", "seconds", "iterations", "stop", "cost", "latency")  # per method, see reproduce.run_band
 _REQUIRED = ("n", *(f"newton/{f}" for f in ("xi", "seconds", "iterations", "status", "cost")))
 
 
-def _load_run(path: Path, key: str):
+def load_run(path: Path, key: str):
     """The arrays of the run file ``path`` if it holds this RUN_VERSION's results of every method
     on the band whose :meth:`~datasets.Dataset.band_key` is ``key``; else None, and it is
     recomputed. A run file is only a cache: one that cannot be read (truncated, foreign) is

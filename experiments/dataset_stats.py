@@ -55,7 +55,7 @@ def markdown(all_stats: dict) -> str:
     lines = ["# Data set statistics", "",
              f"Limits enforced by the generator: worst orientation error of a prior <= "
              f"{datasets.MAX_ORIENTATION_ERROR} rad, at most {datasets.MAX_AT_BOUND} way-points at a bound, "
-             f"start-goal end effectors {datasets._SEPARATION[0]}-{datasets._SEPARATION[1]} m apart, goals "
+             f"start-goal end effectors {datasets.SEPARATION[0]}-{datasets.SEPARATION[1]} m apart, goals "
              f"among the {100 * datasets.GOAL_QUANTILE:g} % most dexterous of the arm's oriented configurations "
              "(least joint motion per metre of end-effector motion at the target roll/pitch, median over "
              "directions, within the limit shown; 'goal dexterity' counts the goals drawn and rejected).", "",

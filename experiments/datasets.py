@@ -44,7 +44,9 @@ from ._files import FileError, UnreadableFile, atomic_write, fault_point, read_n
 FORMAT_VERSION = 3  # 2: planner-like tasks (continuation IK, prior filters); 3: dexterous goals
 BENCHMARKS = registry.BENCHMARKS
 BANDS = {"small": (0.0, 0.10), "medium": (0.10, 0.20), "large": (0.20, 0.30), "xlarge": (0.30, 0.40)}
-_SEPARATION = (0.50, 1.20)  # metres between the start and goal end effectors of a prior
+# The distance (m) between the end effectors of a prior's start and goal: at least, at most (the
+# start is drawn this far from the goal in a random direction)
+SEPARATION = (0.50, 1.20)
 MARGIN = 15.0 * 3.141592653589793 / 180.0  # goals and starts this far inside the problem's bounds (rad)
 MAX_ORIENTATION_ERROR = 0.1  # rad: a prior must satisfy the orientation task
 MAX_AT_BOUND = 2  # way-points of a prior that may touch a bound
@@ -229,7 +231,7 @@ def _start_points(robot, qg, gen, r_max, tries: int = 32):
     are dropped). Returns ``(qg (M, d), x_start (M, 3))``."""
     n = qg.shape[0]
     xg = robot.fk(qg).position
-    length = _SEPARATION[0] + (_SEPARATION[1] - _SEPARATION[0]) * torch.rand(n, tries, generator=gen,
+    length = SEPARATION[0] + (SEPARATION[1] - SEPARATION[0]) * torch.rand(n, tries, generator=gen,
                                                                             dtype=torch.float64)
     x = xg[:, None] + _unit_vectors(n * tries, gen, robot.dtype).reshape(n, tries, 3) * length[..., None].to(robot.dtype)
     fits = _in_reach(robot, qg.repeat_interleave(tries, 0), x.reshape(-1, 3), r_max).reshape(n, tries)

@@ -11,7 +11,7 @@ import torch
 
 from . import datasets, metrics
 from ._files import atomic_write, fault_point
-from ._runs import _load_run, _read_jsonl
+from ._runs import load_run, read_samples
 from .registry import EXACT, FAITHFUL, METHODS, PAPER
 
 REFERENCE = "newton"
@@ -31,7 +31,7 @@ def _collect(out: Path, robot, benchmarks, bands):
             if band not in ds.bands:
                 continue
             key = ds.band_key(band)  # run files and SLSQP samples are keyed per band
-            run = _load_run(out / "runs" / f"{bench}-{band}.npz", key)
+            run = load_run(out / "runs" / f"{bench}-{band}.npz", key)
             if run is None:
                 continue
             as_t = lambda a: torch.as_tensor(a, dtype=robot.dtype)
@@ -40,7 +40,7 @@ def _collect(out: Path, robot, benchmarks, bands):
             entry = {"ds": ds, "run": run, "n": int(run["n"]), "metrics": {}, "slsqp": {}}
             for m in METHODS:
                 entry["metrics"][m] = metrics.compare(bench, robot, as_t(run[f"{m}/xi"]), ref, p_target)
-            rows = _read_jsonl(out / "runs" / f"{bench}-{band}-slsqp.jsonl", key)
+            rows = read_samples(out / "runs" / f"{bench}-{band}-slsqp.jsonl", key)
             if rows:
                 idx = torch.tensor([r["index"] for r in rows])
                 xs = as_t(np.array([r["xi"] for r in rows])).reshape(len(rows), *ref.shape[1:])

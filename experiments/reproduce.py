@@ -22,7 +22,7 @@ import torch_argmin as ta
 
 from . import _cli, datasets, registry
 from ._files import atomic_write, fault_point, remove_stale_temporaries
-from ._runs import RUN_VERSION, _append_jsonl, _load_run, _read_jsonl
+from ._runs import RUN_VERSION, append_sample, load_run, read_samples
 from .registry import METHODS, ipopt_available
 
 
@@ -163,16 +163,16 @@ def _run_band(out: Path, ds, bench: str, band: str, robot, args) -> None:
     """One band of one benchmark: its run file (kept if valid) and its missing SLSQP samples."""
     key = ds.band_key(band)
     path = out / "runs" / f"{bench}-{band}.npz"
-    if _load_run(path, key) is None:
+    if load_run(path, key) is None:
         arrays = run_band(ds, band, robot, args.latency_samples)
         fault_point("band")
         atomic_write(path, lambda fh: np.savez(fh, **arrays))
     if band in args.slsqp_bands and args.slsqp_sample > 0:
         jl = out / "runs" / f"{bench}-{band}-slsqp.jsonl"
-        done = {r["index"] for r in _read_jsonl(jl, key)}
+        done = {r["index"] for r in read_samples(jl, key)}
         want = [i for i in range(min(args.slsqp_sample, args.per_band)) if i not in done]
         for i in tqdm(want, desc=f"{bench}/{band} SLSQP", unit="solve", leave=False):
-            _append_jsonl(jl, run_slsqp(ds, band, robot, i))
+            append_sample(jl, run_slsqp(ds, band, robot, i))
             fault_point("slsqp")
 
 

@@ -87,7 +87,7 @@ def test_start_points_lie_in_reach_at_the_separation(panda):
     assert kept.shape[0] == xs.shape[0] >= 1 and xs.shape[1] == 3
     assert all(any(torch.equal(k, q) for q in qg) for k in kept)  # goals are kept, not changed
     sep = (panda.fk(kept).position - xs).norm(dim=1)
-    assert bool(((sep >= datasets._SEPARATION[0]) & (sep <= datasets._SEPARATION[1])).all())
+    assert bool(((sep >= datasets.SEPARATION[0]) & (sep <= datasets.SEPARATION[1])).all())
     assert bool(datasets._in_reach(panda, kept, xs, r_max).all())
     # no start point fits a reach of a few centimetres: every goal is dropped
     none, xs0 = datasets._start_points(panda, qg, g, 0.05)

@@ -30,7 +30,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from experiments import _files, datasets, reproduce
+from experiments import _files, _runs, datasets, reproduce
 from experiments._files import FileError, FileWarning
 
 from ._reproduction import without_timing
@@ -142,10 +142,10 @@ def test_an_unreadable_run_file_is_a_cache_miss_with_a_warning(base_run, tmp_pat
     path = tmp_path / f"{BENCH}-small.npz"
     shutil.copy(base_run / "runs" / path.name, path)
     key = datasets.load(base_run / "data" / f"{BENCH}.npz").band_key("small")
-    assert reproduce._load_run(path, key) is not None
+    assert _runs.load_run(path, key) is not None
     _damage(path, kind)
     with pytest.warns(FileWarning, match=re.escape(str(path)) + ".*only a cache: recomputing it"):
-        assert reproduce._load_run(path, key) is None
+        assert _runs.load_run(path, key) is None
 
 
 def test_a_truncated_run_file_is_recomputed(base_run, tmp_path):
@@ -217,7 +217,7 @@ def test_repeated_slsqp_rows_count_once_the_last_one_winning(base_run, tmp_path)
     with open(jl, "a") as fh:
         fh.write(json.dumps(row) + "\n" + "3\n" + "{}\n" + "[1, 2]\n" + json.dumps(again) + "\n")
         fh.write(json.dumps(row)[:20])  # and a line cut by a kill
-    rows = reproduce._read_jsonl(jl, row["band_key"])
+    rows = _runs.read_samples(jl, row["band_key"])
     assert rows == [again]  # one row for index 0: the last one written (it carries the marker 123.0)
     before = jl.read_bytes()
     assert reproduce.main(_tiny(out)) == 0
@@ -234,8 +234,8 @@ def test_slsqp_rows_of_other_data_are_ignored(base_run, tmp_path):
     jl = tmp_path / "x-slsqp.jsonl"
     shutil.copy(base_run / "runs" / f"{BENCH}-small-slsqp.jsonl", jl)
     (row,) = [json.loads(line) for line in jl.read_text().splitlines()]
-    assert reproduce._read_jsonl(jl, "another band key") == []
-    assert len(reproduce._read_jsonl(jl, row["band_key"])) == 1
+    assert _runs.read_samples(jl, "another band key") == []
+    assert len(_runs.read_samples(jl, row["band_key"])) == 1
 
 
 # ================================================================================================
