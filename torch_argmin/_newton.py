@@ -38,7 +38,7 @@ from dataclasses import dataclass
 import torch
 
 from . import derivatives as D
-from ._problem import clip, take
+from ._problem import candidates, clip, take
 
 ARMIJO = 1e-4
 HALVINGS = 12  # alpha down to 1/4096, scored in two batched cost calls
@@ -181,17 +181,6 @@ def _fixed(lam, g):
     return torch.zeros(g.shape[0], dtype=g.dtype, device=g.device) if lam is None else lam
 
 
-def _score(problem, x, p, d, rows, alpha, lo, hi):
-    """Candidates ``clip(x + alpha d)`` of ``rows`` for every ``alpha (K,)`` and their costs, in
-    one batched cost call: ``(R, K, *S)`` and ``(R, K)``."""
-    k = alpha.numel()
-    shape = (1, k) + (1,) * (x.dim() - 1)
-    cand = clip(x[rows, None] + alpha.reshape(shape) * d[rows, None], lo, hi)
-    rep = rows.repeat_interleave(k)
-    fc = take(problem, rep).cost(cand.reshape(-1, *x.shape[1:]), p[rep]).reshape(-1, k)
-    return cand, fc
-
-
 def _move(problem, p, method, idx, x_to, x1, f1, g1, h1, gn=False):
     """Evaluate rows ``idx`` at ``x_to`` and write them into the state ``x1, f1, g1, h1``."""
     f2, g2, h2 = D.evaluate(take(problem, idx), x_to, p[idx], method, gauss_newton=gn)
@@ -227,7 +216,7 @@ def _line_search(problem, x, p, f, g, d, lo, hi, method, longer, predicted, gn=F
     full = ok.clone()
     rows = torch.nonzero(ok & longer & ((f - f1) >= 0.75 * predicted)).flatten()
     if rows.numel():  # damped steps the model predicted well: a longer one may be lower
-        cand, fc = _score(problem, x, p, d, rows, EXTRAPOLATE.to(x), lo, hi)
+        cand, fc = candidates(problem, x, d, EXTRAPOLATE.to(x), lo, hi, p, rows)
         fc = torch.where(torch.isfinite(fc), fc, torch.full_like(fc, float("inf")))
         best = fc.argmin(1)
         lower = torch.nonzero(fc.gather(1, best[:, None]).squeeze(1) < f1[rows]).flatten()
@@ -239,7 +228,7 @@ def _line_search(problem, x, p, f, g, d, lo, hi, method, longer, predicted, gn=F
         if rej.numel() == 0:
             break
         alpha = 0.5 ** torch.arange(first_k, last_k + 1, dtype=dt, device=dev)  # (K,)
-        cand, fc = _score(problem, x, p, d, rej, alpha, lo, hi)
+        cand, fc = candidates(problem, x, d, alpha, lo, hi, p, rej)
         passes = torch.isfinite(fc) & (fc <= f[rej, None] + ARMIJO * alpha * slope[rej, None] + slack[rej, None])
         found = passes.any(1)
         if bool(found.any()):

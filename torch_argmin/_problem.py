@@ -1,4 +1,5 @@
-"""What the solvers need of any problem beyond ``cost``: its box, clipping into it, sub-batches."""
+"""What the solvers need of any problem beyond ``cost``: its box, clipping into it, sub-batches,
+the costs of candidate steps."""
 from __future__ import annotations
 
 import torch
@@ -22,3 +23,17 @@ def take(problem, index: torch.Tensor):
     """The problems ``index`` of a batch: ``problem.take(index)`` where the problem batches its
     context, else the problem itself (its cost broadcasts over any batch)."""
     return problem.take(index) if P.provides(problem, "take") else problem
+
+
+def candidates(problem, x: torch.Tensor, d: torch.Tensor, steps: torch.Tensor, lo, hi, p: torch.Tensor,
+               rows: torch.Tensor | None = None):
+    """Candidates ``clip(x + s d)`` ``(R, K, *S)`` for every step ``s`` of ``steps (K,)`` and every
+    row ``rows (R,)`` of ``x``, ``d (B, *S)`` and ``p (B, m)`` (default: all), and their costs
+    ``(R, K)``, in one batched cost call (the line searches of Newton and of Algorithm 1)."""
+    if rows is None:
+        rows = torch.arange(x.shape[0], device=x.device)
+    k = steps.numel()
+    cand = clip(x[rows, None] + steps.reshape((1, k) + (1,) * (x.dim() - 1)) * d[rows, None], lo, hi)
+    rep = rows.repeat_interleave(k)
+    cost = take(problem, rep).cost(cand.reshape(-1, *x.shape[1:]), p[rep]).reshape(-1, k)
+    return cand, cost

@@ -12,21 +12,21 @@ from dataclasses import dataclass, field
 
 import torch
 
-from . import _checks, _repr, modes
+from . import _checks, _deprecated, _repr, modes
 from . import engine as _engine
 from . import implicit
 from ._numeric import numeric, ordinary
-from ._problem import box, clip, take
+from ._problem import box, candidates, clip, take
 from .solve import solve
 
+__getattr__ = _deprecated.moved_to_modes(__name__, ("SELECT", "STOP_REASONS"))
+
 PAPER_ETAS = tuple(round(0.05 * k, 2) for k in range(1, 21))  # 0.05, 0.10, ..., 1.00
-SELECT = modes.SELECT
 POLISH_CAP = 100  # Newton steps at most for polish="converge" unless polish_cap says otherwise
 # "max-eta": a stage after the first scores at least this many candidates in all (or all the etas
 # left): for a few problems a cost call's fixed overhead outweighs the candidates' own work
 # (measured, Panda, T = 50, one problem: 1 candidate 0.43-0.59 ms, 20 candidates 0.78-1.0 ms)
 STAGE_CANDIDATES = 64
-STOP_REASONS = modes.STOP_REASONS
 
 # The named option sets of adapt(variant=...): one name means one algorithm everywhere (the
 # experiments' methods are "alg1-" + these names). An option passed to adapt overrides its variant's.
@@ -57,7 +57,7 @@ class AdaptResult:
     already the target stops before any step with ``reached``, its ``p_reached`` then that of the
     prior, which need not equal ``p_prior`` where the prior does not achieve it exactly); cost (B,):
     ``f(xi, p_target)``; iterations (B,): accepted line-search steps; stop_reason: list of B strings
-    (``STOP_REASONS``); eta_history (B, max_iters) and cost_history (B, max_iters + 1), NaN-padded
+    (``modes.STOP_REASONS``); eta_history (B, max_iters) and cost_history (B, max_iters + 1), NaN-padded
     (cost_history[:, 0] is the prior's cost on the perturbed problem); clipped_prior (B,) bool;
     damped (B,) bool: some direction used a damped Hessian; polish: the :class:`SolveResult` of the
     polishing Newton steps, or None; seconds: wall time; info["candidates"]: the candidate
@@ -98,8 +98,8 @@ def options(variant: str = "paper", **given) -> dict:
 
 def _check(problem, xi_prior, p_prior, p_target, etas, max_iters, select, bounds, polish, tol, hessian,
            polish_tol, polish_cap):
-    _checks.choice("select", select, SELECT)
-    _checks.choice("bounds", bounds, implicit.BOUNDS)
+    _checks.choice("select", select, modes.SELECT)
+    _checks.choice("bounds", bounds, modes.BOUNDS)
     _checks.choice("hessian", hessian, modes.HESSIANS)
     etas = _checks.step_scales("etas", etas)
     _checks.count("max_iters", max_iters)
@@ -128,16 +128,6 @@ def _check(problem, xi_prior, p_prior, p_target, etas, max_iters, select, bounds
     return etas
 
 
-def _scores(prob, x, delta, lo, hi, eta, p_t):
-    """Candidates ``clip(x + eta delta)`` ``(R, K, T, d)`` for every eta ``(K,)`` of every running
-    problem, and their costs ``(R, K)``, in one batched cost call."""
-    r, k = x.shape[0], eta.numel()
-    cand = clip(x[:, None] + eta.reshape(1, k, *[1] * (x.dim() - 1)) * delta[:, None], lo, hi)
-    rep = torch.arange(r, device=x.device).repeat_interleave(k)
-    fc = take(prob, rep).cost(cand.reshape(-1, *x.shape[1:]), p_t[rep]).reshape(r, k)
-    return cand, fc
-
-
 def _line_search(prob, x, delta, lo, hi, eta, f_cur, p_t, select):
     """One step of every running problem: the selected candidate ``(R, T, d)``, its cost and eta
     ``(R,)``, whether it lowers the cost ``(R,)``, and how many candidates were scored (an int).
@@ -149,7 +139,7 @@ def _line_search(prob, x, delta, lo, hi, eta, f_cur, p_t, select):
     later stage takes more etas where the problems still searching are few (at least
     ``STAGE_CANDIDATES`` candidates a stage, or all the etas left: at B = 1, the rest at once)."""
     if select == "min-cost":
-        cand, fc = _scores(prob, x, delta, lo, hi, eta, p_t)
+        cand, fc = candidates(prob, x, delta, eta, lo, hi, p_t)
         best = torch.where(torch.isfinite(fc), fc, torch.full_like(fc, float("inf"))).argmin(1)
         rows = torch.arange(x.shape[0], device=x.device)
         f_best = fc[rows, best]
@@ -162,7 +152,7 @@ def _line_search(prob, x, delta, lo, hi, eta, f_cur, p_t, select):
     start, size, scored = 0, 1, 0
     while start < order.numel() and searching.numel():
         etas = eta[order[start:start + size]]
-        cand, fc = _scores(take(prob, searching), x[searching], delta[searching], lo, hi, etas, p_t[searching])
+        cand, fc = candidates(prob, x, delta, etas, lo, hi, p_t, searching)
         scored += fc.numel()
         lower = torch.isfinite(fc) & (fc < f_cur[searching, None])
         hit = lower.any(1)
@@ -221,7 +211,7 @@ def adapt(problem, xi_prior: torch.Tensor, p_prior: torch.Tensor, p_target: torc
                                                                           "linear_solver"))
     etas = _check(problem, xi_prior, p_prior, p_target, etas, max_iters, select, bounds, polish, tol, hessian,
                   polish_tol, polish_cap)
-    _checks.choice("linear_solver", linear_solver, implicit.LINEAR_SOLVERS)
+    _checks.choice("linear_solver", linear_solver, modes.LINEAR_SOLVERS)
     _checks.choice("engine", engine, modes.ENGINES)
     t0 = time.perf_counter()
     lo, hi = box(problem, xi_prior)
@@ -323,7 +313,7 @@ def _step(st: _State, problem, run, it, p_target, lo, hi, eta, select, bounds, h
     prob = take(problem, run)
     x = st.xi[run]
     delta, damping, singular = implicit.direction(prob, x, st.p[run], p_target[run] - st.p[run], bounds,
-                                                  hessian, linear_solver=linear_solver)
+                                                  hessian, linear_solver)
     st.damped[run] |= damping > 0
     delta = delta.reshape(x.shape)
     nonfinite = ~torch.isfinite(delta.flatten(1)).all(1) & ~singular

@@ -24,10 +24,11 @@ import warnings
 import numpy as np
 import torch
 
-from . import modes
+from . import _deprecated, modes
 from . import protocols as P
 
-ENGINES = modes.ENGINES
+__getattr__ = _deprecated.moved_to_modes(__name__, ("ENGINES",))
+
 STATUS_NAMES = ("max_iters", "converged", "line_search_failed", "nonfinite")  # the kernels' codes
 
 
@@ -298,5 +299,5 @@ def algorithm1(problem, form, xi_prior: torch.Tensor, p_prior: torch.Tensor, p_t
                 candidates=int(scored.sum()))
 
 
-__all__ = ["ENGINES", "Prepared", "algorithm1", "eta_order", "hessian_solve", "resolve", "compiled_available", "newton",
+__all__ = ["Prepared", "algorithm1", "eta_order", "hessian_solve", "resolve", "compiled_available", "newton",
            "newton_arrays"]

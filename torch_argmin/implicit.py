@@ -11,19 +11,20 @@ import warnings
 
 import torch
 
-from . import _checks, modes
+from . import _checks, _deprecated, modes
 from . import derivatives as D
 from . import engine as _engine
 from ._problem import box
 
-BOUNDS = modes.BOUNDS
+__getattr__ = _deprecated.moved_to_modes(__name__, ("BOUNDS", "LINEAR_SOLVERS"))
+
 
 
 def free_mask(problem, xi: torch.Tensor, p: torch.Tensor, bounds: str = "active",
               tol: float = 1e-9, gradient: torch.Tensor | None = None) -> torch.Tensor | None:
     """``(B, n)`` bool of free variables, or None (all free) for ``bounds="ignore"``.
     ``gradient``: ``grad_xi f`` at ``(xi, p)`` where the caller has it already."""
-    _checks.choice("bounds", bounds, BOUNDS)
+    _checks.choice("bounds", bounds, modes.BOUNDS)
     if bounds == "ignore":
         return None
     g = D.gradient(problem, xi, p) if gradient is None else gradient
@@ -68,7 +69,7 @@ def sensitivity(problem, xi: torch.Tensor, p: torch.Tensor, bounds: str = "activ
     ``H_FF``; ``bounds="ignore"``: the paper's ``-H^{-1} C`` with the full Hessian. ``engine``:
     where the Hessian is built, factored and solved (see :mod:`torch_argmin.engine`).
     """
-    _checks.choice("bounds", bounds, BOUNDS)
+    _checks.choice("bounds", bounds, modes.BOUNDS)
     _checks.choice("hessian", hessian, modes.HESSIANS)
     _checks.choice("engine", engine, modes.ENGINES)
     _checks.contract(problem, xi, p, ("xi", "p"))
@@ -80,18 +81,18 @@ def sensitivity(problem, xi: torch.Tensor, p: torch.Tensor, bounds: str = "activ
         return -_hessian_solve(problem, xi, p, c, bounds, hessian, engine)
 
 
-LINEAR_SOLVERS = modes.LINEAR_SOLVERS
 
 
-def direction(problem, xi: torch.Tensor, p: torch.Tensor, dp: torch.Tensor, bounds: str = "ignore",
-              hessian: str = "auto", warn: bool = False, linear_solver: str = "damped"):
+def direction(problem, xi: torch.Tensor, p: torch.Tensor, dp: torch.Tensor, bounds: modes.Bounds,
+              hessian: modes.Hessian, linear_solver: modes.LinearSolver, warn: bool = False):
     """``(d xi*/dp) dp`` with one solve and one right-hand side: ``(B, n)``; also the damping
-    used ``(B,)`` and which problems had a singular matrix ``(B,)``.
+    used ``(B,)`` and which problems had a singular matrix ``(B,)``. ``bounds``, ``hessian`` and
+    ``linear_solver`` have no defaults here: the caller's (``adapt``'s variant) is the one source.
 
     ``linear_solver="lu"``: LU with partial pivoting and no damping (the paper's authors' solve;
     an indefinite ``H`` is used as it is); ``"damped"``: Cholesky, damped where ``H`` is not
     positive definite (ours)."""
-    _checks.choice("linear_solver", linear_solver, LINEAR_SOLVERS)
+    _checks.choice("linear_solver", linear_solver, modes.LINEAR_SOLVERS)
     grad, hess, rhs = D.linearisation(problem, xi, p, dp, method=hessian)
     free = free_mask(problem, xi, p, bounds, gradient=grad)
     if linear_solver == "lu":

@@ -25,10 +25,10 @@ import torch
 
 import numpy as np
 
-from . import _checks, _repr
+from . import _checks, _repr, modes
 from . import engine as _engine
 from . import protocols as P
-from .adapt import PAPER_ETAS, POLISH_CAP, STOP_REASONS, VARIANTS, adapt, options
+from .adapt import PAPER_ETAS, POLISH_CAP, VARIANTS, adapt, options
 from .layer import implicit_grad
 from .solve import default_tol, solve
 
@@ -207,7 +207,7 @@ class _CompiledStream:
             o = self.opts
             x, _, f, iters, codes = self.prep.algorithm1(self.x, self.p, pt, self.eta, o["max_iters"], self.reach_tol,
                                                          o["select"], o["bounds"], o["linear_solver"])[:5]
-            status = [STOP_REASONS[c] for c in codes.tolist()]
+            status = [modes.STOP_REASONS[c] for c in codes.tolist()]
             polish = 1 if corrected else o["polish"]
             if polish:
                 steps = self.polish_cap if polish == "converge" else polish

@@ -13,7 +13,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
-from . import _checks, _options, _repr, modes
+from . import _checks, _deprecated, _options, _repr, modes
 from . import engine as _engine
 from ._numeric import numeric, ordinary
 from . import protocols as P
@@ -21,7 +21,7 @@ from . import derivatives as D
 from ._newton import newton
 from ._problem import box, clip, take
 
-METHODS, STATUSES = modes.METHODS, modes.STATUSES  # (re-exported here for older imports)
+__getattr__ = _deprecated.moved_to_modes(__name__, ("METHODS", "STATUSES"))
 
 
 @dataclass
@@ -141,14 +141,18 @@ def _empty(xi0: torch.Tensor) -> SolveResult:
                        torch.zeros_like(xi0, dtype=torch.bool), none.clone(), none.clone())
 
 
+def _result(xi, cost, iterations, status, pg, active, damped, info=None) -> SolveResult:
+    """A result whose ``converged`` is read from ``status`` (the start's clipping is set by the caller)."""
+    converged = torch.tensor([s == "converged" for s in status], device=xi.device)
+    return SolveResult(xi, cost, iterations, converged, list(status), pg, active, torch.zeros_like(converged),
+                       damped, info=info or {})
+
+
 def _finish(problem, p, xi, lo, hi, iterations, status, damped):
+    """The result of a baseline's solution ``xi``: its cost, projected gradient and active set computed here."""
     g = D.gradient(problem, xi, p)
     pg = D.projected_gradient(xi, g, lo, hi).flatten(1).abs().amax(1)
-    active = D.active_set(xi, g, lo, hi)
-    cost = problem.cost(xi, p)
-    converged = torch.tensor([s == "converged" for s in status], device=xi.device)
-    return SolveResult(xi, cost, iterations, converged, list(status), pg, active,
-                       torch.zeros_like(converged), damped)
+    return _result(xi, problem.cost(xi, p), iterations, status, pg, D.active_set(xi, g, lo, hi), damped)
 
 
 def _newton(problem, p, xi, lo, hi, tol, max_iters, hessian_method, which="torch", form=None):
@@ -160,10 +164,8 @@ def _newton(problem, p, xi, lo, hi, tol, max_iters, hessian_method, which="torch
         out = newton(problem, p, xi, lo, hi, tol, max_iters, hessian_method)
         pg = D.projected_gradient(out.xi, out.gradient, lo, hi).flatten(1).abs().amax(1)
         active = D.active_set(out.xi, out.gradient, lo, hi)
-    converged = torch.tensor([s == "converged" for s in out.status], device=xi.device)
-    return SolveResult(out.xi, out.cost, out.iterations, converged, out.status, pg, active,
-                       torch.zeros_like(converged), out.damped,
-                       info={"factorisations": out.qp_rounds, "engine": which})
+    return _result(out.xi, out.cost, out.iterations, out.status, pg, active, out.damped,
+                   info={"factorisations": out.qp_rounds, "engine": which})
 
 
 def _ipopt(problem, p, xi, lo, hi, max_iters, options):

@@ -24,7 +24,6 @@ from .dense_matrix import DenseSymmetric
 from .factor import Factor
 from .structured import BlockSparseCross
 
-_METHODS = modes.HESSIANS
 
 
 @dataclass
@@ -59,8 +58,8 @@ def _path(problem, method: str, own: bool = True) -> str:
     :func:`hessian`, :func:`cross_hessian` and :func:`cross_jvp` take, and :func:`linearisation`
     before it falls back to :func:`evaluate` (which asks with them). Raises ValueError for an unknown ``method`` and for ``"structured"`` on a
     problem without the trajectory structure."""
-    if method not in _METHODS:
-        raise ValueError(f"method: expected one of {list(_METHODS)}, got {method!r}")
+    if method not in modes.HESSIANS:
+        raise ValueError(f"method: expected one of {list(modes.HESSIANS)}, got {method!r}")
     if method == "structured" and not _structured.supports(problem):
         raise ValueError("method: 'structured' needs a trajectory problem (band, waypoint_cost)")
     if own and method == "auto" and P.provides(problem, "derivatives"):
