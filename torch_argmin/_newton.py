@@ -45,6 +45,21 @@ HALVINGS = 12  # alpha down to 1/4096, scored in two batched cost calls
 QP_ROUNDS = 8  # primal-dual active-set rounds per Newton step
 EXTRAPOLATE = torch.tensor([2.0, 4.0, 8.0])  # longer steps tried after a damped full step
 MAX_DAMPING = 1e8  # relative to the median curvature: beyond it a rejected step ends the solve
+# The damping's control from one Newton step to the next (_next_damping; docs/design.md, the
+# damping). Scales are relative to s = 1 + the median curvature. The compiled kernels type the same
+# numbers (torch_argmin._kernels, newton_one): change both together.
+GOOD_MODEL = 0.75  # actual / predicted decrease above this after a full step: relax the damping to a third
+FAIR_MODEL = 0.25  # above this (and at most GOOD_MODEL): halve it
+RELAX = 3.0  # a good full step divides the damping by this
+HALVE = 0.5  # a fair full step multiplies it by this
+GROW = 4.0  # a poor or shortened step multiplies it by this ...
+POOR_FLOOR = 1e-5  # ... to at least this x s after a poor step
+SHORT_FLOOR = 1e-8  # ... or this x s after a damped step the line search shortened
+CAP = 1e3  # and at most this x s
+ZERO_BELOW = 1e-8  # a damping below this x s is taken as none
+RETRY_GROWTH = 100.0  # a rejected step is retried with this x its damping ...
+RETRY_FLOOR = 1e-3  # ... and at least this x s
+NEGLIGIBLE = 1e-12  # a step shorter than this x (1 + max |x|) is not retried
 
 
 @dataclass
@@ -302,21 +317,21 @@ def _next_damping(lam_used, ok, full, f, f_new, predicted, curvature, length, x)
     steps make the most progress). A rejected step is retried with 100x the damping (a shorter,
     more gradient-like step) unless it was already negligible or the damping is exhausted."""
     scale = 1.0 + curvature
-    four = 4.0 * lam_used
-    grow = torch.minimum(torch.maximum(four, 1e-5 * scale), 1e3 * scale)
+    four = GROW * lam_used
+    grow = torch.minimum(torch.maximum(four, POOR_FLOOR * scale), CAP * scale)
     # a damped step the line search shortened: 4x, not at once the poor-model floor (which cost
     # long runs of tiny steps in curved valleys: up to a third fewer iterations on (C))
-    shorter = torch.where(lam_used == 0, lam_used, torch.minimum(torch.maximum(four, 1e-8 * scale), 1e3 * scale))
+    shorter = torch.where(lam_used == 0, lam_used, torch.minimum(torch.maximum(four, SHORT_FLOOR * scale), CAP * scale))
     every = f_new.shape[0] == f.shape[0]  # every step accepted (the common case)
     ratio = _ratio(ok, f, f_new, predicted)
-    lam = torch.where(full & (ratio > 0.75), lam_used / 3.0,
-                      torch.where(full & (ratio > 0.25), 0.5 * lam_used, torch.where(ok & ~full, shorter, grow)))
-    lam = torch.where(lam < 1e-8 * scale, 0.0, lam)
+    lam = torch.where(full & (ratio > GOOD_MODEL), lam_used / RELAX,
+                      torch.where(full & (ratio > FAIR_MODEL), HALVE * lam_used, torch.where(ok & ~full, shorter, grow)))
+    lam = torch.where(lam < ZERO_BELOW * scale, 0.0, lam)
     if every:  # nothing to retry
         return lam, torch.zeros_like(ok)
-    negligible = length <= 1e-12 * (1.0 + _flat(x).abs().amax(1))
+    negligible = length <= NEGLIGIBLE * (1.0 + _flat(x).abs().amax(1))
     retry = ~ok & ~negligible & (lam_used < MAX_DAMPING * scale)
-    lam = torch.where(ok, lam, torch.maximum(100.0 * lam_used, 1e-3 * scale))
+    lam = torch.where(ok, lam, torch.maximum(RETRY_GROWTH * lam_used, RETRY_FLOOR * scale))
     return lam, retry
 
 
