@@ -8,7 +8,7 @@ and torch) one problem at a time (B=1) and as one batch, and by SciPy SLSQP on a
 gradient is <= 1e-8 and its cost within 1e-8 (relative) of the best.
 
 Cold solves (``--cold N``): N fresh start / goal pairs drawn as the priors are
-(:func:`experiments.datasets.endpoints`), each benchmark's problem solved from the straight
+(:func:`experiments.sampling.endpoints`), each benchmark's problem solved from the straight
 line between them by Newton (B=1 and batched, at most 100 iterations) and by IPOPT from the
 same line with its own cold-start settings (:data:`torch_argmin.ipopt.COLD_START`).
 """
@@ -27,7 +27,7 @@ import torch_argmin as ta
 from torch_argmin import ipopt
 from torch_argmin.ipopt import COLD_START
 
-from . import _cli, datasets, registry
+from . import _cli, datasets, registry, sampling
 from ._files import FileError
 from ._timing import table
 
@@ -153,7 +153,7 @@ ENGINE_HEADERS = ["benchmark", "band", "n", "IPOPT ms", "IPOPT ms/iter", "IPOPT-
 def run_cold(robot, n: int, seed: int = 0, T: int = 50, bounds: str = "paper") -> tuple[list, list]:
     """Cold solves of ``n`` fresh tasks per benchmark from the straight line (see the module
     docstring): a table row and a target row per benchmark."""
-    qs, qg = datasets.endpoints(robot, n, seed, bounds)
+    qs, qg = sampling.endpoints(robot, n, seed, bounds)
     rows, ratio_rows = [], []
     for bench in datasets.BENCHMARKS:
         prob, p, line, _ = registry.task_problem(bench, robot, qs, qg, T, bounds)

@@ -3,7 +3,7 @@
 Per benchmark (``DIR/data/<benchmark>.npz``): of the priors, the worst roll/pitch error over all
 way-points, the way-points touching a bound, the joint path length (sum over way-points of the
 joint-space step length), the start-goal joint distance and end-effector distance, the goals' least
-joint motion per metre (``datasets.goal_motion``, their dexterity); per band, the
+joint motion per metre (``sampling.goal_motion``, their dexterity); per band, the
 displacements and, for the final-configuration benchmark, the joint motion of the perturbed goal
 per metre of end-effector displacement. Printed as tables and saved as ``dataset_stats.json`` and
 ``dataset_stats.md`` in ``DIR``, beside the limits the generator enforces.
@@ -19,15 +19,15 @@ import torch
 
 import robots
 
-from . import _cli, datasets
+from . import _cli, datasets, sampling
 from ._files import atomic_write
 from ._timing import table
 
 
 def stats(ds: datasets.Dataset, robot) -> dict:
     xi = torch.as_tensor(ds.xi_prior, dtype=robot.dtype)
-    lo, hi = datasets.problem_box(robot, ds.T, ds.bounds)
-    worst, touch = datasets.prior_quality(robot, xi, lo, hi)
+    lo, hi = sampling.problem_box(robot, ds.T, ds.bounds)
+    worst, touch = sampling.prior_quality(robot, xi, lo, hi)
     qs, qg = torch.as_tensor(ds.q_start), torch.as_tensor(ds.q_goal)
     path = (xi[:, 1:] - xi[:, :-1]).norm(dim=-1).sum(1)
     out = {"priors": int(xi.shape[0]), "rejected": ds.rejected or {},
@@ -35,8 +35,8 @@ def stats(ds: datasets.Dataset, robot) -> dict:
            "path_length_median": float(path.median()),
            "joint_distance_range": [float((qg - qs).norm(dim=1).min()), float((qg - qs).norm(dim=1).max())],
            "ee_distance_range": [float(v) for v in (robot.fk(qg).position - robot.fk(qs).position).norm(dim=1).aminmax()],
-           "goal_motion_range": [float(v) for v in datasets.goal_motion(robot, qg.to(robot.dtype)).aminmax()],
-           "goal_motion_limit": datasets.goal_motion_limit(robot, lo, hi),
+           "goal_motion_range": [float(v) for v in sampling.goal_motion(robot, qg.to(robot.dtype)).aminmax()],
+           "goal_motion_limit": sampling.goal_motion_limit(robot, lo, hi),
            "bands": {}}
     d = robot.dof
     for band, b in ds.bands.items():
@@ -46,7 +46,7 @@ def stats(ds: datasets.Dataset, robot) -> dict:
             qm_new = torch.as_tensor(b["p_target"])[:, d:]
             moved = (qm_new - qg[torch.as_tensor(b["prior"])]).norm(dim=1).numpy()
             row["joint_motion_per_metre_median"] = float(np.median(moved / np.maximum(disp, 1e-12)))
-            row["goal_orientation_error_max"] = float(datasets.orientation_error(robot, qm_new).max())
+            row["goal_orientation_error_max"] = float(sampling.orientation_error(robot, qm_new).max())
         out["bands"][band] = row
     return out
 
@@ -54,9 +54,9 @@ def stats(ds: datasets.Dataset, robot) -> dict:
 def markdown(all_stats: dict) -> str:
     lines = ["# Data set statistics", "",
              f"Limits enforced by the generator: worst orientation error of a prior <= "
-             f"{datasets.MAX_ORIENTATION_ERROR} rad, at most {datasets.MAX_AT_BOUND} way-points at a bound, "
-             f"start-goal end effectors {datasets.SEPARATION[0]}-{datasets.SEPARATION[1]} m apart, goals "
-             f"among the {100 * datasets.GOAL_QUANTILE:g} % most dexterous of the arm's oriented configurations "
+             f"{sampling.MAX_ORIENTATION_ERROR} rad, at most {sampling.MAX_AT_BOUND} way-points at a bound, "
+             f"start-goal end effectors {sampling.SEPARATION[0]}-{sampling.SEPARATION[1]} m apart, goals "
+             f"among the {100 * sampling.GOAL_QUANTILE:g} % most dexterous of the arm's oriented configurations "
              "(least joint motion per metre of end-effector motion at the target roll/pitch, median over "
              "directions, within the limit shown; 'goal dexterity' counts the goals drawn and rejected).", "",
              table(["benchmark", "priors", "rejected", "worst orientation error (rad)", "way-points at a bound (max)",

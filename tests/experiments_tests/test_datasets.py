@@ -1,8 +1,9 @@
-"""Tests of ``experiments.datasets``: the goal's dexterity measure against an independent
-computation, start points in reach, generation deterministic for a seed and planner-like (shapes,
-bands, bounds, orientation, separation), the npz round trip and its format version check,
-``load_or_generate`` refusing a file made with other settings, and the cold-start endpoints.
-Data sets are tiny (one prior, two or three perturbations per band, T = 8).
+"""Tests of ``experiments.datasets`` and its task sampling (``experiments.sampling``): the goal's
+dexterity measure against an independent computation, start points in reach, generation
+deterministic for a seed and planner-like (shapes, bands, bounds, orientation, separation), the
+npz round trip and its format version check, ``load_or_generate`` refusing a file made with other
+settings, and the cold-start endpoints. Data sets are tiny (one prior, two or three perturbations
+per band, T = 8).
 """
 from __future__ import annotations
 
@@ -10,7 +11,7 @@ import numpy as np
 import pytest
 import torch
 
-from experiments import datasets
+from experiments import datasets, sampling
 
 from ._reproduction import SMALL, T_SMALL
 
@@ -49,7 +50,7 @@ def test_goal_motion_is_the_least_joint_motion_that_holds_roll_and_pitch(panda):
         pose = panda.fk(qi[None])
         return torch.cat((pose.position[0], roll_pitch_yaw(pose.rotation)[0, :2]))
 
-    u = datasets._sphere()
+    u = sampling._sphere()
     assert torch.allclose(u.norm(dim=1), torch.ones(u.shape[0], dtype=torch.float64))
     d = panda.dof
     want = []
@@ -62,7 +63,7 @@ def test_goal_motion_is_the_least_joint_motion_that_holds_roll_and_pitch(panda):
                          torch.zeros(2, u.shape[0], dtype=torch.float64)))
         v = torch.linalg.solve(kkt, rhs)[:d]  # min |v|^2 / 2 s.t. jac v = [u; 0]
         want.append(v.norm(dim=0).median())
-    got = datasets.goal_motion(panda, q)
+    got = sampling.goal_motion(panda, q)
     assert got.shape == (4,)
     torch.testing.assert_close(got, torch.stack(want), rtol=1e-9, atol=0)
 
@@ -74,36 +75,36 @@ def test_goal_motion_is_infinite_where_the_constraints_cannot_be_met():
             g = torch.Generator().manual_seed(0)
             return torch.randn(q.shape[0], 6, 4, generator=g, dtype=torch.float64)
 
-    got = datasets.goal_motion(FourJoints(), torch.zeros(3, 4, dtype=torch.float64))
+    got = sampling.goal_motion(FourJoints(), torch.zeros(3, 4, dtype=torch.float64))
     assert torch.isinf(got).all()
 
 
 def test_start_points_lie_in_reach_at_the_separation(panda):
     g = torch.Generator().manual_seed(1)
-    lo, hi = datasets.problem_box(panda, T_SMALL, "paper")
-    r_max = datasets.max_reach(panda)
-    qg = datasets._draw_oriented(panda, 6, g, lo, hi, r_max)
-    kept, xs = datasets._start_points(panda, qg, g, r_max)
+    lo, hi = sampling.problem_box(panda, T_SMALL, "paper")
+    r_max = sampling.max_reach(panda)
+    qg = sampling._draw_oriented(panda, 6, g, lo, hi, r_max)
+    kept, xs = sampling._start_points(panda, qg, g, r_max)
     assert kept.shape[0] == xs.shape[0] >= 1 and xs.shape[1] == 3
     assert all(any(torch.equal(k, q) for q in qg) for k in kept)  # goals are kept, not changed
     sep = (panda.fk(kept).position - xs).norm(dim=1)
-    assert bool(((sep >= datasets.SEPARATION[0]) & (sep <= datasets.SEPARATION[1])).all())
-    assert bool(datasets._in_reach(panda, kept, xs, r_max).all())
+    assert bool(((sep >= sampling.SEPARATION[0]) & (sep <= sampling.SEPARATION[1])).all())
+    assert bool(sampling._in_reach(panda, kept, xs, r_max).all())
     # no start point fits a reach of a few centimetres: every goal is dropped
-    none, xs0 = datasets._start_points(panda, qg, g, 0.05)
+    none, xs0 = sampling._start_points(panda, qg, g, 0.05)
     assert none.shape == (0, panda.dof) and xs0.shape == (0, 3)
 
 
 def test_too_few_dexterous_goals_is_a_clear_error(panda, monkeypatch):
-    monkeypatch.setattr(datasets, "goal_motion_limit", lambda robot, lo, hi: 0.0)
-    monkeypatch.setattr(datasets, "_ENDPOINT_ROUNDS", 2)
+    monkeypatch.setattr(sampling, "goal_motion_limit", lambda robot, lo, hi: 0.0)
+    monkeypatch.setattr(sampling, "_ENDPOINT_ROUNDS", 2)
     with pytest.raises(RuntimeError, match="outside the dexterous region"):
         datasets.generate("via-point", panda, **SMALL)
 
 
 def test_generate_is_deterministic_for_a_seed(panda, via_point_set, monkeypatch):
     # the dexterity limit drawn again too (its reference draw has its own generator)
-    monkeypatch.setattr(datasets, "_MOTION_LIMITS", {})
+    monkeypatch.setattr(sampling, "_MOTION_LIMITS", {})
     again = datasets.generate("via-point", panda, **SMALL)
     _assert_same_dataset(again, via_point_set)
     other = datasets.generate("via-point", panda, **{**SMALL, "seed": 4})
@@ -130,21 +131,21 @@ def test_via_point_set_shapes_and_band(panda, via_point_set):
     # planner-like: start and goal inside the problem's bounds with the margin, on the target
     # orientation, end effectors 50-120 cm apart; the prior satisfies the orientation task and
     # touches a bound at no more than 2 way-points
-    lo, hi = datasets.problem_box(panda, ds.T, ds.bounds)
+    lo, hi = sampling.problem_box(panda, ds.T, ds.bounds)
     for q in (ds.q_start, ds.q_goal):
         q = torch.as_tensor(q)
-        assert bool((q >= lo + datasets.MARGIN - 1e-9).all()) and bool((q <= hi - datasets.MARGIN + 1e-9).all())
-        assert float(datasets.orientation_error(panda, q).max()) < 1e-2
+        assert bool((q >= lo + sampling.MARGIN - 1e-9).all()) and bool((q <= hi - sampling.MARGIN + 1e-9).all())
+        assert float(sampling.orientation_error(panda, q).max()) < 1e-2
     xs = panda.fk(torch.as_tensor(ds.q_start)).position
     xg = panda.fk(torch.as_tensor(ds.q_goal)).position
     sep = float((xs - xg).norm())
     assert 0.50 <= sep <= 1.20
-    worst, touch = datasets.prior_quality(panda, torch.as_tensor(ds.xi_prior), lo, hi)
-    assert float(worst.max()) <= datasets.MAX_ORIENTATION_ERROR and int(touch.max()) <= datasets.MAX_AT_BOUND
+    worst, touch = sampling.prior_quality(panda, torch.as_tensor(ds.xi_prior), lo, hi)
+    assert float(worst.max()) <= sampling.MAX_ORIENTATION_ERROR and int(touch.max()) <= sampling.MAX_AT_BOUND
     assert set(ds.rejected) == {"goal dexterity", "not converged", "orientation", "at bound"}
     # the goal is in the dexterous region
-    limit = datasets.goal_motion_limit(panda, lo, hi)
-    assert float(datasets.goal_motion(panda, torch.as_tensor(ds.q_goal)).max()) <= limit
+    limit = sampling.goal_motion_limit(panda, lo, hi)
+    assert float(sampling.goal_motion(panda, torch.as_tensor(ds.q_goal)).max()) <= limit
     np.testing.assert_allclose(ds.context["x_goal"], xg.numpy(), rtol=0, atol=1e-12)
     np.testing.assert_array_equal(ds.context["q_start"], ds.q_start)
 
@@ -233,16 +234,16 @@ def test_load_or_generate_generates_and_saves(tmp_path, panda, via_point_set):
 
 def test_cold_endpoints_are_deterministic_and_planner_like(panda):
     # the cold-start tasks come from a stream of their own, drawn as the priors' endpoints are
-    qs, qg = datasets.endpoints(panda, 3, seed=0)
-    qs2, qg2 = datasets.endpoints(panda, 3, seed=0)
+    qs, qg = sampling.endpoints(panda, 3, seed=0)
+    qs2, qg2 = sampling.endpoints(panda, 3, seed=0)
     assert torch.equal(qs, qs2) and torch.equal(qg, qg2)
     assert qs.shape == qg.shape == (3, panda.dof)
-    lo, hi = datasets.problem_box(panda, 2, "paper")
+    lo, hi = sampling.problem_box(panda, 2, "paper")
     for q in (qs, qg):
-        assert bool((q >= lo + datasets.MARGIN - 1e-9).all() and (q <= hi - datasets.MARGIN + 1e-9).all())
-        assert float(datasets.orientation_error(panda, q).max()) < 1e-2
+        assert bool((q >= lo + sampling.MARGIN - 1e-9).all() and (q <= hi - sampling.MARGIN + 1e-9).all())
+        assert float(sampling.orientation_error(panda, q).max()) < 1e-2
     sep = (panda.fk(qs).position - panda.fk(qg).position).norm(dim=1)
     assert bool(((sep >= 0.5 - 5e-3) & (sep <= 1.2 + 5e-3)).all())
-    assert float(datasets.goal_motion(panda, qg).max()) <= datasets.goal_motion_limit(panda, lo, hi)
-    other, _ = datasets.endpoints(panda, 3, seed=1)
+    assert float(sampling.goal_motion(panda, qg).max()) <= sampling.goal_motion_limit(panda, lo, hi)
+    other, _ = sampling.endpoints(panda, 3, seed=1)
     assert not torch.equal(other, qs)
