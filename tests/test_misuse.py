@@ -183,7 +183,13 @@ SCALARS = [  # (call, argument, bad value, message)
 ]
 
 
-@pytest.mark.parametrize("call,arg,value,match", SCALARS, ids=[f"{a}={v!r}" for _, a, v, _ in SCALARS])
+def _id(arg, value) -> str:
+    """A test id the same in every process (no object addresses: the workers must agree)."""
+    shown = repr(value) if isinstance(value, (int, float, str, tuple, type(None), torch.dtype)) else type(value).__name__
+    return f"{arg}={shown}"
+
+
+@pytest.mark.parametrize("call,arg,value,match", SCALARS, ids=[_id(a, v) for _, a, v, _ in SCALARS])
 def test_every_scalar_argument_misused(case, call, arg, value, match):
     with pytest.raises((ValueError, TypeError), match=match):
         call(case, value)

@@ -48,11 +48,13 @@ def batch(name: str, x: torch.Tensor, b: int) -> None:
         raise ValueError(f"{name}: expected batch size 1 or {b} (that of xi/p), got {x.shape[0]}")
 
 
-def problem_check(problem, xi, p, names) -> None:
+def problem_check(problem, xi, p, names, offers: P.Offers | None = None) -> None:
     """``problem.check(xi, p)`` with the caller's argument names where the problem supports it;
     for a problem without ``check``, the generic checks: tensors, finite, one dtype and device,
-    ``p`` 2-D, equal batch sizes."""
-    if not P.provides(problem, "check"):
+    ``p`` 2-D, equal batch sizes. ``offers``: the problem's :class:`~torch_argmin.protocols.Offers`
+    (asked here when None)."""
+    o = P.offers(problem) if offers is None else offers
+    if not o.check:
         nx, np_ = names
         ref = None
         for name, t in ((nx, xi), (np_, p)):
@@ -69,7 +71,7 @@ def problem_check(problem, xi, p, names) -> None:
                     raise ValueError(f"{name}: expected batch size {ref.shape[0]} (that of {nx}), got {t.shape[0]}")
             ref = t
         return
-    if P.check_takes_names(problem):
+    if o.check_names:
         problem.check(xi, p, names=names)
     else:
         problem.check(xi, p)
@@ -123,20 +125,22 @@ def members(problem) -> None:
 
 
 def contract(problem, xi: torch.Tensor | None, p: torch.Tensor | None, names=("xi", "p"),
-             achieved: bool = False) -> None:
+             achieved: bool = False, offers: P.Offers | None = None) -> None:
     """Validate ``problem`` against what every entry point needs of it, with the caller's names.
 
     A problem provides ``cost(xi (B, *S), p (B, m)) -> (B,)`` and ``lower``/``upper``
     broadcastable to ``S`` with ``lower <= upper`` (no NaN); ``adapt`` also needs
     ``achieved(xi) -> (B, m)``. Optional: ``check``, ``take``, ``tensors``, ``initial_guess``.
     The inputs are checked by :func:`problem_check`; for a
-    problem without its own ``check`` the cost's shape is checked on the inputs.
+    problem without its own ``check`` the cost's shape is checked on the inputs. ``offers``: the
+    problem's :class:`~torch_argmin.protocols.Offers` (asked here when None).
     """
     members(problem)
-    if achieved and not P.provides(problem, "achieved"):
+    o = P.offers(problem) if offers is None else offers
+    if achieved and not o.achieved:
         raise ValueError("problem: adapt needs achieved(xi) -> p (the parameter a trajectory achieves), "
                          f"got a {type(problem).__name__} without it")
-    problem_check(problem, xi, p, names)
+    problem_check(problem, xi, p, names, o)
     if xi is None:
         return
     shape = tuple(xi.shape[1:])
@@ -158,7 +162,7 @@ def contract(problem, xi: torch.Tensor | None, p: torch.Tensor | None, names=("x
             if torch.isnan(b).any():
                 raise ValueError(f"problem.{attr}: expected no NaN")
         raise ValueError("problem: expected lower <= upper everywhere, got lower > upper")
-    if p is not None and not P.provides(problem, "check"):
+    if p is not None and not o.check:
         tensors_match(problem, p, names[1])
         outputs(problem, xi, p, names, achieved)
 

@@ -33,11 +33,13 @@ Each iteration, for every running problem of the batch:
 """
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import torch
 
 from . import derivatives as D
+from . import protocols as P
 from ._problem import candidates, clip, take
 
 ARMIJO = 1e-4
@@ -196,9 +198,10 @@ def _fixed(lam, g):
     return torch.zeros(g.shape[0], dtype=g.dtype, device=g.device) if lam is None else lam
 
 
-def _move(problem, p, method, idx, x_to, x1, f1, g1, h1, gn=False):
-    """Evaluate rows ``idx`` at ``x_to`` and write them into the state ``x1, f1, g1, h1``."""
-    f2, g2, h2 = D.evaluate(take(problem, idx), x_to, p[idx], method, gauss_newton=gn)
+def _move(problem, p, evaluate, idx, x_to, x1, f1, g1, h1, gn=False):
+    """Evaluate rows ``idx`` at ``x_to`` (``evaluate``: :func:`derivatives.evaluate` with the
+    solve's method and the problem's offers) and write them into the state ``x1, f1, g1, h1``."""
+    f2, g2, h2 = evaluate(take(problem, idx), x_to, p[idx], gauss_newton=gn)
     x1[idx], f1[idx], g1[idx] = x_to, f2, g2
     h1.assign(idx, h2)
 
@@ -217,7 +220,7 @@ class LineSearch:
     h: object
 
 
-def _line_search(problem, x, p, f, g, d, lo, hi, method, longer, predicted, gn=False) -> LineSearch:
+def _line_search(problem, x, p, f, g, d, lo, hi, evaluate, longer, predicted, gn=False) -> LineSearch:
     """Armijo search on ``x + alpha d``: a :class:`LineSearch`. ``longer (R,)``: rows whose step
     was damped; where their full step lowered the cost by at least 3/4 of ``predicted (R,)``,
     2x, 4x and 8x longer steps are tried too."""
@@ -226,7 +229,7 @@ def _line_search(problem, x, p, f, g, d, lo, hi, method, longer, predicted, gn=F
     slope = (g * d).flatten(1).sum(1)
     slack = max(1e-13, 10 * torch.finfo(dt).eps) * (1.0 + f.abs())  # round-off of f near the optimum
     x1 = clip(x + d, lo, hi)
-    f1, g1, h1 = D.evaluate(problem, x1, p, method, gauss_newton=gn)
+    f1, g1, h1 = evaluate(problem, x1, p, gauss_newton=gn)
     ok = torch.isfinite(f1) & (f1 <= f + ARMIJO * slope + slack)
     full = ok.clone()
     rows = torch.nonzero(ok & longer & ((f - f1) >= 0.75 * predicted)).flatten()
@@ -236,7 +239,7 @@ def _line_search(problem, x, p, f, g, d, lo, hi, method, longer, predicted, gn=F
         best = fc.argmin(1)
         lower = torch.nonzero(fc.gather(1, best[:, None]).squeeze(1) < f1[rows]).flatten()
         if lower.numel():
-            _move(problem, p, method, rows[lower], cand[lower, best[lower]], x1, f1, g1, h1, gn)
+            _move(problem, p, evaluate, rows[lower], cand[lower, best[lower]], x1, f1, g1, h1, gn)
     rej = torch.nonzero(~ok).flatten()
     # two stages of halvings, each scored in one batched cost call: 1/2 .. 1/8, then the rest
     for first_k, last_k in ((1, 3), (4, HALVINGS)):
@@ -249,7 +252,7 @@ def _line_search(problem, x, p, f, g, d, lo, hi, method, longer, predicted, gn=F
         if bool(found.any()):
             hit = torch.nonzero(found).flatten()
             first = passes[hit].to(torch.int8).argmax(1)  # the largest alpha that passes
-            _move(problem, p, method, rej[hit], cand[hit, first], x1, f1, g1, h1, gn)
+            _move(problem, p, evaluate, rej[hit], cand[hit, first], x1, f1, g1, h1, gn)
             ok[rej[hit]] = True
         rej = rej[~found]
     acc = torch.nonzero(ok).flatten()
@@ -432,11 +435,11 @@ def _store(out: NewtonOutput, st: NewtonState) -> None:
     out.cost[st.run], out.gradient[st.run], out.xi[st.run] = st.f, st.g, st.x
 
 
-def _start(problem, p, xi, method, gn: bool) -> NewtonState:
+def _start(problem, p, xi, evaluate, gn: bool) -> NewtonState:
     b = xi.shape[0]
     dev, dt = xi.device, xi.dtype
     x = xi.clone()
-    f, g, h = D.evaluate(problem, x, p, method, gauss_newton=gn)
+    f, g, h = evaluate(problem, x, p, gauss_newton=gn)
     return NewtonState(torch.arange(b, device=dev), problem, p, x, f, g, h,
                        torch.full((b,), float("inf"), dtype=dt, device=dev),
                        torch.zeros(b, dtype=dt, device=dev), torch.full((b,), gn, dtype=torch.bool, device=dev))
@@ -462,16 +465,19 @@ def _count_step(out: NewtonOutput, run, whole: bool, modified, rounds) -> None:
         out.qp_rounds[run] += rounds
 
 
-def newton(problem, p, xi, lo, hi, tol: float, max_iters: int, method: str = "auto") -> NewtonOutput:
-    """Minimise every problem of the batch from ``xi (B, *S)`` (inside ``[lo, hi]``)."""
+def newton(problem, p, xi, lo, hi, tol: float, max_iters: int, method: str = "auto", offers=None) -> NewtonOutput:
+    """Minimise every problem of the batch from ``xi (B, *S)`` (inside ``[lo, hi]``); ``offers``:
+    the problem's :class:`~torch_argmin.protocols.Offers` (asked here when None)."""
     b = xi.shape[0]
     dev, dt = xi.device, xi.dtype
     eps = torch.finfo(dt).eps
     out = NewtonOutput(xi.clone(), torch.zeros(b, dtype=dt, device=dev), torch.zeros_like(xi),
                        torch.zeros(b, dtype=torch.long, device=dev), ["max_iters"] * b,
                        torch.zeros(b, dtype=torch.bool, device=dev), torch.zeros(b, dtype=torch.long, device=dev))
-    gn = D.gauss_newton_available(problem, method)
-    st = _start(problem, p, xi, method, gn)
+    offers = P.offers(problem) if offers is None else offers
+    evaluate = functools.partial(D.evaluate, method=method, offers=offers)
+    gn = D.gauss_newton_available(problem, method, offers)
+    st = _start(problem, p, xi, evaluate, gn)
     for it in range(max_iters + 1):
         # -- convergence test -------------------------------------------------------------------
         cv = _convergence(st.x, st.f, st.g, st.h, st.f_prev, lo, hi, tol, eps)
@@ -500,7 +506,7 @@ def newton(problem, p, xi, lo, hi, tol: float, max_iters: int, method: str = "au
         # longer steps are worth scoring where the step was damped and the undamped model's best
         # step along it, -slope / curv, is at least 1.5x as long
         longer = (qp.damping > 0) & ((curv <= 0) | (-slope >= 1.5 * curv))
-        ls = _line_search(st.problem, st.x, st.p, st.f, st.g, qp.d.reshape(st.x.shape), lo, hi, method,
+        ls = _line_search(st.problem, st.x, st.p, st.f, st.g, qp.d.reshape(st.x.shape), lo, hi, evaluate,
                           longer=longer, predicted=predicted, gn=gn and bool(st.gn_on.any()))
         # -- the next step's damping ---------------------------------------------------------------
         if bool(step.took.any()):

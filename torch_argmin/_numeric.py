@@ -23,9 +23,10 @@ import torch
 from . import derivatives as D
 
 
-def numeric(problem, hessian: str = "auto"):
-    """The context to solve ``problem`` in: inference mode where nothing needs autograd."""
-    return torch.inference_mode() if D.autograd_free(problem, hessian) else torch.no_grad()
+def numeric(problem, hessian: str = "auto", offers=None):
+    """The context to solve ``problem`` in: inference mode where nothing needs autograd
+    (``offers``: the problem's :class:`~torch_argmin.protocols.Offers`, where the caller has them)."""
+    return torch.inference_mode() if D.autograd_free(problem, hessian, offers) else torch.no_grad()
 
 
 def ordinary(value):

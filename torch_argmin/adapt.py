@@ -15,6 +15,7 @@ import torch
 from . import _checks, _deprecated, _repr, modes
 from . import engine as _engine
 from . import implicit
+from . import protocols as P
 from ._numeric import numeric, ordinary
 from ._problem import box, candidates, clip, take
 from .solve import solve
@@ -97,7 +98,7 @@ def options(variant: str = "paper", **given) -> dict:
 
 
 def _check(problem, xi_prior, p_prior, p_target, etas, max_iters, select, bounds, polish, tol, hessian,
-           polish_tol, polish_cap):
+           polish_tol, polish_cap, offers):
     _checks.choice("select", select, modes.SELECT)
     _checks.choice("bounds", bounds, modes.BOUNDS)
     _checks.choice("hessian", hessian, modes.HESSIANS)
@@ -119,7 +120,7 @@ def _check(problem, xi_prior, p_prior, p_target, etas, max_iters, select, bounds
                              f"polish=k takes k steps)")
         _checks.count("polish_cap", polish_cap, minimum=1)
     _checks.tensor("xi_prior", xi_prior)
-    _checks.contract(problem, xi_prior, p_prior, ("xi_prior", "p_prior"), achieved=True)
+    _checks.contract(problem, xi_prior, p_prior, ("xi_prior", "p_prior"), achieved=True, offers=offers)
     for name, t in (("p_prior", p_prior), ("p_target", p_target)):
         _checks.tensor(name, t, ndim=2, dtype=xi_prior.dtype, device=xi_prior.device)
     if p_target.shape != p_prior.shape:
@@ -209,23 +210,24 @@ def adapt(problem, xi_prior: torch.Tensor, p_prior: torch.Tensor, p_target: torc
                    linear_solver=linear_solver)
     max_iters, select, bounds, polish, linear_solver = (opts[k] for k in ("max_iters", "select", "bounds", "polish",
                                                                           "linear_solver"))
+    offers = P.offers(problem)  # what the problem offers, asked once and passed down
     etas = _check(problem, xi_prior, p_prior, p_target, etas, max_iters, select, bounds, polish, tol, hessian,
-                  polish_tol, polish_cap)
+                  polish_tol, polish_cap, offers)
     _checks.choice("linear_solver", linear_solver, modes.LINEAR_SOLVERS)
     _checks.choice("engine", engine, modes.ENGINES)
     t0 = time.perf_counter()
     lo, hi = box(problem, xi_prior)
     eta = torch.tensor(etas, dtype=xi_prior.dtype, device=xi_prior.device)
-    which, form = _engine.resolve(problem, p_target, engine, hessian)
+    which, form = _engine.resolve(problem, p_target, engine, hessian, offers)
     # the torch engine runs in inference mode where nothing needs autograd (see _numeric)
-    with numeric(problem, hessian) if which == "torch" else torch.no_grad():
+    with numeric(problem, hessian, offers) if which == "torch" else torch.no_grad():
         p_target = p_target.detach()
         if which == "compiled":
             st = _State(**_engine.algorithm1(problem, form, xi_prior.detach(), p_prior.detach(), p_target, eta,
                                              max_iters, tol, select, bounds, linear_solver))
         else:
             st = _torch_loop(problem, xi_prior.detach(), p_prior.detach(), p_target, lo, hi, eta, max_iters, tol,
-                             select, bounds, hessian, linear_solver)
+                             select, bounds, hessian, linear_solver, offers)
         polish_res = _polish(st, problem, p_target, polish, hessian, polish_tol,
                              POLISH_CAP if polish_cap is None else polish_cap, engine) if polish else None
         p_reached = problem.achieved(st.xi)  # (exactly the problem's own, on either engine)
@@ -247,14 +249,14 @@ def _result(st: "_State", p_reached, polish_res, info: dict) -> AdaptResult:
 
 
 def _torch_loop(problem, xi_prior, p_prior, p_target, lo, hi, eta, max_iters, tol, select, bounds, hessian,
-                linear_solver):
+                linear_solver, offers):
     """Algorithm 1 on the torch engine, the batch's running problems stepping together."""
     st, run = _start(problem, xi_prior, p_prior, p_target, lo, hi, max_iters)
     for it in range(max_iters):
         run = _stop_reached(st, run, p_target, tol)
         if run.numel() == 0:
             break
-        run = _step(st, problem, run, it, p_target, lo, hi, eta, select, bounds, hessian, linear_solver)
+        run = _step(st, problem, run, it, p_target, lo, hi, eta, select, bounds, hessian, linear_solver, offers)
     # a problem whose last allowed step reached the target has "reached", not "max_iters"
     _stop_reached(st, run, p_target, tol)
     return st
@@ -307,13 +309,13 @@ def _stop_reached(st: _State, run, p_target, tol):
     return run[~reached]
 
 
-def _step(st: _State, problem, run, it, p_target, lo, hi, eta, select, bounds, hessian, linear_solver):
+def _step(st: _State, problem, run, it, p_target, lo, hi, eta, select, bounds, hessian, linear_solver, offers):
     """One iteration of Algorithm 1 for the problems ``run``: direction, line search, forward
     roll. Returns the problems that took a step (the others have their stop reason)."""
     prob = take(problem, run)
     x = st.xi[run]
     delta, damping, singular = implicit.direction(prob, x, st.p[run], p_target[run] - st.p[run], bounds,
-                                                  hessian, linear_solver)
+                                                  hessian, linear_solver, offers=offers)
     st.damped[run] |= damping > 0
     delta = delta.reshape(x.shape)
     nonfinite = ~torch.isfinite(delta.flatten(1)).all(1) & ~singular

@@ -55,26 +55,27 @@ def _warn_unavailable(reason: str) -> None:
                   RuntimeWarning, stacklevel=4)
 
 
-def _why_not(problem, like: torch.Tensor, hessian: str) -> str | None:
+def _why_not(problem, like: torch.Tensor, hessian: str, offers: P.Offers) -> str | None:
     """Why the compiled engine does not apply to ``problem`` (None where it does)."""
     if like.device.type != "cpu":
         return f"the tensors are on {like.device} (the compiled engine runs on the CPU)"
     if hessian == "dense":
         return "hessian='dense' asks for the torch engine's dense path"
-    if not P.provides(problem, "kernel_form"):
+    if not offers.kernel_form:
         return f"{type(problem).__name__} gives no kernel_form (only the library's trajectory problems do)"
     return None
 
 
-def resolve(problem, p: torch.Tensor, engine: str, hessian: str = "auto"):
-    """The engine that runs ``problem``: ``("compiled", form)`` or ``("torch", None)``.
+def resolve(problem, p: torch.Tensor, engine: str, hessian: str = "auto", offers: P.Offers | None = None):
+    """The engine that runs ``problem``: ``("compiled", form)`` or ``("torch", None)``
+    (``offers``: the problem's :class:`~torch_argmin.protocols.Offers`, asked here when None).
 
     ``engine="compiled"`` raises a ValueError saying why where the compiled engine cannot run
     ``problem``; ``"auto"`` falls back to the torch engine (with one warning where numba is
     missing)."""
     if engine == "torch" or p.shape[0] == 0:  # (an empty batch: nothing to run, the torch engine's empty result)
         return "torch", None
-    why = _why_not(problem, p, hessian)
+    why = _why_not(problem, p, hessian, P.offers(problem) if offers is None else offers)
     form = None
     if why is None:
         form = problem.kernel_form(p)
@@ -142,7 +143,7 @@ def _newton_constants():
     return consts, lc
 
 
-def gauss_newton(problem, form, hessian: str = "auto") -> bool:
+def gauss_newton(problem, form, hessian: str = "auto", offers: P.Offers | None = None) -> bool:
     """Whether the Newton kernels may take the Gauss-Newton model's step for ``problem``
     (:func:`torch_argmin.derivatives.gauss_newton_available`): a property of its constants,
     derived once per weights (kept in ``form.derived``)."""
@@ -150,7 +151,7 @@ def gauss_newton(problem, form, hessian: str = "auto") -> bool:
     if gn is None:
         from . import derivatives as D
 
-        gn = form.derived["gauss_newton"] = D.gauss_newton_available(problem, hessian)
+        gn = form.derived["gauss_newton"] = D.gauss_newton_available(problem, hessian, offers)
     return gn
 
 

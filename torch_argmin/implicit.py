@@ -14,6 +14,7 @@ import torch
 from . import _checks, _deprecated, modes
 from . import derivatives as D
 from . import engine as _engine
+from . import protocols as P
 from ._problem import box
 
 __getattr__ = _deprecated.moved_to_modes(__name__, ("BOUNDS", "LINEAR_SOLVERS"))
@@ -32,11 +33,11 @@ def free_mask(problem, xi: torch.Tensor, p: torch.Tensor, bounds: str = "active"
     return ~D.active_set(xi, g, lo, hi, tol).reshape(xi.shape[0], -1)
 
 
-def factor(problem, xi, p, bounds="active", hessian="auto", warn: bool = True):
+def factor(problem, xi, p, bounds="active", hessian="auto", warn: bool = True, offers=None):
     """Factor ``H_FF`` at ``(xi, p)``: a :class:`~torch_argmin.derivatives.Factor`. Warns about
     damped problems."""
     free = free_mask(problem, xi, p, bounds)
-    fac = D.hessian(problem, xi, p, method=hessian).factor(free)
+    fac = D.hessian(problem, xi, p, method=hessian, offers=offers).factor(free)
     _warn_damped(fac, warn, stacklevel=4)
     return fac
 
@@ -50,15 +51,16 @@ def _warn_damped(fac, warn: bool, stacklevel: int = 4) -> None:
                       RuntimeWarning, stacklevel=stacklevel)
 
 
-def _hessian_solve(problem, xi, p, rhs, bounds, hessian, engine, warn=True):
+def _hessian_solve(problem, xi, p, rhs, bounds, hessian, engine, warn=True, offers=None):
     """``H_FF^{-1} rhs_F`` ``(B, n, K)`` (zero on the active variables) on the engine ``engine``
-    resolves to (:func:`torch_argmin.engine.resolve`); warns about damped problems."""
-    which, form = _engine.resolve(problem, p, engine, hessian)
+    resolves to (:func:`torch_argmin.engine.resolve`; ``offers``: the problem's, where the caller
+    has them); warns about damped problems."""
+    which, form = _engine.resolve(problem, p, engine, hessian, offers)
     if which == "compiled":
         sol, damping, ok = _engine.hessian_solve(form, xi, rhs, bounds, D.ACTIVE_TOL)
         _warn_damped(D.Factor(damping, ok, None), warn, stacklevel=5)
         return sol
-    return factor(problem, xi, p, bounds, hessian, warn).solve(rhs)
+    return factor(problem, xi, p, bounds, hessian, warn, offers).solve(rhs)
 
 
 def sensitivity(problem, xi: torch.Tensor, p: torch.Tensor, bounds: str = "active",
@@ -72,19 +74,18 @@ def sensitivity(problem, xi: torch.Tensor, p: torch.Tensor, bounds: str = "activ
     _checks.choice("bounds", bounds, modes.BOUNDS)
     _checks.choice("hessian", hessian, modes.HESSIANS)
     _checks.choice("engine", engine, modes.ENGINES)
-    _checks.contract(problem, xi, p, ("xi", "p"))
+    offers = P.offers(problem)  # what the problem offers, asked once and passed down
+    _checks.contract(problem, xi, p, ("xi", "p"), offers=offers)
     if xi.shape[0] == 0:  # an empty batch
         return torch.zeros(0, math.prod(xi.shape[1:]), p.shape[1], dtype=xi.dtype, device=xi.device)
     with torch.no_grad():
         xi, p = xi.detach(), p.detach()
-        c = D.cross_hessian(problem, xi, p, method=hessian).to_dense()
-        return -_hessian_solve(problem, xi, p, c, bounds, hessian, engine)
-
-
+        c = D.cross_hessian(problem, xi, p, method=hessian, offers=offers).to_dense()
+        return -_hessian_solve(problem, xi, p, c, bounds, hessian, engine, offers=offers)
 
 
 def direction(problem, xi: torch.Tensor, p: torch.Tensor, dp: torch.Tensor, bounds: modes.Bounds,
-              hessian: modes.Hessian, linear_solver: modes.LinearSolver, warn: bool = False):
+              hessian: modes.Hessian, linear_solver: modes.LinearSolver, warn: bool = False, offers=None):
     """``(d xi*/dp) dp`` with one solve and one right-hand side: ``(B, n)``; also the damping
     used ``(B,)`` and which problems had a singular matrix ``(B,)``. ``bounds``, ``hessian`` and
     ``linear_solver`` have no defaults here: the caller's (``adapt``'s variant) is the one source.
@@ -93,7 +94,7 @@ def direction(problem, xi: torch.Tensor, p: torch.Tensor, dp: torch.Tensor, boun
     an indefinite ``H`` is used as it is); ``"damped"``: Cholesky, damped where ``H`` is not
     positive definite (ours)."""
     _checks.choice("linear_solver", linear_solver, modes.LINEAR_SOLVERS)
-    grad, hess, rhs = D.linearisation(problem, xi, p, dp, method=hessian)
+    grad, hess, rhs = D.linearisation(problem, xi, p, dp, method=hessian, offers=offers)
     free = free_mask(problem, xi, p, bounds, gradient=grad)
     if linear_solver == "lu":
         x, singular = hess.solve_lu(rhs, free)

@@ -197,11 +197,11 @@ def _key(problem):
             float(problem.pitch), problem.wrap_roll, ways, tuple(problem.context_sizes().items()))
 
 
-def check_problem(problem) -> None:
+def check_problem(problem, offers: P.Offers | None = None) -> None:
     """A ``ValueError`` naming ``method`` where ``problem`` has no CasADi form: a trajectory problem
-    (``symbolic_targets``, ``context_sizes``) whose cost is the library's (``library_cost``)."""
-    if not (P.provides(problem, "symbolic_targets") and P.provides(problem, "context_sizes")
-            and P.provides(problem, "library_cost") and problem.library_cost()):
+    (``symbolic_targets``, ``context_sizes``) whose cost is the library's (``library_cost``;
+    :attr:`~torch_argmin.protocols.Offers.casadi`)."""
+    if not (P.offers(problem) if offers is None else offers).casadi:
         raise ValueError("method: 'ipopt' needs a problem with a CasADi form (FinalConfiguration, ViaPoint or "
                          f"FinalPosition, their cost not redefined), got {type(problem).__name__}")
 

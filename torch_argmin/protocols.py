@@ -10,6 +10,7 @@ on a :class:`SecondOrderRobot`.
 """
 from __future__ import annotations
 
+import dataclasses
 import functools
 
 from typing import Any, Protocol, runtime_checkable
@@ -160,6 +161,42 @@ def is_closed_form(obj) -> bool:
 
 
 
+@dataclasses.dataclass(frozen=True)
+class Offers:
+    """What a problem offers, asked once at the public boundary (:func:`offers`) and passed down,
+    so that no step asks the problem again. ``engine``: the engine a solve resolved to
+    (``"compiled"`` / ``"torch"``), None before it is resolved (``with_engine``)."""
+
+    check: bool  # its own check(xi, p) ...
+    check_names: bool  # ... taking the caller's argument names (names=)
+    take: bool  # take(index): sub-batches of its context
+    tensors: bool  # tensors(): the tensors its cost depends on, named
+    initial_guess: bool  # initial_guess(p): a start
+    achieved: bool  # achieved(xi): the parameter a trajectory achieves (adapt)
+    derivatives: bool  # derivatives(xi, p): its own cost, gradient and Hessian
+    structured: bool  # the trajectory structure (band, waypoint and joint costs)
+    closed_form: bool  # closed-form derivatives that match its cost
+    kernel_form: bool  # kernel_form(p): the compiled engine's form
+    casadi: bool  # a CasADi form of its cost (the IPOPT baseline)
+    to: bool  # to(dtype, device)
+    engine: str | None = None
+
+    def with_engine(self, engine: str) -> "Offers":
+        return dataclasses.replace(self, engine=engine)
+
+
+def offers(problem) -> Offers:
+    """The :class:`Offers` of ``problem`` (for an object without the members of :class:`Problem`
+    too: it then offers nothing, and the member check names what it lacks)."""
+    has = lambda name: provides(problem, name)  # noqa: E731
+    return Offers(check=has("check"), check_names=has("check") and check_takes_names(problem), take=has("take"),
+                  tensors=has("tensors"), initial_guess=has("initial_guess"), achieved=has("achieved"),
+                  derivatives=has("derivatives"), structured=is_structured(problem), closed_form=is_closed_form(problem),
+                  kernel_form=has("kernel_form"),
+                  casadi=has("symbolic_targets") and has("context_sizes") and has("library_cost") and problem.library_cost(),
+                  to=has("to"))
+
+
 def accepts_keyword(fn, name: str) -> bool:
     """Whether the callable ``fn`` takes a parameter ``name`` (False where it cannot be told)."""
     import inspect
@@ -194,6 +231,6 @@ def grad_tensors(obj, warn: bool = True) -> list:
     return _tensors.requiring_grad(obj, warn)
 
 
-__all__ = ["Problem", "AdaptableProblem", "Robot", "SecondOrderRobot", "StructuredProblem",
+__all__ = ["Offers", "offers", "Problem", "AdaptableProblem", "Robot", "SecondOrderRobot", "StructuredProblem",
            "ClosedFormProblem", "provides", "missing_problem_members", "is_structured",
            "is_closed_form", "has_second_order_robot", "grad_tensors", "check_takes_names"]

@@ -64,20 +64,22 @@ def default_tol(dtype) -> float:
     return 1e-8 if dtype == torch.float64 else 1e-3
 
 
-def check_inputs(problem, p, xi0):
-    """Validate ``p (B, m)`` and ``xi0 (B, T, d)`` (or None: ``problem.initial_guess``)."""
-    if P.provides(problem, "check"):
+def check_inputs(problem, p, xi0, offers: P.Offers | None = None):
+    """Validate ``p (B, m)`` and ``xi0 (B, T, d)`` (or None: ``problem.initial_guess``);
+    ``offers``: the problem's :class:`~torch_argmin.protocols.Offers` (asked here when None)."""
+    o = P.offers(problem) if offers is None else offers
+    if o.check:
         problem.check(None, p)
     else:
         _checks.tensor("p", p, ndim=2)
     if xi0 is None:
-        if not P.provides(problem, "initial_guess"):
+        if not o.initial_guess:
             raise ValueError("xi0: expected a start (the problem has no initial_guess)")
         xi0 = problem.initial_guess(p)
     _checks.tensor("xi0", xi0, finite=False)
     if xi0.shape[:1] != p.shape[:1]:
         raise ValueError(f"xi0: expected batch size {p.shape[0]} (that of p), got {tuple(xi0.shape)}")
-    _checks.contract(problem, xi0, p if not P.provides(problem, "check") else None, ("xi0", "p"))
+    _checks.contract(problem, xi0, p if not o.check else None, ("xi0", "p"), offers=o)
     return xi0
 
 
@@ -106,7 +108,8 @@ def solve(problem, p: torch.Tensor, xi0: torch.Tensor | None = None, method: mod
     operations, ``"auto"`` compiled where it applies; ``info["engine"]`` says which ran.
     """
     max_iters, options = _options.check(method, tol, max_iters, options, engine, hessian)
-    xi0 = check_inputs(problem, p, xi0)
+    offers = P.offers(problem)  # what the problem offers, asked once and passed down
+    xi0 = check_inputs(problem, p, xi0, offers)
     if tol is None:
         tol = default_tol(xi0.dtype)
     t0 = time.perf_counter()
@@ -114,17 +117,18 @@ def solve(problem, p: torch.Tensor, xi0: torch.Tensor | None = None, method: mod
         res = _empty(xi0)
         res.seconds = time.perf_counter() - t0
         return res
-    which, form = _engine.resolve(problem, p, engine, hessian) if method == "newton" else ("torch", None)
+    which, form = _engine.resolve(problem, p, engine, hessian, offers) if method == "newton" else ("torch", None)
+    offers = offers.with_engine(which)
     # the torch engine's Newton arithmetic of closed-form problems runs in inference mode (see _numeric)
-    with numeric(problem, hessian) if which == "torch" and method == "newton" else torch.no_grad():
+    with numeric(problem, hessian, offers) if which == "torch" and method == "newton" else torch.no_grad():
         p = p.detach()
         lo, hi = box(problem, xi0)
         xi = clip(xi0.detach(), lo, hi)
         clipped = (xi != xi0.detach()).flatten(1).any(1)
         if method == "newton":
-            res = _newton(problem, p, xi, lo, hi, tol, max_iters, hessian, which, form)
+            res = _newton(problem, p, xi, lo, hi, tol, max_iters, hessian, offers, form)
         elif method == "ipopt":
-            res = _ipopt(problem, p, xi, lo, hi, max_iters, options)
+            res = _ipopt(problem, p, xi, lo, hi, max_iters, options, offers)
         else:
             res = _scipy(problem, p, xi, lo, hi, method, max_iters, options)
     res.clipped_start = clipped
@@ -155,23 +159,24 @@ def _finish(problem, p, xi, lo, hi, iterations, status, damped):
     return _result(xi, problem.cost(xi, p), iterations, status, pg, D.active_set(xi, g, lo, hi), damped)
 
 
-def _newton(problem, p, xi, lo, hi, tol, max_iters, hessian_method, which="torch", form=None):
-    """Newton on the engine ``which`` (``form``: the problem's KernelForm for the compiled one)."""
+def _newton(problem, p, xi, lo, hi, tol, max_iters, hessian_method, offers: P.Offers, form=None):
+    """Newton on the engine ``offers.engine`` (``form``: the problem's KernelForm for the compiled one)."""
+    which = offers.engine
     if which == "compiled":
-        gn = _engine.gauss_newton(problem, form, hessian_method)
+        gn = _engine.gauss_newton(problem, form, hessian_method, offers)
         out, pg, active = _engine.newton(form, xi, tol, max_iters, gn, D.ACTIVE_TOL)
     else:
-        out = newton(problem, p, xi, lo, hi, tol, max_iters, hessian_method)
+        out = newton(problem, p, xi, lo, hi, tol, max_iters, hessian_method, offers)
         pg = D.projected_gradient(out.xi, out.gradient, lo, hi).flatten(1).abs().amax(1)
         active = D.active_set(out.xi, out.gradient, lo, hi)
     return _result(out.xi, out.cost, out.iterations, out.status, pg, active, out.damped,
                    info={"factorisations": out.qp_rounds, "engine": which})
 
 
-def _ipopt(problem, p, xi, lo, hi, max_iters, options):
+def _ipopt(problem, p, xi, lo, hi, max_iters, options, offers: P.Offers):
     from . import ipopt
 
-    ipopt.check_problem(problem)  # a clear error for problems without a CasADi form
+    ipopt.check_problem(problem, offers)  # a clear error for problems without a CasADi form
     g = D.gradient(problem, xi, p)
     with _one_thread():
         out, iters, status, seconds, messages = ipopt.solve_batch(problem, p, xi, lo, hi, g, max_iters, options)

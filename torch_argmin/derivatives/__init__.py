@@ -42,7 +42,7 @@ class DenseCross:
         return self.matrix
 
 
-def _path(problem, method: str, own: bool = True) -> str:
+def _path(problem, method: str, own: bool = True, offers: P.Offers | None = None) -> str:
     """Which derivatives serve ``problem`` under ``method``, decided here once for every function
     of this module:
 
@@ -57,31 +57,33 @@ def _path(problem, method: str, own: bool = True) -> str:
     ``own=False``: the path as if the problem had no derivatives of its own, which
     :func:`hessian`, :func:`cross_hessian` and :func:`cross_jvp` take, and :func:`linearisation`
     before it falls back to :func:`evaluate` (which asks with them). Raises ValueError for an unknown ``method`` and for ``"structured"`` on a
-    problem without the trajectory structure."""
+    problem without the trajectory structure. ``offers``: the problem's :class:`~torch_argmin.protocols.Offers`
+    where the caller has them (else asked here)."""
     if method not in modes.HESSIANS:
         raise ValueError(f"method: expected one of {list(modes.HESSIANS)}, got {method!r}")
-    if method == "structured" and not _structured.supports(problem):
+    o = P.offers(problem) if offers is None else offers
+    if method == "structured" and not o.structured:
         raise ValueError("method: 'structured' needs a trajectory problem (band, waypoint_cost)")
-    if own and method == "auto" and P.provides(problem, "derivatives"):
+    if own and method == "auto" and o.derivatives:
         return "own"
-    if method == "structured" or (method == "auto" and _structured.supports(problem)):
-        return "closed-form" if _structured.closed_form(problem) else "structured"
+    if method == "structured" or (method == "auto" and o.structured):
+        return "closed-form" if o.closed_form else "structured"
     return "dense"
 
 
-def autograd_free(problem, method: str = "auto") -> bool:
+def autograd_free(problem, method: str = "auto", offers: P.Offers | None = None) -> bool:
     """Whether :func:`evaluate`, :func:`linearisation` and the problem's cost need no autograd at
     all for ``problem`` (the structured path with closed-form derivatives; a problem's own
     ``derivatives`` may use autograd, so it does not count)."""
-    return _path(problem, method) == "closed-form"
+    return _path(problem, method, offers=offers) == "closed-form"
 
 
-def gauss_newton_available(problem, method: str = "auto") -> bool:
+def gauss_newton_available(problem, method: str = "auto", offers: P.Offers | None = None) -> bool:
     """Whether :func:`evaluate` can give ``problem`` a Gauss-Newton model that its joint terms
     alone keep strongly convex (:func:`structured.joints_strongly_convex`): the closed-form
     trajectory path with an anchored smoothness. The Newton solver takes that model's step where
     the exact Hessian needs damping."""
-    return (autograd_free(problem, method) and _structured.gauss_newton_model(problem)
+    return (autograd_free(problem, method, offers) and _structured.gauss_newton_model(problem)
             and _structured.joints_strongly_convex(problem))
 
 
@@ -90,13 +92,13 @@ def gradient(problem, xi: torch.Tensor, p: torch.Tensor) -> torch.Tensor:
     return _dense.gradient(problem, xi, p)
 
 
-def hessian(problem, xi: torch.Tensor, p: torch.Tensor, method: str = "auto"):
+def hessian(problem, xi: torch.Tensor, p: torch.Tensor, method: str = "auto", offers: P.Offers | None = None):
     """``d2f/dxi2`` at ``xi (B, T, d)``: a :class:`BlockBanded` (structured) or
     :class:`DenseSymmetric` ``(B, n, n)``; both have ``matvec``, ``factor``, ``to_dense``.
 
     A trajectory problem with closed-form derivatives gets its blocks from them (one kinematics
     pass, no autograd; equal to the autograd blocks to rounding)."""
-    path = _path(problem, method, own=False)
+    path = _path(problem, method, own=False, offers=offers)
     if path == "closed-form":
         h = _structured.evaluate(problem, xi.detach(), p.detach())[2]
         return BlockBanded(h.band, 0.5 * (h.blocks + h.blocks.transpose(-1, -2)), h.q)
@@ -105,7 +107,8 @@ def hessian(problem, xi: torch.Tensor, p: torch.Tensor, method: str = "auto"):
     return DenseSymmetric(_dense.hessian(problem, xi, p))
 
 
-def evaluate(problem, xi: torch.Tensor, p: torch.Tensor, method: str = "auto", gauss_newton: bool = False):
+def evaluate(problem, xi: torch.Tensor, p: torch.Tensor, method: str = "auto", gauss_newton: bool = False,
+             offers: P.Offers | None = None):
     """Cost ``(B,)``, gradient (shape of ``xi``) and Hessian (as :func:`hessian`) at once.
 
     Trajectory problems with closed-form derivatives take one kinematics pass and no autograd
@@ -114,42 +117,44 @@ def evaluate(problem, xi: torch.Tensor, p: torch.Tensor, method: str = "auto", g
     with its own
     ``derivatives(xi, p) -> (cost (B,), gradient (B, *S), hessian (B, n, n))`` uses those (with
     ``method`` "auto"); other problems get autograd."""
-    path = _path(problem, method)
+    path = _path(problem, method, offers=offers)
     if path == "own":
         cost, grad, hess = problem.derivatives(xi, p)
         return cost, grad, DenseSymmetric(hess)
     if path == "closed-form":
         return _structured.evaluate(problem, xi, p, gauss_newton=gauss_newton)
-    return problem.cost(xi, p), gradient(problem, xi, p), hessian(problem, xi, p, method)
+    return problem.cost(xi, p), gradient(problem, xi, p), hessian(problem, xi, p, method, offers)
 
 
-def cross_hessian(problem, xi: torch.Tensor, p: torch.Tensor, method: str = "auto"):
+def cross_hessian(problem, xi: torch.Tensor, p: torch.Tensor, method: str = "auto", offers: P.Offers | None = None):
     """``C = d2f/(dxi dp)``: a :class:`BlockSparseCross` or :class:`DenseCross` ``(B, n, m)``."""
-    if _path(problem, method, own=False) in ("closed-form", "structured"):
+    if _path(problem, method, own=False, offers=offers) in ("closed-form", "structured"):
         return _structured.cross_hessian(problem, xi, p)
     return DenseCross(_dense.cross_hessian(problem, xi, p))
 
 
-def cross_jvp(problem, xi: torch.Tensor, p: torch.Tensor, dp: torch.Tensor, method: str = "auto") -> torch.Tensor:
+def cross_jvp(problem, xi: torch.Tensor, p: torch.Tensor, dp: torch.Tensor, method: str = "auto",
+              offers: P.Offers | None = None) -> torch.Tensor:
     """``C dp`` (flat ``(B, n)``) without forming ``C`` (in closed form for trajectory problems
     that have it, else by autograd)."""
-    if _path(problem, method, own=False) == "closed-form":
+    if _path(problem, method, own=False, offers=offers) == "closed-form":
         return _structured.cross_jvp(problem, xi.detach(), p.detach(), dp.detach()).reshape(xi.shape[0], -1)
     return _dense.cross_jvp(problem, xi, p, dp).reshape(xi.shape[0], -1)
 
 
-def linearisation(problem, xi: torch.Tensor, p: torch.Tensor, dp: torch.Tensor, method: str = "auto"):
+def linearisation(problem, xi: torch.Tensor, p: torch.Tensor, dp: torch.Tensor, method: str = "auto",
+                  offers: P.Offers | None = None):
     """Gradient (shape of ``xi``), Hessian (as :func:`hessian`) and ``C dp`` (flat ``(B, n)``) at
     once: what a predictor step ``H delta = -C dp`` needs (one kinematics pass for trajectory
     problems with closed-form derivatives)."""
-    if _path(problem, method, own=False) == "closed-form":
+    if _path(problem, method, own=False, offers=offers) == "closed-form":
         xi, p = xi.detach(), p.detach()
         exp = problem.robot.fk_second_order(xi)
         _, grad, hess = _structured.evaluate(problem, xi, p, exp)
         cdp = _structured.cross_jvp(problem, xi, p, dp.detach(), exp)
         return grad, hess, cdp.reshape(xi.shape[0], -1)
-    _, grad, hess = evaluate(problem, xi, p, method)
-    return grad, hess, cross_jvp(problem, xi, p, dp, method)
+    _, grad, hess = evaluate(problem, xi, p, method, offers=offers)
+    return grad, hess, cross_jvp(problem, xi, p, dp, method, offers)
 
 
 ACTIVE_TOL = 1e-9  # how near a bound a variable counts as at it
