@@ -35,6 +35,9 @@ def vjp(problem, names: list, xi: torch.Tensor, p: torch.Tensor, tensors: list, 
         hessian: str, want_p: bool) -> tuple:
     """``(grad_p or None, *grad_theta)``, each a differentiable function of ``xi``, ``p``, ``tensors``
     (the problem's tensors ``names``) and ``v`` (see the module's docstring)."""
+    if hessian == "matrix-free":
+        raise ValueError("hessian: a backward with create_graph=True (second-order gradients) needs the Hessian "
+                         "matrix; under 'matrix-free' only first-order gradients are available (use 'auto' or 'dense')")
     b, n = xi.shape[0], xi[0].numel()
     with torch.no_grad():
         free = implicit.free_mask(problem, xi.detach(), p.detach(), bounds)

@@ -4,7 +4,8 @@
 both run (the layer at construction). Per method, ``options``:
 
 - ``"newton"`` takes none (its settings are ``tol``, ``max_iters``, ``hessian``, ``engine``): a
-  non-empty dict is refused rather than ignored;
+  non-empty dict is refused rather than ignored; with ``hessian="matrix-free"`` (its Newton-CG)
+  it takes ``cg_max_iters``;
 - ``"slsqp"`` / ``"lbfgsb"`` take SciPy's options of that method, the names and types read from
   SciPy's own documentation of them (``scipy.optimize.show_options``); ``maxiter`` is
   ``max_iters``'s other name;
@@ -51,10 +52,7 @@ def check(method="newton", tol=None, max_iters=None, options=None, engine="auto"
     if bad:
         raise ValueError(f"options: expected option names as strings, got {bad[0]!r}")
     if method == "newton":
-        if options:
-            raise ValueError(f"options: method='newton' takes no solver options (its settings are tol, "
-                             f"max_iters, hessian and engine), got {sorted(options)}")
-        return (DEFAULT_MAX_ITERS["newton"] if max_iters is None else max_iters), {}
+        return (DEFAULT_MAX_ITERS["newton"] if max_iters is None else max_iters), _newton_options(options, hessian)
     if method == "ipopt":
         from . import ipopt
 
@@ -62,6 +60,22 @@ def check(method="newton", tol=None, max_iters=None, options=None, engine="auto"
     else:
         options = scipy_options(method, options)
     return _iteration_limit(method, max_iters, options), options
+
+
+def _newton_options(options: dict, hessian) -> dict:
+    """Newton's options: none, but ``cg_max_iters`` (an int >= 1: CG steps per Newton step) with
+    ``hessian="matrix-free"`` (its Newton-CG)."""
+    takes = ("cg_max_iters",) if hessian == "matrix-free" else ()
+    unknown = sorted(set(options) - set(takes))
+    if unknown:
+        also = " and, with hessian='matrix-free', cg_max_iters" if hessian != "matrix-free" else ""
+        raise ValueError(f"options: method='newton' takes no solver options (its settings are tol, max_iters, hessian "
+                         f"and engine{also}), got {unknown}")
+    if "cg_max_iters" in options:
+        value = options["cg_max_iters"]
+        if not (isinstance(value, numbers.Integral) and not isinstance(value, bool) and value >= 1):
+            raise ValueError(f"options['cg_max_iters']: expected an int >= 1, got {value!r}")
+    return dict(options)
 
 
 def _iteration_limit(method, max_iters, options) -> int:

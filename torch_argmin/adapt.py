@@ -102,6 +102,9 @@ def _check(problem, xi_prior, p_prior, p_target, etas, max_iters, select, bounds
     _checks.choice("select", select, modes.SELECT)
     _checks.choice("bounds", bounds, modes.BOUNDS)
     _checks.choice("hessian", hessian, modes.HESSIANS)
+    if hessian == "matrix-free":
+        raise ValueError("hessian: adapt factors the Hessian for its predictor steps; 'matrix-free' is for solve's "
+                         "Newton-CG and the layer's CG solves (use 'auto' or 'dense')")
     etas = _checks.step_scales("etas", etas)
     _checks.count("max_iters", max_iters)
     if polish != "converge":

@@ -59,8 +59,8 @@ def _why_not(problem, like: torch.Tensor, hessian: str, offers: P.Offers) -> str
     """Why the compiled engine does not apply to ``problem`` (None where it does)."""
     if like.device.type != "cpu":
         return f"the tensors are on {like.device} (the compiled engine runs on the CPU)"
-    if hessian == "dense":
-        return "hessian='dense' asks for the torch engine's dense path"
+    if hessian in ("dense", "matrix-free"):
+        return f"hessian={hessian!r} asks for the torch engine's {'dense path' if hessian == 'dense' else 'Newton-CG'}"
     if not offers.kernel_form:
         return f"{type(problem).__name__} gives no kernel_form (only the library's trajectory problems do)"
     return None
@@ -134,12 +134,18 @@ def arrays(t: torch.Tensor) -> np.ndarray:
 
 @functools.lru_cache(maxsize=1)
 def _newton_constants():
+    """The torch engine's constants as the kernels take them, float64 arrays: ``consts`` the
+    values of the names ``_kernels.NEWTON_CONSTANTS`` of :mod:`torch_argmin._newton` (Armijo,
+    halvings, box-QP rounds, and the damping control of ``_newton._next_damping``), ``lc`` those
+    of ``_kernels.LADDER_CONSTANTS`` of :mod:`torch_argmin.derivatives.linalg` (the factorisation's
+    damping ladder; ``LADDER`` spread over three entries), in those orders (the kernels read entry
+    ``C_<name>``, ``L_<name>``). The numbers are typed in those modules only."""
+    from . import _kernels as K
     from . import _newton
     from .derivatives import linalg
 
-    consts = np.array([_newton.ARMIJO, _newton.HALVINGS, _newton.QP_ROUNDS, _newton.MAX_DAMPING], dtype=np.float64)
-    lc = np.array(list(linalg.LADDER) + [linalg.DAMPING_START, linalg.DAMPING_GROWTH, linalg.DAMPING_TRIES,
-                                         linalg.SAFETY], dtype=np.float64)
+    consts = np.array([getattr(_newton, name) for name in K.NEWTON_CONSTANTS], dtype=np.float64)
+    lc = np.array([v for name in K.LADDER_CONSTANTS for v in np.ravel(getattr(linalg, name))], dtype=np.float64)
     return consts, lc
 
 

@@ -55,6 +55,12 @@ def _hessian_solve(problem, xi, p, rhs, bounds, hessian, engine, warn=True, offe
     """``H_FF^{-1} rhs_F`` ``(B, n, K)`` (zero on the active variables) on the engine ``engine``
     resolves to (:func:`torch_argmin.engine.resolve`; ``offers``: the problem's, where the caller
     has them); warns about damped problems."""
+    if hessian == "matrix-free":  # CG with Hessian-vector products: no Hessian formed
+        from ._newton_cg import free_solve
+
+        free = free_mask(problem, xi, p, bounds)
+        free = torch.ones(xi.shape[0], xi[0].numel(), dtype=torch.bool, device=xi.device) if free is None else free
+        return free_solve(problem, xi, p, rhs, free)
     which, form = _engine.resolve(problem, p, engine, hessian, offers)
     if which == "compiled":
         sol, damping, ok = _engine.hessian_solve(form, xi, rhs, bounds, D.ACTIVE_TOL)

@@ -3,7 +3,8 @@ tuple of its values (``get_args``) that the argument checks use.
 
 =================  =====================================================================
 ``Method``         solver of :func:`torch_argmin.solve`
-``Hessian``        how second derivatives are computed (``auto``: structured where it can)
+``Hessian``        how second derivatives are computed (``auto``: structured where it can;
+                   ``matrix-free``: Hessian-vector products only, Newton-CG and CG solves)
 ``Bounds``         ``active``: active variables held fixed (ours); ``ignore``: the paper
 ``Select``         Algorithm 1's candidate rule: least cost (authors' code) / largest eta
 ``LinearSolver``   Algorithm 1's direction solve: undamped exact (authors') / damped
@@ -18,7 +19,7 @@ from __future__ import annotations
 from typing import Literal, get_args
 
 Method = Literal["newton", "ipopt", "slsqp", "lbfgsb"]
-Hessian = Literal["auto", "structured", "dense"]
+Hessian = Literal["auto", "structured", "dense", "matrix-free"]
 Bounds = Literal["active", "ignore"]
 Select = Literal["min-cost", "max-eta"]
 LinearSolver = Literal["lu", "damped"]

@@ -103,6 +103,9 @@ def solve(problem, p: torch.Tensor, xi0: torch.Tensor | None = None, method: mod
     1e-3 in float32); IPOPT and the SciPy methods use their own criteria (``options``) and report
     the projected gradient reached. ``max_iters``: default 100 (Newton), 3000 (IPOPT), 600 (SciPy);
     ``options["ipopt.max_iter"]`` / ``options["maxiter"]`` is its other name.
+    ``hessian="matrix-free"`` (Newton only) runs a projected Newton-CG that forms no Hessian
+    (Hessian-vector products by autograd; for a user's problem at large n, see
+    :mod:`torch_argmin._newton_cg`; ``options={"cg_max_iters": k}``; ``info["hessian_products"]``).
     ``engine`` (Newton only): ``"compiled"`` runs the whole solve in compiled CPU kernels (the
     library's trajectory problems; see :mod:`torch_argmin.engine`), ``"torch"`` in torch
     operations, ``"auto"`` compiled where it applies; ``info["engine"]`` says which ran.
@@ -126,7 +129,8 @@ def solve(problem, p: torch.Tensor, xi0: torch.Tensor | None = None, method: mod
         xi = clip(xi0.detach(), lo, hi)
         clipped = (xi != xi0.detach()).flatten(1).any(1)
         if method == "newton":
-            res = _newton(problem, p, xi, lo, hi, tol, max_iters, hessian, offers, form)
+            res = (_newton_cg(problem, p, xi, lo, hi, tol, max_iters, options) if hessian == "matrix-free" else
+                   _newton(problem, p, xi, lo, hi, tol, max_iters, hessian, offers, form))
         elif method == "ipopt":
             res = _ipopt(problem, p, xi, lo, hi, max_iters, options, offers)
         else:
@@ -171,6 +175,17 @@ def _newton(problem, p, xi, lo, hi, tol, max_iters, hessian_method, offers: P.Of
         active = D.active_set(out.xi, out.gradient, lo, hi)
     return _result(out.xi, out.cost, out.iterations, out.status, pg, active, out.damped,
                    info={"factorisations": out.qp_rounds, "engine": which})
+
+
+def _newton_cg(problem, p, xi, lo, hi, tol, max_iters, options):
+    """The matrix-free Newton-CG (:mod:`torch_argmin._newton_cg`): no Hessian formed."""
+    from ._newton_cg import CG_MAX_ITERS, newton_cg
+
+    out = newton_cg(problem, p, xi, lo, hi, tol, max_iters, options.get("cg_max_iters", CG_MAX_ITERS))
+    pg = D.projected_gradient(out.xi, out.gradient, lo, hi).flatten(1).abs().amax(1)
+    none = torch.zeros(xi.shape[0], dtype=torch.bool, device=xi.device)
+    return _result(out.xi, out.cost, out.iterations, out.status, pg, D.active_set(out.xi, out.gradient, lo, hi), none,
+                   info={"hessian_products": out.hessian_products, "engine": "torch"})
 
 
 def _ipopt(problem, p, xi, lo, hi, max_iters, options, offers: P.Offers):

@@ -52,7 +52,9 @@ def _path(problem, method: str, own: bool = True, offers: P.Offers | None = None
       that has them: one kinematics pass, no autograd);
     - ``"structured"``: the structured path by autograd (block-banded Hessian, block-sparse
       cross-Hessian);
-    - ``"dense"``: torch.func / autograd, dense matrices.
+    - ``"dense"``: torch.func / autograd, dense matrices;
+    - ``"matrix-free"`` (``method="matrix-free"``): Hessian-vector products only; the functions
+      that return a Hessian matrix refuse it (the cross-Hessian and its products are dense ones).
 
     ``own=False``: the path as if the problem had no derivatives of its own, which
     :func:`hessian`, :func:`cross_hessian` and :func:`cross_jvp` take, and :func:`linearisation`
@@ -61,6 +63,8 @@ def _path(problem, method: str, own: bool = True, offers: P.Offers | None = None
     where the caller has them (else asked here)."""
     if method not in modes.HESSIANS:
         raise ValueError(f"method: expected one of {list(modes.HESSIANS)}, got {method!r}")
+    if method == "matrix-free":
+        return "matrix-free"
     o = P.offers(problem) if offers is None else offers
     if method == "structured" and not o.structured:
         raise ValueError("method: 'structured' needs a trajectory problem (band, waypoint_cost)")
@@ -99,6 +103,9 @@ def hessian(problem, xi: torch.Tensor, p: torch.Tensor, method: str = "auto", of
     A trajectory problem with closed-form derivatives gets its blocks from them (one kinematics
     pass, no autograd; equal to the autograd blocks to rounding)."""
     path = _path(problem, method, own=False, offers=offers)
+    if path == "matrix-free":
+        raise ValueError("hessian: 'matrix-free' forms no Hessian matrix (it is for solve's Newton-CG and the "
+                         "layer's CG solves); use 'auto' or 'dense' here")
     if path == "closed-form":
         h = _structured.evaluate(problem, xi.detach(), p.detach())[2]
         return BlockBanded(h.band, 0.5 * (h.blocks + h.blocks.transpose(-1, -2)), h.q)
