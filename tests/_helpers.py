@@ -114,3 +114,16 @@ def shared_folder(tmp_path_factory, name: str, fill):
             fill(folder)
             (folder / ".done").touch()
     return folder
+
+
+class UnitBoxQuadratic:
+    """``f = 0.5 |xi - p|^2`` over ``xi (B, 2)`` in ``[0, 1]^2``; ``achieved(xi) = xi``: the
+    smallest user problem (no check, take or derivatives of its own)."""
+
+    lower, upper = torch.zeros(2, dtype=torch.float64), torch.ones(2, dtype=torch.float64)
+
+    def cost(self, xi, p):
+        return 0.5 * (xi - p).square().sum(-1)
+
+    def achieved(self, xi):
+        return xi.clone()

@@ -8,19 +8,12 @@ import torch
 
 import torch_argmin as ta
 
+from _helpers import UnitBoxQuadratic
+
 F64 = torch.float64
 
 
-class Quadratic:
-    """``f = 0.5 |xi - p|^2`` over ``xi (B, 2)`` in ``[0, 1]^2``; ``achieved(xi) = xi``."""
-
-    lower, upper = torch.zeros(2, dtype=F64), torch.ones(2, dtype=F64)
-
-    def cost(self, xi, p):
-        return 0.5 * (xi - p).square().sum(-1)
-
-    def achieved(self, xi):
-        return xi.clone()
+Quadratic = UnitBoxQuadratic  # f = 0.5 |xi - p|^2 in [0, 1]^2, achieved(xi) = xi
 
 
 class Detached(Quadratic):

@@ -7,21 +7,15 @@ import torch
 import torch_argmin as ta
 from torch_argmin import protocols
 
+from _helpers import UnitBoxQuadratic
+
 F64 = torch.float64
 
 
-class Quadratic:
-    lower, upper = torch.zeros(2, dtype=F64), torch.ones(2, dtype=F64)
-
-    def cost(self, xi, p):
-        return 0.5 * (xi - p).square().sum(-1)
-
-    def achieved(self, xi):
-        return xi.clone()
+Quadratic = UnitBoxQuadratic  # f = 0.5 |xi - p|^2 in [0, 1]^2, achieved(xi) = xi
 
 
 def test_the_record_of_a_trajectory_problem_and_of_a_user_problem(panda):
-    q = 0.5 * (panda.lower + panda.upper)
     fc = ta.FinalConfiguration(panda, T=6)
     o = protocols.offers(fc)
     assert o.check and o.check_names and o.take and o.structured and o.closed_form and o.kernel_form and o.casadi
@@ -29,7 +23,6 @@ def test_the_record_of_a_trajectory_problem_and_of_a_user_problem(panda):
     u = protocols.offers(Quadratic())
     assert u.achieved and not (u.check or u.take or u.structured or u.closed_form or u.kernel_form or u.casadi)
     assert not protocols.offers(object()).achieved  # an object that is no problem offers nothing
-    del q
 
 
 @pytest.mark.parametrize("entry", ["solve", "adapt", "sensitivity"])
