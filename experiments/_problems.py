@@ -36,6 +36,4 @@ def make_problem(name: str, robot, batch: int, seed: int = 0, T: int = 50, orien
         q01, _ = _orient(robot, torch.cat((q0, q1)), tol=1e-6, max_iters=60)
         q0, q1 = q01[:batch], q01[batch:]
     prob, p, line, _ = registry.task_problem(name, robot, q0, q1, T, **kwargs)
-    if name == "final-configuration":
-        return prob, p, prob.initial_guess(p)
-    return prob, p, line
+    return prob, p, prob.clip(line)  # the straight line in the bounds (as it is when its ends are)

@@ -83,8 +83,8 @@ def bench_band(bench: str, ds, band: str, robot, sample: int, jit: bool = True) 
             ref[better] = r.xi[better]
 
     def shares(xi):
-        m = metrics.within(metrics.compare(bench, robot, xi, ref, p_target))
-        return {k: float(np.mean(m[k])) for k in SHARES}
+        m = metrics.shares(metrics.compare(prob, xi, ref, p_target), percent=False)
+        return {k: m[k] for k in SHARES}
 
     for name, r in ipopts.items():
         # one problem at a time (no batched form): its B=1 time over the same problems as the

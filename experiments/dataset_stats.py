@@ -19,7 +19,7 @@ import torch
 
 import robots
 
-from . import _cli, datasets, sampling
+from . import _cli, datasets, registry, sampling
 from ._files import atomic_write
 from ._timing import table
 
@@ -38,12 +38,12 @@ def stats(ds: datasets.Dataset, robot) -> dict:
            "goal_motion_range": [float(v) for v in sampling.goal_motion(robot, qg.to(robot.dtype)).aminmax()],
            "goal_motion_limit": sampling.goal_motion_limit(robot, lo, hi),
            "bands": {}}
-    d = robot.dof
+    problem = ds.problem(robot)
     for band, b in ds.bands.items():
         disp = np.asarray(b["displacement"])
         row = {"n": int(disp.size), "displacement_range": [float(disp.min()), float(disp.max())]}
-        if ds.benchmark == "final-configuration":
-            qm_new = torch.as_tensor(b["p_target"])[:, d:]
+        if registry.target_is_configuration(problem):  # (A): the perturbed goal is a configuration
+            qm_new = registry.target(problem, torch.as_tensor(b["p_target"]))
             moved = (qm_new - qg[torch.as_tensor(b["prior"])]).norm(dim=1).numpy()
             row["joint_motion_per_metre_median"] = float(np.median(moved / np.maximum(disp, 1e-12)))
             row["goal_orientation_error_max"] = float(sampling.orientation_error(robot, qm_new).max())

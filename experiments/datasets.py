@@ -101,7 +101,8 @@ def generate(benchmark: str, robot, seed: int = 0, priors: int = 6, per_band: in
     gen = sampling.stream(seed, BENCHMARKS.index(benchmark))
     lo, hi = sampling.problem_box(robot, T, bounds)
     kept, rejected = sampling.draw_priors(benchmark, robot, priors, gen, lo, hi, T, bounds, progress)
-    configuration = benchmark == "final-configuration"
+    configuration = registry.target_is_configuration(registry.context_problem(benchmark, robot, T, bounds,
+                                                                              kept["context"]))
     out_bands = {}
     for band in bands:
         prior, p_target, length = sampling.perturbations(robot, band, per_band, kept, gen, lo, hi, configuration,

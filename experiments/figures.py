@@ -10,7 +10,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
-from . import datasets, metrics  # noqa: E402
+from . import datasets, metrics, registry  # noqa: E402
 from ._files import atomic_write  # noqa: E402
 
 LABELS = {"orientation_gap": "orientation gap (rad)", "residual_ratio": "task residual ratio (-)",
@@ -87,12 +87,8 @@ def _paths3d(path: Path, bench: str, band: str, entry: dict, robot, index: int =
             x = robot.fk(xi).position.numpy()
             c, ls = styles[name]
             ax.plot(x[:, 0], x[:, 1], x[:, 2], ls, color=c, label=name)
-        p = ds.bands[band]["p_target"][index]
-        if bench == "final-configuration":
-            d = robot.dof
-            tgt = robot.fk(as_t(p[d:])).position.numpy()
-        else:
-            tgt = np.asarray(p)
+        p = as_t(ds.bands[band]["p_target"][index : index + 1])
+        tgt = registry.target_position(ds.problem(robot, [prior]), p)[0].numpy()
         ax.scatter(*tgt, color="k", marker="*", s=80, label="target")
     ax.set_xlabel("x (m)")
     ax.set_ylabel("y (m)")

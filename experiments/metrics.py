@@ -1,9 +1,12 @@
 """The paper's metrics (docs/design.md, section 4) of adapted trajectories against a reference re-solve."""
 from __future__ import annotations
 
+import numpy as np
 import torch
 
 from torch_argmin.orientation import roll_pitch_yaw
+
+from . import registry
 
 THRESHOLDS = {"orientation_gap": 0.1, "residual_ratio": 1.2, "smoothness_gap": 0.05,
               "residual_ratio_authors": 1.2, "smoothness_gap_squared": 0.05}
@@ -12,37 +15,29 @@ THRESHOLDS = {"orientation_gap": 0.1, "residual_ratio": 1.2, "smoothness_gap": 0
 AUTHORS = {"residual_ratio": "residual_ratio_authors", "smoothness_gap": "smoothness_gap_squared"}
 
 
-def residual(benchmark: str, robot, xi: torch.Tensor, p_target: torch.Tensor) -> torch.Tensor:
-    """End-effector distance (m) between what ``xi (N, T, d)`` achieves and the target: ``(N,)``.
+def residual(problem, xi: torch.Tensor, p_target: torch.Tensor) -> torch.Tensor:
+    """End-effector distance (m) between the task's target that ``xi (N, T, d)`` achieves
+    (``problem.achieved``, :func:`~experiments.registry.target_position`) and ``p_target``'s:
+    ``(N,)``.
 
-    final-configuration: FK of q_T against FK of the target q_m; via-point: the mid way-point
-    (``T // 2``) against x_via; final-position: q_T against x_goal.
+    final-configuration: FK of q_T against FK of the target q_m; via-point: the via way-point
+    (``problem.mid``) against x_via; final-position: q_T against x_goal.
     """
-    T, d = xi.shape[1], xi.shape[2]
-    if benchmark == "final-configuration":
-        x, target = robot.fk(xi[:, -1]).position, robot.fk(p_target[:, d:]).position
-    elif benchmark == "via-point":
-        x, target = robot.fk(xi[:, T // 2]).position, p_target
-    elif benchmark == "final-position":
-        x, target = robot.fk(xi[:, -1]).position, p_target
-    else:
-        raise ValueError(f"benchmark: unknown {benchmark!r}")
-    return (x - target).norm(dim=-1)
+    x = registry.target_position(problem, problem.achieved(xi))
+    return (x - registry.target_position(problem, p_target)).norm(dim=-1)
 
 
-def residual_authors(benchmark: str, robot, xi: torch.Tensor, p_target: torch.Tensor) -> torch.Tensor:
-    """The task residual as the authors' code computed it: ``(N,)``.
+def residual_authors(problem, xi: torch.Tensor, p_target: torch.Tensor) -> torch.Tensor:
+    """The task residual as the authors' code computed it
+    (:data:`~experiments.registry.AUTHORS_RESIDUAL`): ``(N,)``.
 
     final-configuration: the largest joint difference ``max_j |q_T - q_m|`` (rad); via-point: the
     largest coordinate difference ``max_k |x(q_mid) - x_via|`` (m); final-position (no other form
     in their code): the end-effector distance, as :func:`residual`.
     """
-    T, d = xi.shape[1], xi.shape[2]
-    if benchmark == "final-configuration":
-        return (xi[:, -1] - p_target[:, d:]).abs().amax(-1)
-    if benchmark == "via-point":
-        return (robot.fk(xi[:, T // 2]).position - p_target).abs().amax(-1)
-    return residual(benchmark, robot, xi, p_target)
+    if registry.AUTHORS_RESIDUAL[registry.benchmark_of(problem)] == "distance":
+        return residual(problem, xi, p_target)
+    return (registry.target(problem, problem.achieved(xi)) - registry.target(problem, p_target)).abs().amax(-1)
 
 
 def orientation_gap(robot, xi_a: torch.Tensor, xi_r: torch.Tensor) -> torch.Tensor:
@@ -60,13 +55,15 @@ def smoothness_gap(xi_a: torch.Tensor, xi_r: torch.Tensor, squared: bool = False
     return (na.square() - nr.square()).abs() if squared else (na - nr).abs()
 
 
-def compare(benchmark: str, robot, xi_a, xi_r, p_target) -> dict:
-    """All metrics of ``xi_a`` against the reference ``xi_r``, as float64 numpy arrays ``(N,)``."""
+def compare(problem, xi_a, xi_r, p_target) -> dict:
+    """All metrics of ``xi_a`` against the reference ``xi_r`` on ``problem`` (a benchmark's, see
+    :mod:`experiments.registry`), as float64 numpy arrays ``(N,)``."""
+    robot = problem.robot
     with torch.no_grad():
-        res_a = residual(benchmark, robot, xi_a, p_target)
-        res_r = residual(benchmark, robot, xi_r, p_target)
-        auth_a = residual_authors(benchmark, robot, xi_a, p_target)
-        auth_r = residual_authors(benchmark, robot, xi_r, p_target)
+        res_a = residual(problem, xi_a, p_target)
+        res_r = residual(problem, xi_r, p_target)
+        auth_a = residual_authors(problem, xi_a, p_target)
+        auth_r = residual_authors(problem, xi_r, p_target)
         out = {"orientation_gap": orientation_gap(robot, xi_a, xi_r),
                "residual": res_a, "residual_ref": res_r,
                "residual_ratio": res_a / res_r.clamp(min=1e-12),
@@ -80,3 +77,10 @@ def compare(benchmark: str, robot, xi_a, xi_r, p_target) -> dict:
 def within(metrics: dict) -> dict:
     """Booleans: each metric under the paper's threshold."""
     return {k: metrics[k] < t for k, t in THRESHOLDS.items()}
+
+
+def shares(metrics: dict, percent: bool = True) -> dict:
+    """The share of the perturbations under each threshold (:func:`within`), metric -> float: a
+    percentage (``percent``) or a fraction; nan where there are no perturbations."""
+    scale = 100.0 if percent else 1.0
+    return {k: float(scale * np.mean(w)) if len(w) else float("nan") for k, w in within(metrics).items()}

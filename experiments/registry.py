@@ -1,6 +1,7 @@
 """One registry for the experiments: the benchmarks, the methods, how a problem is built from a
-task, and the paper's reported figures (the arms' task orientations and the straight-line start
-are the library's: :mod:`torch_argmin.tasks`).
+task, where a problem's parameter holds the task's target (:func:`target`, asked of the problem),
+and the paper's reported figures (the arms' task orientations and the straight-line start are the
+library's: :mod:`torch_argmin.tasks`).
 
 The runner, the report, the figures, the benchmarks, the learning examples and the tests all read
 these names from here, so a method or a benchmark is defined once.
@@ -13,7 +14,23 @@ from torch_argmin import tasks
 from torch_argmin.adapt import VARIANTS
 from torch_argmin.trajectory import FinalConfiguration, FinalPosition, ViaPoint
 
-BENCHMARKS = ("final-configuration", "via-point", "final-position")
+# benchmark -> its problem class and the names of its context, each computed from a task's start
+# and goal configurations by _CONTEXT; (A) final-configuration, (B) via-point, (C) final-position
+PROBLEMS = {
+    "final-configuration": (FinalConfiguration, ()),
+    "via-point": (ViaPoint, ("q_start", "x_goal")),
+    "final-position": (FinalPosition, ("x_start",)),
+}
+BENCHMARKS = tuple(PROBLEMS)
+_CONTEXT = {  # a context entry of the task from q_start to q_goal
+    "q_start": lambda robot, q_start, q_goal: q_start,
+    "x_goal": lambda robot, q_start, q_goal: robot.fk(q_goal).position,
+    "x_start": lambda robot, q_start, q_goal: robot.fk(q_start).position,
+}
+# how the authors' code measured each benchmark's task residual: "largest" the largest difference
+# of the target's coordinates (joints (A), metres (B)), "distance" (no other form in their code)
+# the end-effector distance, as ours (see metrics.residual_authors)
+AUTHORS_RESIDUAL = {"final-configuration": "largest", "via-point": "largest", "final-position": "distance"}
 
 # name -> adapt() options: each of torch_argmin.adapt.VARIANTS as "alg1-<variant>" ("alg1-paper": the
 # paper's algorithm as the authors ran it; "alg1-exact": our exact adaptation)
@@ -42,18 +59,46 @@ def check_benchmark(benchmark: str) -> str:
     return benchmark
 
 
+def benchmark_of(problem) -> str:
+    """The benchmark whose problem class ``problem`` is an instance of."""
+    for name, (cls, _) in PROBLEMS.items():
+        if isinstance(problem, cls):
+            return name
+    raise ValueError(f"problem: expected a problem of one of the benchmarks {list(BENCHMARKS)} "
+                     f"({', '.join(c.__name__ for c, _ in PROBLEMS.values())}), got {type(problem).__name__}")
+
+
+def target_is_configuration(problem) -> bool:
+    """Whether the task's target in ``problem``'s parameter (:func:`target`) is a configuration
+    ((A): the goal ``q_m``) rather than an end-effector position ((B), (C))."""
+    kind, _ = problem.kernel_achieved()[-1]
+    return int(kind) == 0
+
+
+def target(problem, p: torch.Tensor) -> torch.Tensor:
+    """The task's target in a parameter ``p (B, m)`` of ``problem``, what a perturbation moves:
+    the last block of the parameter as ``problem.kernel_achieved()`` lays out
+    :meth:`~torch_argmin.trajectory.TrajectoryProblem.achieved`: (A) the goal configuration
+    ``q_m (B, d)``, (B) the via point, (C) the goal position ``(B, 3)``."""
+    width = problem.dof if target_is_configuration(problem) else 3
+    return p[:, p.shape[1] - width:]
+
+
+def target_position(problem, p: torch.Tensor) -> torch.Tensor:
+    """The end-effector position ``(B, 3)`` of the task's target in ``p (B, m)`` (:func:`target`):
+    the forward kinematics of a configuration (A), the point itself (B, C)."""
+    t = target(problem, p)
+    return problem.robot.fk(t).position if target_is_configuration(problem) else t
+
+
 def context_problem(benchmark: str, robot, T: int, bounds, context: dict, **kwargs):
     """The benchmark's problem from its context tensors: (A) none, (B) ``q_start (B|1, d)`` and
-    ``x_goal (B|1, 3)`` (via way-point ``T // 2`` unless ``mid`` is given: ViaPoint's default), (C) ``x_start``.
-    ``kwargs``: weights and other options of the problem class."""
-    check_benchmark(benchmark)
+    ``x_goal (B|1, 3)`` (the via way-point ``problem.mid``: ViaPoint's default ``T // 2`` unless
+    ``mid`` is given), (C) ``x_start``. ``kwargs``: weights and other options of the problem class."""
+    cls, names = PROBLEMS[check_benchmark(benchmark)]
     if "roll" not in kwargs and "pitch" not in kwargs and getattr(robot, "name", None) in ARMS:
         kwargs["roll"], kwargs["pitch"] = tasks.task_orientation(robot)  # (the problems' default: the paper's)
-    if benchmark == "final-configuration":
-        return FinalConfiguration(robot, T=T, bounds=bounds, **kwargs)
-    if benchmark == "via-point":
-        return ViaPoint(robot, q_start=context["q_start"], x_goal=context["x_goal"], T=T, bounds=bounds, **kwargs)
-    return FinalPosition(robot, x_start=context["x_start"], T=T, bounds=bounds, **kwargs)
+    return cls(robot, T=T, bounds=bounds, **{name: context[name] for name in names}, **kwargs)
 
 
 def task_problem(benchmark: str, robot, q_start: torch.Tensor, q_goal: torch.Tensor, T: int,
@@ -61,23 +106,17 @@ def task_problem(benchmark: str, robot, q_start: torch.Tensor, q_goal: torch.Ten
     """The benchmark's problem for the task from ``q_start (B, d)`` to ``q_goal (B, d)``:
     ``(problem, p (B, m), straight line (B, T, d), context)``.
 
-    (A) ``p = (q_start, q_goal)``; (B) the context is ``q_start`` and the goal's end-effector
-    position, ``p`` the end-effector position of the line's via way-point; (C) the context is the
-    start's end-effector position, ``p`` the goal's."""
+    (A) no context; (B) the context is ``q_start`` and the goal's end-effector position; (C) the
+    start's end-effector position. ``p`` is what the straight line achieves
+    (``problem.achieved``), its ends exactly ``q_start`` and ``q_goal``: (A) ``(q_start,
+    q_goal)``, (B) the end-effector position of its via way-point ``problem.mid``, (C) the goal's."""
     check_benchmark(benchmark)
     line = tasks.straight_line(q_start, q_goal, T)
-    if benchmark == "final-configuration":
-        ctx = {}
-    elif benchmark == "via-point":
-        ctx = {"q_start": q_start, "x_goal": robot.fk(q_goal).position}
-    else:
-        ctx = {"x_start": robot.fk(q_start).position}
+    ctx = {name: _CONTEXT[name](robot, q_start, q_goal) for name in PROBLEMS[benchmark][1]}
     problem = context_problem(benchmark, robot, T, bounds, ctx, **kwargs)
-    if benchmark == "final-configuration":
-        p = torch.cat((q_start, q_goal), 1)
-    else:  # what the line achieves: its via way-point's position (B), its last way-point's (C)
-        p = robot.fk(line[:, problem.mid]).position if benchmark == "via-point" else robot.fk(q_goal).position
-    return problem, p, line, ctx
+    ends = line.clone()  # (the line's last way-point is q_goal up to rounding)
+    ends[:, 0], ends[:, -1] = q_start, q_goal
+    return problem, problem.achieved(ends), line, ctx
 
 
 def ipopt_available() -> bool:

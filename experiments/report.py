@@ -35,11 +35,12 @@ def _collect(out: Path, robot, benchmarks, bands):
             if run is None:
                 continue
             as_t = lambda a: torch.as_tensor(a, dtype=robot.dtype)
+            problem = ds.problem(robot, ds.bands[band]["prior"])  # the band's, one per perturbation
             p_target = as_t(ds.bands[band]["p_target"])
             ref = as_t(run["newton/xi"])
             entry = {"ds": ds, "run": run, "n": int(run["n"]), "metrics": {}, "slsqp": {}}
             for m in METHODS:
-                entry["metrics"][m] = metrics.compare(bench, robot, as_t(run[f"{m}/xi"]), ref, p_target)
+                entry["metrics"][m] = metrics.compare(problem, as_t(run[f"{m}/xi"]), ref, p_target)
             rows = read_samples(out / "runs" / f"{bench}-{band}-slsqp.jsonl", key)
             if rows:
                 idx = torch.tensor([r["index"] for r in rows])
@@ -47,18 +48,9 @@ def _collect(out: Path, robot, benchmarks, bands):
                 entry["slsqp_rows"] = rows
                 for m in (*METHODS, REFERENCE):
                     xa = ref[idx] if m == REFERENCE else as_t(run[f"{m}/xi"])[idx]
-                    entry["slsqp"][m] = metrics.compare(bench, robot, xa, xs, p_target[idx])
+                    entry["slsqp"][m] = metrics.compare(problem.take(idx), xa, xs, p_target[idx])
             found.setdefault(bench, {})[band] = entry
     return found
-
-
-def _pct(mask) -> float:
-    return float(100.0 * np.mean(mask)) if len(mask) else float("nan")
-
-
-def _shares(m: dict) -> dict:
-    w = metrics.within(m)
-    return {k: _pct(v) for k, v in w.items()}
 
 
 def _quartiles(m: dict) -> dict:
@@ -89,7 +81,7 @@ def summarize(found: dict) -> dict:
             lat = np.concatenate([e["run"][f"{m}/latency"] for e in per_band.values()])
             lat_med = float(np.median(lat)) if lat.size else None
             res_mm = 1e3 * np.concatenate([per_band[b]["metrics"][m]["residual"] for b in share_bands])
-            row = {"batched_s_per_adaptation": batched, "latency_s": lat_med, **_shares(allm),
+            row = {"batched_s_per_adaptation": batched, "latency_s": lat_med, **metrics.shares(allm),
                    "residual_mm_median": float(np.median(res_mm)) if res_mm.size else None}
             if t1["slsqp_s"]:
                 row["speedup_latency"] = t1["slsqp_s"] / lat_med if lat_med else None
@@ -100,7 +92,7 @@ def summarize(found: dict) -> dict:
         t1["resolve_residual_mm"] = [float(np.percentile(ref_mm, q)) for q in (25, 50, 75)] if ref_mm.size else None
         summary["table1"][bench] = t1
         summary["bands"][bench] = {
-            band: {m: {"n": e["n"], **_shares(e["metrics"][m]), "quartiles": _quartiles(e["metrics"][m]),
+            band: {m: {"n": e["n"], **metrics.shares(e["metrics"][m]), "quartiles": _quartiles(e["metrics"][m]),
                        "seconds": float(e["run"][f"{m}/seconds"]),
                        "stop": {str(s): int(c) for s, c in zip(*np.unique(e["run"][f"{m}/stop"], return_counts=True))}}
                    for m in METHODS}
@@ -111,7 +103,7 @@ def summarize(found: dict) -> dict:
             parts = [e["slsqp"][m] for e in per_band.values() if e["slsqp"]]
             if parts:
                 allm = {k: np.concatenate([p[k] for p in parts]) for k in metrics.THRESHOLDS}
-                vs[m] = {"n": int(len(allm["orientation_gap"])), **_shares(allm)}
+                vs[m] = {"n": int(len(allm["orientation_gap"])), **metrics.shares(allm)}
         summary["vs_slsqp"][bench] = vs
     return summary
 

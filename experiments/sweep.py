@@ -88,16 +88,14 @@ def run_cell(cell: Cell, store: str) -> dict:
                                    cell.per_band, (cell.band,), cell.T, registry.bounds(robot))
     arrays = run_band(ds, cell.band, robot, cell.latency_samples)
     atomic_write(folder / "run.npz", lambda fh: np.savez(fh, **arrays))
-    _, _, _, p_target = ds.inputs(cell.band, robot)
+    problem, _, _, p_target = ds.inputs(cell.band, robot)
     ref = torch.as_tensor(arrays["newton/xi"])
     methods = {}
     for m in SUMMARY_METHODS:
-        within = metrics.within(metrics.compare(cell.benchmark, robot, torch.as_tensor(arrays[f"{m}/xi"]), ref,
-                                                p_target))
+        shares = metrics.shares(metrics.compare(problem, torch.as_tensor(arrays[f"{m}/xi"]), ref, p_target))
         lat = arrays[f"{m}/latency"]
-        methods[m] = {"orientation_gap": float(np.mean(within["orientation_gap"]) * 100),
-                      "residual_ratio": float(np.mean(within["residual_ratio"]) * 100),
-                      "smoothness_gap": float(np.mean(within["smoothness_gap"]) * 100),
+        methods[m] = {"orientation_gap": shares["orientation_gap"], "residual_ratio": shares["residual_ratio"],
+                      "smoothness_gap": shares["smoothness_gap"],
                       "latency_s": float(np.median(lat)) if lat.size else None,
                       "batched_s_per_adaptation": float(arrays[f"{m}/seconds"]) / int(arrays["n"])}
     summary = {"cell": asdict(cell), "key": cell.key(), "n": int(arrays["n"]), "methods": methods,

@@ -10,13 +10,21 @@ import pytest
 import torch
 
 import torch_argmin as ta
-from experiments import metrics
+from experiments import metrics, registry
 
 from ._reproduction import T_SMALL
 
 F64 = torch.float64
 # A Panda configuration whose roll/pitch are far from the +-pi wrap of roll (checked below).
 Q_CALM = (0.3, -0.2, 0.1, -1.8, 1.5, 1.2, -0.4)
+
+
+def _problem(benchmark, robot, xi):
+    """The benchmark's problem for trajectories like ``xi (N, T, d)`` (its context plays no part
+    in the metrics: zeros)."""
+    ctx = {"q_start": torch.zeros(1, robot.dof, dtype=F64), "x_goal": torch.zeros(1, 3, dtype=F64),
+           "x_start": torch.zeros(1, 3, dtype=F64)}
+    return registry.context_problem(benchmark, robot, xi.shape[1], "urdf", ctx)
 
 
 def _ramp(q0, v, T):
@@ -91,12 +99,13 @@ OFFSETS = torch.tensor([[0.03, 0.0, 0.04], [0.0, -0.06, 0.08]], dtype=F64)  # le
 
 def test_residual_final_position(panda, trajectories):
     xi, x = trajectories
-    res = metrics.residual("final-position", panda, xi, x[:, -1] + OFFSETS)
+    res = metrics.residual(_problem("final-position", panda, xi), xi, x[:, -1] + OFFSETS)
     np.testing.assert_allclose(res.numpy(), [0.05, 0.1], rtol=0, atol=1e-13)
     # only q_T matters
     other = xi.clone()
     other[:, :-1] += 0.3
-    np.testing.assert_allclose(metrics.residual("final-position", panda, other, x[:, -1] + OFFSETS).numpy(),
+    np.testing.assert_allclose(metrics.residual(_problem("final-position", panda, other), other,
+                                                x[:, -1] + OFFSETS).numpy(),
                                [0.05, 0.1], rtol=0, atol=1e-13)
 
 
@@ -107,14 +116,14 @@ def test_residual_via_point_is_at_the_mid_way_point(panda, T):
                       _ramp(q, [-0.03, 0.02, 0.0, 0.01, 0.02, -0.02, 0.05], T)])
     mid = T // 2
     x_via = panda.fk(xi[:, mid]).position + OFFSETS
-    res = metrics.residual("via-point", panda, xi, x_via)
+    res = metrics.residual(_problem("via-point", panda, xi), xi, x_via)
     np.testing.assert_allclose(res.numpy(), [0.05, 0.1], rtol=0, atol=1e-13)
     # moving every other way-point changes nothing
     other = xi.clone()
     keep = torch.arange(T) != mid
     other[:, keep] -= 0.2
-    np.testing.assert_allclose(metrics.residual("via-point", panda, other, x_via).numpy(), [0.05, 0.1],
-                               rtol=0, atol=1e-13)
+    np.testing.assert_allclose(metrics.residual(_problem("via-point", panda, other), other, x_via).numpy(),
+                               [0.05, 0.1], rtol=0, atol=1e-13)
 
 
 def test_residual_final_configuration_compares_fk_of_q_T_and_q_m(panda, trajectories):
@@ -123,25 +132,29 @@ def test_residual_final_configuration_compares_fk_of_q_T_and_q_m(panda, trajecto
     q_0 = torch.zeros(2, d, dtype=F64)  # far from everything: it must be ignored
     # q_m = q_T: nothing left
     p_target = torch.cat((q_0, xi[:, -1]), 1)
-    res = metrics.residual("final-configuration", panda, xi, p_target)
+    res = metrics.residual(_problem("final-configuration", panda, xi), xi, p_target)
     np.testing.assert_allclose(res.numpy(), [0.0, 0.0], rtol=0, atol=1e-14)
     # q_m elsewhere: the end-effector distance, computed directly
     q_m = xi[:, -1] + torch.tensor([0.1, -0.2, 0.0, 0.15, 0.0, 0.1, 0.4], dtype=F64)
     p_target = torch.cat((q_0, q_m), 1)
     expected = [float((panda.fk(xi[n, -1]).position - panda.fk(q_m[n]).position).norm()) for n in range(2)]
     assert min(expected) > 0.01
-    res = metrics.residual("final-configuration", panda, xi, p_target)
+    res = metrics.residual(_problem("final-configuration", panda, xi), xi, p_target)
     np.testing.assert_allclose(res.numpy(), expected, rtol=0, atol=1e-13)
     # q_0 does not enter
     p_other = torch.cat((q_0 + 0.5, q_m), 1)
-    np.testing.assert_allclose(metrics.residual("final-configuration", panda, xi, p_other).numpy(), expected,
-                               rtol=0, atol=1e-13)
+    np.testing.assert_allclose(metrics.residual(_problem("final-configuration", panda, xi), xi, p_other).numpy(),
+                               expected, rtol=0, atol=1e-13)
 
 
-def test_residual_unknown_benchmark(panda, trajectories):
+def test_residual_authors_of_a_problem_of_no_benchmark(panda, trajectories):
     xi, x = trajectories
+
+    class Elsewhere:  # a problem of no benchmark: the authors' residual is not defined for it
+        robot = panda
+
     with pytest.raises(ValueError, match="benchmark"):
-        metrics.residual("final-velocity", panda, xi, x[:, -1])
+        metrics.residual_authors(Elsewhere(), xi, x[:, -1])
 
 
 def test_compare_residual_ratio(panda, trajectories):
@@ -150,7 +163,7 @@ def test_compare_residual_ratio(panda, trajectories):
     p_target = x[:, -1] + OFFSETS
     xi_a = xi_r.clone()
     xi_a[:, :-1] += 0.01  # a different trajectory with the same q_T: same residual
-    out = metrics.compare("final-position", panda, xi_a, xi_r, p_target)
+    out = metrics.compare(_problem("final-position", panda, xi_r), xi_a, xi_r, p_target)
     assert set(out) == {"orientation_gap", "residual", "residual_ref", "residual_ratio", "smoothness_gap",
                         "residual_authors", "residual_ref_authors", "residual_ratio_authors",
                         "smoothness_gap_squared"}
@@ -162,13 +175,13 @@ def test_compare_residual_ratio(panda, trajectories):
     xi_r2 = xi_r.clone()
     xi_r2[:, -1] += torch.tensor([0.05, 0.05, 0.0, -0.05, 0.0, 0.0, 0.0], dtype=F64)
     res_r2 = (panda.fk(xi_r2[:, -1]).position - p_target).norm(dim=-1)
-    out = metrics.compare("final-position", panda, xi_a, xi_r2, p_target)
+    out = metrics.compare(_problem("final-position", panda, xi_r2), xi_a, xi_r2, p_target)
     np.testing.assert_allclose(out["residual_ref"], res_r2.numpy(), rtol=0, atol=1e-13)
     np.testing.assert_allclose(out["residual_ratio"], np.array([0.05, 0.1]) / res_r2.numpy(), rtol=1e-12)
     np.testing.assert_allclose(out["smoothness_gap"], metrics.smoothness_gap(xi_a, xi_r2).numpy(), rtol=0,
                                atol=0)
     # an exact reference (res_r = 0) gives a huge ratio rather than inf or nan
-    out = metrics.compare("final-position", panda, xi_a, xi_r, x[:, -1])
+    out = metrics.compare(_problem("final-position", panda, xi_r), xi_a, xi_r, x[:, -1])
     assert np.all(np.isfinite(out["residual_ratio"]))
     assert np.all(out["residual_ratio"] <= 1.0)  # 0 / clamp(0) = 0
 
@@ -182,14 +195,14 @@ def test_authors_residuals_and_squared_smoothness_gap(panda, trajectories):
     qm[:, 2] += torch.tensor([0.3, -0.1], dtype=F64)
     qm[:, 5] -= torch.tensor([0.1, 0.2], dtype=F64)
     p_a = torch.cat((xi[:, 0], qm), 1)
-    torch.testing.assert_close(metrics.residual_authors("final-configuration", panda, xi, p_a),
+    torch.testing.assert_close(metrics.residual_authors(_problem("final-configuration", panda, xi), xi, p_a),
                                torch.tensor([0.3, 0.2], dtype=F64), rtol=0, atol=1e-14)
     via = panda.fk(xi[:, T // 2]).position + torch.tensor([[0.01, -0.04, 0.02], [0.0, 0.0, -0.07]], dtype=F64)
-    torch.testing.assert_close(metrics.residual_authors("via-point", panda, xi, via),
+    torch.testing.assert_close(metrics.residual_authors(_problem("via-point", panda, xi), xi, via),
                                torch.tensor([0.04, 0.07], dtype=F64), rtol=0, atol=1e-14)
     goal = x[:, -1] + OFFSETS
-    torch.testing.assert_close(metrics.residual_authors("final-position", panda, xi, goal),
-                               metrics.residual("final-position", panda, xi, goal), rtol=0, atol=0)
+    torch.testing.assert_close(metrics.residual_authors(_problem("final-position", panda, xi), xi, goal),
+                               metrics.residual(_problem("final-position", panda, xi), xi, goal), rtol=0, atol=0)
     T5 = 5
     q0 = torch.tensor(Q_CALM, dtype=F64)
     a = torch.stack([_ramp(q0, [0.3, 0.4, 0, 0, 0, 0, 0], T5)])   # |D1| = 2 * 0.5 = 1.0

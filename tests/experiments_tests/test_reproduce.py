@@ -82,7 +82,7 @@ def test_reproduce_csv_rows(reference_run, panda):
     # the CSV's numbers are the metrics of the saved trajectories
     ds = datasets.load(reference_run / "data" / "final-position.npz")
     run = run_arrays(reference_run, "medium")
-    m = metrics.compare(BENCH, panda, torch.as_tensor(run["alg1-paper/xi"]), torch.as_tensor(run["newton/xi"]),
+    m = metrics.compare(ds.problem(panda), torch.as_tensor(run["alg1-paper/xi"]), torch.as_tensor(run["newton/xi"]),
                         torch.as_tensor(ds.bands["medium"]["p_target"]))
     for r in against_newton:
         if r["method"] == "alg1-paper" and r["band"] == "medium":
