@@ -31,6 +31,22 @@ from numba import njit
 # status codes of the Newton kernel (the order of engine.STATUS_NAMES)
 MAX_ITERS, CONVERGED, LINE_SEARCH_FAILED, NONFINITE = 0, 1, 2, 3
 
+# The Newton kernels' constants ``consts`` (float64, one entry a name, in this order): the values of
+# these names of torch_argmin._newton (their one source), put in an array by
+# engine._newton_constants; ``C_<name>`` is the index of each.
+NEWTON_CONSTANTS = ("ARMIJO", "HALVINGS", "QP_ROUNDS", "MAX_DAMPING", "GOOD_MODEL", "FAIR_MODEL", "RELAX", "HALVE",
+                    "GROW", "POOR_FLOOR", "SHORT_FLOOR", "CAP", "ZERO_BELOW", "RETRY_GROWTH", "RETRY_FLOOR",
+                    "NEGLIGIBLE")
+(C_ARMIJO, C_HALVINGS, C_QP_ROUNDS, C_MAX_DAMPING, C_GOOD_MODEL, C_FAIR_MODEL, C_RELAX, C_HALVE, C_GROW,
+ C_POOR_FLOOR, C_SHORT_FLOOR, C_CAP, C_ZERO_BELOW, C_RETRY_GROWTH, C_RETRY_FLOOR, C_NEGLIGIBLE) = range(16)
+# The damping ladder's constants ``lc`` (float64) of :func:`factor`: the values of these names of
+# torch_argmin.derivatives.linalg in this order, LADDER's three levels spread over three entries;
+# ``L_<name>`` is the index of each (of the first level for LADDER).
+LADDER_CONSTANTS = ("LADDER", "DAMPING_START", "DAMPING_GROWTH", "DAMPING_TRIES", "SAFETY", "RETRY_ABOVE_START",
+                    "SCALE_OFFSET")
+L_LADDER, L_DAMPING_START, L_DAMPING_GROWTH, L_DAMPING_TRIES, L_SAFETY, L_RETRY_ABOVE_START, L_SCALE_OFFSET = (
+    0, 3, 4, 5, 6, 7, 8)
+
 
 # -- kinematics ---------------------------------------------------------------------------------
 @njit(cache=True)
@@ -343,10 +359,80 @@ def _jacobian_columns(pos, rot, axes, origins, rev, dpos, ju):
 
 
 @njit(cache=True)
+def _position_terms(t, pos, p_way, p_rho, p_tgt, value, g_pos):
+    """The position terms at way-point ``t``: ``value`` plus their values, each added in turn;
+    their gradient in the position ``g_pos (3,)`` written; returns (value, the curvature
+    ``2 sum rho`` of the terms at ``t``). ``pos (3,)``; ``p_way (P,)``, ``p_rho (P,)``,
+    ``p_tgt (P, 3)``."""
+    g_pos[:] = 0.0
+    curv = 0.0
+    for m in range(p_way.shape[0]):
+        if p_way[m] == t:
+            for i in range(3):
+                r = pos[i] - p_tgt[m, i]
+                value += p_rho[m] * r * r
+                g_pos[i] += 2.0 * p_rho[m] * r
+            curv += 2.0 * p_rho[m]
+    return value, curv
+
+
+@njit(cache=True)
+def _second_order(rot, axes, rev, dpos, ju, g_pos, g_row, h_row, rw, wj, hj):
+    """The second-order kinematics contracted with the pose gradient at one way-point
+    (``contract_second_row``): ``wj (d, 3)``, ``w_j = dx/dq_j x g_pos + (v_j1, -v_j0, 0)``,
+    ``v_j = z_j x (R g_row)``, and ``hj (d, 3)``, the columns of ``H_row J_u``, written.
+    ``rot (3, 3)``, ``axes``, ``dpos``, ``ju (d, 3)``, ``g_pos``, ``g_row (3,)``,
+    ``h_row (3, 3)``; ``rw (3,)`` scratch (``R g_row``)."""
+    d = axes.shape[0]
+    for i in range(3):
+        rw[i] = rot[i, 0] * g_row[0] + rot[i, 1] * g_row[1] + rot[i, 2] * g_row[2]
+    for j in range(d):
+        z0, z1, z2 = axes[j, 0], axes[j, 1], axes[j, 2]
+        if rev[j] > 0.5:
+            v0 = z1 * rw[2] - z2 * rw[1]
+            v1 = z2 * rw[0] - z0 * rw[2]
+        else:
+            v0 = v1 = 0.0
+        wj[j, 0] = dpos[j, 1] * g_pos[2] - dpos[j, 2] * g_pos[1] + v1
+        wj[j, 1] = dpos[j, 2] * g_pos[0] - dpos[j, 0] * g_pos[2] - v0
+        wj[j, 2] = dpos[j, 0] * g_pos[1] - dpos[j, 1] * g_pos[0]
+        # H_row J_u, column j
+        for c in range(3):
+            hj[j, c] = h_row[c, 0] * ju[j, 0] + h_row[c, 1] * ju[j, 1] + h_row[c, 2] * ju[j, 2]
+
+
+@njit(cache=True)
+def _pose_blocks(axes, rev, dpos, ju, wj, hj, gn_row, curv, want_gn, block, gn_block):
+    """The pose terms' Hessian block ``block (d, d)`` at one way-point, ``h_ij = z_i . w_j``
+    (revolute ``i``) ``+ curv J_x^T J_x + J_u^T H_row J_u``, and (``want_gn``) its Gauss-Newton
+    part ``gn_block (d, d)`` (``curv J_x^T J_x + J_u^T GN_row J_u``), written. ``axes``,
+    ``dpos``, ``ju``, ``wj``, ``hj (d, 3)`` (see :func:`_second_order`), ``gn_row (3, 3)``."""
+    d = axes.shape[0]
+    for i in range(d):
+        for j in range(i, d):
+            h = 0.0
+            if rev[i] > 0.5:
+                h = axes[i, 0] * wj[j, 0] + axes[i, 1] * wj[j, 1] + axes[i, 2] * wj[j, 2]
+            jj = dpos[i, 0] * dpos[j, 0] + dpos[i, 1] * dpos[j, 1] + dpos[i, 2] * dpos[j, 2]
+            uu = ju[i, 0] * hj[j, 0] + ju[i, 1] * hj[j, 1] + ju[i, 2] * hj[j, 2]
+            block[i, j] = h + curv * jj + uu
+            if i != j:
+                block[j, i] = h + curv * jj + ju[j, 0] * hj[i, 0] + ju[j, 1] * hj[i, 1] + ju[j, 2] * hj[i, 2]
+            if want_gn:
+                gu = 0.0
+                for a in range(3):
+                    gu += ju[i, a] * (gn_row[a, 0] * ju[j, 0] + gn_row[a, 1] * ju[j, 1] + gn_row[a, 2] * ju[j, 2])
+                gn_block[i, j] = curv * jj + gu
+                gn_block[j, i] = curv * jj + gu
+
+
+@njit(cache=True)
 def evaluate(x, k, u, w, tail, rev, rho_s, a_way, a_rho, a_tgt, orient, p_way, p_rho, p_tgt,
              grad, blocks, gn_blocks, want_gn):
-    """Cost of ``x (T, d)``; gradient, Hessian blocks and (``want_gn``) Gauss-Newton blocks
-    written (the Hessian is ``kron(Q, I_d) + blockdiag(blocks)``)."""
+    """Cost of ``x (T, d)``; gradient ``grad (T, d)``, Hessian blocks ``blocks (T, d, d)`` and
+    (``want_gn``) Gauss-Newton blocks ``gn_blocks (T, d, d)`` written (the Hessian is
+    ``kron(Q, I_d) + blockdiag(blocks)``): the joint terms, then way-point by way-point the
+    orientation and position terms and their blocks."""
     T, d = x.shape
     value = _joint_terms(x, rho_s, a_way, a_rho, a_tgt, grad)
     pos = np.empty(3)
@@ -367,52 +453,13 @@ def evaluate(x, k, u, w, tail, rev, rho_s, a_way, a_rho, a_tgt, orient, p_way, p
         _fk_frames(x[t], k, u, w, tail, rev, pos, rot, axes, origins, scratch)
         _jacobian_columns(pos, rot, axes, origins, rev, dpos, ju)
         value += _orientation(rot[2], orient, g_row, h_row, gn_row, want_gn)
-        g_pos[:] = 0.0
-        curv = 0.0
-        for m in range(p_way.shape[0]):
-            if p_way[m] == t:
-                for i in range(3):
-                    r = pos[i] - p_tgt[m, i]
-                    value += p_rho[m] * r * r
-                    g_pos[i] += 2.0 * p_rho[m] * r
-                curv += 2.0 * p_rho[m]
+        value, curv = _position_terms(t, pos, p_way, p_rho, p_tgt, value, g_pos)
         # gradient: J_x^T g_pos + J_u^T g_row
         for j in range(d):
             grad[t, j] += dpos[j, 0] * g_pos[0] + dpos[j, 1] * g_pos[1] + dpos[j, 2] * g_pos[2]
             grad[t, j] += ju[j, 0] * g_row[0] + ju[j, 1] * g_row[1] + ju[j, 2] * g_row[2]
-        # second-order kinematics contracted with the pose gradient (contract_second_row):
-        # w_j = dx/dq_j x g_pos + (v_j1, -v_j0, 0), v_j = z_j x (R g_row); h_ij = z_i . w_j, i <= j
-        for i in range(3):
-            rw[i] = rot[i, 0] * g_row[0] + rot[i, 1] * g_row[1] + rot[i, 2] * g_row[2]
-        for j in range(d):
-            z0, z1, z2 = axes[j, 0], axes[j, 1], axes[j, 2]
-            if rev[j] > 0.5:
-                v0 = z1 * rw[2] - z2 * rw[1]
-                v1 = z2 * rw[0] - z0 * rw[2]
-            else:
-                v0 = v1 = 0.0
-            wj[j, 0] = dpos[j, 1] * g_pos[2] - dpos[j, 2] * g_pos[1] + v1
-            wj[j, 1] = dpos[j, 2] * g_pos[0] - dpos[j, 0] * g_pos[2] - v0
-            wj[j, 2] = dpos[j, 0] * g_pos[1] - dpos[j, 1] * g_pos[0]
-            # H_row J_u, column j
-            for c in range(3):
-                hj[j, c] = h_row[c, 0] * ju[j, 0] + h_row[c, 1] * ju[j, 1] + h_row[c, 2] * ju[j, 2]
-        for i in range(d):
-            for j in range(i, d):
-                h = 0.0
-                if rev[i] > 0.5:
-                    h = axes[i, 0] * wj[j, 0] + axes[i, 1] * wj[j, 1] + axes[i, 2] * wj[j, 2]
-                jj = dpos[i, 0] * dpos[j, 0] + dpos[i, 1] * dpos[j, 1] + dpos[i, 2] * dpos[j, 2]
-                uu = ju[i, 0] * hj[j, 0] + ju[i, 1] * hj[j, 1] + ju[i, 2] * hj[j, 2]
-                blocks[t, i, j] = h + curv * jj + uu
-                if i != j:
-                    blocks[t, j, i] = h + curv * jj + ju[j, 0] * hj[i, 0] + ju[j, 1] * hj[i, 1] + ju[j, 2] * hj[i, 2]
-                if want_gn:
-                    gu = 0.0
-                    for a in range(3):
-                        gu += ju[i, a] * (gn_row[a, 0] * ju[j, 0] + gn_row[a, 1] * ju[j, 1] + gn_row[a, 2] * ju[j, 2])
-                    gn_blocks[t, i, j] = curv * jj + gu
-                    gn_blocks[t, j, i] = curv * jj + gu
+        _second_order(rot, axes, rev, dpos, ju, g_pos, g_row, h_row, rw, wj, hj)
+        _pose_blocks(axes, rev, dpos, ju, wj, hj, gn_row, curv, want_gn, blocks[t], gn_blocks[t])
     return value
 
 
@@ -586,11 +633,11 @@ def factor(band, blocks, free, start, ladder, ab, lc):
 
     ``ladder=False``: only ``lambda = start``. Else ``start`` first; where that fails, the
     torch engine's sequential ladder (``linalg._damped_retry``): ``max(safe * level, floor,
-    10 start)`` for each of three levels, then ``base * growth^(i + 1)`` for ``tries`` more,
-    ``safe`` from :func:`_safe_damping`, ``floor = damping_start * scale``,
-    ``scale = 1 + max |diag H_FF|``. A total failure keeps ``lambda = start``, ok False.
-    ``lc``: the ladder's constants (levels (3), damping_start, growth, tries, safety)."""
-    damping_start, growth, tries = lc[3], lc[4], int(lc[5])
+    retry_above_start x start)`` for each of the three levels, then ``base * growth^(i + 1)`` for
+    ``tries`` more, ``safe`` from :func:`_safe_damping`, ``floor = damping_start * scale``,
+    ``scale = max |diag H_FF| + scale_offset``. A total failure keeps ``lambda = start``, ok
+    False. ``lc``: the ladder's constants (:data:`LADDER_CONSTANTS`)."""
+    damping_start, growth, tries = lc[L_DAMPING_START], lc[L_DAMPING_GROWTH], int(lc[L_DAMPING_TRIES])
     band_matrix(band, blocks, free, start, ab)
     if band_cholesky(ab):
         return True, start
@@ -600,11 +647,11 @@ def factor(band, blocks, free, start, ladder, ab, lc):
     scale = 0.0
     for j in range(ab.shape[0]):
         scale = max(scale, abs(ab[j, 0]))
-    scale += 1.0
-    safe = _safe_damping(blocks, lc[6])
-    least = 10.0 * start
+    scale += lc[L_SCALE_OFFSET]
+    safe = _safe_damping(blocks, lc[L_SAFETY])
+    least = lc[L_RETRY_ABOVE_START] * start
     floor = damping_start * scale
-    for level in lc[0:3]:
+    for level in lc[L_LADDER:L_LADDER + 3]:
         lam = max(safe * level, max(floor, least))
         band_matrix(band, blocks, free, lam, ab)
         if band_cholesky(ab):
@@ -738,17 +785,199 @@ def _lower_median_abs_diag(band, blocks, scratch):
 
 
 @njit(cache=True)
+def _convergence(x, g, f, f_prev, lof, hif, band, blocks, tol, eps):
+    """The Newton kernel's convergence test at the flat iterate ``x (n,)`` inside ``lof``,
+    ``hif (n,)`` with gradient ``g (n,)``, cost ``f`` (``f_prev`` the last iterate's) and Hessian
+    blocks ``blocks (T, d, d)`` (``_newton._converged``): returns (status, the projected
+    gradient's infinity norm, ``max |x|``, the median curvature, the round-off floor of the
+    projected gradient); status NONFINITE, CONVERGED, or -1 where the solve goes on."""
+    n = x.shape[0]
+    pg = 0.0
+    xmax = 0.0
+    finite = math.isfinite(f)
+    for i in range(n):
+        pg = max(pg, abs(x[i] - min(max(x[i] - g[i], lof[i]), hif[i])))
+        xmax = max(xmax, abs(x[i]))
+        finite = finite and math.isfinite(g[i])
+    curvature = _lower_median_abs_diag(band, blocks, np.empty(n))
+    floor = eps * curvature * (1.0 + xmax)
+    stalled = (f_prev - f) <= 10.0 * eps * (1.0 + abs(f))
+    if not finite:
+        return NONFINITE, pg, xmax, curvature, floor
+    if pg <= tol or (stalled and pg <= 10.0 * floor):
+        return CONVERGED, pg, xmax, curvature, floor
+    return -1, pg, xmax, curvature, floor
+
+
+@njit(cache=True)
+def _newton_step(band, blocks, gnb, g, x, lof, hif, lam, gn_on, has_guess, qp_rounds, eps, ab, lc, step, at_lo,
+                 at_hi):
+    """The Newton step from the flat ``x (n,)`` inside ``lof``, ``hif (n,)``: the box QP of the
+    model ``g (n,)``, ``kron(Q, I_d) + blockdiag(blocks (T, d, d))`` damped by at least ``lam``
+    (the damping ladder on); with ``gn_on``, the undamped-at-``lam`` exact model first and, where
+    it is not positive definite, the Gauss-Newton model's (``gnb (T, d, d)``, ladder on) instead.
+    ``step`` and the active sets ``at_lo``, ``at_hi (n,)`` (the first guess where ``has_guess``)
+    written; returns (damping used, Gauss-Newton taken, factorisations)."""
+    n = x.shape[0]
+    l = np.empty(n)
+    uu = np.empty(n)
+    for i in range(n):
+        l[i] = lof[i] - x[i]
+        uu[i] = hif[i] - x[i]
+    took = False
+    if not gn_on:
+        lam_used, _, used = box_qp(band, blocks, g, l, uu, at_lo, at_hi, has_guess, lam, True, qp_rounds,
+                                   eps, ab, lc, step, at_lo, at_hi)
+    else:
+        lam_used, _, used = box_qp(band, blocks, g, l, uu, at_lo, at_hi, has_guess, lam, False, qp_rounds,
+                                   eps, ab, lc, step, at_lo, at_hi)
+        if math.isinf(lam_used):  # not positive definite at the least damping: Gauss-Newton
+            took = True
+            s2 = np.empty(n)
+            lo2 = np.zeros(n, dtype=np.bool_)
+            hi2 = np.zeros(n, dtype=np.bool_)
+            lam_used, _, used2 = box_qp(band, gnb, g, l, uu, at_lo, at_hi, True, 0.0, True, qp_rounds, eps,
+                                        ab, lc, s2, lo2, hi2)
+            step[:] = s2
+            at_lo[:] = lo2
+            at_hi[:] = hi2
+            used += used2
+    return lam_used, took, used
+
+
+@njit(cache=True)
+def _model(band, blocks, g, step):
+    """The quadratic model along the flat ``step (n,)``: returns (slope ``g.step``, curvature
+    ``step.H step``, ``max |step|``), ``g (n,)``, ``H = kron(Q, I_d) + blockdiag(blocks (T, d, d))``."""
+    n = g.shape[0]
+    hv = np.empty(n)
+    slope = 0.0
+    for i in range(n):
+        slope += g[i] * step[i]
+    band_matvec(band, blocks, step, hv)
+    curv = 0.0
+    length = 0.0
+    for i in range(n):
+        curv += step[i] * hv[i]
+        length = max(length, abs(step[i]))
+    return slope, curv, length
+
+
+@njit(cache=True)
+def _extrapolate(x, step, f1, lof, hif, k, u, w, tail, rev, rho_s, a_way, a_rho, a_tgt, orient, p_way, p_rho,
+                 p_tgt, gn_eval, x1, g1, blocks1, gnb1):
+    """After a damped full step the model predicted well: the costs of the 2x, 4x and 8x longer
+    steps ``clip(x + alpha step)`` (flat, ``(n,)``); where the least is below ``f1`` (the full
+    step's) it replaces ``x1 (n,)``, evaluated into ``g1 (n,)``, ``blocks1``, ``gnb1 (T, d, d)``.
+    Returns the cost of ``x1``."""
+    T, d = blocks1.shape[0], blocks1.shape[1]
+    cand = np.empty(x.shape[0])
+    best = np.empty(x.shape[0])
+    fb = np.inf
+    for alpha in (2.0, 4.0, 8.0):
+        _clip_step(x, alpha, step, lof, hif, cand)
+        fc = cost(cand.reshape(T, d), k, u, w, tail, rev, rho_s, a_way, a_rho, a_tgt, orient, p_way, p_rho, p_tgt)
+        if math.isfinite(fc) and fc < fb:
+            fb = fc
+            best[:] = cand
+    if fb < f1:
+        x1[:] = best
+        f1 = evaluate(x1.reshape(T, d), k, u, w, tail, rev, rho_s, a_way, a_rho, a_tgt, orient, p_way, p_rho,
+                      p_tgt, g1.reshape(T, d), blocks1, gnb1, gn_eval)
+    return f1
+
+
+@njit(cache=True)
+def _halvings(x, step, f, f1, slope, slack, armijo, halvings, lof, hif, k, u, w, tail, rev, rho_s, a_way, a_rho,
+              a_tgt, orient, p_way, p_rho, p_tgt, gn_eval, x1, g1, blocks1, gnb1):
+    """After a rejected full step: the steps ``alpha = 1/2, 1/4, ...`` (``halvings`` of them)
+    along the flat ``step (n,)`` from ``x (n,)``, the largest that passes the Armijo test
+    (``f + armijo alpha slope + slack``) taken into ``x1 (n,)``, evaluated into ``g1 (n,)``,
+    ``blocks1``, ``gnb1 (T, d, d)``. Returns (one passed, the cost of ``x1``; ``f1`` if none)."""
+    T, d = blocks1.shape[0], blocks1.shape[1]
+    cand = np.empty(x.shape[0])
+    for m in range(1, halvings + 1):
+        alpha = 0.5 ** m
+        _clip_step(x, alpha, step, lof, hif, cand)
+        fc = cost(cand.reshape(T, d), k, u, w, tail, rev, rho_s, a_way, a_rho, a_tgt, orient, p_way, p_rho, p_tgt)
+        if math.isfinite(fc) and fc <= f + armijo * alpha * slope + slack:
+            x1[:] = cand
+            f1 = evaluate(x1.reshape(T, d), k, u, w, tail, rev, rho_s, a_way, a_rho, a_tgt, orient, p_way, p_rho,
+                          p_tgt, g1.reshape(T, d), blocks1, gnb1, gn_eval)
+            return True, f1
+    return False, f1
+
+
+@njit(cache=True)
+def _line_search(x, step, f, slope, predicted, longer, armijo, halvings, eps, lof, hif, k, u, w, tail, rev, rho_s,
+                 a_way, a_rho, a_tgt, orient, p_way, p_rho, p_tgt, gn_eval, x1, g1, blocks1, gnb1):
+    """The Newton kernel's line search along ``clip(x + alpha step)`` (flat, ``(n,)``;
+    ``_newton._line_search``): the full step evaluated (with the Gauss-Newton blocks where
+    ``gn_eval``) into ``x1``, ``g1 (n,)``, ``blocks1``, ``gnb1 (T, d, d)``; accepted, it may give
+    way to a longer one (:func:`_extrapolate`, where ``longer`` and the model ``predicted`` the
+    decrease well); rejected, to the halvings. Returns (accepted, the full step accepted, the
+    cost of ``x1``)."""
+    T, d = blocks1.shape[0], blocks1.shape[1]
+    slack = max(1e-13, 10.0 * eps) * (1.0 + abs(f))
+    _clip_step(x, 1.0, step, lof, hif, x1)
+    f1 = evaluate(x1.reshape(T, d), k, u, w, tail, rev, rho_s, a_way, a_rho, a_tgt, orient, p_way, p_rho,
+                  p_tgt, g1.reshape(T, d), blocks1, gnb1, gn_eval)
+    ok = math.isfinite(f1) and f1 <= f + armijo * slope + slack
+    full = ok
+    if ok and longer and (f - f1) >= 0.75 * predicted:
+        f1 = _extrapolate(x, step, f1, lof, hif, k, u, w, tail, rev, rho_s, a_way, a_rho, a_tgt, orient, p_way,
+                          p_rho, p_tgt, gn_eval, x1, g1, blocks1, gnb1)
+    if not ok:
+        ok, f1 = _halvings(x, step, f, f1, slope, slack, armijo, halvings, lof, hif, k, u, w, tail, rev, rho_s,
+                           a_way, a_rho, a_tgt, orient, p_way, p_rho, p_tgt, gn_eval, x1, g1, blocks1, gnb1)
+    return ok, full, f1
+
+
+@njit(cache=True)
+def _next_damping(lam_used, ok, full, ratio, curvature, consts):
+    """The next step's least damping (Levenberg-Marquardt control, ``_newton._next_damping``)
+    after a step damped by ``lam_used``: relaxed after a full step the model predicted well
+    (``ratio``: actual / predicted decrease), raised after a poor or shortened one, zero below
+    a floor; scales relative to ``1 + curvature``. ``consts``: see :data:`NEWTON_CONSTANTS`."""
+    scale = 1.0 + curvature
+    four = consts[C_GROW] * lam_used
+    grow = min(max(four, consts[C_POOR_FLOOR] * scale), consts[C_CAP] * scale)
+    shorter = 0.0 if lam_used == 0 else min(max(four, consts[C_SHORT_FLOOR] * scale), consts[C_CAP] * scale)
+    if full and ratio > consts[C_GOOD_MODEL]:
+        lam = lam_used / consts[C_RELAX]
+    elif full and ratio > consts[C_FAIR_MODEL]:
+        lam = consts[C_HALVE] * lam_used
+    elif ok and not full:
+        lam = shorter
+    else:
+        lam = grow
+    if lam < consts[C_ZERO_BELOW] * scale:
+        lam = 0.0
+    return lam
+
+
+@njit(cache=True)
+def _retry(lam_used, length, xmax, curvature, consts):
+    """After a rejected step damped by ``lam_used`` (its length ``max |step|``; ``xmax = max |x|``):
+    returns (whether it is retried: not negligible and the damping not exhausted, the retry's
+    damping). Scales relative to ``1 + curvature``; ``consts``: see :data:`NEWTON_CONSTANTS`."""
+    scale = 1.0 + curvature
+    negligible = length <= consts[C_NEGLIGIBLE] * (1.0 + xmax)
+    retry = (not negligible) and lam_used < consts[C_MAX_DAMPING] * scale
+    return retry, max(consts[C_RETRY_GROWTH] * lam_used, consts[C_RETRY_FLOOR] * scale)
+
+
+@njit(cache=True)
 def newton_one(x0, lo, hi, k, u, w, tail, rev, band, rho_s, a_way, a_rho, a_tgt, orient, p_way,
                p_rho, p_tgt, gn_allowed, tol, max_iters, eps, consts, lc, x_out, g_out):
     """The torch engine's Newton solve (``_newton.newton``) for one problem from ``x0 (T, d)``
     inside ``lo``, ``hi (T, d)``: ``x_out``, ``g_out (T, d)`` written; returns (cost, iterations,
-    status, damped, factorisations). ``consts``: (armijo, halvings, qp rounds, max damping), ``lc``
-    the damping ladder's (see :func:`factor`): the torch engine's constants."""
+    status, damped, factorisations). ``consts``: the torch engine's constants
+    (:data:`NEWTON_CONSTANTS`), ``lc`` the damping ladder's (:data:`LADDER_CONSTANTS`)."""
     T, d = x0.shape
     n = T * d
-    armijo, halvings, qp_rounds, max_damping = consts[0], int(consts[1]), int(consts[2]), consts[3]
-    W = band.shape[1]
-    ab = np.empty((n, W * d))
+    armijo, halvings, qp_rounds = consts[C_ARMIJO], int(consts[C_HALVINGS]), int(consts[C_QP_ROUNDS])
+    ab = np.empty((n, band.shape[1] * d))
     x = x0.copy().reshape(n)
     lof, hif = lo.reshape(n), hi.reshape(n)
     g = np.empty(n)
@@ -758,18 +987,9 @@ def newton_one(x0, lo, hi, k, u, w, tail, rev, band, rho_s, a_way, a_rho, a_tgt,
     g1 = np.empty(n)
     blocks1 = np.empty((T, d, d))
     gnb1 = np.empty((T, d, d))
-    cand = np.empty(n)
-    best = np.empty(n)
-    l = np.empty(n)
-    uu = np.empty(n)
     step = np.empty(n)
     at_lo = np.zeros(n, dtype=np.bool_)
     at_hi = np.zeros(n, dtype=np.bool_)
-    s2 = np.empty(n)
-    lo2 = np.zeros(n, dtype=np.bool_)
-    hi2 = np.zeros(n, dtype=np.bool_)
-    hv = np.empty(n)
-    scratch = np.empty(n)
     f = evaluate(x.reshape(T, d), k, u, w, tail, rev, rho_s, a_way, a_rho, a_tgt, orient, p_way, p_rho,
                  p_tgt, g.reshape(T, d), blocks, gnb, gn_allowed)
     f_prev = np.inf
@@ -781,124 +1001,36 @@ def newton_one(x0, lo, hi, k, u, w, tail, rev, band, rho_s, a_way, a_rho, a_tgt,
     damped = False
     rounds = 0
     for it in range(max_iters + 1):
-        # -- convergence test
-        pg = 0.0
-        xmax = 0.0
-        finite = math.isfinite(f)
-        for i in range(n):
-            pg = max(pg, abs(x[i] - min(max(x[i] - g[i], lof[i]), hif[i])))
-            xmax = max(xmax, abs(x[i]))
-            finite = finite and math.isfinite(g[i])
-        curvature = _lower_median_abs_diag(band, blocks, scratch)
-        floor = eps * curvature * (1.0 + xmax)
-        stalled = (f_prev - f) <= 10.0 * eps * (1.0 + abs(f))
-        if not finite:
-            status = NONFINITE
-            break
-        if pg <= tol or (stalled and pg <= 10.0 * floor):
-            status = CONVERGED
+        code, pg, xmax, curvature, floor = _convergence(x, g, f, f_prev, lof, hif, band, blocks, tol, eps)
+        if code >= 0:
+            status = code
             break
         if it == max_iters:
             break
-        # -- the step: the box-constrained quadratic model
-        for i in range(n):
-            l[i] = lof[i] - x[i]
-            uu[i] = hif[i] - x[i]
-        took = False
-        if not gn_on:
-            lam_used, _, used = box_qp(band, blocks, g, l, uu, at_lo, at_hi, has_guess, lam, True, qp_rounds,
-                                       eps, ab, lc, step, at_lo, at_hi)
-        else:
-            lam_used, _, used = box_qp(band, blocks, g, l, uu, at_lo, at_hi, has_guess, lam, False, qp_rounds,
-                                       eps, ab, lc, step, at_lo, at_hi)
-            if math.isinf(lam_used):  # not positive definite at the least damping: Gauss-Newton
-                took = True
-                lam_used, _, used2 = box_qp(band, gnb, g, l, uu, at_lo, at_hi, True, 0.0, True, qp_rounds, eps,
-                                            ab, lc, s2, lo2, hi2)
-                step[:] = s2
-                at_lo[:] = lo2
-                at_hi[:] = hi2
-                used += used2
+        lam_used, took, used = _newton_step(band, blocks, gnb, g, x, lof, hif, lam, gn_on, has_guess, qp_rounds,
+                                            eps, ab, lc, step, at_lo, at_hi)
         has_guess = True
         damped = damped or took or lam_used > 0
         rounds += used
-        slope = 0.0
-        for i in range(n):
-            slope += g[i] * step[i]
-        band_matvec(band, gnb if took else blocks, step, hv)
-        curv = 0.0
-        length = 0.0
-        for i in range(n):
-            curv += step[i] * hv[i]
-            length = max(length, abs(step[i]))
+        slope, curv, length = _model(band, gnb if took else blocks, g, step)
         predicted = -(slope + 0.5 * curv)
         longer = lam_used > 0 and (curv <= 0 or -slope >= 1.5 * curv)
-        # -- line search
-        gn_eval = gn_on
-        slack = max(1e-13, 10.0 * eps) * (1.0 + abs(f))
-        _clip_step(x, 1.0, step, lof, hif, x1)
-        f1 = evaluate(x1.reshape(T, d), k, u, w, tail, rev, rho_s, a_way, a_rho, a_tgt, orient, p_way, p_rho,
-                      p_tgt, g1.reshape(T, d), blocks1, gnb1, gn_eval)
-        ok = math.isfinite(f1) and f1 <= f + armijo * slope + slack
-        full = ok
-        if ok and longer and (f - f1) >= 0.75 * predicted:
-            # a damped step the model predicted well: a longer one may be lower
-            fb = np.inf
-            for alpha in (2.0, 4.0, 8.0):
-                _clip_step(x, alpha, step, lof, hif, cand)
-                fc = cost(cand.reshape(T, d), k, u, w, tail, rev, rho_s, a_way, a_rho, a_tgt, orient, p_way,
-                          p_rho, p_tgt)
-                if math.isfinite(fc) and fc < fb:
-                    fb = fc
-                    best[:] = cand
-            if fb < f1:
-                x1[:] = best
-                f1 = evaluate(x1.reshape(T, d), k, u, w, tail, rev, rho_s, a_way, a_rho, a_tgt, orient, p_way,
-                              p_rho, p_tgt, g1.reshape(T, d), blocks1, gnb1, gn_eval)
-        if not ok:  # halvings, the largest that passes
-            for m in range(1, halvings + 1):
-                alpha = 0.5 ** m
-                _clip_step(x, alpha, step, lof, hif, cand)
-                fc = cost(cand.reshape(T, d), k, u, w, tail, rev, rho_s, a_way, a_rho, a_tgt, orient, p_way,
-                          p_rho, p_tgt)
-                if math.isfinite(fc) and fc <= f + armijo * alpha * slope + slack:
-                    x1[:] = cand
-                    f1 = evaluate(x1.reshape(T, d), k, u, w, tail, rev, rho_s, a_way, a_rho, a_tgt, orient,
-                                  p_way, p_rho, p_tgt, g1.reshape(T, d), blocks1, gnb1, gn_eval)
-                    ok = True
-                    break
-        # -- the next step's damping (Levenberg-Marquardt control, ``_newton._next_damping``)
+        ok, full, f1 = _line_search(x, step, f, slope, predicted, longer, armijo, halvings, eps, lof, hif, k, u, w,
+                                    tail, rev, rho_s, a_way, a_rho, a_tgt, orient, p_way, p_rho, p_tgt, gn_on, x1,
+                                    g1, blocks1, gnb1)
         ratio = (f - f1) / max(predicted, 1e-300) if ok else 0.0
-        if took:
-            well = ok and ratio >= 0.25
-            if (full and not well) or not ok:
-                gn_on = False
-        scale = 1.0 + curvature
-        four = 4.0 * lam_used
-        grow = min(max(four, 1e-5 * scale), 1e3 * scale)
-        shorter = 0.0 if lam_used == 0 else min(max(four, 1e-8 * scale), 1e3 * scale)
-        if full and ratio > 0.75:
-            lam = lam_used / 3.0
-        elif full and ratio > 0.25:
-            lam = 0.5 * lam_used
-        elif ok and not full:
-            lam = shorter
-        else:
-            lam = grow
-        if lam < 1e-8 * scale:
-            lam = 0.0
+        if took and ((full and not (ok and ratio >= 0.25)) or not ok):  # Gauss-Newton over-predicted: off
+            gn_on = False
+        lam = _next_damping(lam_used, ok, full, ratio, curvature, consts)
         if ok:
             iterations += 1
-            f_prev = f
-            f = f1
+            f_prev, f = f, f1
             x[:] = x1
             g[:] = g1
             blocks[:, :, :] = blocks1
             gnb[:, :, :] = gnb1
             continue
-        negligible = length <= 1e-12 * (1.0 + xmax)
-        retry = (not negligible) and lam_used < max_damping * scale
-        lam = max(100.0 * lam_used, 1e-3 * scale)
+        retry, lam = _retry(lam_used, length, xmax, curvature, consts)
         if not retry:
             status = CONVERGED if pg <= 10.0 * floor else LINE_SEARCH_FAILED
             break
@@ -1034,6 +1166,126 @@ def _targets(base, mp, p, out):
 
 
 @njit(cache=True)
+def _reached(p, p_target, tol):
+    """Algorithm 1's stop test: whether every entry of ``p (m,)`` is within ``tol`` of
+    ``p_target (m,)``."""
+    for j in range(p.shape[0]):
+        if abs(p_target[j] - p[j]) > tol:
+            return False
+    return True
+
+
+@njit(cache=True)
+def _adapt_system(x, p, p_target, k, u, w, tail, rev, rho_s, a_way, a_rho, a_base, a_map, orient, p_way, p_rho,
+                  p_base, p_map, grad, blocks, rhs):
+    """Algorithm 1's linear system ``H(x, p) delta = -C(x, p) (p_target - p)`` at ``x (T, d)``,
+    ``p (m,)``: the gradient ``grad (T, d)`` and the Hessian blocks ``blocks (T, d, d)`` of the
+    problem at ``p`` (targets ``base + map p``: ``a_base (A, d)``, ``a_map (A, d, m)``,
+    ``p_base (P, 3)``, ``p_map (P, 3, m)``), and ``rhs = C dp (T, d)`` (:func:`cross_jvp`), written."""
+    T, d = x.shape
+    m = p.shape[0]
+    a_t = np.empty((a_base.shape[0], d))
+    p_t = np.empty((p_base.shape[0], 3))
+    _targets(a_base, a_map, p, a_t)
+    _targets(p_base, p_map, p, p_t)
+    evaluate(x, k, u, w, tail, rev, rho_s, a_way, a_rho, a_t, orient, p_way, p_rho, p_t, grad, blocks,
+             np.empty((T, d, d)), False)
+    dp = np.empty(m)
+    for j in range(m):
+        dp[j] = p_target[j] - p[j]
+    a_dy = np.empty((a_base.shape[0], d))
+    p_dy = np.empty((p_base.shape[0], 3))
+    _targets(np.zeros((a_base.shape[0], d)), a_map, dp, a_dy)
+    _targets(np.zeros((p_base.shape[0], 3)), p_map, dp, p_dy)
+    cross_jvp(x, k, u, w, tail, rev, a_way, a_rho, a_dy, p_way, p_rho, p_dy, rhs)
+
+
+@njit(cache=True)
+def _adapt_direction(x, grad, lo, hi, band, blocks, ignore_bounds, lu, lc, rhs):
+    """Algorithm 1's direction from its system (:func:`_adapt_system`): ``rhs (T, d)``
+    overwritten with ``delta = -H_FF^{-1} rhs_F`` (zero on the held variables: none with
+    ``ignore_bounds``, else those at a bound of ``lo``, ``hi (T, d)`` with the gradient ``grad
+    (T, d)`` pushing outward), ``H = kron(Q, I_d) + blockdiag(blocks (T, d, d))``; ``lu``: the
+    undamped solve (Cholesky, else LU with pivoting), else the damped Cholesky (ladder ``lc``).
+    Returns (stop code: 4 singular, 3 nonfinite, -1 none; damped)."""
+    T, d = x.shape
+    n = T * d
+    free = np.ones(n, dtype=np.bool_)
+    ab = np.empty((n, band.shape[1] * d))
+    r = rhs.reshape(n)
+    xf = x.reshape(n)
+    gf = grad.reshape(n)
+    for i in range(n):
+        if ignore_bounds:
+            free[i] = True
+        else:
+            at = (xf[i] <= lo.reshape(n)[i] + 1e-9 and gf[i] > 0) or (xf[i] >= hi.reshape(n)[i] - 1e-9 and gf[i] < 0)
+            free[i] = not at
+            if at:
+                r[i] = 0.0
+    ok = True
+    damped = False
+    if lu:
+        band_matrix(band, blocks, free, 0.0, ab)
+        if band_cholesky(ab):
+            band_solve(ab, r)
+        else:
+            ok = band_lu_solve(band, blocks, free, r)
+    else:
+        ok, lam = factor(band, blocks, free, 0.0, True, ab, lc)
+        if ok:
+            band_solve(ab, r)
+            damped = lam > 0
+    if not ok:
+        return 4, damped
+    finite = True
+    for i in range(n):
+        r[i] = -r[i] if free[i] else 0.0
+        finite = finite and math.isfinite(r[i])
+    if not finite:  # (the undamped solve reports a non-finite solution as singular)
+        return (4 if lu else 3), damped
+    return -1, damped
+
+
+@njit(cache=True)
+def _adapt_line_search(x, delta, f, etas, lo, hi, k, u, w, tail, rev, rho_s, a_way, a_rho, a_tb, orient, p_way,
+                       p_rho, p_tb, min_cost, best):
+    """Algorithm 1's line search over the ``etas (K,)`` (in order) along ``delta (T, d)`` from
+    ``x (T, d)``, every candidate ``clip(x + eta delta)`` scored on the perturbed problem (the
+    targets ``a_tb (A, d)``, ``p_tb (P, 3)``): with ``min_cost`` the least-cost candidate, else
+    the first that lowers the cost ``f``; ``best (T, d)`` written where it has a finite cost.
+    Returns (its cost, inf for none; its eta; the candidates scored)."""
+    T, d = x.shape
+    fcs = np.empty(etas.shape[0])
+    n_sc = line_costs(x, delta, etas, lo, hi, k, u, w, tail, rev, rho_s, a_way, a_rho, a_tb, orient, p_way,
+                      p_rho, p_tb, fcs, -np.inf if min_cost else f)
+    fb = np.inf
+    eb = np.nan
+    for e in range(n_sc):
+        fc = fcs[e]
+        if min_cost:
+            if math.isfinite(fc) and fc < fb:
+                fb, eb = fc, etas[e]
+        elif math.isfinite(fc) and fc < f:
+            fb, eb = fc, etas[e]
+    if math.isfinite(fb):
+        for t in range(T):
+            for j in range(d):
+                best[t, j] = min(max(x[t, j] + eb * delta[t, j], lo[t, j]), hi[t, j])
+    return fb, eb, n_sc
+
+
+@njit(cache=True)
+def _roll_forward(x, best, k, u, w, tail, rev, parts, p):
+    """Algorithm 1's step taken: ``x (T, d)`` set to ``best (T, d)``, ``p (m,)`` to the parameter
+    it achieves (:func:`_achieved`, ``parts (R, 2)``)."""
+    d = x.shape[1]
+    x[:, :] = best
+    _achieved(x, k, u, w, tail, rev, parts, p, np.empty(3), np.empty((3, 3)), np.empty((d, 3)), np.empty((d, 3)),
+              np.empty((7, 3)))
+
+
+@njit(cache=True)
 def adapt_one(x0, p0, p_target, lo, hi, k, u, w, tail, rev, band, rho_s, a_way, a_rho, a_base, a_map, orient,
               p_way, p_rho, p_base, p_map, parts, etas, max_iters, tol, min_cost, ignore_bounds, lu, lc,
               eta_hist, cost_hist, x_out, p_out):
@@ -1044,38 +1296,19 @@ def adapt_one(x0, p0, p_target, lo, hi, k, u, w, tail, rev, band, rho_s, a_way, 
     order of ``modes.STOP_REASONS`` (0 no_decrease, 1 reached, 2 max_iters, 3 nonfinite,
     4 singular). ``min_cost``: the least-cost candidate (else the largest eta that lowers the
     cost); ``ignore_bounds``: the full Hessian (else the active variables held); ``lu``: the
-    undamped solve by Cholesky, else LU with pivoting (else the damped Cholesky, ladder ``lc``)."""
+    undamped solve by Cholesky, else LU with pivoting (else the damped Cholesky, ladder ``lc``).
+    Each iteration: the stop test, the system, the direction, the line search, the roll forward."""
     T, d = x0.shape
-    n = T * d
-    m = p0.shape[0]
-    W = band.shape[1]
     x = x0.copy()
     p = p0.copy()
-    a_t = np.empty((a_base.shape[0], d))
-    p_t = np.empty((p_base.shape[0], 3))
     a_tb = np.empty((a_base.shape[0], d))
     p_tb = np.empty((p_base.shape[0], 3))
     _targets(a_base, a_map, p_target, a_tb)
     _targets(p_base, p_map, p_target, p_tb)
     grad = np.empty((T, d))
     blocks = np.empty((T, d, d))
-    gnb = np.empty((T, d, d))
     rhs = np.empty((T, d))
-    dp = np.empty(m)
-    free = np.ones(n, dtype=np.bool_)
-    ab = np.empty((n, W * d))
     best = np.empty((T, d))
-    fcs = np.empty(etas.shape[0])
-    pos = np.empty(3)
-    rot = np.empty((3, 3))
-    axes = np.empty((d, 3))
-    origins = np.empty((d, 3))
-    scratch = np.empty((7, 3))
-    # the p-dependent terms' target motion, for C dp
-    a_dy = np.empty((a_base.shape[0], d))
-    p_dy = np.empty((p_base.shape[0], 3))
-    zero_a = np.zeros((a_base.shape[0], d))
-    zero_p = np.zeros((p_base.shape[0], 3))
     f = cost(x, k, u, w, tail, rev, rho_s, a_way, a_rho, a_tb, orient, p_way, p_rho, p_tb)
     cost_hist[0] = f
     damped = False
@@ -1086,84 +1319,29 @@ def adapt_one(x0, p0, p_target, lo, hi, k, u, w, tail, rev, band, rho_s, a_way, 
         code = 3
     else:
         for it in range(max_iters + 1):
-            reached = True
-            for j in range(m):
-                if abs(p_target[j] - p[j]) > tol:
-                    reached = False
-            if reached:
+            if _reached(p, p_target, tol):
                 code = 1
                 break
             if it == max_iters:
                 break
-            # direction: H(x, p) delta = -C(x, p) (p_target - p)
-            _targets(a_base, a_map, p, a_t)
-            _targets(p_base, p_map, p, p_t)
-            evaluate(x, k, u, w, tail, rev, rho_s, a_way, a_rho, a_t, orient, p_way, p_rho, p_t, grad, blocks,
-                     gnb, False)
-            for j in range(m):
-                dp[j] = p_target[j] - p[j]
-            _targets(zero_a, a_map, dp, a_dy)
-            _targets(zero_p, p_map, dp, p_dy)
-            cross_jvp(x, k, u, w, tail, rev, a_way, a_rho, a_dy, p_way, p_rho, p_dy, rhs)
-            r = rhs.reshape(n)
-            xf = x.reshape(n)
-            gf = grad.reshape(n)
-            for i in range(n):
-                if ignore_bounds:
-                    free[i] = True
-                else:
-                    at = (xf[i] <= lo.reshape(n)[i] + 1e-9 and gf[i] > 0) or (xf[i] >= hi.reshape(n)[i] - 1e-9 and gf[i] < 0)
-                    free[i] = not at
-                    if at:
-                        r[i] = 0.0
-            ok = True
-            if lu:
-                band_matrix(band, blocks, free, 0.0, ab)
-                if band_cholesky(ab):
-                    band_solve(ab, r)
-                else:
-                    ok = band_lu_solve(band, blocks, free, r)
-            else:
-                ok, lam = factor(band, blocks, free, 0.0, True, ab, lc)
-                if ok:
-                    band_solve(ab, r)
-                    damped = damped or lam > 0
-            if not ok:
-                code = 4
+            _adapt_system(x, p, p_target, k, u, w, tail, rev, rho_s, a_way, a_rho, a_base, a_map, orient, p_way,
+                          p_rho, p_base, p_map, grad, blocks, rhs)
+            stop, damped_now = _adapt_direction(x, grad, lo, hi, band, blocks, ignore_bounds, lu, lc, rhs)
+            damped = damped or damped_now
+            if stop >= 0:
+                code = stop
                 break
-            finite = True
-            for i in range(n):
-                r[i] = -r[i] if free[i] else 0.0
-                finite = finite and math.isfinite(r[i])
-            if not finite:  # (the undamped solve reports a non-finite solution as singular)
-                code = 4 if lu else 3
-                break
-            # line search over the etas, every candidate scored on the perturbed problem
-            n_sc = line_costs(x, rhs, etas, lo, hi, k, u, w, tail, rev, rho_s, a_way, a_rho, a_tb, orient, p_way,
-                              p_rho, p_tb, fcs, -np.inf if min_cost else f)
+            fb, eb, n_sc = _adapt_line_search(x, rhs, f, etas, lo, hi, k, u, w, tail, rev, rho_s, a_way, a_rho,
+                                              a_tb, orient, p_way, p_rho, p_tb, min_cost, best)
             scored += n_sc
-            fb = np.inf
-            eb = np.nan
-            for e in range(n_sc):
-                fc = fcs[e]
-                if min_cost:
-                    if math.isfinite(fc) and fc < fb:
-                        fb, eb = fc, etas[e]
-                elif math.isfinite(fc) and fc < f:
-                    fb, eb = fc, etas[e]
-            if math.isfinite(fb):
-                for t in range(T):
-                    for j in range(d):
-                        best[t, j] = min(max(x[t, j] + eb * rhs[t, j], lo[t, j]), hi[t, j])
             if not (math.isfinite(fb) and fb < f):
                 code = 0
                 break
-            x[:, :] = best
+            _roll_forward(x, best, k, u, w, tail, rev, parts, p)
             f = fb
             eta_hist[it] = eb
             cost_hist[it + 1] = f
             iters += 1
-            _achieved(x, k, u, w, tail, rev, parts, p, pos, rot, axes, origins, scratch)
     x_out[:, :] = x
     p_out[:] = p
     return f, iters, code, damped, scored
