@@ -4,6 +4,7 @@ from __future__ import annotations
 import csv
 import io
 import json
+import os
 from pathlib import Path
 
 import numpy as np
@@ -142,13 +143,36 @@ def _f(x, fmt="{:.3g}"):
     return "-" if x is None or (isinstance(x, float) and np.isnan(x)) else fmt.format(x)
 
 
-def _table1(summary: dict) -> list:
+def describe_machine(dtype=torch.float64) -> str:
+    """This machine as the report prints it: its logical CPUs, torch's threads and the runs' dtype
+    (the report is written by the run that measured the times)."""
+    dtype = str(dtype).replace("torch.", "")
+    return f"{os.cpu_count()} logical CPUs, {torch.get_num_threads()} torch thread(s), {dtype}"
+
+
+def _under(key: str, both: bool = False) -> str:
+    """A column's header: the share of metric ``key`` under its threshold (:data:`metrics.THRESHOLDS`);
+    ``both``: beside it the authors' definition (:data:`metrics.AUTHORS`)."""
+    label, limit = key.replace("_", " "), f"{metrics.THRESHOLDS[key]:g}"
+    if not both:
+        return f"{label} < {limit}"
+    authors = f"{metrics.THRESHOLDS[metrics.AUTHORS[key]]:g}"
+    return f"{label} < {limit if authors == limit else limit + ' / ' + authors}, ours / authors'"
+
+
+def _band(band: str) -> str:
+    """A band's displacements in cm, as ``10-20 cm``."""
+    lo, hi = datasets.BANDS[band]
+    return f"{100 * lo:g}-{100 * hi:g} cm"
+
+
+def _table1(summary: dict, machine: str) -> list:
     """The Table I analog: the faithful algorithm and the exact adaptation per benchmark."""
     lines = ["## Table I analog", "",
-             "Times on this machine (2-core CPU, float64; times over all bands). Alg. 1 = the paper's "
+             f"Times on this machine ({machine}; times over all bands). Alg. 1 = the paper's "
              "algorithm as the authors ran it (min-cost selection, bounds ignored, the full undamped Hessian "
              "system solved exactly: banded Cholesky where it is positive definite, banded LU where not; no "
-             "polish). Shares are of the medium band (10-20 cm), as the paper's "
+             f"polish). Shares are of the medium band ({_band('medium')}), as the paper's "
              "histograms, against the warm-started Newton re-solve (the exact reference); all bands are in "
              "the per-band table. Two definitions each: residual ratio ours (end-effector distance) / the "
              "authors' code ((A) largest joint difference, (B) largest coordinate difference, (C) as ours); "
@@ -158,9 +182,9 @@ def _table1(summary: dict) -> list:
              "bound-aware Algorithm 1 step as the predictor, then Newton steps until each problem converges) beside it.", "",
              "| benchmark | method | SLSQP re-solve s (n) | IPOPT re-solve s, median (n) | Newton re-solve s/problem (batched) | "
              "adaptation s, B=1 | adaptation s each, batched | speed-up vs SLSQP, B=1 / batched | "
-             "speed-up vs IPOPT, B=1 / batched | orientation gap < 0.1 | "
-             "residual ratio < 1.2, ours / authors' | residual mm, median: adaptation / re-solve (quartiles) | "
-             "smoothness gap < 0.05, ours / authors' | "
+             f"speed-up vs IPOPT, B=1 / batched | {_under('orientation_gap')} | "
+             f"{_under('residual_ratio', True)} | residual mm, median: adaptation / re-solve (quartiles) | "
+             f"{_under('smoothness_gap', True)} | "
              "paper: SLSQP s / Alg. 1 s / orient. / resid. |",
              "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for bench, t in summary["table1"].items():
@@ -193,8 +217,8 @@ def _variants(summary: dict) -> list:
              "alg1-active-maxeta: bound-aware, the largest eta that lowers the cost (tried from the largest "
              "down: fewer candidates scored); alg1-exact: one bound-aware step, then Newton steps until each "
              "problem converges.", "",
-             "| benchmark | method | s, B=1 | s/adaptation, batched | orientation gap < 0.1 | "
-             "residual ratio < 1.2, ours / authors' | smoothness gap < 0.05, ours / authors' |",
+             f"| benchmark | method | s, B=1 | s/adaptation, batched | {_under('orientation_gap')} | "
+             f"{_under('residual_ratio', True)} | {_under('smoothness_gap', True)} |",
              "|---|---|---|---|---|---|---|"]
     for bench, t in summary["table1"].items():
         for name, m in t["methods"].items():
@@ -207,8 +231,8 @@ def _variants(summary: dict) -> list:
 def _per_band(summary: dict) -> list:
     """Every band and method against the Newton re-solve."""
     lines = ["## Per band (against the Newton re-solve)", "",
-             "| benchmark | band | method | n | orientation gap < 0.1 | residual ratio < 1.2, ours / authors' | "
-             "smoothness gap < 0.05, ours / authors' | orientation gap quartiles | residual ratio quartiles | "
+             f"| benchmark | band | method | n | {_under('orientation_gap')} | {_under('residual_ratio', True)} | "
+             f"{_under('smoothness_gap', True)} | orientation gap quartiles | residual ratio quartiles | "
              "smoothness gap quartiles | stop reasons |", "|---|---|---|---|---|---|---|---|---|---|---|"]
     q = lambda v: " / ".join(f"{x:.3g}" for x in v)
     for bench, per_band in summary["bands"].items():
@@ -225,7 +249,8 @@ def _per_band(summary: dict) -> list:
 def _vs_slsqp(summary: dict) -> list:
     """The methods against SLSQP on its sample."""
     lines = ["## Against SLSQP on its sample", "",
-             "| benchmark | method | n | orientation gap < 0.1 | residual ratio < 1.2 | smoothness gap < 0.05 |",
+             f"| benchmark | method | n | {_under('orientation_gap')} | {_under('residual_ratio')} | "
+             f"{_under('smoothness_gap')} |",
              "|---|---|---|---|---|---|"]
     for bench, per_m in summary["vs_slsqp"].items():
         for name, m in per_m.items():
@@ -253,10 +278,13 @@ def _newton_vs_ipopt(summary: dict) -> list:
     return lines
 
 
-def markdown(summary: dict, settings: dict) -> str:
-    """The Markdown summary: settings, then each section."""
+def markdown(summary: dict, settings: dict, machine: str | None = None) -> str:
+    """The Markdown summary: settings, then each section; ``machine``: what the times were
+    measured on (default: this machine, float64, :func:`describe_machine`)."""
+    machine = describe_machine() if machine is None else machine
     lines = ["# torch_argmin: reproduction of the paper's benchmarks", "", f"Settings: {json.dumps(settings)}", ""]
-    for section in (_table1, _variants, _per_band, _vs_slsqp, _newton_vs_ipopt):
+    lines += _table1(summary, machine) + [""]
+    for section in (_variants, _per_band, _vs_slsqp, _newton_vs_ipopt):
         lines += section(summary) + [""]
     return "\n".join(lines[:-1]) + "\n"
 
@@ -309,7 +337,7 @@ def build(out: Path, robot, benchmarks, bands, figures: bool = True) -> list:
         if e["ds"].robot != "panda":  # (the paper's figures in the tables are the Panda's)
             settings[bench]["robot"] = e["ds"].robot
     summary["settings"] = settings
-    md = markdown(summary, settings)
+    md = markdown(summary, settings, describe_machine(robot.dtype))
     paths = summary_files(out)
     atomic_write(paths[0], lambda fh: fh.write(md.encode()))
     fault_point("report")
