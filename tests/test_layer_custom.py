@@ -272,5 +272,5 @@ def test_sensitivity_names_a_bad_hessian():
     A, p = _data(b=1)
     prob = Ridge(A, torch.tensor(0.5, dtype=F64))
     xi = ta.solve(prob, p).xi
-    with pytest.raises(ValueError, match=r"hessian: expected one of \['auto', 'structured', 'dense'\], got 'fast'"):
+    with pytest.raises(ValueError, match=r"hessian: expected one of \['auto', 'structured', 'dense', 'matrix-free'\], got 'fast'"):
         ta.sensitivity(prob, xi, p, hessian="fast")
