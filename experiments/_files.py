@@ -8,7 +8,7 @@
   folders, a sweep's cells, a re-planning run's, the figures) is cleaned on the next run.
 - :func:`read_npz`: every array of an ``.npz`` file, or :class:`UnreadableFile` naming the file.
 - :func:`fault_point`: does nothing unless the environment variable ``EXPERIMENTS_FAULT`` names
-  the point; the fault tests (``tests/test_files.py``) use it to kill a run at a chosen place.
+  the point; the fault tests (``tests/experiments_tests/test_files.py``) use it to kill a run at a chosen place.
 """
 from __future__ import annotations
 

@@ -22,7 +22,7 @@ from . import registry, sampling
 from ._files import FileError, UnreadableFile, atomic_write, fault_point, read_npz, warn
 from .sampling import BANDS, DIRECTIONS
 
-FORMAT_VERSION = 3  # 2: planner-like tasks (continuation IK, prior filters); 3: dexterous goals
+FORMAT_VERSION = 3  # the data sets of planner-like tasks with dexterous goals (older versions: CHANGELOG.md)
 BENCHMARKS = registry.BENCHMARKS
 
 
