@@ -5,9 +5,9 @@ Two levels decide it. This module holds the first, the retry of one factorisatio
 ``BlockBanded.factor``); the Newton solve holds the second, the damping each step starts from
 (``torch_argmin._newton._next_damping``), summarised below so that the whole policy is read in
 one place. The compiled engine mirrors both (``torch_argmin._kernels.factor`` and its Newton
-loop): the ladder's levels, ``DAMPING_START``, ``DAMPING_GROWTH``, ``DAMPING_TRIES`` and
-``SAFETY`` are passed to it from here (``engine._newton_constants``); ``RETRY_ABOVE_START`` and
-``SCALE_OFFSET`` are typed there as numbers, so a change to them is a change to both engines.
+loop): the ladder's levels, ``DAMPING_START``, ``DAMPING_GROWTH``, ``DAMPING_TRIES``,
+``SAFETY``, ``RETRY_ABOVE_START`` and ``SCALE_OFFSET`` are passed to it from here
+(``engine._newton_constants``, in the order of ``_kernels.LADDER_CONSTANTS``).
 
 Rules of one factorisation, per problem of the batch (``_damped_retry``):
 
@@ -39,7 +39,7 @@ Rules of one factorisation, per problem of the batch (``_damped_retry``):
    factor is never changed afterwards (``Factor`` is frozen: a changed report is a new factor).
 
 Rules of the Newton solve across its steps (``_newton.box_qp`` and ``_newton._next_damping``;
-the numbers are typed in ``_newton.py`` and ``_kernels.py``, not named here):
+the numbers are named in ``_newton.py``, which both engines read):
 
 - Each active-set round of a step's box QP factors with ``start`` = the step's least damping
   ``lam``; the step's damping is the largest its rounds used.
