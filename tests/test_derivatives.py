@@ -543,7 +543,7 @@ def test_lapack_and_block_routes_pick_the_same_damping(B, bad):
                 assert bool(fl.ok.all()) and bool(fb.ok.all())
                 torch.testing.assert_close(fl.damping, fb.damping, rtol=1e-12, atol=0)
                 torch.testing.assert_close(fl.solve(rhs), fb.solve(rhs), rtol=1e-9, atol=1e-12)
-                safe = bb._damping_guess(torch.arange(B))
+                safe = bb.damping_guess(torch.arange(B))
                 rows = [b for b, _ in bad if float(fl.damping[b]) > 10 * (0.0 if st is None else float(st[b]))]
                 levels |= {round(float(x), 3) for x in (fl.damping / safe)[rows]}
         assert levels == ({1.0} if bb is plain else {0.1}), levels

@@ -608,7 +608,7 @@ def _positive_definite(a, work):
 def _safe_damping(blocks, safety):
     """``safety`` x minus the least eigenvalue of the way-point blocks (0 if none is negative):
     with ``kron(Q, I_d)`` positive semi-definite, a damping that makes the matrix positive
-    definite (``linalg.BlockBanded._damping_guess``). Blocks with a Cholesky factor have no
+    definite (``BlockBanded.damping_guess``). Blocks with a Cholesky factor have no
     negative eigenvalue: only the others are decomposed."""
     T, d = blocks.shape[0], blocks.shape[1]
     least = np.inf
@@ -632,7 +632,7 @@ def factor(band, blocks, free, start, ladder, ab, lc):
     """Cholesky of ``H_FF + lambda I`` into ``ab (n, W d)``; returns (ok, lambda).
 
     ``ladder=False``: only ``lambda = start``. Else ``start`` first; where that fails, the
-    torch engine's sequential ladder (``linalg._damped_retry``): ``max(safe * level, floor,
+    torch engine's sequential ladder (``derivatives.damping.damped_retry``): ``max(safe * level, floor,
     retry_above_start x start)`` for each of the three levels, then ``base * growth^(i + 1)`` for
     ``tries`` more, ``safe`` from :func:`_safe_damping`, ``floor = damping_start * scale``,
     ``scale = max |diag H_FF| + scale_offset``. A total failure keeps ``lambda = start``, ok

@@ -141,7 +141,7 @@ class BlockBanded:
             return lapack.factor(self, free, damping, start)
         return block_cholesky.factor(self, free, damping, start)
 
-    def _damping_guess(self, idx):
+    def damping_guess(self, idx):
         # kron(Q, I_d) is positive semi-definite for the trajectory problems (Gram matrices of
         # differences, anchors), so H + lambda I is positive definite once lambda exceeds minus the
         # least eigenvalue of the way-point blocks: a safe damping to start the ladder from.

@@ -6,7 +6,7 @@ from __future__ import annotations
 
 import torch
 
-from .damping import _damped_retry, matrix_scale
+from .damping import damped_retry, matrix_scale
 from .factor import Factor
 
 
@@ -116,7 +116,7 @@ def factor(h, free: torch.Tensor | None = None, damping: torch.Tensor | None = N
         ldiag, loff, ok = _block_tridiagonal_cholesky(dia, sub)
         return (ldiag, loff), ok
 
-    damping, ok, pieces = _damped_retry(scale, attempt, h._damping_guess, fixed=damping, start=start)
+    damping, ok, pieces = damped_retry(scale, attempt, h.damping_guess, fixed=damping, start=start)
     if len(pieces) == 1:
         ldiag, loff = pieces[0][1]
     else:

@@ -1,7 +1,7 @@
 """The damping policy: how much ``lambda`` a factorisation of ``H_FF + lambda I`` gets.
 
 Two levels decide it. This module holds the first, the retry of one factorisation
-(:func:`_damped_retry`, used by ``DenseSymmetric.factor`` and both routes of
+(:func:`damped_retry`, used by ``DenseSymmetric.factor`` and both routes of
 ``BlockBanded.factor``); the Newton solve holds the second, the damping each step starts from
 (``torch_argmin._newton._next_damping``), summarised below so that the whole policy is read in
 one place. The compiled engine mirrors both (``torch_argmin._kernels.factor`` and its Newton
@@ -9,7 +9,7 @@ loop): the ladder's levels, ``DAMPING_START``, ``DAMPING_GROWTH``, ``DAMPING_TRI
 ``SAFETY``, ``RETRY_ABOVE_START`` and ``SCALE_OFFSET`` are passed to it from here
 (``engine._newton_constants``, in the order of ``_kernels.LADDER_CONSTANTS``).
 
-Rules of one factorisation, per problem of the batch (``_damped_retry``):
+Rules of one factorisation, per problem of the batch (``damped_retry``):
 
 1. *Scale.* ``scale = SCALE_OFFSET + max |diag A|``, ``A`` the free-restricted matrix (fixed
    variables get an identity row and column). Floors are relative to it.
@@ -84,7 +84,7 @@ def _select(payload, rows):
     return tuple(p[rows] for p in payload) if isinstance(payload, tuple) else payload[rows]
 
 
-def _damped_retry(diag_scale: torch.Tensor, attempt, first=None,
+def damped_retry(diag_scale: torch.Tensor, attempt, first=None,
                   fixed: torch.Tensor | None = None, start: torch.Tensor | None = None,
                   sequential: bool = False):
     """Run ``attempt(index, damping) -> (payload, ok)`` on the problems ``index``.

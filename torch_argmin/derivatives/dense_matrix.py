@@ -6,7 +6,7 @@ from __future__ import annotations
 
 import torch
 
-from .damping import SAFETY, _damped_retry, matrix_scale
+from .damping import SAFETY, damped_retry, matrix_scale
 from .factor import Factor
 
 
@@ -68,7 +68,7 @@ class DenseSymmetric:
 
         # the least eigenvalue says how much damping makes the matrix positive definite
         guess = lambda idx: SAFETY * (-torch.linalg.eigvalsh(a[idx])[:, 0]).clamp(min=0.0)
-        damping, ok, pieces = _damped_retry(scale, attempt, guess, fixed=damping, start=start)
+        damping, ok, pieces = damped_retry(scale, attempt, guess, fixed=damping, start=start)
         chol = torch.zeros_like(a)
         for idx, c, good in pieces:
             chol[idx[good]] = c[good]

@@ -9,7 +9,7 @@ import functools
 import numpy as np
 import torch
 
-from .damping import _damped_retry, matrix_scale
+from .damping import damped_retry, matrix_scale
 from .factor import Factor
 
 
@@ -135,9 +135,9 @@ def factor(h, free, damping, start=None) -> Factor:
             return _factor_from(h, np.stack([c for c, _ in first]),
                                 torch.tensor(lam0, dtype=h.blocks.dtype, device=dev),
                                 np.ones(h.B, dtype=bool), free)
-    guess = lambda idx: h._damping_guess(idx.to(dev)).to("cpu", torch.float64)
+    guess = lambda idx: h.damping_guess(idx.to(dev)).to("cpu", torch.float64)
     scale = matrix_scale(ab[:, 0].abs().amax(1))
-    damping, ok, pieces = _damped_retry(scale, attempt, guess,
+    damping, ok, pieces = damped_retry(scale, attempt, guess,
                                         fixed=None if damping is None else damping.to("cpu", torch.float64),
                                         start=None if start is None else start.to("cpu", torch.float64),
                                         sequential=True)

@@ -3,7 +3,7 @@ constants (``DAMPING_START``, ``DAMPING_GROWTH``, ``DAMPING_TRIES``, ``LADDER``,
 since the compiled engine, which reads them from here: ``engine._newton_constants``), the matrices
 and their factor. The code lives in modules with one job each; this module only re-exports:
 
-- :mod:`.damping`: the damping policy (its constants, ``_damped_retry``, the rules);
+- :mod:`.damping`: the damping policy (its constants, ``damped_retry``, the rules);
 - :mod:`.factor`: :class:`Factor`, the result of a damped factorisation;
 - :mod:`.dense_matrix`: :class:`DenseSymmetric`;
 - :mod:`.banded`: :class:`BlockBanded` and :func:`dense_band`;
@@ -14,7 +14,7 @@ from __future__ import annotations
 
 from .banded import BlockBanded, dense_band
 from .damping import (DAMPING_GROWTH, DAMPING_START, DAMPING_TRIES, LADDER, RETRY_ABOVE_START, SAFETY,
-                      SCALE_OFFSET, _damped_retry)
+                      SCALE_OFFSET, damped_retry)
 from .dense_matrix import DenseSymmetric
 from .factor import GAVE_UP, Factor
 
