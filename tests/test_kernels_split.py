@@ -32,7 +32,7 @@ def test_no_kernel_is_longer_than_70_lines():
     assert not long, long
 
 
-@pytest.mark.parametrize("name", ["_next_damping", "_retry", "factor"])
+@pytest.mark.parametrize("name", ["_next_damping", "_retry", "factor", "_line_search", "_extrapolate"])
 def test_the_damping_control_types_no_number_of_its_own(name):
     """Its numbers come in ``consts`` / ``lc``; what is left is structure (0, 1 + x, three levels)."""
     body = _functions()[name]
@@ -44,10 +44,11 @@ def test_the_constants_arrays_hold_the_named_values_at_the_kernels_indices():
     K = pytest.importorskip("torch_argmin._kernels")
     consts, lc = E._newton_constants()
     assert consts.dtype == lc.dtype == np.float64
-    assert consts.shape == (len(K.NEWTON_CONSTANTS),)
-    for i, name in enumerate(K.NEWTON_CONSTANTS):
+    assert K.NEWTON_CONSTANTS[-1] == "EXTRAPOLATE" and consts.shape == (len(K.NEWTON_CONSTANTS) + 2,)
+    for i, name in enumerate(K.NEWTON_CONSTANTS[:-1]):
         assert getattr(K, "C_" + name) == i
         assert consts[i] == getattr(_newton, name), name
+    assert consts[K.C_EXTRAPOLATE:].tolist() == _newton.EXTRAPOLATE.tolist()  # the longer steps' three factors
     assert lc.tolist() == [*linalg.LADDER, linalg.DAMPING_START, linalg.DAMPING_GROWTH, linalg.DAMPING_TRIES,
                            linalg.SAFETY, linalg.RETRY_ABOVE_START, linalg.SCALE_OFFSET]
     assert lc[K.L_LADDER:K.L_LADDER + 3].tolist() == list(linalg.LADDER)

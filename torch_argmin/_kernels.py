@@ -36,9 +36,12 @@ MAX_ITERS, CONVERGED, LINE_SEARCH_FAILED, NONFINITE = 0, 1, 2, 3
 # engine._newton_constants; ``C_<name>`` is the index of each.
 NEWTON_CONSTANTS = ("ARMIJO", "HALVINGS", "QP_ROUNDS", "MAX_DAMPING", "GOOD_MODEL", "FAIR_MODEL", "RELAX", "HALVE",
                     "GROW", "POOR_FLOOR", "SHORT_FLOOR", "CAP", "ZERO_BELOW", "RETRY_GROWTH", "RETRY_FLOOR",
-                    "NEGLIGIBLE")
+                    "NEGLIGIBLE", "SLACK_FLOOR", "SLACK_EPS", "EXTRAPOLATE_MODEL", "LONGER_STEP", "GN_KEEP",
+                    "RATIO_GUARD", "STALLED_EPS", "QP_TINY", "EXTRAPOLATE")
 (C_ARMIJO, C_HALVINGS, C_QP_ROUNDS, C_MAX_DAMPING, C_GOOD_MODEL, C_FAIR_MODEL, C_RELAX, C_HALVE, C_GROW,
- C_POOR_FLOOR, C_SHORT_FLOOR, C_CAP, C_ZERO_BELOW, C_RETRY_GROWTH, C_RETRY_FLOOR, C_NEGLIGIBLE) = range(16)
+ C_POOR_FLOOR, C_SHORT_FLOOR, C_CAP, C_ZERO_BELOW, C_RETRY_GROWTH, C_RETRY_FLOOR, C_NEGLIGIBLE, C_SLACK_FLOOR,
+ C_SLACK_EPS, C_EXTRAPOLATE_MODEL, C_LONGER_STEP, C_GN_KEEP, C_RATIO_GUARD, C_STALLED_EPS, C_QP_TINY,
+ C_EXTRAPOLATE) = range(25)  # (EXTRAPOLATE, the longer steps' three factors, last: entries 24, 25, 26)
 # The damping ladder's constants ``lc`` (float64) of :func:`factor`: the values of these names of
 # torch_argmin.derivatives.linalg in this order, LADDER's three levels spread over three entries;
 # ``L_<name>`` is the index of each (of the first level for LADDER).
@@ -694,7 +697,7 @@ def _finish_qp(dd, g, l, u, c, lo_s, hi_s, fallback, d_out, at_lo, at_hi):
 
 
 @njit(cache=True)
-def box_qp(band, blocks, g, l, u, guess_lo, guess_hi, has_guess, damping, ladder, rounds, eps, ab, lc,
+def box_qp(band, blocks, g, l, u, guess_lo, guess_hi, has_guess, damping, ladder, rounds, tiny_eps, ab, lc,
            d_out, at_lo, at_hi):
     """``min_d g.d + 1/2 d.H d`` s.t. ``l <= d <= u`` for one problem, by the torch engine's
     primal-dual active set (``_newton.box_qp``): ``d_out``, ``at_lo``, ``at_hi (n,)`` written;
@@ -745,7 +748,7 @@ def box_qp(band, blocks, g, l, u, guess_lo, guess_hi, has_guess, damping, ladder
             band_matvec(band, blocks, dd, hd)
         for i in range(n):
             lam_i = (g[i] + hd[i]) if (anyfixed and not free[i]) else 0.0
-            tiny = 64.0 * eps * (1.0 + c[i])
+            tiny = tiny_eps * (1.0 + c[i])
             new_lo[i] = (lam_i + c[i] * (l[i] - dd[i]) > tiny) and math.isfinite(l[i])
             new_hi[i] = (lam_i + c[i] * (u[i] - dd[i]) < -tiny) and math.isfinite(u[i]) and not new_lo[i]
             if new_lo[i] != lo_s[i] or new_hi[i] != hi_s[i]:
@@ -785,7 +788,7 @@ def _lower_median_abs_diag(band, blocks, scratch):
 
 
 @njit(cache=True)
-def _convergence(x, g, f, f_prev, lof, hif, band, blocks, tol, eps):
+def _convergence(x, g, f, f_prev, lof, hif, band, blocks, tol, eps, consts):
     """The Newton kernel's convergence test at the flat iterate ``x (n,)`` inside ``lof``,
     ``hif (n,)`` with gradient ``g (n,)``, cost ``f`` (``f_prev`` the last iterate's) and Hessian
     blocks ``blocks (T, d, d)`` (``_newton._converged``): returns (status, the projected
@@ -801,7 +804,7 @@ def _convergence(x, g, f, f_prev, lof, hif, band, blocks, tol, eps):
         finite = finite and math.isfinite(g[i])
     curvature = _lower_median_abs_diag(band, blocks, np.empty(n))
     floor = eps * curvature * (1.0 + xmax)
-    stalled = (f_prev - f) <= 10.0 * eps * (1.0 + abs(f))
+    stalled = (f_prev - f) <= consts[C_STALLED_EPS] * eps * (1.0 + abs(f))
     if not finite:
         return NONFINITE, pg, xmax, curvature, floor
     if pg <= tol or (stalled and pg <= 10.0 * floor):
@@ -811,7 +814,7 @@ def _convergence(x, g, f, f_prev, lof, hif, band, blocks, tol, eps):
 
 @njit(cache=True)
 def _newton_step(band, blocks, gnb, g, x, lof, hif, lam, gn_on, has_guess, qp_rounds, eps, ab, lc, step, at_lo,
-                 at_hi):
+                 at_hi, consts):
     """The Newton step from the flat ``x (n,)`` inside ``lof``, ``hif (n,)``: the box QP of the
     model ``g (n,)``, ``kron(Q, I_d) + blockdiag(blocks (T, d, d))`` damped by at least ``lam``
     (the damping ladder on); with ``gn_on``, the undamped-at-``lam`` exact model first and, where
@@ -825,18 +828,19 @@ def _newton_step(band, blocks, gnb, g, x, lof, hif, lam, gn_on, has_guess, qp_ro
         l[i] = lof[i] - x[i]
         uu[i] = hif[i] - x[i]
     took = False
+    tiny_eps = consts[C_QP_TINY] * eps
     if not gn_on:
         lam_used, _, used = box_qp(band, blocks, g, l, uu, at_lo, at_hi, has_guess, lam, True, qp_rounds,
-                                   eps, ab, lc, step, at_lo, at_hi)
+                                   tiny_eps, ab, lc, step, at_lo, at_hi)
     else:
         lam_used, _, used = box_qp(band, blocks, g, l, uu, at_lo, at_hi, has_guess, lam, False, qp_rounds,
-                                   eps, ab, lc, step, at_lo, at_hi)
+                                   tiny_eps, ab, lc, step, at_lo, at_hi)
         if math.isinf(lam_used):  # not positive definite at the least damping: Gauss-Newton
             took = True
             s2 = np.empty(n)
             lo2 = np.zeros(n, dtype=np.bool_)
             hi2 = np.zeros(n, dtype=np.bool_)
-            lam_used, _, used2 = box_qp(band, gnb, g, l, uu, at_lo, at_hi, True, 0.0, True, qp_rounds, eps,
+            lam_used, _, used2 = box_qp(band, gnb, g, l, uu, at_lo, at_hi, True, 0.0, True, qp_rounds, tiny_eps,
                                         ab, lc, s2, lo2, hi2)
             step[:] = s2
             at_lo[:] = lo2
@@ -865,16 +869,17 @@ def _model(band, blocks, g, step):
 
 @njit(cache=True)
 def _extrapolate(x, step, f1, lof, hif, k, u, w, tail, rev, rho_s, a_way, a_rho, a_tgt, orient, p_way, p_rho,
-                 p_tgt, gn_eval, x1, g1, blocks1, gnb1):
-    """After a damped full step the model predicted well: the costs of the 2x, 4x and 8x longer
-    steps ``clip(x + alpha step)`` (flat, ``(n,)``); where the least is below ``f1`` (the full
+                 p_tgt, gn_eval, x1, g1, blocks1, gnb1, consts):
+    """After a damped full step the model predicted well: the costs of the longer steps (2x, 4x
+    and 8x: ``_newton.EXTRAPOLATE``, entries ``C_EXTRAPOLATE`` on of ``consts``) ``clip(x + alpha step)`` (flat, ``(n,)``); where the least is below ``f1`` (the full
     step's) it replaces ``x1 (n,)``, evaluated into ``g1 (n,)``, ``blocks1``, ``gnb1 (T, d, d)``.
     Returns the cost of ``x1``."""
     T, d = blocks1.shape[0], blocks1.shape[1]
     cand = np.empty(x.shape[0])
     best = np.empty(x.shape[0])
     fb = np.inf
-    for alpha in (2.0, 4.0, 8.0):
+    for j in range(3):
+        alpha = consts[C_EXTRAPOLATE + j]
         _clip_step(x, alpha, step, lof, hif, cand)
         fc = cost(cand.reshape(T, d), k, u, w, tail, rev, rho_s, a_way, a_rho, a_tgt, orient, p_way, p_rho, p_tgt)
         if math.isfinite(fc) and fc < fb:
@@ -910,7 +915,7 @@ def _halvings(x, step, f, f1, slope, slack, armijo, halvings, lof, hif, k, u, w,
 
 @njit(cache=True)
 def _line_search(x, step, f, slope, predicted, longer, armijo, halvings, eps, lof, hif, k, u, w, tail, rev, rho_s,
-                 a_way, a_rho, a_tgt, orient, p_way, p_rho, p_tgt, gn_eval, x1, g1, blocks1, gnb1):
+                 a_way, a_rho, a_tgt, orient, p_way, p_rho, p_tgt, gn_eval, x1, g1, blocks1, gnb1, consts):
     """The Newton kernel's line search along ``clip(x + alpha step)`` (flat, ``(n,)``;
     ``_newton._line_search``): the full step evaluated (with the Gauss-Newton blocks where
     ``gn_eval``) into ``x1``, ``g1 (n,)``, ``blocks1``, ``gnb1 (T, d, d)``; accepted, it may give
@@ -918,15 +923,15 @@ def _line_search(x, step, f, slope, predicted, longer, armijo, halvings, eps, lo
     decrease well); rejected, to the halvings. Returns (accepted, the full step accepted, the
     cost of ``x1``)."""
     T, d = blocks1.shape[0], blocks1.shape[1]
-    slack = max(1e-13, 10.0 * eps) * (1.0 + abs(f))
+    slack = max(consts[C_SLACK_FLOOR], consts[C_SLACK_EPS] * eps) * (1.0 + abs(f))
     _clip_step(x, 1.0, step, lof, hif, x1)
     f1 = evaluate(x1.reshape(T, d), k, u, w, tail, rev, rho_s, a_way, a_rho, a_tgt, orient, p_way, p_rho,
                   p_tgt, g1.reshape(T, d), blocks1, gnb1, gn_eval)
     ok = math.isfinite(f1) and f1 <= f + armijo * slope + slack
     full = ok
-    if ok and longer and (f - f1) >= 0.75 * predicted:
+    if ok and longer and (f - f1) >= consts[C_EXTRAPOLATE_MODEL] * predicted:
         f1 = _extrapolate(x, step, f1, lof, hif, k, u, w, tail, rev, rho_s, a_way, a_rho, a_tgt, orient, p_way,
-                          p_rho, p_tgt, gn_eval, x1, g1, blocks1, gnb1)
+                          p_rho, p_tgt, gn_eval, x1, g1, blocks1, gnb1, consts)
     if not ok:
         ok, f1 = _halvings(x, step, f, f1, slope, slack, armijo, halvings, lof, hif, k, u, w, tail, rev, rho_s,
                            a_way, a_rho, a_tgt, orient, p_way, p_rho, p_tgt, gn_eval, x1, g1, blocks1, gnb1)
@@ -1001,25 +1006,25 @@ def newton_one(x0, lo, hi, k, u, w, tail, rev, band, rho_s, a_way, a_rho, a_tgt,
     damped = False
     rounds = 0
     for it in range(max_iters + 1):
-        code, pg, xmax, curvature, floor = _convergence(x, g, f, f_prev, lof, hif, band, blocks, tol, eps)
+        code, pg, xmax, curvature, floor = _convergence(x, g, f, f_prev, lof, hif, band, blocks, tol, eps, consts)
         if code >= 0:
             status = code
             break
         if it == max_iters:
             break
         lam_used, took, used = _newton_step(band, blocks, gnb, g, x, lof, hif, lam, gn_on, has_guess, qp_rounds,
-                                            eps, ab, lc, step, at_lo, at_hi)
+                                            eps, ab, lc, step, at_lo, at_hi, consts)
         has_guess = True
         damped = damped or took or lam_used > 0
         rounds += used
         slope, curv, length = _model(band, gnb if took else blocks, g, step)
         predicted = -(slope + 0.5 * curv)
-        longer = lam_used > 0 and (curv <= 0 or -slope >= 1.5 * curv)
+        longer = lam_used > 0 and (curv <= 0 or -slope >= consts[C_LONGER_STEP] * curv)
         ok, full, f1 = _line_search(x, step, f, slope, predicted, longer, armijo, halvings, eps, lof, hif, k, u, w,
                                     tail, rev, rho_s, a_way, a_rho, a_tgt, orient, p_way, p_rho, p_tgt, gn_on, x1,
-                                    g1, blocks1, gnb1)
-        ratio = (f - f1) / max(predicted, 1e-300) if ok else 0.0
-        if took and ((full and not (ok and ratio >= 0.25)) or not ok):  # Gauss-Newton over-predicted: off
+                                    g1, blocks1, gnb1, consts)
+        ratio = (f - f1) / max(predicted, consts[C_RATIO_GUARD]) if ok else 0.0
+        if took and ((full and not (ok and ratio >= consts[C_GN_KEEP])) or not ok):  # Gauss-Newton over-predicted: off
             gn_on = False
         lam = _next_damping(lam_used, ok, full, ratio, curvature, consts)
         if ok:

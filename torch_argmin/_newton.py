@@ -62,6 +62,15 @@ ZERO_BELOW = 1e-8  # a damping below this x s is taken as none
 RETRY_GROWTH = 100.0  # a rejected step is retried with this x its damping ...
 RETRY_FLOOR = 1e-3  # ... and at least this x s
 NEGLIGIBLE = 1e-12  # a step shorter than this x (1 + max |x|) is not retried
+# The line search's and the convergence test's allowances (both engines read these names too):
+SLACK_FLOOR = 1e-13  # the Armijo test allows f's round-off near the optimum: max(SLACK_FLOOR, SLACK_EPS eps) (1 + |f|)
+SLACK_EPS = 10.0
+EXTRAPOLATE_MODEL = 0.75  # longer steps are scored where the full step's decrease is at least this x the predicted one
+LONGER_STEP = 1.5  # ... and the damped step's model minimum along it is at least this x longer
+GN_KEEP = 0.25  # a Gauss-Newton full step that falls short of this x its predicted decrease turns it off
+RATIO_GUARD = 1e-300  # actual / predicted decrease with the prediction at least this
+STALLED_EPS = 10.0  # a step lowering f by at most this x eps (1 + |f|) has stalled
+QP_TINY = 64.0  # the box QP's multiplier test allows this x eps (1 + curvature) of round-off
 
 
 @dataclass
@@ -121,7 +130,7 @@ def box_qp(h, g, l, u, at_lo=None, at_hi=None, rounds: int = QP_ROUNDS, damping=
         at_hi = (u <= 0) & (g < 0)
     lo_s, hi_s = at_lo & fin_l, at_hi & fin_u & ~at_lo
     c = h.diagonal().abs().clamp(min=1e-12)
-    tiny = 64 * torch.finfo(g.dtype).eps * (1.0 + c)  # round-off of d, relative to the scale
+    tiny = QP_TINY * torch.finfo(g.dtype).eps * (1.0 + c)  # round-off of d, relative to the scale
     d_out = torch.zeros_like(g)
     at_lo, at_hi = lo_s.clone(), hi_s.clone()
     used_damping = torch.zeros(b, dtype=g.dtype, device=dev) if damping is None else damping.clone()
@@ -227,12 +236,12 @@ def _line_search(problem, x, p, f, g, d, lo, hi, evaluate, longer, predicted, gn
     b = x.shape[0]
     dev, dt = x.device, x.dtype
     slope = (g * d).flatten(1).sum(1)
-    slack = max(1e-13, 10 * torch.finfo(dt).eps) * (1.0 + f.abs())  # round-off of f near the optimum
+    slack = max(SLACK_FLOOR, SLACK_EPS * torch.finfo(dt).eps) * (1.0 + f.abs())  # round-off of f near the optimum
     x1 = clip(x + d, lo, hi)
     f1, g1, h1 = evaluate(problem, x1, p, gauss_newton=gn)
     ok = torch.isfinite(f1) & (f1 <= f + ARMIJO * slope + slack)
     full = ok.clone()
-    rows = torch.nonzero(ok & longer & ((f - f1) >= 0.75 * predicted)).flatten()
+    rows = torch.nonzero(ok & longer & ((f - f1) >= EXTRAPOLATE_MODEL * predicted)).flatten()
     if rows.numel():  # damped steps the model predicted well: a longer one may be lower
         cand, fc = candidates(problem, x, d, EXTRAPOLATE.to(x), lo, hi, p, rows)
         fc = torch.where(torch.isfinite(fc), fc, torch.full_like(fc, float("inf")))
@@ -288,7 +297,7 @@ def _convergence(x, f, g, h, f_prev, lo, hi, tol, eps) -> Convergence:
     curvature = h.diagonal().abs().median(1).values
     floor = eps * curvature * (1.0 + _flat(x).abs().amax(1))
     bad = ~(torch.isfinite(f) & torch.isfinite(_flat(g)).all(1))
-    stalled = (f_prev - f) <= 10 * eps * (1.0 + f.abs())
+    stalled = (f_prev - f) <= STALLED_EPS * eps * (1.0 + f.abs())
     done = ((pg <= tol) | (stalled & (pg <= 10 * floor))) & ~bad
     return Convergence(pg, curvature, floor, bad, done)
 
@@ -297,14 +306,14 @@ def _ratio(ok, f, f_new, predicted):
     """Actual over predicted decrease ``(R,)`` of the accepted steps (``f_new`` holds only
     theirs, in order); zero where the step was rejected."""
     if f_new.shape[0] == f.shape[0]:
-        return (f - f_new) / predicted.clamp(min=1e-300)
+        return (f - f_new) / predicted.clamp(min=RATIO_GUARD)
     ratio = torch.zeros_like(f)
     acc = torch.nonzero(ok).flatten()
-    ratio[acc] = (f[acc] - f_new) / predicted[acc].clamp(min=1e-300)
+    ratio[acc] = (f[acc] - f_new) / predicted[acc].clamp(min=RATIO_GUARD)
     return ratio
 
 
-def _predicted_well(ok, f, f_new, predicted, at_least: float = 0.25):
+def _predicted_well(ok, f, f_new, predicted, at_least: float = GN_KEEP):
     """Where the accepted step lowered the cost by at least ``at_least`` of the prediction."""
     return ok & (_ratio(ok, f, f_new, predicted) >= at_least)
 
@@ -505,7 +514,7 @@ def newton(problem, p, xi, lo, hi, tol: float, max_iters: int, method: str = "au
         # -- line search -------------------------------------------------------------------------------
         # longer steps are worth scoring where the step was damped and the undamped model's best
         # step along it, -slope / curv, is at least 1.5x as long
-        longer = (qp.damping > 0) & ((curv <= 0) | (-slope >= 1.5 * curv))
+        longer = (qp.damping > 0) & ((curv <= 0) | (-slope >= LONGER_STEP * curv))
         ls = _line_search(st.problem, st.x, st.p, st.f, st.g, qp.d.reshape(st.x.shape), lo, hi, evaluate,
                           longer=longer, predicted=predicted, gn=gn and bool(st.gn_on.any()))
         # -- the next step's damping ---------------------------------------------------------------

@@ -144,7 +144,8 @@ def _newton_constants():
     from . import _newton
     from .derivatives import linalg
 
-    consts = np.array([getattr(_newton, name) for name in K.NEWTON_CONSTANTS], dtype=np.float64)
+    consts = np.array([v for name in K.NEWTON_CONSTANTS for v in np.ravel(np.asarray(getattr(_newton, name)))],
+                      dtype=np.float64)  # (EXTRAPOLATE's three factors last)
     lc = np.array([v for name in K.LADDER_CONSTANTS for v in np.ravel(getattr(linalg, name))], dtype=np.float64)
     return consts, lc
 
