@@ -74,6 +74,7 @@ BAD_PROBLEMS = {
 
 @pytest.mark.parametrize("entry", list(ENTRIES))
 @pytest.mark.parametrize("case", list(BAD_PROBLEMS))
+@pytest.mark.filterwarnings("ignore:Converting a tensor with requires_grad=True to a scalar")  # (the float cost's own)
 def test_bad_problem_is_rejected_at_every_entry(entry, case):
     problem, match = BAD_PROBLEMS[case]
     with pytest.raises(ValueError, match=match):
