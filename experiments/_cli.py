@@ -145,17 +145,13 @@ def check_output_files(ap: argparse.ArgumentParser, flag: str, paths) -> None:
     """End the command with an argparse error naming ``flag`` when one of the files it will write
     (``paths``, every one, listed before the work) cannot be written: a folder in its place, or a
     folder above it that cannot take it. Run before any work, so that nothing is computed in vain."""
-    parents = []
-    for path in map(Path, paths):
+    paths = [Path(p) for p in paths]
+    for path in paths:
         if path.is_dir():
             ap.error(f"{flag}: {path} is a folder where the command writes a file; expected a path it can write "
                      "(move the folder away or choose another output)")
-        if path.parent not in parents:
-            parents.append(path.parent)
-    for folder in parents:
-        problem = folder_problem(folder)
-        if problem:
-            ap.error(f"{flag}: {problem}; expected a folder that can be written (or a path where one can be made)")
+    for folder in dict.fromkeys(p.parent for p in paths):
+        check_output_folder(ap, folder, flag)
 
 
 def data_sets(ap: argparse.ArgumentParser, folder: Path, benchmarks, bands, flag: str = "--data") -> dict:

@@ -42,6 +42,9 @@ class LeastSquares:
         return torch.zeros(p.shape[0], self.A.shape[0], dtype=p.dtype, device=p.device)
 
 
+DENSE_LIMIT = 20_000_000  # B n^2 Hessian entries: n = 1000, B = 64 (6.4e7) takes the dense Newton past 20 minutes here
+
+
 def parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="python -m experiments bench-generic", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -55,8 +58,6 @@ def parser() -> argparse.ArgumentParser:
                          "n = 1000, B = 64 is left to the matrix-free path)")
     return ap
 
-
-DENSE_LIMIT = 20_000_000  # B n^2 Hessian entries: n = 1000, B = 64 (6.4e7) takes the dense Newton past 20 minutes here
 
 
 def _timed_solve(prob, p, **kw):
@@ -78,7 +79,7 @@ def _dense(prob, p, xi, repeats: int) -> tuple:
     for via in ("func", "vjp"):
         with dense.via(via):
             hess[via] = dense.hessian(prob, xi, p)
-            row.append(f"{1e3 * median_time(lambda: dense.hessian(prob, xi, p), repeats):.1f}")
+            row.append(f"{1e3 * median_time(lambda: dense.hessian(prob, xi, p), repeats, warmup=0):.1f}")  # (warm: just built)
     diff = float((hess["func"] - hess["vjp"]).abs().max() / hess["vjp"].abs().max().clamp(min=1e-300))
     solves = {}
     for via in ("func", "vjp"):
@@ -106,7 +107,7 @@ def _case(n: int, b: int, repeats: int, dense_limit: int) -> list:
         row += cols
     else:
         diff = s_dense = gap = None
-        row += ["-"] * 9  # (the dense columns)
+        row += ["-"] * len(DENSE_COLUMNS)
     row += [f"{1e3 * s_cg:.0f}", int(r_cg.iterations.max()), f"{float(r_cg.info['hessian_products'].float().mean()):.0f}",
             f"{float(r_cg.converged.float().mean()) * 100:.0f}", _backward_ms(prob, p, r_cg.xi, repeats, hessian="matrix-free"),
             "-" if s_dense is None else f"{s_dense / s_cg:.1f}", "-" if gap is None else f"{gap:.0e}",
@@ -114,10 +115,11 @@ def _case(n: int, b: int, repeats: int, dense_limit: int) -> list:
     return row
 
 
-HEADERS = ["n", "B", "Hessian ms, func", "Hessian ms, vjp", "solve ms, func", "solve ms, vjp", "solve vjp / func",
-           "Newton iterations", "converged %", "backward ms, func", "backward ms, vjp", "Newton-CG solve ms",
-           "Newton-CG iterations", "Hessian-vector products", "Newton-CG converged %", "Newton-CG backward ms",
-           "dense solve / Newton-CG", "cost gap", "Hessians differ by", "at a bound %"]
+DENSE_COLUMNS = ("Hessian ms, func", "Hessian ms, vjp", "solve ms, func", "solve ms, vjp", "solve vjp / func",
+                 "Newton iterations", "converged %", "backward ms, func", "backward ms, vjp")
+HEADERS = ["n", "B", *DENSE_COLUMNS, "Newton-CG solve ms", "Newton-CG iterations", "Hessian-vector products",
+           "Newton-CG converged %", "Newton-CG backward ms", "dense solve / Newton-CG", "cost gap",
+           "Hessians differ by", "at a bound %"]
 
 
 def main(argv=None) -> int:

@@ -32,15 +32,6 @@ from ._files import FileError
 from ._timing import table
 
 
-def band_batch(bench: str, band: str, robot, n: int, seed: int = 0, folder="results/bench"):
-    """A saved data set of ``n`` perturbations in ``band`` over 6 priors: problem, xi_prior, p_prior, p_target.
-
-    The file is only a cache: one that cannot be read is drawn again, with a warning naming it."""
-    ds = datasets.load_or_generate(Path(folder) / f"{bench}-{band}-{n}-s{seed}.npz", bench, robot, seed, 6, n,
-                                   (band,), 50, "paper", progress=print, cache=True)
-    return ds.inputs(band, robot)
-
-
 def _one_at_a_time(problem, p, xi, **kw):
     """Each problem solved alone (after one untimed warm-up call); returns (results, seconds per
     problem)."""
@@ -170,11 +161,13 @@ def run_cold(robot, n: int, seed: int = 0, T: int = 50, bounds: str = "paper") -
     return rows, ratio_rows
 
 
-def run(data: Path, bands, slsqp: int, limit: int | None = None, jit: bool = True) -> tuple[list, list, list]:
+def run(data: Path, bands, slsqp: int, limit: int | None = None, jit: bool = True,
+        found: dict | None = None) -> tuple[list, list, list]:
+    """The tables' rows; ``found``: the data sets by benchmark where the caller has loaded them."""
     rows, ratio_rows, eng_rows = [], [], []
     for bench in datasets.BENCHMARKS:
         path = Path(data) / f"{bench}.npz"
-        ds = datasets.load(path)
+        ds = datasets.load(path) if found is None else found[bench]
         robot = robots.load(ds.robot)  # the arm the data set was drawn for
         for band in bands:
             if band not in ds.bands:
@@ -237,8 +230,8 @@ def main(argv=None) -> int:
     ap = parser()
     args = ap.parse_args(argv)
     args.bands = list(dict.fromkeys(args.bands))  # a band given twice is re-solved once
-    _cli.data_sets(ap, args.data, datasets.BENCHMARKS, args.bands)
-    rows, ratios, eng_rows = run(args.data, args.bands, args.slsqp, args.limit, args.jit)
+    found = _cli.data_sets(ap, args.data, datasets.BENCHMARKS, args.bands)
+    rows, ratios, eng_rows = run(args.data, args.bands, args.slsqp, args.limit, args.jit, found)
     print(f"Warm re-solves from the prior (the data sets' arm and T), float64, {torch.get_num_threads()} torch thread(s). "
           "IPOPT: its own call time, median over the band, the faster of interpreted and JIT CasADi functions; "
           "Newton (the compiled engine) B=1: median over the band; batched: one call "
@@ -256,7 +249,7 @@ def main(argv=None) -> int:
           "prior, timed inside compiled code.")
     print(table(ENGINE_HEADERS, eng_rows))
     if args.cold:
-        robot = robots.load(datasets.load(args.data / f"{datasets.BENCHMARKS[0]}.npz").robot)
+        robot = robots.load(found[datasets.BENCHMARKS[0]].robot)
         cold_rows, cold_ratios = run_cold(robot, args.cold)
         ratios += cold_ratios
         print()

@@ -110,5 +110,5 @@ def main(argv=None) -> int:
     md, js = outputs(args)
     atomic_write(md, lambda fh: fh.write(text.encode()))
     atomic_write(js, lambda fh: fh.write(json.dumps(all_stats, indent=1).encode()))
-    print(f"written: {args.out / 'dataset_stats.md'}, {args.out / 'dataset_stats.json'}")
+    print(f"written: {md}, {js}")
     return 0

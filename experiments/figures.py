@@ -10,7 +10,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
-from . import datasets, metrics, registry  # noqa: E402
+from . import datasets, metrics, registry, report  # noqa: E402
 from ._files import atomic_write  # noqa: E402
 
 LABELS = {"orientation_gap": "orientation gap (rad)", "residual_ratio": "task residual ratio (-)",
@@ -104,20 +104,10 @@ def draw(folder: Path, robot, found: dict, methods) -> list:
     folder.mkdir(parents=True, exist_ok=True)
     written = []
     for bench, per_band in found.items():
-        band = shown_band(per_band)
-        hist, quartiles, paths = files(folder, bench, band)
+        band = report.shown_band(per_band)
+        hist, quartiles, paths = report.figure_files(folder, bench, band)
         written.append(_hist(hist, bench, band, per_band[band], methods))
         written.append(_quartiles(quartiles, bench, per_band, methods))
         written.append(_paths3d(paths, bench, band, per_band[band], robot))
     return written
 
-
-def shown_band(bands) -> str:
-    """The band a benchmark's histograms and paths show: medium where it is among ``bands``."""
-    return "medium" if "medium" in bands else next(iter(bands))
-
-
-def files(folder: Path, bench: str, band: str) -> list:
-    """The figures :func:`draw` writes for ``bench``: histograms and paths of ``band``, quartiles."""
-    folder = Path(folder)
-    return [folder / f"{bench}-histograms-{band}.png", folder / f"{bench}-quartiles.png", folder / f"{bench}-paths.png"]

@@ -353,12 +353,13 @@ def main(argv=None) -> int:
                           f"{'met' if cold['after import torch'] < 0.5 else 'missed'})"])])
     print(text)
     args.out.mkdir(parents=True, exist_ok=True)
-    atomic_write(args.out / "replan.txt", lambda fh: fh.write((text + "\n").encode()))
+    txt, js, *pngs = outputs(args)
+    atomic_write(txt, lambda fh: fh.write((text + "\n").encode()))
     series = {f"{bench}/B={b}/{label}": {k: np.asarray(v).tolist() for k, v in e.items()
                                          if k in ("seconds", "gap", "ok", "corrected", "iterations")}
               for (bench, b), res in results.items() for label, e in res.items()}
-    atomic_write(args.out / "replan.json", lambda fh: fh.write(json.dumps(series).encode()))
-    for bench in args.benchmarks:
-        path = _figure(args.out / f"replan-{bench}.png", bench, {b: r for (bb, b), r in results.items() if bb == bench})
+    atomic_write(js, lambda fh: fh.write(json.dumps(series).encode()))
+    for bench, png in zip(args.benchmarks, pngs):
+        path = _figure(png, bench, {b: r for (bb, b), r in results.items() if bb == bench})
         print(f"wrote {path}")
     return 0

@@ -323,6 +323,18 @@ def summary_files(out: Path) -> list:
     return [out / "summary.md", out / "summary.json", out / "per_perturbation.csv"]
 
 
+def shown_band(bands) -> str:
+    """The band a benchmark's histograms and paths show: medium where it is among ``bands``."""
+    return "medium" if "medium" in bands else next(iter(bands))
+
+
+def figure_files(folder: Path, bench: str, band: str) -> list:
+    """The figures ``figures.draw`` writes for ``bench``: histograms and paths of ``band``, quartiles
+    (path logic only: matplotlib is imported where they are drawn)."""
+    folder = Path(folder)
+    return [folder / f"{bench}-histograms-{band}.png", folder / f"{bench}-quartiles.png", folder / f"{bench}-paths.png"]
+
+
 def build(out: Path, robot, benchmarks, bands, figures: bool = True) -> list:
     """Write summary.md, summary.json, per_perturbation.csv and figures; returns their paths."""
     out = Path(out)

@@ -145,7 +145,7 @@ OUTPUT_FLAG = "--out"
 def outputs(args) -> list:
     """Every file the reproduction writes: data sets, run files, SLSQP samples, the report's files
     and figures."""
-    from . import figures, report
+    from . import report
 
     out = args.out
     files = [out / "data" / f"{b}.npz" for b in args.benchmark]
@@ -154,8 +154,8 @@ def outputs(args) -> list:
         files += [out / "runs" / f"{b}-{band}-slsqp.jsonl" for b in args.benchmark for band in args.slsqp_bands]
     files += report.summary_files(out)
     if not args.no_figures:
-        band = figures.shown_band(args.bands)
-        files += [f for b in args.benchmark for f in figures.files(out / "figures", b, band)]
+        band = report.shown_band(args.bands)
+        files += [f for b in args.benchmark for f in report.figure_files(out / "figures", b, band)]
     return files
 
 

@@ -30,12 +30,6 @@ class Cache:
             entries[key] = make()
         return entries[key]
 
-    def __len__(self) -> int:
-        return sum(len(e) for e in self._kinds.values())
-
-    def clear(self) -> None:
-        self._kinds.clear()
-
 
 _BESIDE: "weakref.WeakKeyDictionary" = weakref.WeakKeyDictionary()
 

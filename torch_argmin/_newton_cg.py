@@ -31,12 +31,11 @@ from dataclasses import dataclass
 import torch
 
 from . import derivatives as D
+from ._newton import ARMIJO, HALVINGS, SLACK_EPS, SLACK_FLOOR  # (the Newton solver's line search's)
 from ._problem import candidates, clip, take
 
 FORCING = 0.5  # the CG's relative residual target is min(FORCING, sqrt(|g_F|)) of |g_F|
 CG_MAX_ITERS = 250  # CG steps per Newton iteration at most (and at most n)
-ARMIJO = 1e-4
-HALVINGS = 12  # alpha down to 1/4096
 CURVATURE_FLOOR = 1e-14  # p^T H p at most this x |p|^2 counts as non-positive curvature
 
 
@@ -142,7 +141,7 @@ def _line_search(problem, x, f, g, d, lo, hi, p, shape):
     """The largest ``alpha`` of ``1, 1/2, ...`` whose projected step passes Armijo, per row: the
     new ``x (R, n)`` and which rows found one ``(R,)``."""
     flat_problem = _Flat(problem, shape)
-    slack = max(1e-13, 10 * torch.finfo(x.dtype).eps) * (1.0 + f.abs())  # round-off of f near the optimum (as Newton's)
+    slack = max(SLACK_FLOOR, SLACK_EPS * torch.finfo(x.dtype).eps) * (1.0 + f.abs())  # round-off of f near the optimum
     x1 = clip(x + d, lo, hi)
     f1 = problem.cost(x1.reshape(x.shape[0], *shape), p)
     ok = torch.isfinite(f1) & (f1 <= f + ARMIJO * (g * (x1 - x)).sum(-1) + slack)
@@ -207,9 +206,10 @@ def newton_cg(problem, p, xi, lo, hi, tol: float, max_iters: int, cg_max_iters: 
             keep = ~leaving
             if not bool(keep.any()):
                 break
-            if not bool(keep.all()):
-                run, x, xl, f, pr, prob = run[keep], x[keep], xl, f[keep], pr[keep], take(problem, run[keep])
-                xl, f, g = _value_and_gradient(prob, x, pr, shape)  # (the graph of the rows that stay)
+            if not bool(keep.all()):  # the graph of the rows that stay
+                run, x, pr = run[keep], x[keep], pr[keep]
+                prob = take(problem, run)
+                xl, f, g = _value_and_gradient(prob, x, pr, shape)
                 gd = g.detach()
             free = ~D.active_set(x, gd, lo_f, hi_f)
             d, products = newton_direction(xl, g, free, min(cg_max_iters, n))

@@ -19,7 +19,12 @@ the bound multipliers estimated from the gradient there (``-g`` on variables at 
 """
 from __future__ import annotations
 
+import contextlib
+import io
+import os
 import re
+import sys
+import tempfile
 import time
 
 import numpy as np
@@ -93,12 +98,13 @@ def check_options(options: dict) -> dict:
     key = repr(sorted(flat.items(), key=lambda kv: kv[0]))
     if key in _CHECKED:
         return dict(flat)
-    if _refusal(flat) is not None:
+    together = _refusal(flat)
+    if together is not None:
         for name, value in flat.items():  # the first option refused on its own is the one to name
             said = _refusal({name: value})
             if said is not None:
                 raise ValueError(f"options[{name!r}]: {said}, got {value!r}")
-        raise ValueError(f"options: CasADi refuses these options together: {_refusal(flat)}")
+        raise ValueError(f"options: CasADi refuses these options together: {together}")
     _CHECKED.add(key)
     return dict(flat)
 
@@ -108,12 +114,6 @@ _CHECKED: set = set()
 
 def _refusal(options: dict) -> str | None:
     """What CasADi / IPOPT say against ``options`` over :data:`OPTIONS` (None: accepted)."""
-    import contextlib
-    import io
-    import os
-    import sys
-    import tempfile
-
     ca = _casadi()
     x = ca.SX.sym("x", 2)
     trial = dict(OPTIONS, **options)

@@ -29,3 +29,20 @@ def test_above_the_dense_limit_only_the_matrix_free_path_runs(capsys):
     (cells,) = _rows(capsys.readouterr().out, 12)
     col = {h: i for i, h in enumerate(bench_generic.HEADERS)}
     assert cells[col["solve ms, vjp"]] == "-" and cells[col["Newton-CG converged %"]] == "100"
+
+
+def test_the_library_tests_copy_of_the_problem_is_the_same():
+    # tests/_helpers.LeastSquares copies this command's problem (the library's tests import nothing
+    # from experiments): the two must not drift apart
+    import torch
+
+    from _helpers import LeastSquares
+
+    for n in (3, 17):
+        ours, copy = bench_generic.LeastSquares(n), LeastSquares(n)
+        assert torch.equal(ours.A, copy.A) and torch.equal(ours.lam, copy.lam)
+        assert (ours.lower, ours.upper) == (copy.lower, copy.upper)
+        xi = torch.rand(4, n, dtype=torch.float64, generator=torch.Generator().manual_seed(n)) - 0.5
+        p = torch.rand(4, n, dtype=torch.float64, generator=torch.Generator().manual_seed(n + 1))
+        assert torch.equal(ours.cost(xi, p), copy.cost(xi, p))
+        assert torch.equal(ours.initial_guess(p), copy.initial_guess(p))

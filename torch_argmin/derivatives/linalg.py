@@ -14,7 +14,7 @@ from __future__ import annotations
 
 from .banded import BlockBanded, dense_band
 from .damping import (DAMPING_GROWTH, DAMPING_START, DAMPING_TRIES, LADDER, RETRY_ABOVE_START, SAFETY,
-                      SCALE_OFFSET, damped_retry)
+                      SCALE_OFFSET)
 from .dense_matrix import DenseSymmetric
 from .factor import GAVE_UP, Factor
 

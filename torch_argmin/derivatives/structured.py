@@ -132,11 +132,6 @@ def _band(problem):
     return _cache.of(problem).get("band", _weights_key(problem), make)
 
 
-def supports(problem) -> bool:
-    """Whether ``problem`` exposes the trajectory structure (``band``, ``waypoint_cost``)."""
-    return P.is_structured(problem)
-
-
 def _pose_blocks(problem, xi, p):
     """Blocks by the chain rule through the pose: ``J^T H_pose J + sum_k g_k d2 pose_k``.
 
