@@ -1,18 +1,21 @@
 """The line search of ``torch_argmin.adapt``: the two selection rules (``select="min-cost"``: the
 least cost over the eta grid; ``"max-eta"``: the largest eta that lowers the cost) against
 candidates scored here from a dense direction, their independence of the grid's order, and how
-few candidates ``max-eta`` scores (counted through a problem whose cost calls are recorded), on
+few candidates ``max-eta`` scores (counted where the torch engine scores its candidates), on
 the Panda priors of ``_adapt_helpers.py``.
 """
 from __future__ import annotations
 
-import copy
+
+import importlib
 
 import pytest
 import torch
 
 from _adapt_helpers import B, ETAS, NAMES, candidate_costs, dense_direction, perturb
 from torch_argmin import PAPER_ETAS, adapt
+
+adapt_module = importlib.import_module("torch_argmin.adapt")  # the module (the package's adapt is the function)
 
 
 @pytest.mark.parametrize("name", NAMES)
@@ -60,43 +63,45 @@ def test_max_eta_ignores_eta_order(adapt_priors):
     assert a.eta_history.tolist() == b.eta_history.tolist()
 
 
-def _counting(problem, rows):
-    """A copy of ``problem`` whose cost calls append their batch size to ``rows``."""
-    cost = type(problem).cost
+def _counting(monkeypatch, rows):
+    """From here on, the torch engine's line search appends the size of every batch of candidates
+    it scores to ``rows`` (through the one function that scores them, :func:`_problem.candidates`).
+    Counted there, not by a subclass that wraps ``cost``: such a subclass is another problem, solved
+    without the library's shortcuts (its derivatives would call ``cost`` too)."""
+    real = adapt_module.candidates
 
-    class Counting(type(problem)):
-        def cost(self, xi, p):
-            rows.append(xi.shape[0])
-            return cost(self, xi, p)
+    def counted(problem, x, d, steps, lo, hi, p, which=None):
+        cand, cost = real(problem, x, d, steps, lo, hi, p, which)
+        rows.append(cost.numel())
+        return cand, cost
 
-    counting = copy.copy(problem)
-    counting.__class__ = Counting
-    return counting
+    monkeypatch.setattr(adapt_module, "candidates", counted)
 
 
-def test_max_eta_scores_few_candidates(adapt_priors):
+def test_max_eta_scores_few_candidates(adapt_priors, monkeypatch):
     # max-eta tries the etas from the largest down, only where no larger one lowered the cost:
     # the same steps as scoring the whole grid, for a fraction of the candidates.
     pr = adapt_priors["via-point"]
     pt = perturb("via-point", pr.p, 0.05)
     rows = []
-    counting = _counting(pr.problem, rows)
-    res = adapt(counting, pr.xi, pr.p, pt, select="max-eta", max_iters=3)
-    lazy = sum(rows[1:])  # rows[0]: the priors' costs
+    _counting(monkeypatch, rows)
+    counting = dict(engine="torch")  # the engine whose line search is counted
+    res = adapt(pr.problem, pr.xi, pr.p, pt, select="max-eta", max_iters=3, **counting)
+    lazy = sum(rows)
     # line searches: the accepted steps and the one that found no decrease
     searches = int(res.iterations.sum()) + sum(r == "no_decrease" for r in res.stop_reason)
     rows.clear()
-    grid = adapt(counting, pr.xi, pr.p, pt, select="min-cost", max_iters=3)
+    grid = adapt(pr.problem, pr.xi, pr.p, pt, select="min-cost", max_iters=3, **counting)
     grid_searches = int(grid.iterations.sum()) + sum(r == "no_decrease" for r in grid.stop_reason)
-    assert sum(rows[1:]) == len(ETAS) * grid_searches
+    assert sum(rows) == len(ETAS) * grid_searches
     assert lazy < len(ETAS) * searches
     # the result reports the candidates its line searches scored
-    assert res.info["candidates"] == lazy and grid.info["candidates"] == sum(rows[1:])
+    assert res.info["candidates"] == lazy and grid.info["candidates"] == sum(rows)
     # where the largest eta lowers every cost, one candidate per problem is scored
     rows.clear()
-    one = adapt(counting, pr.xi, pr.p, pt, select="max-eta", max_iters=1)
+    one = adapt(pr.problem, pr.xi, pr.p, pt, select="max-eta", max_iters=1, **counting)
     assert bool((one.eta_history[:, 0] == 1.0).all())
-    assert rows[1:] == [B]
+    assert rows == [B]
     # the same choice as the largest lowering eta of the full grid, step by step
     x, p_k = pr.xi.clone(), pr.p.clone()
     for it in range(int(res.iterations.max())):
@@ -110,7 +115,7 @@ def test_max_eta_scores_few_candidates(adapt_priors):
         p_k = pr.problem.achieved(x)
 
 
-def test_max_eta_one_problem_scores_in_at_most_two_calls(adapt_priors):
+def test_max_eta_one_problem_scores_in_at_most_two_calls(adapt_priors, monkeypatch):
     """For a single problem a cost call's overhead outweighs its candidates: after the largest
     eta, the rest are scored at once (at most two calls a step), with the same choice as the
     whole grid's largest lowering eta."""
@@ -122,14 +127,15 @@ def test_max_eta_one_problem_scores_in_at_most_two_calls(adapt_priors):
     batch = adapt(pr.problem.take(many), pr.xi[many], pr.p[many], pt[many], select="max-eta", max_iters=5,
                   engine="torch")  # (the torch engine's staged search, as the counting problem's)
     seen = set()
+    _counting(monkeypatch, calls)
     for i in range(B):
         idx = torch.tensor([i])
-        counting = _counting(pr.problem.take(idx), calls)
         calls.clear()
-        res = adapt(counting, pr.xi[idx], pr.p[idx], pt[idx], select="max-eta", max_iters=5)
+        res = adapt(pr.problem.take(idx), pr.xi[idx], pr.p[idx], pt[idx], select="max-eta", max_iters=5,
+                    engine="torch")
         searches = int(res.iterations[0]) + (res.stop_reason[0] == "no_decrease")
-        assert len(calls[1:]) <= 2 * searches and set(calls[1:]) <= {1, len(ETAS) - 1}, calls
-        seen.update(calls[1:])
+        assert len(calls) <= 2 * searches and set(calls) <= {1, len(ETAS) - 1}, calls
+        seen.update(calls)
         torch.testing.assert_close(res.eta_history, batch.eta_history[idx], rtol=0, atol=0, equal_nan=True)
         torch.testing.assert_close(res.xi, batch.xi[idx], rtol=0, atol=1e-12)
     assert len(ETAS) - 1 in seen  # some search went past the largest eta

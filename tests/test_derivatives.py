@@ -302,7 +302,7 @@ def test_generic_problem_uses_dense():
     want = torch.zeros(2, 6, 2, dtype=F64)
     want[:, 0, 0] = want[:, 1, 1] = 1.0
     torch.testing.assert_close(c.to_dense(), want, rtol=0, atol=0)
-    with pytest.raises(ValueError, match="method"):
+    with pytest.raises(ValueError, match="hessian: .structured. needs a trajectory problem"):
         derivatives.hessian(prob, xi, p, method="structured")
 
 

@@ -130,35 +130,60 @@ def missing_problem_members(obj) -> list:
 
 
 def is_structured(obj) -> bool:
-    return _has(obj, ("band", "waypoint_cost", "joint_cost", "T", "dof"))
+    """Whether ``obj`` has the trajectory structure (:class:`StructuredProblem`) and its parts stand
+    for its cost: ``band``, ``joint_cost``, ``waypoint_cost`` and ``pose_cost`` each defined with
+    (or after) the members they stand for (:data:`STANDS_FOR`). A subclass that redefines ``cost``
+    alone is not structured: its cost is no longer the sum of the parts it inherited."""
+    return (_has(obj, ("band", "waypoint_cost", "joint_cost", "T", "dof"))
+            and _stands_for(type(obj), ("band", "joint_cost", "waypoint_cost", "pose_cost")))
 
 
 def has_second_order_robot(obj) -> bool:
     return hasattr(getattr(obj, "robot", None), "fk_second_order")
 
 
+# What each shortcut of a trajectory problem stands for: the structured and closed-form paths use a
+# shortcut only where the class that defines it is the class (or a subclass of the class) that
+# defines each member it stands for. A subclass that redefines ``cost`` or a term without the
+# shortcuts would otherwise be solved with the derivatives of its parent's cost. (What a shortcut
+# calls is not listed: ``pose_derivatives`` reads ``position_terms`` as ``pose_terms`` does, so a
+# redefined ``position_terms`` reaches both.)
+STANDS_FOR = {
+    "joint_cost": ("cost",),
+    "waypoint_cost": ("cost",),
+    "pose_cost": ("cost", "waypoint_cost", "waypoint_terms"),
+    "band": ("cost", "joint_cost", "joint_terms", "anchor_terms"),
+    "joint_derivatives": ("cost", "joint_cost", "joint_terms", "anchor_terms"),
+    "pose_derivatives": ("cost", "waypoint_cost", "waypoint_terms", "pose_terms", "pose_cost"),
+    "target_tangents": ("cost", "joint_cost", "waypoint_cost", "joint_terms", "waypoint_terms", "pose_terms",
+                        "anchor_terms", "position_terms"),
+}
+
+
+def _owner(cls, name: str):
+    return next((c for c in cls.__mro__ if name in vars(c)), None)
+
+
 @functools.lru_cache(maxsize=256)
-def _defined_with(cls, terms: str, derivatives: str) -> bool:
-    """Whether the class that gives ``cls`` its ``terms`` also gives (or overrides) its
-    ``derivatives``: a subclass that redefines a cost term without its derivatives must not get
-    the inherited closed form of the old term."""
-    owner = next((c for c in cls.__mro__ if terms in vars(c)), None)
-    deriv = next((c for c in cls.__mro__ if derivatives in vars(c)), None)
-    return owner is None or (deriv is not None and issubclass(deriv, owner))
-
-
-_CLOSED_FORM_PAIRS = (("joint_terms", "joint_derivatives"), ("pose_terms", "pose_derivatives"),
-                      ("position_terms", "target_tangents"))
+def _stands_for(cls, shortcuts: tuple) -> bool:
+    """Whether every shortcut in ``shortcuts`` is defined with or after what it stands for."""
+    for short in shortcuts:
+        owner = _owner(cls, short)
+        for member in STANDS_FOR[short]:
+            defines = _owner(cls, member)
+            if defines is not None and (owner is None or not issubclass(owner, defines)):
+                return False
+    return True
 
 
 def is_closed_form(obj) -> bool:
     """Whether ``obj`` gives closed-form derivatives that match its cost: the members of
     :class:`ClosedFormProblem` on a :class:`SecondOrderRobot`, each derivative defined with (or
-    after) the terms it differentiates (else the generic autograd path is used)."""
+    after) the cost and the terms it differentiates (:data:`STANDS_FOR`; else the generic
+    autograd path is used)."""
     return (is_structured(obj) and _has(obj, ("pose_derivatives", "joint_derivatives", "target_tangents"))
             and has_second_order_robot(obj)
-            and all(_defined_with(type(obj), t, d) for t, d in _CLOSED_FORM_PAIRS))
-
+            and _stands_for(type(obj), ("joint_derivatives", "pose_derivatives", "target_tangents")))
 
 
 @dataclasses.dataclass(frozen=True)

@@ -67,7 +67,9 @@ def _path(problem, method: str, own: bool = True, offers: P.Offers | None = None
         return "matrix-free"
     o = P.offers(problem) if offers is None else offers
     if method == "structured" and not o.structured:
-        raise ValueError("method: 'structured' needs a trajectory problem (band, waypoint_cost)")
+        raise ValueError("hessian: 'structured' needs a trajectory problem whose cost is the sum of its "
+                         "structured parts (band, joint_cost, waypoint_cost; a subclass that redefines cost "
+                         f"without them is not), got {type(problem).__name__}")
     if own and method == "auto" and o.derivatives:
         return "own"
     if method == "structured" or (method == "auto" and o.structured):
