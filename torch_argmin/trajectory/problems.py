@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import copy
 import math
+import weakref
 from dataclasses import dataclass
 
 import numpy as np
@@ -72,33 +73,112 @@ class TrajectoryProblem:
 
     def __init__(self, robot, T: int, weights: dict, bounds, roll, pitch, context: dict,
                  wrap_roll: bool = False):
-        if not isinstance(wrap_roll, bool):
-            raise ValueError(f"wrap_roll: expected True or False, got {wrap_roll!r}")
-        self.wrap_roll = wrap_roll
+        self.wrap_roll = _check_wrap(wrap_roll)
         self.robot = _check_robot(robot)
         self.dof = int(robot.dof)
         self.dtype, self.device = robot.dtype, robot.device
         self.T = _check_T(T)
-        self.weights = {k: self._scalar(k, v) for k, v in weights.items()}
-        negative = [k for k, w in self.weights.items() if bool(w < 0)]
-        if negative:  # a negative weight rewards what the term penalises: a problem without a minimum
-            raise ValueError(f"{negative[0]}: expected a weight >= 0, got {float(self.weights[negative[0]])!r}")
+        self.weights = _Entries(self, "weights", self._checked_weights(weights))
         self.roll = self._scalar("roll", roll)
         self.pitch = self._scalar("pitch", pitch)
         self.lower, self.upper = self._bounds(bounds)
-        self.context = {}
+        self.context = _Entries(self, "context", self._checked_context(context))
+        self.cache = _cache.Cache()  # the joint terms' band by weights, ...: shared with take()'s copies
+        self._build_terms()
+        self._ready = True  # from here on, assignments go through __setattr__'s checks
+
+    # -- attributes after construction ------------------------------------------------------------
+    def __setattr__(self, name, value):
+        """After construction, an attribute that shapes the cost is either honoured (``roll``,
+        ``pitch``, ``wrap_roll``, ``lower``, ``upper``, ``weights``, ``context``, and their entries:
+        checked as the constructor checks them, the terms rebuilt) or fixed (:data:`FIXED`: a
+        clear AttributeError). Never silently ignored."""
+        if name.startswith("_") or not self.__dict__.get("_ready", False):
+            object.__setattr__(self, name, value)
+            return
+        if name in P.STANDS_FOR or any(name in v for v in P.STANDS_FOR.values()):
+            raise AttributeError(f"{name}: a problem's {name} is its class's (the solvers read the class to "
+                                 f"know which derivatives match the cost); subclass {type(self).__name__} instead")
+        if name in FIXED:
+            raise AttributeError(f"{name}: {type(self).__name__}.{name} is fixed at construction (it shapes "
+                                 f"the variables or the parameter); build a new {type(self).__name__}"
+                                 + (" or use .to(dtype, device)" if name in ("dtype", "device", "robot") else ""))
+        if name in ("roll", "pitch"):
+            value = self._scalar(name, value)
+        elif name == "wrap_roll":
+            value = _check_wrap(value)
+        elif name in ("lower", "upper"):
+            lo, hi = self._bounds((value, self.upper) if name == "lower" else (self.lower, value))
+            value = lo if name == "lower" else hi
+        elif name in ("weights", "context"):
+            value = self._checked_entries(name, value)
+        else:
+            object.__setattr__(self, name, value)
+            return
+        object.__setattr__(self, name, value)
+        self._build_terms()
+
+    def __copy__(self):
+        new = type(self).__new__(type(self))
+        new.__dict__.update(self.__dict__)
+        for kind in ("weights", "context"):  # entries that tell their own problem, not this one
+            if kind in self.__dict__:
+                new.__dict__[kind] = _Entries(new, kind, self.__dict__[kind])
+        return new
+
+    def __setstate__(self, state):  # unpickled or deep-copied: the entries tell this problem
+        self.__dict__.update(state)
+        for kind in ("weights", "context"):
+            if kind in state:
+                self.__dict__[kind] = _Entries(self, kind, state[kind])
+
+    def _put(self, **attrs) -> "TrajectoryProblem":
+        """A copy with ``attrs`` set as they are (the caller has checked them), its terms rebuilt."""
+        new = copy.copy(self)
+        for name, value in attrs.items():
+            new.__dict__[name] = _Entries(new, name, value) if name in ("weights", "context") else value
+        new._build_terms()
+        return new
+
+    def _checked_entries(self, kind: str, value) -> "_Entries":
+        """``weights`` or ``context`` replaced whole: the same names, each checked."""
+        old = self.__dict__[kind]
+        if not isinstance(value, dict) or set(value) != set(old):
+            got = sorted(value) if isinstance(value, dict) else type(value).__name__
+            raise ValueError(f"{kind}: expected a dict with the names {sorted(old)} (the problem's), got {got}")
+        checked = self._checked_weights(value) if kind == "weights" else self._checked_context(value)
+        return _Entries(self, kind, checked)
+
+    def _set_entry(self, kind: str, name: str, value) -> torch.Tensor:
+        """One entry of ``weights`` or ``context`` assigned: checked; the caller stores it and
+        :meth:`_build_terms` follows."""
+        old = self.__dict__[kind]
+        if name not in old:
+            raise ValueError(f"{name}: not one of the problem's {kind} ({sorted(old)})")
+        if kind == "weights":
+            return self._checked_weights({name: value})[name]
+        return self._checked_context({**old, name: value})[name]
+
+    def _checked_weights(self, weights: dict) -> dict:
+        out = {k: self._scalar(k, v) for k, v in weights.items()}
+        negative = [k for k, w in out.items() if bool(w < 0)]
+        if negative:  # a negative weight rewards what the term penalises: a problem without a minimum
+            raise ValueError(f"{negative[0]}: expected a weight >= 0, got {float(out[negative[0]])!r}")
+        return out
+
+    def _checked_context(self, context: dict) -> dict:
+        out = {}
         for name, value in context.items():
             want = 3 if name.startswith("x_") else self.dof
             v = _checks.tensor(name, value, last=(want,), dtype=self.dtype, device=self.device)
-            self.context[name] = v.reshape(1, want) if v.ndim == 1 else _checks.tensor(name, v, ndim=2)
-            if self.context[name].shape[0] == 0:
+            out[name] = v.reshape(1, want) if v.ndim == 1 else _checks.tensor(name, v, ndim=2)
+            if out[name].shape[0] == 0:
                 raise ValueError(f"{name}: expected ({want},) or a batch of at least one, (B, {want}), got an empty batch")
-        sizes = {v.shape[0] for v in self.context.values()} - {1}
+        sizes = {v.shape[0] for v in out.values()} - {1}
         if len(sizes) > 1:
             raise ValueError(f"context: expected batch sizes 1 or one common B, got "
-                             f"{ {k: v.shape[0] for k, v in self.context.items()} }")
-        self.cache = _cache.Cache()  # the joint terms' band by weights, ...: shared with take()'s copies
-        self._build_terms()
+                             f"{ {k: v.shape[0] for k, v in out.items()} }")
+        return out
 
     # -- construction helpers -------------------------------------------------------------------
     def _scalar(self, name, value) -> torch.Tensor:
@@ -153,10 +233,7 @@ class TrajectoryProblem:
 
     def take(self, index: torch.Tensor) -> "TrajectoryProblem":
         """A shallow copy whose context rows are ``context[index]`` (broadcast context is kept)."""
-        new = copy.copy(self)
-        new.context = {k: (v if v.shape[0] == 1 else v[index]) for k, v in self.context.items()}
-        new._build_terms()
-        return new
+        return self._put(context={k: (v if v.shape[0] == 1 else v[index]) for k, v in self.context.items()})
 
     def to(self, dtype=None, device=None) -> "TrajectoryProblem":
         """A copy on another dtype and/or device: the robot (``robot.to``), weights, targets,
@@ -168,17 +245,13 @@ class TrajectoryProblem:
             return self
         if not P.provides(self.robot, "to"):
             raise ValueError(f"dtype/device: the robot {type(self.robot).__name__} has no to(dtype, device)")
-        new = copy.copy(self)
-        new.robot = self.robot.to(dtype=dtype, device=device)
-        new.dtype, new.device = new.robot.dtype, new.robot.device
-        conv = lambda t: t.to(dtype=new.dtype, device=new.device)
-        new.weights = {k: conv(v) for k, v in self.weights.items()}
-        new.roll, new.pitch = conv(self.roll), conv(self.pitch)
-        new.lower, new.upper = conv(self.lower), conv(self.upper)
-        new.context = {k: conv(v) for k, v in self.context.items()}
-        new.cache = _cache.Cache()  # another dtype or device: a cache of its own
-        new._build_terms()
-        return new
+        robot = self.robot.to(dtype=dtype, device=device)
+        conv = lambda t: t.to(dtype=robot.dtype, device=robot.device)  # noqa: E731
+        return self._put(robot=robot, dtype=robot.dtype, device=robot.device,
+                         weights={k: conv(v) for k, v in self.weights.items()}, roll=conv(self.roll),
+                         pitch=conv(self.pitch), lower=conv(self.lower), upper=conv(self.upper),
+                         context={k: conv(v) for k, v in self.context.items()},
+                         cache=_cache.Cache())  # another dtype or device: a cache of its own
 
     def tensors(self) -> dict[str, torch.Tensor]:
         """Every tensor the cost depends on besides ``xi`` and ``p``: weights, targets, context."""
@@ -201,17 +274,15 @@ class TrajectoryProblem:
                 got = f"{tuple(t.shape)} {t.dtype} on {t.device}" if isinstance(t, torch.Tensor) else type(t).__name__
                 raise ValueError(f"params: expected {k!r} of shape {tuple(old.shape)}, {old.dtype} on {old.device} "
                                  f"(that of the problem's), got {got}")
-        new = copy.copy(self)
-        new.weights, new.context = dict(self.weights), dict(self.context)
+        weights, context, attrs = dict(self.weights), dict(self.context), {}
         for k, t in mapping.items():
             if k.startswith("weight:"):
-                new.weights[k[len("weight:"):]] = t
+                weights[k[len("weight:"):]] = t
             elif k in ("roll", "pitch"):
-                setattr(new, k, t)
+                attrs[k] = t
             else:
-                new.context[k] = t
-        new._build_terms()
-        return new
+                context[k] = t
+        return self._put(weights=weights, context=context, **attrs)
 
     # -- checks -----------------------------------------------------------------------------
     def check(self, xi: torch.Tensor | None = None, p: torch.Tensor | None = None,
@@ -372,9 +443,7 @@ class TrajectoryProblem:
         if not self.library_cost() or not P.provides(self.robot, "folded_chain"):
             return None
         b = p.shape[0]
-        # the tensors by identity and version (an in-place change bumps the version): cheap to build
-        ts = (*self.weights.values(), self.roll, self.pitch, self.lower, self.upper)
-        key = (self.wrap_roll,) + tuple((id(t), t._version) for t in ts)
+        key = self._static_key()
 
         def make():  # what does not depend on p or the context, once per weights
             chain = self.robot.folded_chain()
@@ -391,6 +460,15 @@ class TrajectoryProblem:
         a_way, a_rho, a_tgt = self._kernel_terms(self.anchor_terms(p), b, self.dof)
         p_way, p_rho, p_tgt = self._kernel_terms(self.position_terms(p), b, 3)
         return KernelForm(a_way=a_way, a_rho=a_rho, a_tgt=a_tgt, p_way=p_way, p_rho=p_rho, p_tgt=p_tgt, **static)
+
+    def _static_key(self) -> tuple:
+        """What the static part of :meth:`kernel_form` is made of, by value: the weights, the
+        orientation targets, the wrap and the bounds' bytes. Never by the tensors' identities or
+        versions: a fresh tensor can get a freed one's ``id``, and a solve must see every
+        replacement and every in-place change of a weight."""
+        scalars = tuple(float(t.detach()) for t in (*self.weights.values(), self.roll, self.pitch))
+        bounds = tuple(t.detach().to("cpu", torch.float64).contiguous().numpy().tobytes() for t in (self.lower, self.upper))
+        return (self.wrap_roll, tuple(self.weights), scalars) + bounds
 
     def kernel_achieved(self) -> np.ndarray:
         """:meth:`achieved` as rows ``(kind, way-point)`` ``(K, 2)`` int64, the parameter being
@@ -449,6 +527,50 @@ def _check_robot(robot):
         raise TypeError(f"robot: expected a robot model such as robots.load(name){hint}, got "
                         f"{type(robot).__name__} without {missing}")
     return robot
+
+
+def _check_wrap(wrap_roll) -> bool:
+    if not isinstance(wrap_roll, bool):
+        raise ValueError(f"wrap_roll: expected True or False, got {wrap_roll!r}")
+    return wrap_roll
+
+
+# The attributes a problem is built around: assigning one after construction is an AttributeError
+# (the others that shape the cost are honoured: TrajectoryProblem.__setattr__).
+FIXED = frozenset({"robot", "T", "dof", "param_dim", "dtype", "device", "mid"})
+
+
+class _Entries(dict):
+    """A problem's ``weights`` or ``context``: a dict whose assigned entries are checked as the
+    constructor checks them and rebuild the problem's terms (never silently ignored); its names
+    are fixed. Holds its problem by weak reference."""
+
+    def __init__(self, owner, kind: str, entries: dict):
+        super().__init__(entries)
+        self._owner, self._kind = weakref.ref(owner), kind
+
+    def __setitem__(self, name, value):
+        owner = self._owner()
+        if owner is None:
+            return super().__setitem__(name, value)
+        super().__setitem__(name, owner._set_entry(self._kind, name, value))
+        owner._build_terms()
+
+    def update(self, *args, **kwargs):
+        for name, value in dict(*args, **kwargs).items():
+            self[name] = value
+
+    def _fixed(self, *args, **kwargs):
+        raise TypeError(f"{self._kind}: the names of a problem's {self._kind} are fixed; assign an entry "
+                        "(problem.{0}[name] = value) or build a new problem".format(self._kind))
+
+    __delitem__ = pop = popitem = clear = setdefault = _fixed
+
+    def __copy__(self):
+        return dict(self)
+
+    def __reduce__(self):
+        return (dict, (dict(self),))
 
 
 def _check_T(T) -> int:
