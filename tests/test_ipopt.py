@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import math
+from pathlib import Path
 import sys
 
 import pytest
@@ -109,3 +110,19 @@ def test_a_subclass_that_redefines_the_cost_has_no_casadi_form(panda):
     heavier = Heavier(panda, q_start=prob.context["q_start"], x_goal=prob.context["x_goal"], T=prob.T)
     with pytest.raises(ValueError, match=r"method: 'ipopt' needs a problem with a CasADi form .*got Heavier"):
         ta.solve(heavier, p, xi, method="ipopt")
+
+
+@pytest.mark.skipif(not ipopt.jit_available(), reason="CasADi's JIT needs a C compiler")
+def test_the_jit_builds_outside_the_working_directory(panda, oriented, tmp_path, monkeypatch):
+    """CasADi's JIT writes its C files and libraries into the library's own temporary folder (its
+    default is the current directory, where a killed process left them), and the compiled solver
+    reaches the interpreted one's optimum."""
+    monkeypatch.chdir(tmp_path)
+    prob, p, xi = build("final-configuration", panda, oriented[0][:1], oriented[1][:1], 4)
+    plain = ta.solve(prob, p, xi, method="ipopt")
+    compiled = ta.solve(prob, p, xi, method="ipopt", options=ipopt.JIT)
+    assert compiled.status == ["converged"], compiled.info["messages"]
+    torch.testing.assert_close(compiled.cost, plain.cost, rtol=1e-8, atol=0)
+    assert list(tmp_path.iterdir()) == []
+    folder = ipopt.jit_directory()
+    assert not folder.startswith(str(tmp_path)) and any(f.name.startswith("jit_tmp") for f in Path(folder).iterdir())

@@ -25,6 +25,7 @@ import os
 import re
 import sys
 import tempfile
+import threading
 import time
 
 import numpy as np
@@ -60,6 +61,49 @@ OPTIONS = {
 # problem, T = 50, 1.1 ms an IPOPT iteration against 2.9 ms interpreted, after ~45 s of
 # compilation per problem structure (the flags: -O1; -O3 compiles longer for little more)
 JIT = {"jit": True, "compiler": "shell", "jit_options": {"flags": ["-O1"], "verbose": False}}
+
+
+_JIT_DIRECTORY: list = []
+_CWD_LOCK = threading.Lock()
+
+
+def jit_directory() -> str:
+    """Where CasADi's JIT writes its C files and libraries, unless the caller gives
+    ``jit_options["directory"]``: a folder of this process under the system's temporary folder,
+    removed at exit. (CasADi writes the generated C into the current directory whatever its
+    options say, and a killed process left it there: the solvers are built from this folder.)"""
+    if not _JIT_DIRECTORY:
+        import atexit
+        import shutil
+
+        folder = tempfile.mkdtemp(prefix="torch_argmin-casadi-jit-")
+
+        def remove():  # the solvers first (CasADi removes its files, by relative names), then the rest
+            with _building_in(folder):
+                _CACHE.clear()
+                import gc
+
+                gc.collect()
+            shutil.rmtree(folder, ignore_errors=True)
+
+        atexit.register(remove)
+        _JIT_DIRECTORY.append(folder)
+    return _JIT_DIRECTORY[0]
+
+
+@contextlib.contextmanager
+def _building_in(folder: str | None):
+    """The current directory is ``folder`` inside (nothing changes for None); one thread at a time."""
+    if folder is None:
+        yield
+        return
+    with _CWD_LOCK:
+        here = os.getcwd()
+        os.chdir(folder)
+        try:
+            yield
+        finally:
+            os.chdir(here)
 
 
 def jit_available() -> bool:
@@ -192,7 +236,10 @@ def _terms(problem):
 def _key(problem):
     robot = problem.robot
     ways = tuple((type(t).__name__, t.name, t.waypoint % problem.T, float(t.rho)) for t, _ in _terms(problem))
-    return (type(problem).__name__, getattr(robot, "name", id(robot)), getattr(robot, "ee_link", None),
+    chain = robot.folded_chain()  # the kinematics by value (never by id: a freed robot's id is reused)
+    kinematics = tuple(np.asarray(a, dtype=np.float64).tobytes() for a in (chain.k, chain.u, chain.w, chain.tail,
+                                                                           chain.revolute))
+    return (type(problem).__name__, getattr(robot, "name", None), kinematics, getattr(robot, "ee_link", None),
             problem.T, problem.dof, tuple(sorted(_weights(problem).items())), float(problem.roll),
             float(problem.pitch), problem.wrap_roll, ways, tuple(problem.context_sizes().items()))
 
@@ -244,6 +291,9 @@ def _build(problem, max_iters: int = 3000, options: dict | None = None):
     key = _key(problem) + (tuple(sorted((k, str(v)) for k, v in opts.items())),)
     if key in _CACHE:
         return _CACHE[key]
+    if opts.get("jit"):  # CasADi's generated C and its objects in a folder of ours, not the caller's
+        jit_options = dict(opts.get("jit_options") or {})
+        opts["jit_options"] = jit_options
     ca = _casadi()
     check_problem(problem)
     sizes = problem.context_sizes()
@@ -255,7 +305,8 @@ def _build(problem, max_iters: int = 3000, options: dict | None = None):
     ctx = {n: ca.SX.sym(n, sizes[n]) for n in names}
     f = symbolic_cost(ca, problem, x, p, ctx)
     params = ca.vertcat(p, *[ctx[n] for n in names])
-    solver = ca.nlpsol("ipopt_" + key[0], "ipopt", {"x": xv, "p": params, "f": f}, opts)
+    with _building_in(jit_directory() if opts.get("jit") and "directory" not in opts["jit_options"] else None):
+        solver = ca.nlpsol("ipopt_" + key[0], "ipopt", {"x": xv, "p": params, "f": f}, opts)
     cost = ca.Function("cost", [xv, params], [f, ca.gradient(f, xv)])
     _CACHE[key] = (solver, cost, names)
     return _CACHE[key]
