@@ -22,7 +22,7 @@ import torch
 import robots
 import torch_argmin as ta
 from torch_argmin.tasks import orient
-from torch_argmin.trajectory.problems import PAPER_SMOOTHNESS
+from torch_argmin.trajectory import PAPER_SMOOTHNESS
 
 from . import _cli, registry
 

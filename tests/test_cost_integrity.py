@@ -202,8 +202,8 @@ def test_copies_keep_their_own_entries(panda, setup):
     for other in (copy.copy(problem), copy.deepcopy(problem), pickle.loads(pickle.dumps(problem)),
                   problem.take(torch.tensor([0]))):
         other.weights["rho_o"] = torch.tensor(3.0, dtype=F64)
-        assert float(other._orient.rho) == 3.0
-        assert float(problem.weights["rho_o"]) == 1000.0 and float(problem._orient.rho) == 1000.0
+        assert float(other.terms["orientation"].weight) == 3.0
+        assert float(problem.weights["rho_o"]) == 1000.0 and float(problem.terms["orientation"].weight) == 1000.0
 
 
 @pytest.mark.parametrize("engine", ["compiled", "torch"])

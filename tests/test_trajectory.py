@@ -161,7 +161,7 @@ def test_cost_matches_reference(panda, kind, setting, B):
     assert prob.check(xi, p) == B
 
     ref = reference_terms(kind, panda, xi, p, ctx, w, roll_d, pitch_d)
-    terms = prob.terms(xi, p)
+    terms = prob.term_costs(xi, p)
     assert set(terms) == TERM_NAMES[kind]
     for name, value in terms.items():
         assert value.shape == (B,) and value.dtype == F64
@@ -277,7 +277,7 @@ def test_float32(panda, panda32, kind):
     c32 = prob32.cost(xi32, p32)
     assert c32.dtype == F32 and bool(torch.isfinite(c32).all())
     assert_rel(c32, prob64.cost(xi, p), 1e-4, "float32 cost")
-    for name, value in prob32.terms(xi32, p32).items():
+    for name, value in prob32.term_costs(xi32, p32).items():
         assert value.dtype == F32
     torch.testing.assert_close(prob32.achieved(xi32).double(), prob64.achieved(xi), rtol=0, atol=1e-5)
     with pytest.raises(ValueError, match="xi"):
@@ -518,10 +518,10 @@ def test_gradient_wrt_weights(panda, kind):
     prob = build(kind, panda, ctx=ctx, **w)
     for k in w:
         assert prob.weights[k].requires_grad
-    terms = prob.terms(xi, p)
+    terms = prob.term_costs(xi, p)
     cost = prob.cost(xi, p).sum()
     grads = dict(zip(w, torch.autograd.grad(cost, list(w.values()))))
-    plain = build(kind, panda, ctx=ctx).terms(xi, p)
+    plain = build(kind, panda, ctx=ctx).term_costs(xi, p)
     torch.testing.assert_close(grads["rho_o"], plain["orientation"].sum() / PAPER[kind]["rho_o"], rtol=1e-12, atol=0)
     torch.testing.assert_close(grads["rho_o"], terms["orientation"].detach().sum() / w["rho_o"].detach(),
                                rtol=1e-12, atol=0)
@@ -599,7 +599,7 @@ def test_overridden_pose_terms_get_the_full_pose(panda):
 
     xi, p, _ = make_data(panda, "A", 3, seed=22)
     prob = YawToo(panda, T=T_SMALL)
-    terms = prob.terms(xi, p)
+    terms = prob.term_costs(xi, p)
     want = roll_pitch_yaw(panda.fk(xi).rotation)[..., 2].square().sum(-1)
     torch.testing.assert_close(terms["yaw"], want, rtol=0, atol=0)
     torch.testing.assert_close(prob.cost(xi, p), sum(terms.values()), rtol=1e-14, atol=0)

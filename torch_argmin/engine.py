@@ -80,8 +80,8 @@ def resolve(problem, p: torch.Tensor, engine: str, hessian: str = "auto", offers
     if why is None:
         form = problem.kernel_form(p)
         if form is None:
-            why = (f"{type(problem).__name__} redefines a cost term or its derivatives, or its robot gives "
-                   "no folded_chain")
+            why = (problem.why_not_compiled() if P.provides(problem, "why_not_compiled") else None) or (
+                f"{type(problem).__name__} gives no compiled form")
     if why is None:
         reason = _numba_reason()
         if reason is not None:

@@ -32,6 +32,7 @@ import numpy as np
 import torch
 
 from . import protocols as P
+from .trajectory.symbolic import Symbolic, chain_frames
 
 _CACHE: dict = {}
 # IPOPT's returns that mean "no further progress possible at this tolerance": with tol 1e-10 it
@@ -208,80 +209,37 @@ _EXPECTED = {"is_double": "a number", "is_int": "an int", "is_string": "a string
 
 def fk(ca, chain, q):
     """End-link position ``(3, 1)`` and rotation ``(3, 3)`` of the folded chain at ``q`` (CasADi)."""
-    g = None
-    for j, rev in enumerate(chain.revolute):
-        k = ca.DM(chain.k[j])
-        if rev:
-            c, s = ca.cos(q[j]), ca.sin(q[j])
-            rz = ca.vertcat(ca.horzcat(c, -s, 0), ca.horzcat(s, c, 0), ca.horzcat(0, 0, 1))
-            rot, t = ca.mtimes(k, rz), ca.DM(chain.u[j])
-        else:
-            rot, t = k, ca.DM(chain.u[j]) + ca.DM(chain.w[j]) * q[j]
-        m = ca.vertcat(ca.horzcat(rot, t), ca.DM([[0, 0, 0, 1]]))
-        g = m if g is None else ca.mtimes(g, m)
-    g = ca.mtimes(g, ca.DM(chain.tail))
-    return g[:3, 3], g[:3, :3]
-
-
-def _weights(problem):
-    return {k: float(v) for k, v in problem.weights.items()}
-
-
-def _terms(problem):
-    """The problem's anchor and position terms (their targets at a zero ``p``: only the terms)."""
-    zero = torch.zeros(1, problem.param_dim, dtype=problem.dtype, device=problem.device)
-    return problem.anchor_terms(zero) + problem.position_terms(zero)
+    _, pos, rot = chain_frames(ca, chain, q)
+    return pos, rot
 
 
 def _key(problem):
+    """The solver's structure and constants by value: the problem's class, the robot's kinematics
+    (never ``id(robot)``: a freed robot's id is reused), its terms' values (the problem's
+    ``static_key`` without the bounds, which the solver takes at each call) and the constants' widths."""
     robot = problem.robot
-    ways = tuple((type(t).__name__, t.name, t.waypoint % problem.T, float(t.rho)) for t, _ in _terms(problem))
-    chain = robot.folded_chain()  # the kinematics by value (never by id: a freed robot's id is reused)
+    chain = robot.folded_chain()
     kinematics = tuple(np.asarray(a, dtype=np.float64).tobytes() for a in (chain.k, chain.u, chain.w, chain.tail,
                                                                            chain.revolute))
+    terms = tuple((k, t.key(targets=False)) for k, t in problem.terms.items())  # constant targets: parameters
     return (type(problem).__name__, getattr(robot, "name", None), kinematics, getattr(robot, "ee_link", None),
-            problem.T, problem.dof, tuple(sorted(_weights(problem).items())), float(problem.roll),
-            float(problem.pitch), problem.wrap_roll, ways, tuple(problem.context_sizes().items()))
+            problem.T, problem.dof, terms, tuple(problem.context_sizes().items()))
 
 
 def check_problem(problem, offers: P.Offers | None = None) -> None:
     """A ``ValueError`` naming ``method`` where ``problem`` has no CasADi form: a trajectory problem
-    (``symbolic_targets``, ``context_sizes``) whose cost is the library's (``library_cost``;
+    (``symbolic_cost``, ``context_sizes``) whose cost is the library's (``library_cost``;
     :attr:`~torch_argmin.protocols.Offers.casadi`)."""
     if not (P.offers(problem) if offers is None else offers).casadi:
-        raise ValueError("method: 'ipopt' needs a problem with a CasADi form (FinalConfiguration, ViaPoint or "
-                         f"FinalPosition, their cost not redefined), got {type(problem).__name__}")
+        raise ValueError("method: 'ipopt' needs a problem with a CasADi form (a TrajectoryProblem or one of its "
+                         f"presets, the cost not redefined), got {type(problem).__name__}")
 
 
 def symbolic_cost(ca, problem, x, p, context: dict):
-    """The problem's cost as a CasADi expression: ``x (T, d)``, ``p (m, 1)`` and the context
-    (name -> column) symbolic. The smoothness and the orientation from the problem's weights and
-    targets; its task terms from :meth:`~torch_argmin.trajectory.TrajectoryProblem.symbolic_targets`."""
-    w = _weights(problem)
-    T = problem.T
-    chain = problem.robot.folded_chain()
-    roll_d, pitch_d = float(problem.roll), float(problem.pitch)
-    f = 0
-    diff = x
-    for name in ("rho_v", "rho_a", "rho_j"):
-        diff = diff[1:, :] - diff[:-1, :]
-        f = f + w[name] * ca.sumsqr(diff)
-    poses = [fk(ca, chain, x[t, :].T) for t in range(T)]
-    orient = 0
-    for _, rot in poses:
-        roll = ca.atan2(rot[2, 1], rot[2, 2])
-        pitch = -ca.atan2(rot[2, 0], ca.sqrt(rot[2, 1] ** 2 + rot[2, 2] ** 2))
-        er = roll - roll_d
-        if problem.wrap_roll:
-            er = ca.atan2(ca.sin(er), ca.cos(er))
-        orient = orient + er ** 2 + (pitch - pitch_d) ** 2
-    f = f + w["rho_o"] * orient
-    anchors, positions = problem.symbolic_targets(p, context)
-    for term, target in anchors:
-        f = f + float(term.rho) * ca.sumsqr(x[term.waypoint % T, :].T - target)
-    for term, target in positions:
-        f = f + float(term.rho) * ca.sumsqr(poses[term.waypoint % T][0] - target)
-    return f
+    """The problem's cost as a CasADi expression: ``x (T, d)``, ``p (m, 1)`` and the constant
+    targets (name -> column) symbolic; the terms' own CasADi forms
+    (:meth:`~torch_argmin.trajectory.TrajectoryProblem.symbolic_cost`)."""
+    return problem.symbolic_cost(ca, Symbolic(ca, problem, x, p, context))
 
 
 def _build(problem, max_iters: int = 3000, options: dict | None = None):
@@ -327,8 +285,9 @@ def cost_and_gradient(problem, xi: torch.Tensor, p: torch.Tensor):
 
 def _params(problem, p, names, i):
     cols = [p[i].detach().cpu().double().numpy()]
+    constants = problem.symbolic_constants()
     for n in names:
-        v = problem.context[n]
+        v = constants[n]
         cols.append(v[i if v.shape[0] > 1 else 0].detach().cpu().double().numpy())
     return np.concatenate(cols)
 

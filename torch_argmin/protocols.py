@@ -182,7 +182,7 @@ def is_closed_form(obj) -> bool:
     after) the cost and the terms it differentiates (:data:`STANDS_FOR`; else the generic
     autograd path is used)."""
     return (is_structured(obj) and _has(obj, ("pose_derivatives", "joint_derivatives", "target_tangents"))
-            and has_second_order_robot(obj)
+            and has_second_order_robot(obj) and bool(getattr(obj, "closed_form_available", True))
             and _stands_for(type(obj), ("joint_derivatives", "pose_derivatives", "target_tangents")))
 
 
@@ -218,7 +218,7 @@ def offers(problem) -> Offers:
                   tensors=has("tensors"), initial_guess=has("initial_guess"), achieved=has("achieved"),
                   derivatives=has("derivatives"), structured=is_structured(problem), closed_form=is_closed_form(problem),
                   kernel_form=has("kernel_form"),
-                  casadi=has("symbolic_targets") and has("context_sizes") and has("library_cost") and problem.library_cost(),
+                  casadi=has("symbolic_cost") and has("context_sizes") and has("library_cost") and problem.library_cost(),
                   to=has("to"))
 
 

@@ -126,7 +126,7 @@ class OrientationIK:
         residual at its solution, where Gauss-Newton converges fast and never needs damping."""
         exp = self.robot.fk_second_order(q)
         one = torch.ones((), dtype=q.dtype, device=q.device)
-        er, ep, d_roll, d_pitch = Orientation(one, self.roll, self.pitch).slopes(exp.rotation)
+        er, ep, d_roll, d_pitch = Orientation.of(one, self.roll, self.pitch).slopes(exp.rotation)
         ju = exp.dlast_row  # (B, 3, d): derivatives of the rotation's last row
         j_roll = (d_roll[:, :, None] * ju).sum(1)
         j_pitch = (d_pitch[:, :, None] * ju).sum(1)

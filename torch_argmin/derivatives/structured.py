@@ -115,6 +115,9 @@ def joints_strongly_convex(problem) -> bool:
 
 
 def _weights_key(problem) -> tuple:
+    """The problem's joint terms by value (its ``static_key`` where it has one)."""
+    if P.provides(problem, "static_key"):
+        return problem.static_key()
     return tuple(float(w.detach()) if isinstance(w, torch.Tensor) else float(w)
                  for w in getattr(problem, "weights", {}).values()) + (problem.T,)
 
@@ -166,7 +169,10 @@ def waypoint_blocks(problem, xi: torch.Tensor, p: torch.Tensor, kinematics: str 
     """
     if kinematics not in ("auto", "analytic", "autograd"):
         raise ValueError(f"kinematics: expected 'auto', 'analytic' or 'autograd', got {kinematics!r}")
-    analytic_ok = P.has_second_order_robot(problem) and P.provides(problem, "pose_cost")
+    # the analytic kinematics see the end effector's pose only: a knot term (obstacles: the link
+    # spheres) takes autograd through the kinematics
+    analytic_ok = (P.has_second_order_robot(problem) and P.provides(problem, "pose_cost")
+                   and not getattr(problem, "knot_terms", ()))
     if kinematics == "analytic" or (kinematics == "auto" and analytic_ok):
         blocks = _pose_blocks(problem, xi, p)
         return 0.5 * (blocks + blocks.transpose(-1, -2))

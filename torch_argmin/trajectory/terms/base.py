@@ -1,0 +1,231 @@
+"""What every cost term of a :class:`~torch_argmin.trajectory.TrajectoryProblem` shares: its weight,
+its target (a constant or columns of ``p``), its knot, and how a problem attaches it.
+
+A term is written by the user as a small spec (``PositionTarget(knot=25, weight=1e3, p=slice(0, 3))``)
+and *attached* by the problem it is given to (:meth:`Term.attach`): a copy whose numbers are tensors
+of the problem's dtype and device (a tensor of that dtype and device is kept as it is, so that one
+that requires grad gets gradients), its knot resolved in ``[0, T)`` and its target checked. The
+problem sums its attached terms; each term kind says in which of three roles it enters the cost:
+
+- ``"joint"``: quadratic in ``xi (B, T, d)`` with a constant Hessian ``kron(Q, I_d)``, ``Q`` banded
+  (:meth:`value_and_gradient`, :meth:`band`);
+- ``"pose"``: a sum over knots of a function of one knot's end-effector pose (:meth:`pose_value`;
+  the closed-form derivatives where the kind has them);
+- ``"knot"``: a sum over knots of a function of one knot's configuration that reads more than the
+  end effector (the link spheres of :class:`SphereObstacles`): :meth:`knot_value`.
+
+So the Hessian of every problem is the constant band plus one ``d x d`` block per knot, whatever
+its terms. Attached terms keep these attributes assignable: ``weight`` and ``target`` (checked as
+at attachment; the problem reads them at every evaluation, so an assignment is honoured), the
+others are fixed (an AttributeError says so).
+"""
+from __future__ import annotations
+
+import copy
+import math
+
+import torch
+
+from ... import _checks
+
+BAND_WIDTH = 4  # diagonals of the joint terms' band: third differences couple four knots
+
+
+class Target:
+    """A term's target: a constant ``(width,)`` or ``(B, width)``, or the columns ``p[:, cols]``."""
+
+    def __init__(self, width: int, target=None, p=None, name: str = "target"):
+        if (target is None) == (p is None):
+            raise ValueError(f"{name}: expected a constant (target=...) or columns of p (p=slice(a, b)), "
+                             f"exactly one, got {'both' if target is not None else 'neither'}")
+        self.width, self.constant, self.columns = width, target, None
+        if p is not None:
+            if not isinstance(p, slice) or p.step not in (None, 1) or not all(
+                    isinstance(v, int) and not isinstance(v, bool) and v >= 0 for v in (p.start, p.stop)):
+                raise ValueError(f"p: expected slice(a, b) with integers 0 <= a < b, got {p!r}")
+            if p.stop - p.start != width:
+                raise ValueError(f"p: expected {width} columns, got {p!r} ({p.stop - p.start} columns)")
+            self.columns = slice(p.start, p.stop)
+
+
+class Term:
+    """Base of the term kinds. Subclasses set :attr:`role`, :attr:`kind` (their registered name) and
+    :attr:`width` (of the target, 0 for a term without one), and implement the forms of their role."""
+
+    role = "joint"
+    kind = "term"
+    width = 0
+    kernel = False  # whether the compiled kernels evaluate this kind (a row of the kernels' term table)
+    closed_form = False  # whether its pose derivatives are given in closed form (role "pose")
+    achieves = False  # whether a trajectory achieves this term's target (Algorithm 1's forward roll)
+    tensors_named = ("weight",)  # the tensors a problem lists for this term (besides its target)
+    _assignable = ("weight", "target")
+
+    def __init__(self, weight, knot=None, target=None, p=None):
+        self._spec = dict(weight=weight, knot=knot)
+        self._target = Target(self.width, target, p) if self.width else None
+        self._attached = False
+
+    # -- attachment --------------------------------------------------------------------------
+    def attach(self, name: str, T: int, d: int, dtype, device) -> "Term":
+        """A copy of this spec checked for a problem of ``T`` knots, ``d`` joints, ``dtype`` and
+        ``device`` (the spec itself is unchanged)."""
+        new = copy.copy(self)
+        object.__setattr__(new, "_attached", False)
+        new.name, new.T, new.d, new.dtype, new.device = name, T, d, dtype, device
+        new.weight = new._scalar("weight", self._spec["weight"], nonnegative=True)
+        new.knot = new._knot(self._spec["knot"])
+        new.columns = None if self._target is None else self._target.columns
+        new.target = None
+        if self._target is not None and self._target.constant is not None:
+            new.target = new._constant(self._target.constant)
+        new._attach_more(self)
+        object.__setattr__(new, "_attached", True)
+        return new
+
+    def _attach_more(self, spec: "Term") -> None:
+        """What a kind checks and converts beyond the weight, knot and target."""
+
+    def __setattr__(self, name, value):
+        if name.startswith("_") or not self.__dict__.get("_attached", False):
+            object.__setattr__(self, name, value)
+            return
+        if name not in self._assignable:
+            raise AttributeError(f"{self.name}.{name}: fixed when the term was given to its problem; build the "
+                                 f"problem with a new {type(self).__name__}")
+        if name == "target":
+            if self.columns is not None:
+                raise AttributeError(f"{self.name}.target: this term's target is p[:, {self.columns.start}:"
+                                     f"{self.columns.stop}] (give it through p)")
+            value = self._constant(value)
+        else:
+            value = self._checked(name, value)
+        object.__setattr__(self, name, value)
+
+    def _checked(self, name: str, value):
+        """An assigned attribute of ``_assignable`` beyond weight and target: the kinds' own."""
+        return self._scalar(name, value, nonnegative=name == "weight")
+
+    def _scalar(self, name: str, value, nonnegative: bool = False) -> torch.Tensor:
+        label = f"{self.name}.{name}"
+        if isinstance(value, torch.Tensor):
+            if value.numel() != 1:
+                raise ValueError(f"{label}: expected a scalar, got shape {tuple(value.shape)}")
+            _checks.tensor(label, value, dtype=self.dtype, device=self.device)
+            out = value.reshape(())
+        elif isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value):
+            out = torch.tensor(float(value), dtype=self.dtype, device=self.device)
+        else:
+            raise ValueError(f"{label}: expected a finite number or a scalar tensor, got {value!r}")
+        if nonnegative and bool(out < 0):  # a negative weight rewards what the term penalises
+            raise ValueError(f"{label}: expected a weight >= 0, got {float(out)!r}")
+        return out
+
+    def _knot(self, knot):
+        if knot is None:
+            return None
+        if not isinstance(knot, int) or isinstance(knot, bool) or not -self.T <= knot < self.T:
+            raise ValueError(f"{self.name}.knot: expected a knot index in [-{self.T}, {self.T}), got {knot!r}")
+        return knot % self.T
+
+    def _constant(self, value) -> torch.Tensor:
+        """A constant target ``(width,)`` or ``(B, width)`` -> ``(1 | B, width)``."""
+        label = f"{self.name}.target"
+        v = _checks.tensor(label, value, last=(self.width,), dtype=self.dtype, device=self.device)
+        v = v.reshape(1, self.width) if v.ndim == 1 else _checks.tensor(label, v, ndim=2)
+        if v.shape[0] == 0:
+            raise ValueError(f"{label}: expected ({self.width},) or a batch of at least one, (B, {self.width}), "
+                             "got an empty batch")
+        return v
+
+    # -- targets -----------------------------------------------------------------------------
+    def target_at(self, p: torch.Tensor) -> torch.Tensor:
+        """The target at ``p (B, m)``: ``(B | 1, width)``."""
+        return p[:, self.columns] if self.columns is not None else self.target
+
+    def tangent(self, dp: torch.Tensor):
+        """How the target moves when ``p`` moves by ``dp (B, m)``: ``(B, width)``, None for a constant."""
+        return None if self.columns is None else dp[:, self.columns]
+
+    def batched(self) -> dict:
+        """The tensors of this term with a batch dimension (``take`` slices them): name -> tensor."""
+        return {"target": self.target} if self.target is not None else {}
+
+    def taken(self, index: torch.Tensor) -> "Term":
+        new = copy.copy(self)
+        for name, t in self.batched().items():
+            if t.shape[0] > 1:
+                object.__setattr__(new, name, t[index])
+        return new
+
+    def converted(self, dtype, device) -> "Term":
+        """This attached term with every tensor converted."""
+        new = copy.copy(self)
+        object.__setattr__(new, "dtype", dtype)
+        object.__setattr__(new, "device", device)
+        for name, t in list(vars(self).items()):
+            if isinstance(t, torch.Tensor):
+                object.__setattr__(new, name, t.to(dtype=dtype, device=device))
+        return new
+
+    def tensors(self) -> dict:
+        """The tensors the cost depends on through this term, name -> tensor (for gradients)."""
+        out = {n: getattr(self, n) for n in self.tensors_named}
+        if self.target is not None:
+            out["target"] = self.target
+        return out
+
+    def key(self, targets: bool = True) -> tuple:
+        """This term by value (its kind, knot, columns, its tensors' bytes; ``targets=False``: without
+        the constant target's): what the problem's caches are keyed on, never tensors' identities."""
+        parts = [self.kind, self.knot, None if self.columns is None else (self.columns.start, self.columns.stop)]
+        for name, t in vars(self).items():  # (the attributes' order is the attachment's: the same for a kind)
+            if name == "target" and not targets:
+                continue
+            if isinstance(t, torch.Tensor):
+                parts.append(t.item() if t.ndim == 0 else t.detach().cpu().contiguous().numpy().tobytes())
+            elif isinstance(t, bool):
+                parts.append(t)
+        return tuple(parts)
+
+    def describe(self) -> str:
+        at = "" if self.knot is None else f" at knot {self.knot}"
+        tgt = "" if not self.width else (f", target p[:, {self.columns.start}:{self.columns.stop}]"
+                                         if self.columns is not None else ", a constant target")
+        return f"{type(self).__name__}(weight={float(self.weight):g}{at}{tgt})"
+
+    # -- the symbolic (CasADi) form ----------------------------------------------------------------
+    def symbolic(self, ca, sym) -> object:
+        """This term as a CasADi expression of one problem (``sym``: a :class:`Symbolic`)."""
+        raise NotImplementedError(f"{type(self).__name__} has no CasADi form")
+
+    def symbolic_target(self, sym):
+        """The target as a CasADi column: columns of ``p`` or the constant's row ``sym.row``."""
+        if self.columns is not None:
+            return sym.p[self.columns.start:self.columns.stop]
+        return sym.constant(self)
+
+
+def diff(xi: torch.Tensor, order: int) -> torch.Tensor:
+    """``order``-th differences along time: ``(B, T, d)`` -> ``(B, T - order, d)``."""
+    for _ in range(order):
+        xi = xi[:, 1:] - xi[:, :-1]
+    return xi
+
+
+def diff_transpose(r: torch.Tensor) -> torch.Tensor:
+    """``D_1^T r`` for first differences along time: ``(B, L, d)`` -> ``(B, L + 1, d)``."""
+    return torch.nn.functional.pad(r, (0, 0, 1, 0)) - torch.nn.functional.pad(r, (0, 0, 0, 1))
+
+
+def lower_band(q: torch.Tensor) -> torch.Tensor:
+    """The lower band ``(T, 4)`` of a banded symmetric ``q (T, T)``: ``band[t, k] = q[t, t - k]``."""
+    T = q.shape[0]
+    band = torch.zeros(T, BAND_WIDTH, dtype=q.dtype)
+    for k in range(BAND_WIDTH):
+        band[k:, k] = torch.diagonal(q, -k)
+    return band
+
+
+def radians_from_degrees(x: float) -> float:
+    return x * math.pi / 180.0
