@@ -53,7 +53,9 @@ assert tuple(VARIANTS) == modes.VARIANT_NAMES  # (the names' Literal type, and t
 class AdaptResult:
     """Per problem of the batch (leading dimension B).
 
-    xi (B, T, d): adapted trajectory; p_reached (B, m) = ``achieved(xi)`` (the stop test
+    xi (B, T, d): adapted trajectory; p_reached (B, m) = ``achieved(xi)`` (in the columns no
+    trajectory achieves, an obstacle's centre, the continuation parameter ``p_k``, see
+    :func:`roll_forward`, or the target where Newton steps polished the trajectory; the stop test
     ``reached`` compares ``p_k`` with the target, ``p_0 = p_prior``: a problem whose ``p_prior`` is
     already the target stops before any step with ``reached``, its ``p_reached`` then that of the
     prior, which need not equal ``p_prior`` where the prior does not achieve it exactly); cost (B,):
@@ -233,7 +235,8 @@ def adapt(problem, xi_prior: torch.Tensor, p_prior: torch.Tensor, p_target: torc
                              select, bounds, hessian, linear_solver, offers)
         polish_res = _polish(st, problem, p_target, polish, hessian, polish_tol,
                              POLISH_CAP if polish_cap is None else polish_cap, engine) if polish else None
-        p_reached = problem.achieved(st.xi)  # (exactly the problem's own, on either engine)
+        # (exactly the problem's own, on either engine; polished trajectories solve the target itself)
+        p_reached = reached(problem, st.xi, p_target if polish_res is not None else st.p)
     res = _result(st, p_reached, polish_res, {"candidates": st.candidates, "engine": which, "variant": variant,
                                                "options": opts})
     res = ordinary(res) if which == "torch" else res  # (the compiled engine makes no inference tensors)
@@ -346,8 +349,35 @@ def _step(st: _State, problem, run, it, p_target, lo, hi, eta, select, bounds, h
         st.eta_hist[acc, it] = e_new[ok]
         st.cost_hist[acc, it + 1] = st.f[acc]
         st.iters[acc] += 1
-        st.p[acc] = take(problem, acc).achieved(new[ok])
+        st.p[acc] = roll_forward(take(problem, acc), new[ok], st.p[acc], p_target[acc], e_new[ok])
     return acc
+
+
+def continuation(problem) -> torch.Tensor | None:
+    """``(m,)`` bool: the columns of ``p`` no trajectory achieves (a trajectory problem's obstacle
+    centres: ``problem.continuation``), None where every column is achieved."""
+    mask = getattr(problem, "continuation", None)
+    return mask if isinstance(mask, torch.Tensor) and bool(mask.any()) else None
+
+
+def roll_forward(problem, xi: torch.Tensor, p_k: torch.Tensor, p_target: torch.Tensor, eta: torch.Tensor):
+    """Algorithm 1's forward roll ``p_{k+1} = achieved(xi_{k+1})``; the columns no trajectory
+    achieves (:func:`continuation`) are a continuation parameter instead, moving with the accepted
+    step: ``p_{k+1} = p_k + eta (p_bar - p_k)`` there (so that one step of ``eta = 1`` takes them to
+    the target). ``xi (R, T, d)``, ``p_k``, ``p_target (R, m)``, ``eta (R,)``."""
+    rolled = problem.achieved(xi)
+    mask = continuation(problem)
+    if mask is None:
+        return rolled
+    moved = p_k + eta[:, None].to(p_k.dtype) * (p_target - p_k)
+    return torch.where(mask.to(rolled.device), moved, rolled)
+
+
+def reached(problem, xi: torch.Tensor, p_k: torch.Tensor) -> torch.Tensor:
+    """What the result reports as reached: ``achieved(xi)``, and ``p_k`` in the continuation columns."""
+    rolled = problem.achieved(xi)
+    mask = continuation(problem)
+    return rolled if mask is None else torch.where(mask.to(rolled.device), p_k, rolled)
 
 
 def _polish(st: _State, problem, p_target, polish, hessian, tol, cap, engine="auto"):

@@ -164,8 +164,8 @@ class Term:
         object.__setattr__(new, "dtype", dtype)
         object.__setattr__(new, "device", device)
         for name, t in list(vars(self).items()):
-            if isinstance(t, torch.Tensor):
-                object.__setattr__(new, name, t.to(dtype=dtype, device=device))
+            if isinstance(t, torch.Tensor):  # (indices keep their integer dtype)
+                object.__setattr__(new, name, t.to(dtype=dtype if t.is_floating_point() else t.dtype, device=device))
         return new
 
     def tensors(self) -> dict:
