@@ -81,7 +81,7 @@ def autograd_free(problem, method: str = "auto", offers: P.Offers | None = None)
     """Whether :func:`evaluate`, :func:`linearisation` and the problem's cost need no autograd at
     all for ``problem`` (the structured path with closed-form derivatives; a problem's own
     ``derivatives`` may use autograd, so it does not count)."""
-    return _path(problem, method, offers=offers) == "closed-form"
+    return _path(problem, method, offers=offers) == "closed-form" and not getattr(problem, "knot_terms", ())
 
 
 def gauss_newton_available(problem, method: str = "auto", offers: P.Offers | None = None) -> bool:

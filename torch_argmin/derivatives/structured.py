@@ -32,7 +32,7 @@ def cross_jvp(problem, xi: torch.Tensor, p: torch.Tensor, dp: torch.Tensor, expa
     contributes ``-2 rho dy`` at its way-point, a position term ``rho |x(q_t) - y|^2`` contributes
     ``-2 rho J_x(q_t)^T dy``. ``expansion``: ``robot.fk_second_order(xi)`` where the caller has it."""
     anchors, positions = problem.target_tangents(dp)
-    out = torch.zeros_like(xi)
+    out = _knot_cross_jvp(problem, xi, p, dp) if getattr(problem, "knot_terms", ()) else torch.zeros_like(xi)
     for term, dy in anchors:
         out[:, term.waypoint] -= 2.0 * term.rho * dy
     if positions:
@@ -80,8 +80,42 @@ def evaluate(problem, xi: torch.Tensor, p: torch.Tensor, expansion=None, gauss_n
     gn = None  # what the Gauss-Newton model is made of, where the problem gives it
     if gauss_newton and getattr(pd, "gauss_newton_row", None) is not None:
         gn = (pd.curvature_position, dpos, ju, pd.gauss_newton_row)
+    if getattr(problem, "knot_terms", ()):  # obstacles: by autograd, one block per knot
+        kv, kg, kb = knot_part(problem, xi, p)
+        cost, grad, blocks = cost + kv, grad + kg, blocks + kb
     band, q = _band(problem)
     return cost, grad, BlockBanded(band, blocks, q, gn)
+
+
+def knot_part(problem, xi: torch.Tensor, p: torch.Tensor):
+    """Value ``(B,)``, gradient ``(B, T, d)`` and per-knot Hessian blocks ``(B, T, d, d)`` of the
+    problem's knot terms (``problem.knot_values``: the obstacles) by autograd: each term is a sum
+    over knots of a function of one knot's configuration, so ``d`` Hessian-vector products with
+    "e_j at every knot" give column j of every block at once."""
+    b, T, d = xi.shape
+    with torch.inference_mode(False), torch.enable_grad():
+        x = xi.detach().clone().requires_grad_(True)
+        value = sum(problem.knot_values(x, p.detach().clone()).values())
+        (g,) = torch.autograd.grad(value.sum(), x, create_graph=True)
+        e = torch.eye(d, dtype=xi.dtype, device=xi.device)[:, None, None, :].expand(d, b, T, d)
+        (cols,) = batched_vjp(g, (x,), e)
+    blocks = cols.permute(1, 2, 3, 0)
+    return value.detach(), g.detach(), 0.5 * (blocks + blocks.transpose(-1, -2)).detach()
+
+
+def _knot_cross_jvp(problem, xi: torch.Tensor, p: torch.Tensor, dp: torch.Tensor) -> torch.Tensor:
+    """``C dp`` of the knot terms, ``(B, T, d)``, by autograd (forward over reverse)."""
+    with torch.inference_mode(False), torch.enable_grad():
+        x = xi.detach().clone().requires_grad_(True)
+        q = p.detach().clone().requires_grad_(True)
+        value = sum(problem.knot_values(x, q).values())
+        (g,) = torch.autograd.grad(value.sum(), x, create_graph=True)
+        if not g.requires_grad:
+            return torch.zeros_like(xi)
+        w = torch.zeros_like(g, requires_grad=True)
+        (gp,) = torch.autograd.grad(g, q, w, create_graph=True, allow_unused=True, materialize_grads=True)
+        (out,) = torch.autograd.grad(gp, w, dp.detach(), allow_unused=True, materialize_grads=True)
+    return out.detach()
 
 
 def gauss_newton_model(problem) -> bool:
@@ -89,6 +123,8 @@ def gauss_newton_model(problem) -> bool:
     ``gauss_newton_model`` set and a ``pose_derivatives`` that takes ``gauss_newton`` (a subclass
     that overrides it with the plain signature gets none)."""
     if not (bool(getattr(problem, "gauss_newton_model", False)) and closed_form(problem)):
+        return False
+    if getattr(problem, "knot_terms", ()):  # (its model would leave the obstacles' curvature out)
         return False
     return _takes_gauss_newton(type(problem))
 

@@ -250,8 +250,9 @@ class TrajectoryProblem:
 
     @property
     def closed_form_available(self) -> bool:
-        """Whether the derivatives are in closed form: every pose term's kind has them, no knot term."""
-        return all(t.closed_form for t in self._role("pose")) and not self._role("knot")
+        """Whether the derivatives are in closed form: every pose term's kind has them (the knot
+        terms, obstacles, then join them by autograd: ``derivatives.structured.knot_part``)."""
+        return all(t.closed_form for t in self._role("pose"))
 
     @property
     def knot_terms(self) -> list:
