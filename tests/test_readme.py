@@ -52,3 +52,16 @@ def test_readme_custom_problem_example_runs(capsys):
     assert bool((xi.abs() >= 0.5 - 1e-9).any()) and bool((xi.abs() < 0.5 - 1e-3).any())  # bounds active and not
     assert scope["model"].argmin.problem.log_lam.grad is not None
     assert capsys.readouterr().out.strip().endswith("True")  # gradcheck
+
+
+def test_readme_composition_example_runs(capsys):
+    blocks = _python_blocks()
+    scope: dict = {}
+    exec(compile(blocks[0], str(README), "exec"), scope)
+    exec(compile(next(b for b in blocks if "tr.SphereObstacles" in b), str(README), "exec"), scope)
+    free, around, exact, problem_o = scope["free"], scope["around"], scope["exact"], scope["problem_o"]
+    assert free.info["engine"] == "compiled" and around.info["engine"] == "torch"
+    assert around.status == ["converged"] and exact.stop_reason == ["converged"]
+    assert float(problem_o.clearance(free.xi, scope["p_o"])) < -0.01
+    assert float(problem_o.clearance(around.xi, scope["p_o"])) >= -0.002
+    assert scope["p_req"].grad is not None and bool(scope["p_req"].grad[:, 3:].abs().sum() > 0)
