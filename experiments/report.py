@@ -1,4 +1,5 @@
-"""Summaries of a reproduction run: per-perturbation CSV, Markdown and JSON summary, figures."""
+"""Summaries of a reproduction run: per-perturbation CSV, Markdown and JSON summary, and the figures'
+file names and methods (``experiments.figures`` draws them from what :func:`build` found)."""
 from __future__ import annotations
 
 import csv
@@ -335,8 +336,9 @@ def figure_files(folder: Path, bench: str, band: str) -> list:
     return [folder / f"{bench}-histograms-{band}.png", folder / f"{bench}-quartiles.png", folder / f"{bench}-paths.png"]
 
 
-def build(out: Path, robot, benchmarks, bands, figures: bool = True) -> list:
-    """Write summary.md, summary.json, per_perturbation.csv and figures; returns their paths."""
+def build(out: Path, robot, benchmarks, bands) -> tuple:
+    """Write summary.md, summary.json and per_perturbation.csv; returns their paths and what was
+    found of the runs (``figures.draw`` takes it: this module does not import the figures)."""
     out = Path(out)
     found = _collect(out, robot, benchmarks, bands)
     summary = summarize(found)
@@ -355,8 +357,4 @@ def build(out: Path, robot, benchmarks, bands, figures: bool = True) -> list:
     fault_point("report")
     atomic_write(paths[1], lambda fh: fh.write(json.dumps(summary, indent=1).encode()))
     atomic_write(paths[2], lambda fh: fh.write(per_perturbation_csv(found).encode()))
-    if figures and found:
-        from . import figures as figs
-
-        paths += figs.draw(out / "figures", robot, found, FIG_METHODS)
-    return paths
+    return paths, found

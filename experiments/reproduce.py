@@ -207,7 +207,11 @@ def main(argv=None) -> int:
     from . import report
 
     try:
-        written = report.build(out, robot, args.benchmark, args.bands, figures=not args.no_figures)
+        written, found = report.build(out, robot, args.benchmark, args.bands)
+        if not args.no_figures and found:
+            from . import figures
+
+            written += figures.draw(out / "figures", robot, found, report.FIG_METHODS)
     except KeyboardInterrupt:
         print("interrupted while writing the report: every result is saved; run the same command again "
               "to write it", file=sys.stderr)

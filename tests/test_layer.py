@@ -1,4 +1,4 @@
-"""Tests of ``torch_argmin.sensitivity`` and ``torch_argmin.ArgminLayer`` (issue 4).
+"""Tests of ``torch_argmin.sensitivity`` and ``torch_argmin.ArgminLayer``.
 
 Every derivative is checked against an independent computation in float64: ``gradcheck`` (finite
 differences of the layer's forward, which re-solves), central finite differences of Newton

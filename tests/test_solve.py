@@ -1,4 +1,4 @@
-"""Tests of ``torch_argmin.solve`` (issue 4): the batched projected Newton solver and the SciPy baselines.
+"""Tests of ``torch_argmin.solve``: the batched projected Newton solver and the SciPy baselines.
 
 Test problems are the paper's three benchmarks on the Panda at small T, built between random
 configurations that are first picked near the target roll/pitch and then moved onto it by

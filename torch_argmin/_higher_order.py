@@ -22,15 +22,6 @@ from . import _tensors, implicit
 from . import derivatives as D
 
 
-def names(problem, tensors) -> list[str]:
-    """The names of ``tensors`` among the problem's (by identity)."""
-    by_id = {id(t): k for k, t in _tensors.named(problem).items()}
-    missing = [i for i, t in enumerate(tensors) if id(t) not in by_id]
-    if missing:
-        raise RuntimeError("torch_argmin: a tensor of the backward is not among the problem's tensors")
-    return [by_id[id(t)] for t in tensors]
-
-
 def vjp(problem, names: list, xi: torch.Tensor, p: torch.Tensor, tensors: list, v: torch.Tensor, bounds: str,
         hessian: str, want_p: bool) -> tuple:
     """``(grad_p or None, *grad_theta)``, each a differentiable function of ``xi``, ``p``, ``tensors``

@@ -945,9 +945,9 @@ def _next_damping(lam_used, ok, full, ratio, curvature, consts):
     (``ratio``: actual / predicted decrease), raised after a poor or shortened one, zero below
     a floor; scales relative to ``1 + curvature``. ``consts``: see :data:`NEWTON_CONSTANTS`."""
     scale = 1.0 + curvature
-    four = consts[C_GROW] * lam_used
-    grow = min(max(four, consts[C_POOR_FLOOR] * scale), consts[C_CAP] * scale)
-    shorter = 0.0 if lam_used == 0 else min(max(four, consts[C_SHORT_FLOOR] * scale), consts[C_CAP] * scale)
+    grown = consts[C_GROW] * lam_used  # the damping grown by its factor
+    grow = min(max(grown, consts[C_POOR_FLOOR] * scale), consts[C_CAP] * scale)
+    shorter = 0.0 if lam_used == 0 else min(max(grown, consts[C_SHORT_FLOOR] * scale), consts[C_CAP] * scale)
     if full and ratio > consts[C_GOOD_MODEL]:
         lam = lam_used / consts[C_RELAX]
     elif full and ratio > consts[C_FAIR_MODEL]:

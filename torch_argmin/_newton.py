@@ -329,11 +329,11 @@ def _next_damping(lam_used, ok, full, f, f_new, predicted, curvature, length, x)
     steps make the most progress). A rejected step is retried with 100x the damping (a shorter,
     more gradient-like step) unless it was already negligible or the damping is exhausted."""
     scale = 1.0 + curvature
-    four = GROW * lam_used
-    grow = torch.minimum(torch.maximum(four, POOR_FLOOR * scale), CAP * scale)
+    grown = GROW * lam_used  # the damping grown by its factor
+    grow = torch.minimum(torch.maximum(grown, POOR_FLOOR * scale), CAP * scale)
     # a damped step the line search shortened: 4x, not at once the poor-model floor (which cost
     # long runs of tiny steps in curved valleys: up to a third fewer iterations on (C))
-    shorter = torch.where(lam_used == 0, lam_used, torch.minimum(torch.maximum(four, SHORT_FLOOR * scale), CAP * scale))
+    shorter = torch.where(lam_used == 0, lam_used, torch.minimum(torch.maximum(grown, SHORT_FLOOR * scale), CAP * scale))
     every = f_new.shape[0] == f.shape[0]  # every step accepted (the common case)
     ratio = _ratio(ok, f, f_new, predicted)
     lam = torch.where(full & (ratio > GOOD_MODEL), lam_used / RELAX,

@@ -69,11 +69,16 @@ def named(problem) -> dict[str, torch.Tensor]:
 
 def requiring_grad(problem, warn: bool = True) -> list[torch.Tensor]:
     """The problem's tensors that require grad, each once: what the backward pass differentiates."""
-    seen, out = set(), []
-    for t in named(problem).values():
-        if isinstance(t, torch.Tensor) and t.requires_grad and id(t) not in seen:
+    return list(requiring_grad_named(problem, warn).values())
+
+
+def requiring_grad_named(problem, warn: bool = True) -> dict[str, torch.Tensor]:
+    """:func:`requiring_grad` by name (the first name of a tensor held under several)."""
+    seen, out = set(), {}
+    for k, t in named(problem).items():
+        if isinstance(t, torch.Tensor) and t.requires_grad and id(t) not in seen:  # (live objects: ids unique)
             seen.add(id(t))
-            out.append(t)
+            out[k] = t
     if warn and callable(getattr(problem, "tensors", None)) and not isinstance(problem, ModuleWith):
         left_out = [k for k, t in walk(problem).items() if t.requires_grad and id(t) not in seen]
         if left_out:

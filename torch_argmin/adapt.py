@@ -12,7 +12,7 @@ from dataclasses import dataclass, field
 
 import torch
 
-from . import _checks, _deprecated, _repr, modes
+from . import _checks, _repr, modes
 from . import engine as _engine
 from . import implicit
 from . import protocols as P
@@ -20,7 +20,6 @@ from ._numeric import numeric, ordinary
 from ._problem import box, candidates, clip, take
 from .solve import solve
 
-__getattr__ = _deprecated.moved_to_modes(__name__, ("SELECT", "STOP_REASONS"))
 
 PAPER_ETAS = tuple(round(0.05 * k, 2) for k in range(1, 21))  # 0.05, 0.10, ..., 1.00
 POLISH_CAP = 100  # Newton steps at most for polish="converge" unless polish_cap says otherwise

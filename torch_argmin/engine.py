@@ -24,10 +24,9 @@ import warnings
 import numpy as np
 import torch
 
-from . import _deprecated, modes
+from . import modes
 from . import protocols as P
 
-__getattr__ = _deprecated.moved_to_modes(__name__, ("ENGINES",))
 
 STATUS_NAMES = ("max_iters", "converged", "line_search_failed", "nonfinite")  # the kernels' codes
 

@@ -11,13 +11,12 @@ import warnings
 
 import torch
 
-from . import _checks, _deprecated, modes
+from . import _checks, modes
 from . import derivatives as D
 from . import engine as _engine
 from . import protocols as P
 from ._problem import box
 
-__getattr__ = _deprecated.moved_to_modes(__name__, ("BOUNDS", "LINEAR_SOLVERS"))
 
 
 

@@ -19,10 +19,10 @@ from .solve import SolveResult, solve
 
 class _ImplicitGrad(torch.autograd.Function):
     @staticmethod
-    def forward(ctx, problem, bounds, hessian, engine, xi, p, *tensors):
-        # the problem and the options as they are now: the backward never reads a live object
-        ctx.problem, ctx.bounds, ctx.hessian, ctx.engine = problem, bounds, hessian, engine
-        ctx.tensors = tensors  # (the objects themselves: a second-order backward names them)
+    def forward(ctx, problem, bounds, hessian, engine, names, xi, p, *tensors):
+        # the problem, the options and the tensors' names as they are now: the backward never reads
+        # a live object; the tensors themselves travel through save_for_backward only
+        ctx.problem, ctx.bounds, ctx.hessian, ctx.engine, ctx.names = problem, bounds, hessian, engine, names
         out = xi.detach().clone()
         ctx.save_for_backward(out, p, *tensors)  # out: the output, so a second order follows it
         return out
@@ -31,14 +31,14 @@ class _ImplicitGrad(torch.autograd.Function):
     def backward(ctx, grad_xi):
         xi, p, *tensors = ctx.saved_tensors
         problem = ctx.problem
-        want_p = ctx.needs_input_grad[5]
+        want_p = ctx.needs_input_grad[6]
         if torch.is_grad_enabled():  # create_graph=True: a backward that is itself differentiable
             from . import _higher_order
 
-            names = _higher_order.names(problem, ctx.tensors)
-            grads = list(_higher_order.vjp(problem, names, xi, p, tensors, grad_xi, ctx.bounds, ctx.hessian, want_p))
+            grads = list(_higher_order.vjp(problem, list(ctx.names), xi, p, tensors, grad_xi, ctx.bounds, ctx.hessian,
+                                           want_p))
             grad_p = grads.pop(0)
-            return (None, None, None, None, None, grad_p, *grads)
+            return (None, None, None, None, None, None, grad_p, *grads)
         u = implicit.vjp(problem, xi.detach(), p.detach(), grad_xi, ctx.bounds, ctx.hessian, ctx.engine)
         with torch.enable_grad():
             x = xi.detach().requires_grad_(True)
@@ -48,7 +48,7 @@ class _ImplicitGrad(torch.autograd.Function):
             grads = list(torch.autograd.grad((g * u).sum(), inputs, allow_unused=True,
                                              materialize_grads=True)) if inputs else []
         grad_p = grads.pop(0) if want_p else None
-        return (None, None, None, None, None, grad_p, *grads)
+        return (None, None, None, None, None, None, grad_p, *grads)
 
 
 def implicit_grad(problem, xi: torch.Tensor, p: torch.Tensor, bounds: modes.Bounds = "active",
@@ -86,7 +86,8 @@ def _attach(problem, xi, p, bounds, hessian, engine="auto"):
         snapshot = copy.copy(problem)
     except Exception:  # noqa: BLE001 - an object that cannot be copied is used as it is
         snapshot = problem
-    return _ImplicitGrad.apply(snapshot, bounds, hessian, engine, xi, p, *P.grad_tensors(problem))
+    tensors = _tensors.requiring_grad_named(problem)
+    return _ImplicitGrad.apply(snapshot, bounds, hessian, engine, tuple(tensors), xi, p, *tensors.values())
 
 
 def _solver_options(opts: dict, hessian) -> None:

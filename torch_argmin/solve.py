@@ -13,7 +13,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
-from . import _checks, _deprecated, _options, _repr, modes
+from . import _checks, _options, _repr, modes
 from . import engine as _engine
 from ._numeric import numeric, ordinary
 from . import protocols as P
@@ -21,7 +21,6 @@ from . import derivatives as D
 from ._newton import newton
 from ._problem import box, clip, take
 
-__getattr__ = _deprecated.moved_to_modes(__name__, ("METHODS", "STATUSES"))
 
 
 @dataclass
@@ -130,7 +129,7 @@ def solve(problem, p: torch.Tensor, xi0: torch.Tensor | None = None, method: mod
         clipped = (xi != xi0.detach()).flatten(1).any(1)
         if method == "newton":
             res = (_newton_cg(problem, p, xi, lo, hi, tol, max_iters, options) if hessian == "matrix-free" else
-                   _newton(problem, p, xi, lo, hi, tol, max_iters, hessian, offers, form))
+                   _newton_solve(problem, p, xi, lo, hi, tol, max_iters, hessian, offers, form))
         elif method == "ipopt":
             res = _ipopt(problem, p, xi, lo, hi, max_iters, options, offers)
         else:
@@ -163,7 +162,7 @@ def _finish(problem, p, xi, lo, hi, iterations, status, damped):
     return _result(xi, problem.cost(xi, p), iterations, status, pg, D.active_set(xi, g, lo, hi), damped)
 
 
-def _newton(problem, p, xi, lo, hi, tol, max_iters, hessian_method, offers: P.Offers, form=None):
+def _newton_solve(problem, p, xi, lo, hi, tol, max_iters, hessian_method, offers: P.Offers, form=None):
     """Newton on the engine ``offers.engine`` (``form``: the problem's KernelForm for the compiled one)."""
     which = offers.engine
     if which == "compiled":

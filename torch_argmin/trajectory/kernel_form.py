@@ -40,10 +40,6 @@ class KernelForm:
     upper: np.ndarray
     derived: dict
 
-    @property
-    def batch(self) -> int:
-        return self.a_tgt.shape[0]
-
     def chain(self) -> tuple:
         return self.k, self.u, self.w, self.tail, self.rev
 

@@ -1,5 +1,5 @@
-"""The derivatives' linear algebra after its split: the path decision, the frozen Factor, the
-damping constants' public home."""
+"""The derivatives' paths and linear algebra: one function decides a problem's path, a Factor is
+replaced and never changed, ``linalg`` is the public home of the damping constants."""
 from __future__ import annotations
 
 import dataclasses

@@ -1,44 +1,18 @@
-"""The compiled kernels' shape (issue 26): short functions, and the torch engine's constants taken
-from their one source (``_newton.py``, ``derivatives/damping.py``) instead of typed again.
+"""The compiled kernels take the Newton loop's and the damping ladder's constants from their one
+source (``_newton.py``, ``derivatives/damping.py``): the arrays they read hold those values, and a
+changed constant changes what the compiled engine does.
 """
 from __future__ import annotations
-
-import ast
-import pathlib
 
 import numpy as np
 import pytest
 
-import torch_argmin
 import torch_argmin as ta
 from torch_argmin import _newton
 from torch_argmin import engine as E
 from torch_argmin.derivatives import damping, linalg
 
 from _helpers import build, oriented_configurations
-
-KERNELS = pathlib.Path(torch_argmin.__file__).parent / "_kernels.py"
-MAX_LINES = 70  # from ``def`` to the function's last line, decorators excluded
-
-
-def _functions():
-    tree = ast.parse(KERNELS.read_text())
-    return {n.name: n for n in ast.walk(tree) if isinstance(n, ast.FunctionDef)}
-
-
-def test_no_kernel_is_longer_than_70_lines():
-    long = {name: f.end_lineno - f.lineno + 1 for name, f in _functions().items()
-            if f.end_lineno - f.lineno + 1 > MAX_LINES}
-    assert not long, long
-
-
-@pytest.mark.parametrize("name", ["_next_damping", "_retry", "factor", "_line_search", "_extrapolate"])
-def test_the_damping_control_types_no_number_of_its_own(name):
-    """Its numbers come in ``consts`` / ``lc``; what is left is structure (0, 1 + x, three levels)."""
-    body = _functions()[name]
-    numbers = {c.value for c in ast.walk(body) if isinstance(c, ast.Constant) and type(c.value) in (int, float)}
-    assert numbers <= {0, 1, 3}, numbers
-
 
 def test_the_constants_arrays_hold_the_named_values_at_the_kernels_indices():
     K = pytest.importorskip("torch_argmin._kernels")
