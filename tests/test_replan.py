@@ -175,7 +175,7 @@ def test_bad_input_is_named(task):
         Replanner(prob, xi, stream[0], method="exact", correct_every=5)
     with pytest.raises(ValueError, match="correct_every"):
         Replanner(prob, xi, stream[0], method="paper", correct_every=-1)
-    with pytest.raises(ValueError, match="options: method='solve' takes none"):
+    with pytest.raises(ValueError, match="select: method='solve' takes no adaptation options"):
         Replanner(prob, xi, stream[0], method="solve", select="max-eta")
     with pytest.raises(ValueError, match="hessian: not an option of a Replanner"):
         Replanner(prob, xi, stream[0], method="paper", hessian="dense")
@@ -199,3 +199,107 @@ def test_a_step_prints_compactly(task):
     rp.update(stream[1])
     text = repr(rp.last)
     assert text.startswith("ReplanStep(index=1, B=2, status={'converged': 2}") and "\n" not in text
+
+
+# ---- bounded latency, quality at every update, state that does not leak ---------------------
+
+@pytest.mark.parametrize("engine", ["compiled", "torch"])
+def test_max_iters_and_a_deadline_bound_an_update(task, engine):
+    prob, xi, stream = task
+    jump = stream[0] + torch.tensor([0.3, -0.2, 0.1], dtype=F64)  # a jump the re-solve needs many steps for
+    capped = Replanner(prob, xi, stream[0], method="solve", max_iters=2, engine=engine)
+    capped.update(jump)
+    assert capped.last.iterations.max() <= 2 and "max_iters" in capped.last.status
+    cut = Replanner(prob, xi, stream[0], method="solve", deadline=1e-9, engine=engine)  # past at the first boundary
+    out = cut.update(jump)
+    assert cut.last.status == ["deadline"] * 2 and cut.last.iterations.tolist() == [1, 1] and bool(cut.last.ok.all())
+    assert (prob.cost(out, jump) < prob.cost(xi, jump)).all()  # the best iterate so far
+    exact = Replanner(prob, xi, stream[0], method="exact", deadline=1e-9, engine=engine)
+    exact.update(jump)
+    assert set(exact.last.status) <= {"deadline", "converged"}
+    free = Replanner(prob, xi, stream[0], method="solve", engine=engine)
+    free.update(jump)
+    assert free.last.status == ["converged"] * 2 and int(free.last.iterations.max()) > 2
+
+
+@pytest.mark.parametrize("engine", ["compiled", "torch"])
+def test_rti_takes_one_iteration_an_update_and_converges_along_the_stream(task, engine):
+    prob, xi, stream = task
+    rp = Replanner(prob, xi, stream[0], method="rti", engine=engine)
+    for k in range(1, 8):
+        rp.update(stream[k])
+        assert rp.last.iterations.max() <= 1
+    gaps = []
+    for _ in range(6):  # the task holds still: the iterations converge onto its optimum
+        rp.update(stream[7])
+        gaps.append(_gap(prob, stream[7], rp.xi, rp.last.cost))
+    assert gaps[-1] <= 1e-9 and gaps[-1] <= gaps[0]
+    with pytest.raises(ValueError, match="max_iters: method='rti' takes one Newton iteration an update"):
+        Replanner(prob, xi, stream[0], method="rti", max_iters=3)
+
+
+@pytest.mark.parametrize("engine", ["compiled", "torch"])
+def test_each_update_reports_its_quality(task, engine, panda):
+    prob, xi, stream = task
+    rp = Replanner(prob, xi, stream[0], method="paper", engine=engine, drift_tol=float("inf"))
+    out = rp.update(stream[2])
+    step = rp.last
+    want = solve(prob, stream[2], out, max_iters=0).projected_gradient
+    torch.testing.assert_close(step.projected_gradient, want, rtol=1e-9, atol=1e-12)
+    torch.testing.assert_close(step.residual, torch.linalg.vector_norm(panda.fk(out[:, T // 2]).position - stream[2], dim=1))
+    assert not step.out_of_reach.any()
+    far = Replanner(prob, xi, stream[0], method="solve", engine=engine, reach_tol=0.05)
+    far.update(stream[0] + torch.tensor([2.0, 0.0, 0.0], dtype=F64))  # 2 m out: the arm cannot reach it
+    assert far.last.status == ["converged"] * 2 and far.last.out_of_reach.all() and float(far.last.residual.min()) > 0.5
+    for k in range(3, 6):
+        rp.update(stream[k])
+    stats = rp.stats()
+    assert stats["updates"] == 4 == len(rp.history) and rp.last is rp.history[-1]
+    assert stats["median"] <= stats["p99"] <= stats["max"] and stats["residual"] >= float(step.residual.max())
+
+
+def test_a_drifted_adaptation_is_corrected_at_once(task):
+    prob, xi, stream = task
+    rp = Replanner(prob, xi, stream[0], method="paper", correct_every=0, drift_tol=1e-12)
+    rp.update(stream[3])
+    assert rp.last.corrected and float(rp.last.projected_gradient.max()) < 1e-3
+    never = Replanner(prob, xi, stream[0], method="paper", correct_every=0, drift_tol=float("inf"))
+    never.update(stream[3])
+    assert not never.last.corrected
+
+
+@pytest.mark.parametrize("engine", ["compiled", "torch"])
+def test_the_state_does_not_leak(task, engine):
+    prob, xi, stream = task
+    rp = Replanner(prob, xi, stream[0], method="solve", engine=engine)
+    assert rp.engine == engine and rp.last is None and engine in repr(rp) and "solve" in repr(rp)
+    out = rp.update(stream[1])
+    before = rp.xi.clone()
+    out.add_(1.0)
+    rp.xi.add_(1.0)
+    rp.p.add_(1.0)
+    rp.last.xi.add_(0.0)
+    assert torch.equal(rp.xi, before) and torch.equal(rp.p, stream[1])
+    with pytest.raises(AttributeError):
+        rp.problem = prob
+
+
+def test_a_prior_that_is_not_a_solution_warns(task):
+    prob, xi, stream = task
+    with pytest.warns(RuntimeWarning, match="the prior is not a solution of the problem at p"):
+        Replanner(prob, xi + 0.05, stream[0], method="solve")
+
+
+@pytest.mark.parametrize("kwargs, match", [
+    (dict(method="paper", deadline=0.01), "deadline: expected one of the methods"),
+    (dict(method="solve", deadline=0.0), "deadline: expected a positive number of seconds"),
+    (dict(method="solve", max_iters=0), "max_iters: expected an int >= 1"),
+    (dict(method="paper", max_iters=2, **{"max_iters_": 1}), "max_iters_: not an option"),
+    (dict(method="solve", reach_tol=-1.0), "reach_tol: expected a number > 0"),
+    (dict(method="paper", drift_tol=0), "drift_tol: expected a number > 0"),
+    (dict(method="solve", history=0), "history: expected an int >= 1"),
+])
+def test_the_new_options_are_checked_and_named(task, kwargs, match):
+    prob, xi, stream = task
+    with pytest.raises(ValueError, match=match):
+        Replanner(prob, xi, stream[0], **kwargs)

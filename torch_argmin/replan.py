@@ -19,7 +19,9 @@ predictor-corrector exact adaptation; ``"paper"``, the authors' Algorithm 1; ...
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass
+import warnings
+from collections import deque
+from dataclasses import dataclass, field
 
 import torch
 
@@ -32,9 +34,16 @@ from .adapt import PAPER_ETAS, POLISH_CAP, VARIANTS, adapt, options
 from .layer import implicit_grad
 from .solve import default_tol, solve
 
-METHODS = ("solve", *VARIANTS)
+METHODS = ("solve", "rti", *VARIANTS)
 EXACT_METHODS = ("solve", "exact")  # methods whose every update converges: no drift to correct
+DEADLINE_METHODS = ("solve", "rti", "exact")  # methods whose Newton steps a deadline can cut
 CORRECT_EVERY = 10  # the faithful variants' default: a corrector step every 10 updates
+SOLVE_MAX_ITERS = 100  # a re-solve's Newton iterations an update, unless max_iters says otherwise
+REACH_TOL = 0.05  # a task residual above this (metres, or radians for joint targets): out of reach
+DRIFT_TOL = 1.0  # the faithful variants: a projected gradient above this runs the corrector at once (on a
+# final-position stream of 5 mm steps the faithful updates leave 0.003-0.03 for cost gaps of 2e-7 to 9e-6)
+HISTORY = 1000  # the updates rp.history keeps
+PRIOR_TOL = 1.0  # a prior whose projected gradient is above this is not a solution: a warning
 
 
 @dataclass
@@ -43,10 +52,18 @@ class ReplanStep:
 
     xi (B, T, d): the new trajectories; p (B, m): the target; cost (B,): ``f(xi, p)``; status: B
     strings (the adaptation's stop reason, ``converged`` where its corrector or a re-solve
-    converged, or the re-solve's status); ok (B,) bool: the update gave a usable trajectory
-    (converged for the exact methods; no non-finite value or singular system for the others);
+    converged, the re-solve's status, or ``deadline`` where the update's time ran out first: the
+    best iterate so far); ok (B,) bool: the update gave a usable trajectory (for the exact methods
+    converged or cut by the deadline; for the others no non-finite value or singular system);
     iterations (B,): Algorithm 1's steps plus Newton steps; corrected: this update ran the drift
-    corrector; seconds: wall time of the update; index: the update's number, from 1.
+    corrector (on schedule, or because the projected gradient said the adaptation drifted);
+    seconds: wall time of the update; index: the update's number, from 1.
+
+    Quality, per problem: ``projected_gradient (B,)``, the infinity norm of ``xi - clip(xi -
+    grad f)`` (0 at an optimum of ``p``); ``residual (B,)``, the task residual: the distance between
+    what the trajectory achieves and what ``p`` asks (``problem.achieved``; metres for positions,
+    radians for joint targets; the columns no trajectory achieves, obstacle centres, left out), computed on
+    first access; ``out_of_reach (B,)`` bool: ``residual > reach_tol`` (the :class:`Replanner`'s).
     """
 
     xi: torch.Tensor
@@ -58,11 +75,36 @@ class ReplanStep:
     corrected: bool
     seconds: float
     index: int
+    projected_gradient: torch.Tensor
+    reach_tol: float = REACH_TOL
+    problem: object = field(default=None, repr=False)
+    _residual: torch.Tensor | None = field(default=None, repr=False)
+
+    @property
+    def residual(self) -> torch.Tensor:
+        if self._residual is None:
+            self._residual = residual(self.problem, self.xi, self.p)
+        return self._residual
+
+    @property
+    def out_of_reach(self) -> torch.Tensor:
+        return self.residual > self.reach_tol
 
     def __repr__(self) -> str:
         return _repr.line("ReplanStep", index=self.index, B=self.xi.shape[0], status=_repr.counts(self.status),
                           ok=f"{int(self.ok.sum())}/{self.ok.numel()}", corrected=self.corrected,
-                          seconds=f"{self.seconds:.3g}")
+                          seconds=f"{self.seconds:.3g}",
+                          projected_gradient=f"{float(self.projected_gradient.max()):.2g}")
+
+
+def residual(problem, xi: torch.Tensor, p: torch.Tensor) -> torch.Tensor:
+    """The task residual ``(B,)``: ``|achieved(xi) - p|`` over the columns a trajectory achieves."""
+    with torch.no_grad():
+        gap = problem.achieved(xi.detach()) - p.detach()
+        mask = getattr(problem, "continuation", None)
+        if isinstance(mask, torch.Tensor):
+            gap = gap[:, ~mask.to(gap.device)]
+        return torch.linalg.vector_norm(gap, dim=1)
 
 
 class Replanner:
@@ -70,93 +112,211 @@ class Replanner:
     :meth:`update`.
 
     ``method``: one of :data:`METHODS` (default ``"exact"``: every update converged to the
-    solver's tolerance). ``correct_every``: for the non-exact variants, a corrector Newton step every
-    that many updates (``CORRECT_EVERY`` when None; 0 for none, the paper's open loop).
-    ``tol``: the projected-gradient tolerance of the exact methods and of the corrector (the
-    solver's default when None). ``engine``: as for :func:`torch_argmin.adapt`. ``options``: further
-    options of :func:`torch_argmin.adapt` for an adaptation variant (they override the variant's).
+    solver's tolerance); ``"rti"``: the real-time iteration of nonlinear MPC, one projected Newton
+    iteration (box-QP step and line search) per update from the previous trajectory at the new
+    ``p``, whose trajectory converges along the stream (for control loops that need a fixed, small
+    cost an update; see the README's re-planning section). ``max_iters``: the Newton iterations of
+    an update for ``"solve"`` (default 100) and of ``"exact"``'s corrector (after its predictor step;
+    default ``POLISH_CAP``), Algorithm 1's steps for the other variants. ``deadline``: seconds an
+    update may take (``"solve"``, ``"rti"``, ``"exact"``): the Newton steps stop at the first
+    iteration boundary past it and the update returns the best iterate so far, status
+    ``deadline`` (a run cut into single iterations: its iterates may differ from an uncut run's).
+    ``correct_every``: for the non-exact variants, a corrector Newton step every that many updates
+    (``CORRECT_EVERY`` when None; 0 for none, the paper's open loop); ``drift_tol``: and at once
+    where an adaptation's projected gradient is above it (``DRIFT_TOL`` when None; ``inf``: the
+    schedule only). ``tol``: the projected-gradient tolerance of the exact methods and of the
+    corrector (the solver's default when None). ``reach_tol``: the task residual above which a step
+    says ``out_of_reach``. ``engine``: as for :func:`torch_argmin.adapt` (:attr:`engine` is the one
+    that runs). ``history``: how many updates :attr:`history` keeps. ``options``: further options of
+    :func:`torch_argmin.adapt` for an adaptation variant (they override the variant's).
 
     Construction checks everything once (it runs one update to ``p`` itself, which also loads the
     compiled kernels); an update then checks only ``p_new``. On the compiled engine the state stays
-    in the kernels' float64 arrays between updates (no new form, no conversions): an update costs
-    its kernel calls and ~0.1 ms.
+    in the kernels' float64 arrays between updates (no new form, no conversions). The tensors an
+    update returns and the Replanner shows are copies: changing them changes nothing inside.
     """
 
     def __init__(self, problem, xi: torch.Tensor, p: torch.Tensor, method: str = "exact",
-                 correct_every: int | None = None, tol: float | None = None, engine: str = "auto", **options):
+                 correct_every: int | None = None, tol: float | None = None, engine: str = "auto",
+                 max_iters: int | None = None, deadline: float | None = None, reach_tol: float = REACH_TOL,
+                 drift_tol: float | None = None, history: int = HISTORY, **options):
         _checks.choice("method", method, METHODS)
         if correct_every is not None:
             _checks.count("correct_every", correct_every)
-            if correct_every and method in EXACT_METHODS:
+            if correct_every and method in EXACT_METHODS + ("rti",):
                 raise ValueError(f"correct_every: expected None or 0 with method={method!r} (its updates "
                                  f"converge; there is no drift to correct)")
-        if options and method == "solve":
-            raise ValueError(f"options: method='solve' takes none, got {sorted(options)}")
+        if options and method in ("solve", "rti"):
+            raise ValueError(f"{sorted(options)[0]}: method={method!r} takes no adaptation options (it takes "
+                             f"max_iters, deadline, tol, engine)")
         unknown = sorted(set(options) - STREAM_OPTIONS)
         if unknown:
             raise ValueError(f"{unknown[0]}: not an option of a Replanner's adaptation (expected some of "
                              f"{sorted(STREAM_OPTIONS)})")
-        _checks.contract(problem, xi, p, ("xi", "p"), achieved=method != "solve")  # named as the caller named them
-        self.problem, self.method, self.engine, self.options = problem, method, engine, dict(options)
-        self.correct_every = (0 if method in EXACT_METHODS else CORRECT_EVERY) if correct_every is None \
+        if max_iters is not None:
+            _checks.count("max_iters", max_iters, minimum=1)
+            if method == "rti" and max_iters != 1:
+                raise ValueError(f"max_iters: method='rti' takes one Newton iteration an update, got {max_iters}")
+            if method not in DEADLINE_METHODS and "max_iters" in options:
+                raise ValueError("max_iters: given twice (as the Replanner's max_iters and in its options)")
+        if deadline is not None:
+            if isinstance(deadline, bool) or not isinstance(deadline, (int, float)) or not (0 < deadline < float("inf")):
+                raise ValueError(f"deadline: expected a positive number of seconds, got {deadline!r}")
+            if method not in DEADLINE_METHODS:
+                raise ValueError(f"deadline: expected one of the methods {list(DEADLINE_METHODS)} (whose Newton "
+                                 f"steps it can cut), got method={method!r}")
+        for name, value in (("reach_tol", reach_tol), ("drift_tol", drift_tol)):
+            if value is not None and (isinstance(value, bool) or not isinstance(value, (int, float)) or not value > 0):
+                raise ValueError(f"{name}: expected a number > 0, got {value!r}")
+        _checks.count("history", history, minimum=1)
+        _checks.contract(problem, xi, p, ("xi", "p"), achieved=True)  # named as the caller named them
+        if method not in DEADLINE_METHODS and max_iters is not None:
+            options["max_iters"] = max_iters
+        self._problem, self.method, self.options = problem, method, dict(options)
+        self.max_iters, self.deadline, self.reach_tol = max_iters, deadline, float(reach_tol)
+        self.drift_tol = DRIFT_TOL if drift_tol is None else float(drift_tol)
+        self.correct_every = (0 if method in EXACT_METHODS + ("rti",) else CORRECT_EVERY) if correct_every is None \
             else correct_every
-        # one update to p itself: every check of adapt / solve (xi, p, the problem, the options), once
-        first = self._torch_update(xi, p, p, corrected=False, tol=tol)
         self.tol = default_tol(xi.dtype) if tol is None else tol
+        self._engine = engine
+        prior_pg = solve(problem, p, xi, max_iters=0, engine=engine).projected_gradient  # how optimal the prior is
+        # one update to p itself: every check of adapt / solve (xi, p, the problem, the options), once
+        first = self._torch_update(xi, p, p, corrected=False, t_end=None)
+        self._engine = first[-1]  # the engine that runs, from here on
         self._xi, self._p = xi.detach().clone(), p.detach().clone()
         self._stream = None
-        if first[-1] == "compiled":
+        if self._engine == "compiled":
             self._stream = _CompiledStream(self, xi, p)
         self.updates = 0
-        self.last: ReplanStep | None = None
+        self.history: deque = deque(maxlen=history)
+        if bool((prior_pg > PRIOR_TOL).any()):
+            warnings.warn(f"Replanner: the prior is not a solution of the problem at p (projected gradient up to "
+                          f"{float(prior_pg.max()):.3g}): its updates adapt from a point that is not optimal; solve it "
+                          "first", RuntimeWarning, stacklevel=2)
+
+    @property
+    def problem(self):
+        """The problem the stream adapts (read-only: build a new Replanner for another)."""
+        return self._problem
+
+    @property
+    def engine(self) -> str:
+        """The engine the updates run on: ``"compiled"`` or ``"torch"``."""
+        return self._engine
+
+    @property
+    def last(self) -> ReplanStep | None:
+        """The last update's record (None before the first update)."""
+        return self.history[-1] if self.history else None
 
     @property
     def xi(self) -> torch.Tensor:
-        """The current trajectories ``(B, T, d)``."""
-        return self._stream.xi() if self._stream is not None else self._xi
+        """The current trajectories ``(B, T, d)`` (a copy)."""
+        return self._stream.xi() if self._stream is not None else self._xi.clone()
 
     @property
     def p(self) -> torch.Tensor:
-        """The parameter ``(B, m)`` the current trajectories were adapted to."""
-        return self._p
+        """The parameter ``(B, m)`` the current trajectories were adapted to (a copy)."""
+        return self._p.clone()
+
+    def __repr__(self) -> str:
+        return (f"Replanner(method={self.method!r}, engine={self.engine!r}, B={self._p.shape[0]}, "
+                f"problem={type(self._problem).__name__}, updates={self.updates}"
+                + (f", max_iters={self.max_iters}" if self.max_iters is not None else "")
+                + (f", deadline={self.deadline:g}" if self.deadline is not None else "") + ")")
+
+    def stats(self) -> dict:
+        """Over :attr:`history`: the updates counted, latency ``median`` / ``p99`` / ``max`` (seconds),
+        the worst ``projected_gradient`` and task ``residual``, and the statuses' counts."""
+        if not self.history:
+            return {"updates": 0}
+        secs = np.array([s.seconds for s in self.history])
+        status: dict = {}
+        for s in self.history:
+            for name in s.status:
+                status[name] = status.get(name, 0) + 1
+        return {"updates": len(secs), "median": float(np.median(secs)), "p99": float(np.quantile(secs, 0.99)),
+                "max": float(secs.max()),
+                "projected_gradient": max(float(s.projected_gradient.max()) for s in self.history),
+                "residual": max(float(s.residual.max()) for s in self.history), "status": status}
 
     def update(self, p_new: torch.Tensor) -> torch.Tensor:
         """Adapt the current trajectories to ``p_new (B, m)``; returns the new ``xi (B, T, d)``
         (its gradient flows to ``p_new`` and the problem's tensors by :func:`implicit_grad` where
-        they require grad). The record of the update is :attr:`last`."""
+        they require grad). The record of the update is :attr:`last` (and :attr:`history`)."""
         _checks.tensor("p_new", p_new, ndim=2, dtype=self._p.dtype, device=self._p.device)
         if p_new.shape != self._p.shape:
             raise ValueError(f"p_new: expected shape {tuple(self._p.shape)} (that of p), got {tuple(p_new.shape)}")
         t0 = time.perf_counter()
+        t_end = None if self.deadline is None else t0 + self.deadline
         target = p_new.detach()
         corrected = bool(self.correct_every) and (self.updates + 1) % self.correct_every == 0
         if self._stream is not None:
-            xi, cost, status, iters = self._stream.update(target, corrected)
+            xi, cost, status, iters, corrected, pg = self._stream.update(target, corrected, t_end)
         else:
-            xi, cost, status, iters, _ = self._torch_update(self._xi, self._p, target, corrected, self.tol)
-            self._xi = xi
+            xi, cost, status, iters, corrected, pg, _ = self._torch_update(self._xi, self._p, target, corrected,
+                                                                             t_end)
+            self._xi = xi.clone()
         ok = torch.tensor([s not in ("nonfinite", "singular") for s in status], device=xi.device)
-        if self.method in EXACT_METHODS:
-            ok = ok & torch.tensor([s == "converged" for s in status], device=xi.device)
+        if self.method in EXACT_METHODS + ("rti",):
+            ok = ok & torch.tensor([s in ("converged", "deadline") or self.method == "rti" for s in status],
+                                   device=xi.device)
         self._p = target.clone()
         self.updates += 1
-        self.last = ReplanStep(xi, self._p, cost, status, ok, iters, corrected, time.perf_counter() - t0, self.updates)
-        wants_grad = p_new.requires_grad or bool(P.grad_tensors(self.problem, warn=False))
-        return implicit_grad(self.problem, xi, p_new, engine=self.engine) if wants_grad else xi
+        self.history.append(ReplanStep(xi, self._p.clone(), cost, status, ok, iters, corrected,
+                                       time.perf_counter() - t0, self.updates, pg, self.reach_tol, self._problem))
+        wants_grad = p_new.requires_grad or bool(P.grad_tensors(self._problem, warn=False))
+        return implicit_grad(self._problem, xi, p_new, engine=self._engine) if wants_grad else xi
 
-    def _torch_update(self, xi, p_prior, target, corrected, tol):
-        """One update by :func:`solve` / :func:`adapt`: (xi, cost, status, iterations, engine)."""
-        if self.method == "solve":
-            res = solve(self.problem, target, xi, tol=tol, engine=self.engine)
-            return res.xi, res.cost, res.status, res.iterations, res.info.get("engine", "torch")
+    def _solve(self, xi, target, max_iters, t_end, tol=None):
+        """Newton from ``xi`` at ``target`` on the torch engine, cut at ``t_end`` where given:
+        (xi, cost, status, iterations, projected gradient)."""
+        tol = self.tol if tol is None else tol
+        if t_end is None:
+            res = solve(self._problem, target, xi, tol=tol, max_iters=max_iters, engine=self._engine)
+            return res.xi, res.cost, list(res.status), res.iterations, res.projected_gradient, res
+        iters = torch.zeros(xi.shape[0], dtype=torch.long, device=xi.device)
+        for _ in range(max_iters):
+            res = solve(self._problem, target, xi, tol=tol, max_iters=1, engine=self._engine)
+            xi, iters = res.xi, iters + res.iterations
+            status = list(res.status)
+            if all(s != "max_iters" for s in status):
+                break
+            if time.perf_counter() >= t_end:
+                status = ["deadline" if s == "max_iters" else s for s in status]
+                break
+        return xi, res.cost, status, iters, res.projected_gradient, res
+
+    def _torch_update(self, xi, p_prior, target, corrected, t_end):
+        """One update by :func:`solve` / :func:`adapt` on the torch engine (or the construction's
+        first, on any): (xi, cost, status, iterations, corrected, projected gradient, engine)."""
+        if self.method in ("solve", "rti"):
+            cap = 1 if self.method == "rti" else (self.max_iters or SOLVE_MAX_ITERS)
+            xi, cost, status, iters, pg, res = self._solve(xi, target, cap, t_end)
+            return xi, cost, status, iters, False, pg, res.info.get("engine", "torch")
         opts = dict(self.options)
+        cut = self.method == "exact" and (t_end is not None)
+        if self.method == "exact":
+            if self.max_iters is not None:
+                opts["polish_cap"] = self.max_iters
+            if cut:
+                opts["polish"] = 0  # the corrector's Newton steps below, cut at the deadline
         if corrected:
             opts["polish"] = 1
-        if (corrected or self.method == "exact") and tol is not None:
-            opts["polish_tol"] = tol
-        res = adapt(self.problem, xi, p_prior, target, variant=self.method, engine=self.engine, **opts)
+        if (corrected or self.method == "exact") and not cut:
+            opts["polish_tol"] = self.tol
+        res = adapt(self._problem, xi, p_prior, target, variant=self.method, engine=self._engine, **opts)
+        xi, cost, status, engine = res.xi, res.cost, list(res.stop_reason), res.info["engine"]
         iters = res.iterations + (res.polish.iterations if res.polish is not None else 0)
-        return res.xi, res.cost, list(res.stop_reason), iters, res.info["engine"]
+        if cut:
+            xi, cost, status, more, pg, _ = self._solve(xi, target, self.max_iters or POLISH_CAP, t_end)
+            return xi, cost, status, iters + more, corrected, pg, engine
+        pg = solve(self._problem, target, xi, max_iters=0, engine=self._engine).projected_gradient
+        if self.method != "exact" and not corrected and bool((pg > self.drift_tol).any()):
+            xi, cost, status, more, pg, _ = self._solve(xi, target, 1, None)  # it drifted: correct it now
+            status = ["converged" if s == "converged" else r for s, r in zip(status, list(res.stop_reason))]
+            return xi, cost, status, iters + more, True, pg, engine
+        return xi, cost, status, iters, corrected, pg, engine
 
 
 STREAM_OPTIONS = {"etas", "max_iters", "select", "bounds", "polish", "tol", "linear_solver", "polish_tol",
@@ -174,6 +334,7 @@ class _CompiledStream:
         from . import derivatives as D
 
         self.method, self.dtype, self.device = rp.method, xi.dtype, xi.device
+        self.max_iters, self.drift_tol = rp.max_iters, rp.drift_tol
         _, form = _engine.resolve(rp.problem, p, "compiled")
         self.prep = _engine.Prepared(rp.problem, form, p)
         self.form, self.tol = form, rp.tol
@@ -181,7 +342,7 @@ class _CompiledStream:
         self.eps, self.active_tol = float(torch.finfo(xi.dtype).eps), D.ACTIVE_TOL
         self.x = np.minimum(np.maximum(_engine.arrays(xi), form.lower), form.upper)
         self.p = _engine.arrays(p)
-        if rp.method != "solve":
+        if rp.method not in ("solve", "rti"):
             o = dict(rp.options)
             self.opts = options(rp.method, **{k: o.pop(k, None) for k in ("max_iters", "select", "bounds", "polish",
                                                                          "linear_solver")})
@@ -198,24 +359,61 @@ class _CompiledStream:
         a_tgt, p_tgt = self.prep.targets(pt)
         return _engine.newton_arrays(self.form, x, a_tgt, p_tgt, tol, max_iters, self.gn, self.eps, self.active_tol)
 
-    def update(self, target: torch.Tensor, corrected: bool):
+    def _newton_cut(self, x, pt, tol, max_iters, t_end):
+        """Newton from ``x`` at ``pt``, cut into single iterations checked against ``t_end`` where
+        given: (x, cost, iterations, status names, projected gradient)."""
+        if t_end is None:
+            out = self._newton(x, pt, tol, max_iters)
+            return out[0], out[2], out[3], [_engine.STATUS_NAMES[c] for c in out[4].tolist()], out[7]
+        iters = np.zeros(x.shape[0], dtype=np.int64)
+        for _ in range(max_iters):
+            out = self._newton(x, pt, tol, 1)
+            x, iters = out[0], iters + out[3]
+            status = [_engine.STATUS_NAMES[c] for c in out[4].tolist()]
+            if all(s != "max_iters" for s in status):
+                break
+            if time.perf_counter() >= t_end:
+                status = ["deadline" if s == "max_iters" else s for s in status]
+                break
+        return x, out[2], iters, status, out[7]
+
+    def update(self, target: torch.Tensor, corrected: bool, t_end=None):
         pt = _engine.arrays(target)
-        if self.method == "solve":
-            x, _, f, iters, codes = self._newton(self.x, pt, self.tol, 100)[:5]
-            status = [_engine.STATUS_NAMES[c] for c in codes.tolist()]
+        if self.method in ("solve", "rti"):
+            cap = 1 if self.method == "rti" else (self.max_iters or SOLVE_MAX_ITERS)
+            x, f, iters, status, pg = self._newton_cut(self.x, pt, self.tol, cap, t_end)
         else:
             o = self.opts
             x, _, f, iters, codes = self.prep.algorithm1(self.x, self.p, pt, self.eta, o["max_iters"], self.reach_tol,
                                                          o["select"], o["bounds"], o["linear_solver"])[:5]
             status = [modes.STOP_REASONS[c] for c in codes.tolist()]
-            polish = 1 if corrected else o["polish"]
-            if polish:
-                steps = self.polish_cap if polish == "converge" else polish
-                xn, _, fn, itn, cn = self._newton(x, pt, self.polish_tol, steps)[:5]
-                better = fn <= f  # each problem keeps the lower cost (as adapt's polishing does)
-                x, f, iters = np.where(better[:, None, None], xn, x), np.where(better, fn, f), iters + itn
-                status = ["converged" if _engine.STATUS_NAMES[c] == "converged" else s
-                          for s, c in zip(status, cn.tolist())]
+            cut = self.method == "exact" and t_end is not None
+            polish = 1 if corrected else (0 if cut else o["polish"])
+            if self.method == "exact" and self.max_iters is not None:
+                steps_cap = self.max_iters
+            else:
+                steps_cap = self.polish_cap
+            if cut:
+                x, f, more, status, pg = self._newton_cut(x, pt, self.tol, steps_cap, t_end)
+                iters = iters + more
+            else:
+                if polish:
+                    x, f, iters, status = self._polish(x, f, iters, status, pt, polish, steps_cap)
+                pg = self._newton(x, pt, self.polish_tol, 0)[7]
+                if self.method != "exact" and not corrected and bool((pg > self.drift_tol).any()):
+                    x, f, iters, status = self._polish(x, f, iters, status, pt, 1, steps_cap)
+                    pg = self._newton(x, pt, self.polish_tol, 0)[7]
+                    corrected = True
         self.x, self.p = x, pt
-        t = lambda a, dtype=self.dtype: torch.from_numpy(a).to(dtype=dtype, device=self.device)
-        return t(x.copy()), t(f), status, t(iters, torch.long)
+        t = lambda a, dtype=self.dtype: torch.from_numpy(a).to(dtype=dtype, device=self.device)  # noqa: E731
+        return t(x.copy()), t(f), status, t(iters, torch.long), corrected, t(np.asarray(pg, dtype=np.float64).copy())
+
+    def _polish(self, x, f, iters, status, pt, polish, cap):
+        """Newton steps after Algorithm 1 (``polish`` of them, or until convergence within ``cap``);
+        each problem keeps the lower cost, as adapt's polishing does."""
+        steps = cap if polish == "converge" else polish
+        xn, _, fn, itn, cn = self._newton(x, pt, self.polish_tol, steps)[:5]
+        better = fn <= f
+        x, f, iters = np.where(better[:, None, None], xn, x), np.where(better, fn, f), iters + itn
+        status = ["converged" if _engine.STATUS_NAMES[c] == "converged" else s for s, c in zip(status, cn.tolist())]
+        return x, f, iters, status
