@@ -81,7 +81,7 @@ class _Preset(TrajectoryProblem):
             if value.numel() != 1:
                 raise ValueError(f"{name}: expected a scalar, got shape {tuple(value.shape)}")
             _checks.tensor(name, value, dtype=self.dtype, device=self.device)
-            return value.reshape(())
+            return value if value.ndim == 0 else value.reshape(())
         if not isinstance(value, (int, float)) or not math.isfinite(value):
             raise ValueError(f"{name}: expected a finite number or a scalar tensor, got {value!r}")
         return torch.tensor(float(value), dtype=self.dtype, device=self.device)

@@ -112,7 +112,7 @@ class Term:
             if value.numel() != 1:
                 raise ValueError(f"{label}: expected a scalar, got shape {tuple(value.shape)}")
             _checks.tensor(label, value, dtype=self.dtype, device=self.device)
-            out = value.reshape(())
+            out = value if value.ndim == 0 else value.reshape(())  # (the tensor itself: its gradient is the caller's)
         elif isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value):
             out = torch.tensor(float(value), dtype=self.dtype, device=self.device)
         else:
