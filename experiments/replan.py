@@ -4,7 +4,8 @@ A Panda task of the reproduction (start at the arm's reference configuration, a 
 orientation) whose task parameter (the via point of (B), the final position of (C)) moves along a
 closed curve (a circle of radius ``--radius`` tilted in 3-D, ``--step-mm`` per control step) for
 ``--steps`` steps. Each method follows the stream with :class:`torch_argmin.Replanner`, each update
-from the previous one: the warm Newton re-solve, the exact adaptation, the faithful Algorithm 1
+from the previous one: the warm Newton re-solve (also with a 0.5 ms deadline an update), the
+real-time iteration (one Newton iteration an update), the exact adaptation, the faithful Algorithm 1
 open loop and with its drift corrector, the bound-aware largest-eta variant with the corrector;
 beside them IPOPT (CasADi, exact Hessian) warm-started from its own previous step. At B=1 and for
 a batch of ``--batch`` arms (each its own task and phase on the curve), one update per step for
@@ -43,9 +44,10 @@ T = 50
 # Algorithm 1 step an update (max_iters=1: in a stream the next update goes on from here), where the
 # paper's loop goes on until no candidate lowers the cost (its last step scores 20 candidates to
 # find that none does).
-METHODS = (("solve", "solve", None, {}), ("exact", "exact", None, {}),
-           ("paper-open-loop", "paper", 0, {}), ("paper-corrected", "paper", None, {}),
-           ("paper-1step-open-loop", "paper", 0, {"max_iters": 1}),
+METHODS = (("solve", "solve", None, {}), ("solve-deadline-0.5ms", "solve", None, {"deadline": 5e-4}),
+           ("rti", "rti", None, {}), ("exact", "exact", None, {}),
+           ("paper-open-loop", "paper", 0, {"drift_tol": math.inf}), ("paper-corrected", "paper", None, {}),
+           ("paper-1step-open-loop", "paper", 0, {"max_iters": 1, "drift_tol": math.inf}),
            ("paper-1step-corrected", "paper", None, {"max_iters": 1}),
            ("paper-1step-corrected-2", "paper", 2, {"max_iters": 1}),
            ("active-maxeta-1step-corrected", "active-maxeta", None, {"max_iters": 1}))
@@ -136,15 +138,18 @@ def _follow(problem, stream, xi0, method: str, correct_every, options):
     rp = ta.Replanner(problem, xi0, stream[0], method=method, correct_every=correct_every, **options)
     n = stream.shape[0] - 1
     secs, costs, corr, xis = np.zeros(n), np.zeros((n, stream.shape[1])), np.zeros(n, dtype=bool), []
-    oks, iters = np.zeros_like(costs, dtype=bool), np.zeros_like(costs)
+    oks, iters, pgs, res = np.zeros_like(costs, dtype=bool), np.zeros_like(costs), np.zeros_like(costs), np.zeros_like(costs)
+    deadline = np.zeros_like(costs, dtype=bool)
     for k in range(n):
         t0 = time.perf_counter()
         rp.update(stream[k + 1])
         secs[k] = time.perf_counter() - t0
         costs[k], oks[k], corr[k] = rp.last.cost.numpy(), rp.last.ok.numpy(), rp.last.corrected
         iters[k] = rp.last.iterations.numpy()
+        pgs[k], res[k] = rp.last.projected_gradient.numpy(), rp.last.residual.numpy()  # (after the timed update)
+        deadline[k] = [s == "deadline" for s in rp.last.status]
         xis.append(rp.xi)
-    return secs, costs, oks, corr, iters, xis
+    return secs, costs, oks, corr, iters, xis, dict(pg=pgs, residual=res, deadline=deadline)
 
 
 def _references(problem, stream, line, exact_xis, costs: dict):
@@ -219,10 +224,10 @@ def run_case(robot, benchmark: str, b: int, steps: int, step_m: float, radius: f
     stream = curve(p0, steps, step_m, radius, phase)
     out, costs, exact_xis = {}, {}, None
     for label, method, every, opts in METHODS:
-        secs, cost, ok, corr, iters, xis = _follow(problem, stream, xi0, method, every, opts)
+        secs, cost, ok, corr, iters, xis, quality = _follow(problem, stream, xi0, method, every, opts)
         costs[label] = cost
         exact_xis = xis if label == "exact" else exact_xis
-        out[label] = dict(seconds=secs, cost=cost, ok=ok, corrected=corr, iterations=iters)
+        out[label] = dict(seconds=secs, cost=cost, ok=ok, corrected=corr, iterations=iters, **quality)
     if ipopt:
         secs, cost, ok, iters = _follow_ipopt(problem, stream, xi0, jit)
         costs[IPOPT] = cost
@@ -242,7 +247,10 @@ def _rows(benchmark, b, res, steps):
         rows.append([benchmark, b, label, f"{e['first_ms']:.2f}", f"{e['median_ms']:.3f}", f"{e['p99_ms']:.3f}",
                      f"{e['max_ms']:.2f}", f"{e['median_ms'] / b:.3f}", f"{np.median(e['iterations']):.0f}",
                      f"{gap.max():.1e}", f"{gap[-1]:.1e}",
-                     f"{float(e['ok'].mean()) * 100:.1f}", int(e["corrected"].sum())])
+                     f"{float(e['ok'].mean()) * 100:.1f}", int(e["corrected"].sum()),
+                     f"{e['pg'].max():.1e}" if "pg" in e else "-",
+                     f"{1e3 * e['residual'].max():.1f}" if "residual" in e else "-",
+                     int(e["deadline"].sum()) if "deadline" in e else "-"])
     return rows
 
 
@@ -330,6 +338,8 @@ def main(argv=None) -> int:
             f"radius {args.radius:g} m, float64, {torch.get_num_threads()} torch thread(s), the compiled engine. "
             f"Latency: one update of the whole batch; first = the first update, the others over the steps after it. "
             f"Iterations: the median per problem and update (Algorithm 1's steps plus Newton's; IPOPT's). "
+            f"Quality (each update's ReplanStep): the worst projected gradient and task residual (the via point's or "
+            f"goal's distance from what the trajectory reaches) along the stream, and how many updates the deadline cut. "
             f"Gap: (f - f_best) / |f_best|, the worst problem of the batch, f_best the lowest "
             f"cost found in the chains' basin (every method's, and a tight Newton solve warm from the exact chain). "
             + (f"IPOPT: {'JIT-compiled' if jit else 'interpreted'} CasADi functions, warm from its own previous step, "
@@ -337,7 +347,7 @@ def main(argv=None) -> int:
                "compiles once before the first call)." if ipopt else "IPOPT: not run."))
     text = "\n".join([head, "", table(["benchmark", "B", "method", "first ms", "median ms", "p99 ms", "max ms",
                                        "median ms/problem", "iterations", "max gap", "final gap", "ok %",
-                                       "corrections"], rows),
+                                       "corrections", "worst proj. grad", "worst residual mm", "deadline hits"], rows),
                       "", "Other local minima: steps where a fresh solve from the straight line found a cost lower "
                       "than every chain's (by > 1e-6, relative; the chains, IPOPT's included, stay in the basin "
                       "they start in):",
@@ -356,7 +366,8 @@ def main(argv=None) -> int:
     txt, js, *pngs = outputs(args)
     atomic_write(txt, lambda fh: fh.write((text + "\n").encode()))
     series = {f"{bench}/B={b}/{label}": {k: np.asarray(v).tolist() for k, v in e.items()
-                                         if k in ("seconds", "gap", "ok", "corrected", "iterations")}
+                                         if k in ("seconds", "gap", "ok", "corrected", "iterations", "pg", "residual",
+                                                  "deadline")}
               for (bench, b), res in results.items() for label, e in res.items()}
     atomic_write(js, lambda fh: fh.write(json.dumps(series).encode()))
     for bench, png in zip(args.benchmarks, pngs):

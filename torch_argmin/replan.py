@@ -118,9 +118,10 @@ class Replanner:
     cost an update; see the README's re-planning section). ``max_iters``: the Newton iterations of
     an update for ``"solve"`` (default 100) and of ``"exact"``'s corrector (after its predictor step;
     default ``POLISH_CAP``), Algorithm 1's steps for the other variants. ``deadline``: seconds an
-    update may take (``"solve"``, ``"rti"``, ``"exact"``): the Newton steps stop at the first
-    iteration boundary past it and the update returns the best iterate so far, status
-    ``deadline`` (a run cut into single iterations: its iterates may differ from an uncut run's).
+    update may take (``"solve"``, ``"rti"``, ``"exact"``): the Newton steps run one iteration at a
+    time and stop where the next, taking as long as the last, would end past it (at least one
+    runs); the update returns the best iterate so far, status ``deadline`` (a run cut into single
+    iterations: its iterates may differ from an uncut run's).
     ``correct_every``: for the non-exact variants, a corrector Newton step every that many updates
     (``CORRECT_EVERY`` when None; 0 for none, the paper's open loop); ``drift_tol``: and at once
     where an adaptation's projected gradient is above it (``DRIFT_TOL`` when None; ``inf``: the
@@ -277,12 +278,14 @@ class Replanner:
             return res.xi, res.cost, list(res.status), res.iterations, res.projected_gradient, res
         iters = torch.zeros(xi.shape[0], dtype=torch.long, device=xi.device)
         for _ in range(max_iters):
+            t0 = time.perf_counter()
             res = solve(self._problem, target, xi, tol=tol, max_iters=1, engine=self._engine)
             xi, iters = res.xi, iters + res.iterations
             status = list(res.status)
             if all(s != "max_iters" for s in status):
                 break
-            if time.perf_counter() >= t_end:
+            now = time.perf_counter()
+            if now + (now - t0) > t_end:  # the next iteration, as long as this one, would end past the deadline
                 status = ["deadline" if s == "max_iters" else s for s in status]
                 break
         return xi, res.cost, status, iters, res.projected_gradient, res
@@ -367,12 +370,14 @@ class _CompiledStream:
             return out[0], out[2], out[3], [_engine.STATUS_NAMES[c] for c in out[4].tolist()], out[7]
         iters = np.zeros(x.shape[0], dtype=np.int64)
         for _ in range(max_iters):
+            t0 = time.perf_counter()
             out = self._newton(x, pt, tol, 1)
             x, iters = out[0], iters + out[3]
             status = [_engine.STATUS_NAMES[c] for c in out[4].tolist()]
             if all(s != "max_iters" for s in status):
                 break
-            if time.perf_counter() >= t_end:
+            now = time.perf_counter()
+            if now + (now - t0) > t_end:  # the next iteration, as long as this one, would end past the deadline
                 status = ["deadline" if s == "max_iters" else s for s in status]
                 break
         return x, out[2], iters, status, out[7]
