@@ -236,3 +236,21 @@ def test_sensitivity_and_layer_gradients_agree_across_engines(tasks, bounds):
         ta.ArgminLayer(prob, engine="compiled", method="ipopt")
     with pytest.raises(ValueError, match="engine: expected one of"):
         ta.sensitivity(prob, res.xi, p, engine="gpu")
+
+
+def test_a_cold_kernel_cache_is_announced(tmp_path, monkeypatch):
+    """The first use on a machine compiles the kernels for about a minute: it says so, once, where
+    numba's cache holds no valid compilation of the kernels a first call runs."""
+    pytest.importorskip("numba")
+    from torch_argmin import _kernels as K
+
+    assert E.cold_cache(K) is None  # this suite's kernels are compiled and cached by now
+    cache = K.newton_batch._cache._cache_file
+    monkeypatch.setattr(type(cache), "_load_index", lambda self: {})  # as a fresh machine's cache reads
+    assert E.cold_cache(K) == str(cache._cache_path)
+    E._numba_reason.cache_clear()
+    try:
+        with pytest.warns(E.CompileWarning, match="compiling the compiled engine's CPU kernels for this machine"):
+            assert E._numba_reason() is None
+    finally:
+        E._numba_reason.cache_clear()

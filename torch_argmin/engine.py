@@ -37,9 +37,35 @@ def _numba_reason() -> str | None:
     if os.environ.get("TORCH_ARGMIN_NO_NUMBA"):
         return "TORCH_ARGMIN_NO_NUMBA is set"
     try:
-        from . import _kernels  # noqa: F401
+        from . import _kernels
     except Exception as exc:  # ImportError, or numba refusing this numpy
         return f"numba could not be imported ({type(exc).__name__}: {exc})"
+    folder = cold_cache(_kernels)
+    if folder is not None:
+        warnings.warn(f"torch_argmin: compiling the compiled engine's CPU kernels for this machine (the first use "
+                      f"after an install or an update: about a minute, once; then cached in {folder})",
+                      CompileWarning, stacklevel=4)
+    return None
+
+
+class CompileWarning(UserWarning):
+    """The compiled engine's kernels are being compiled (a minute, once per machine and version)."""
+
+
+ENTRY_KERNELS = ("newton_batch", "adapt_batch", "hessian_solve_batch")  # what the first calls compile
+
+
+def cold_cache(kernels) -> str | None:
+    """numba's cache folder where one of the kernels a first call runs has no valid cached
+    compilation there (so that the call compiles it), else None (also where numba's cache cannot be
+    read: then nothing is announced)."""
+    try:
+        for name in ENTRY_KERNELS:
+            cache = getattr(kernels, name)._cache._cache_file
+            if not cache._load_index():  # missing, or stale (another source): compiled at the first call
+                return str(cache._cache_path)
+    except Exception:  # noqa: BLE001 - numba's private cache API: an announcement is not worth a failure
+        return None
     return None
 
 
