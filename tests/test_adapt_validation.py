@@ -83,3 +83,29 @@ def test_bad_hessian_option_raises(shift):
     xi0 = (p0 @ prob.A.T).reshape(1, 1, 4)
     with pytest.raises(ValueError, match="hessian"):
         adapt(prob, xi0, p0, p0 + shift, hessian="sparse")
+
+
+def test_a_non_finite_achieved_parameter_stops_that_problem_as_nonfinite():
+    """A user ``achieved`` that is NaN for one problem of a batch: that problem says ``nonfinite``
+    (it was ``singular``), its neighbours are those of a batch without it."""
+    import torch_argmin as ta
+
+    class Quartic:
+        lower, upper = -10.0, 10.0
+
+        def cost(self, xi, p):
+            return ((xi - p) ** 2).sum(-1) + 0.1 * (xi ** 4).sum(-1)
+
+        def achieved(self, xi):
+            out = xi.clone()
+            out[xi[:, 0] < -0.5] = float("nan")
+            return out
+
+    problem = Quartic()
+    p = torch.tensor([[0.0, 0.0], [-1.0, 0.0], [0.2, 0.1]], dtype=torch.float64)
+    xi = ta.solve(problem, p, torch.zeros(3, 2, dtype=torch.float64)).xi
+    res = ta.adapt(problem, xi, p, p + 0.3)
+    alone = ta.adapt(problem, xi[[0, 2]], p[[0, 2]], p[[0, 2]] + 0.3)
+    assert res.stop_reason[1] == "nonfinite"
+    assert [res.stop_reason[0], res.stop_reason[2]] == alone.stop_reason
+    assert torch.equal(res.xi[[0, 2]], alone.xi)

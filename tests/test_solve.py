@@ -448,3 +448,21 @@ def test_a_nonfinite_cost_stops_a_scipy_solve_at_once(method):
     assert int(res.iterations[0]) < 20  # not all its 600 iterations
     assert bool(torch.isfinite(res.xi).all()) and bool((res.xi[0] <= 0.5).all())
     assert "non-finite" in res.info["messages"][0]
+
+
+def test_a_non_finite_hessian_stops_that_problem_as_nonfinite():
+    """A cost whose Hessian is NaN where a step is needed (a norm at zero): ``nonfinite`` for that
+    problem (it was ``line_search_failed``, or a LinAlgError from the damping guess), its neighbour
+    solved as alone."""
+    class NormAtZero:
+        lower, upper = -10.0, 10.0
+
+        def cost(self, xi, p):
+            return torch.linalg.vector_norm(xi, dim=-1) + ((xi - p) ** 2).sum(-1)
+
+    p = torch.tensor([[1.0, 0.5], [1.0, 0.5]], dtype=torch.float64)
+    start = torch.tensor([[0.0, 0.0], [0.3, 0.2]], dtype=torch.float64)
+    res = solve(NormAtZero(), p, start)
+    alone = solve(NormAtZero(), p[1:], start[1:])
+    assert res.status == ["nonfinite", "converged"]
+    assert torch.equal(res.xi[1:], alone.xi)

@@ -299,6 +299,8 @@ def _convergence(x, f, g, h, f_prev, lo, hi, tol, eps) -> Convergence:
     bad = ~(torch.isfinite(f) & torch.isfinite(_flat(g)).all(1))
     stalled = (f_prev - f) <= STALLED_EPS * eps * (1.0 + f.abs())
     done = ((pg <= tol) | (stalled & (pg <= 10 * floor))) & ~bad
+    if callable(getattr(h, "finite", None)):  # a step needs the Hessian: non-finite there, the problem stops
+        bad = bad | (~done & ~h.finite())
     return Convergence(pg, curvature, floor, bad, done)
 
 

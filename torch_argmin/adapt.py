@@ -317,6 +317,13 @@ def _stop_reached(st: _State, run, p_target, tol):
 def _step(st: _State, problem, run, it, p_target, lo, hi, eta, select, bounds, hessian, linear_solver, offers):
     """One iteration of Algorithm 1 for the problems ``run``: direction, line search, forward
     roll. Returns the problems that took a step (the others have their stop reason)."""
+    lost = ~torch.isfinite(p_target[run] - st.p[run]).all(1)  # achieved() gave a non-finite parameter
+    if bool(lost.any()):
+        for i in run[lost].tolist():
+            st.reason[i] = "nonfinite"
+        run = run[~lost]
+        if run.numel() == 0:
+            return run
     prob = take(problem, run)
     x = st.xi[run]
     delta, damping, singular = implicit.direction(prob, x, st.p[run], p_target[run] - st.p[run], bounds,

@@ -59,6 +59,10 @@ class BlockBanded:
         d = self.blocks.diagonal(dim1=-2, dim2=-1) + self.band[:, 0, None]
         return d.reshape(self.B, self.n)
 
+    def finite(self) -> torch.Tensor:
+        """``(B,)`` bool: every entry finite (the band is a finite constant)."""
+        return torch.isfinite(self.blocks).flatten(1).all(1)
+
     def to_dense(self) -> torch.Tensor:
         T, d = self.T, self.d
         q = self.q

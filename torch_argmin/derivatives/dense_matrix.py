@@ -23,6 +23,10 @@ class DenseSymmetric:
         """``(B, n)``."""
         return self.matrix.diagonal(dim1=-2, dim2=-1)
 
+    def finite(self) -> torch.Tensor:
+        """``(B,)`` bool: every entry finite."""
+        return torch.isfinite(self.matrix).flatten(1).all(1)
+
     def matvec(self, x: torch.Tensor) -> torch.Tensor:
         """``x (B, n)`` -> ``(B, n)``."""
         return (self.matrix @ x.unsqueeze(-1)).squeeze(-1)
