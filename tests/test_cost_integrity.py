@@ -222,3 +222,41 @@ def test_a_fresh_weight_tensor_per_call_is_never_mistaken_for_a_freed_one(panda,
     for k, w in enumerate(log_w.exp().tolist()):
         want = ta.solve(ta.ViaPoint(panda, q0, x_goal, T=T, rho_o=w), p, prior, engine=engine).xi
         assert torch.allclose(got[k], want, atol=1e-10, rtol=0), (k, w)
+
+
+@pytest.mark.parametrize("name, value, match", [
+    ("weight:rho_o", -5.0, "params: 'weight:rho_o': rho_o: expected a weight >= 0"),
+    ("roll", float("nan"), "params: 'roll': roll: expected finite values"),
+    ("x_goal", [[float("nan")] * 3], "params: 'x_goal': x_goal: expected finite values"),
+])
+def test_params_get_the_constructors_checks(panda, setup, name, value, match):
+    layer = ta.ArgminLayer(ta.ViaPoint(panda, *setup[:2], T=T))
+    with pytest.raises(ValueError, match=match):
+        layer(setup[2], params={name: torch.tensor(value, dtype=F64)})
+
+
+def test_params_of_a_composed_problem_get_its_terms_checks(panda, setup):
+    from torch_argmin import trajectory as tr
+
+    q0, x_goal, p = setup
+    problem = tr.TrajectoryProblem(panda, T=T, terms={
+        "smooth": tr.Smoothness(), "start": tr.JointTarget(knot=0, target=q0),
+        "goal": tr.PositionTarget(knot=-1, target=x_goal), "via": tr.PositionTarget(knot=T // 2, p=slice(0, 3))})
+    layer = ta.ArgminLayer(problem)
+    with pytest.raises(ValueError, match="params: 'goal.weight': goal.weight: expected a weight >= 0"):
+        layer(p, params={"goal.weight": torch.tensor(-1.0, dtype=F64)})
+    w = torch.tensor(300.0, dtype=F64, requires_grad=True)
+    xi = layer(p, params={"goal.weight": w})
+    xi.sum().backward()
+    assert w.grad is not None and torch.isfinite(w.grad)
+
+
+@pytest.mark.parametrize("method", ["slsqp", "ipopt"])
+def test_the_hessian_option_is_refused_where_it_would_be_ignored(panda, setup, method):
+    if method == "ipopt":
+        pytest.importorskip("casadi")
+    problem = ta.ViaPoint(panda, *setup[:2], T=T)
+    with pytest.raises(ValueError, match=f"hessian: 'dense' chooses the Newton solver's Hessian; method='{method}'"):
+        ta.solve(problem, setup[2], method=method, hessian="dense")
+    layer = ta.ArgminLayer(problem, hessian="dense", method=method, max_iters=5)  # the backward's, kept apart
+    assert layer.hessian == "dense"

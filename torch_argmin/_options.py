@@ -40,6 +40,9 @@ def check(method="newton", tol=None, max_iters=None, options=None, engine="auto"
     _checks.choice("engine", engine, modes.ENGINES)
     if engine == "compiled" and method != "newton":
         raise ValueError(f"engine: 'compiled' runs method='newton' only, got method={method!r}")
+    if hessian != "auto" and method != "newton":  # IPOPT and SciPy build their own (or none): not ignored silently
+        raise ValueError(f"hessian: {hessian!r} chooses the Newton solver's Hessian; method={method!r} takes none "
+                         "(leave hessian='auto')")
     if tol is not None:
         _checks.tolerance("tol", tol)
     if max_iters is not None:

@@ -129,12 +129,14 @@ class ArgminLayer(nn.Module):
                  **solver_options):
         super().__init__()
         _checks.choice("bounds", bounds, modes.BOUNDS)
-        _solver_options(solver_options, hessian)
+        # the backward's hessian is the layer's; the solve's is the Newton solver's only
+        _solver_options(solver_options, hessian if solver_options.get("method", "newton") == "newton" else "auto")
         _checks.members(problem)
         self.problem = problem
         self.bounds = bounds
         self.hessian = hessian
-        self.solver_options = dict(solver_options, hessian=hessian)
+        self.solver_options = (dict(solver_options, hessian=hessian)
+                               if solver_options.get("method", "newton") == "newton" else dict(solver_options))
         self.last_result: SolveResult | None = None
 
     def forward(self, p: torch.Tensor, xi0: torch.Tensor | None = None, return_info: bool = False,

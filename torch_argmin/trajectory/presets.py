@@ -133,12 +133,15 @@ class _Preset(TrajectoryProblem):
         _problem._check_replacements(self, mapping)
         weights, context, attrs = dict(self.weights), dict(self.context), {}
         for k, t in mapping.items():
-            if k.startswith("weight:"):
-                weights[k[len("weight:"):]] = t
-            elif k in ("roll", "pitch"):
-                attrs[k] = t
-            else:
-                context[k] = t
+            try:  # the checks the constructor applies to the same values, named as the caller named them
+                if k.startswith("weight:"):
+                    weights[k[len("weight:"):]] = self._checked_weights({k[len("weight:"):]: t})[k[len("weight:"):]]
+                elif k in ("roll", "pitch"):
+                    attrs[k] = self._scalar(k, t)
+                else:
+                    context[k] = self._checked_context({**context, k: t})[k]
+            except ValueError as exc:
+                raise ValueError(f"params: {k!r}: {exc}") from None
         return self._put(weights=weights, context=context, **attrs)
 
     def _batched_named(self) -> dict:

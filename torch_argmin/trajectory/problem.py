@@ -298,7 +298,11 @@ class TrajectoryProblem:
         terms = {k: copy.copy(t) for k, t in self.terms.items()}
         for key, t in mapping.items():
             name, attr = key.split(".", 1)
-            object.__setattr__(terms[name], attr, t)
+            try:  # the checks an assignment gets, named as the caller named the tensor
+                checked = terms[name]._constant(t) if attr == "target" else terms[name]._checked(attr, t)
+            except ValueError as exc:
+                raise ValueError(f"params: {key!r}: {exc}") from None
+            object.__setattr__(terms[name], attr, checked)
         return self._put(terms=terms)
 
     # -- checks -----------------------------------------------------------------------------
