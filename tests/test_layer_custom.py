@@ -161,6 +161,18 @@ def test_tensors_through_the_call_of_a_module_problem():
     assert torch.allclose(ll.grad, fd, atol=1e-6, rtol=1e-6) and prob.log_lam.grad is None
 
 
+def test_second_order_gradients_through_params_of_a_module_problem():
+    """``params=`` on an ``nn.Module`` problem with ``create_graph=True`` (it was a RecursionError
+    from copying the swapping view, whose message named an internal class)."""
+    A, p = _data(b=2)
+    layer = ta.ArgminLayer(RidgeModule(A))
+    p = p.clone().requires_grad_(True)
+    ll = torch.tensor(0.3, dtype=F64, requires_grad=True)
+    fn = lambda p, ll: layer(p, params={"log_lam": ll})  # noqa: E731
+    assert torch.autograd.gradcheck(fn, (p, ll))
+    assert torch.autograd.gradgradcheck(fn, (p, ll))
+
+
 def test_tensors_through_the_call_of_a_trajectory_problem(panda):
     from torch_argmin import tasks
 

@@ -43,8 +43,9 @@ def vjp(problem, names: list, xi: torch.Tensor, p: torch.Tensor, tensors: list, 
     try:
         hess = torch.func.jacrev(grad_x)(xi, p, *tensors)  # (B, T, d, B, T, d): block diagonal
     except Exception as exc:  # noqa: BLE001 - a cost torch.func cannot transform
+        shown = type(getattr(problem, "_module", problem)).__name__  # (the user's class, not a view of it)
         raise RuntimeError(f"torch_argmin: a second-order backward (create_graph=True) needs the cost of "
-                           f"{type(problem).__name__} to run under torch.func ({type(exc).__name__}: {exc})") from exc
+                           f"{shown} to run under torch.func ({type(exc).__name__}: {exc})") from exc
     rows = torch.arange(b, device=xi.device)
     h = hess.reshape(b, n, b, n)[rows, :, rows, :]  # (B, n, n)
     eye = torch.eye(n, dtype=xi.dtype, device=xi.device)

@@ -176,6 +176,8 @@ class ModuleWith:
         self._module, self._mapping = module, dict(mapping)
 
     def __getattr__(self, name):
+        if name.startswith("__") or name in ("_module", "_mapping"):  # (copy and pickle ask a fresh, empty view)
+            raise AttributeError(name)
         value = getattr(self._module, name)
         if not callable(value) or isinstance(value, torch.Tensor):
             with _Swapped(self._module, self._mapping):
@@ -189,6 +191,9 @@ class ModuleWith:
 
     def tensors(self) -> dict:
         return {**{k: v for k, v in named(self._module).items()}, **self._mapping}
+
+    def __repr__(self) -> str:
+        return f"{type(self._module).__name__} with {sorted(self._mapping)} replaced"
 
 
 def with_tensors(problem, mapping: dict):
