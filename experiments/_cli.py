@@ -99,6 +99,20 @@ def names(choices, what: str = "name"):
     return parse
 
 
+class Extend(argparse.Action):
+    """A list flag (its type parses a comma-separated list) that may also be repeated: ``--benchmark
+    via-point,final-position`` and ``--benchmark via-point --benchmark final-position`` are the
+    same. The first use replaces the default, the next ones extend the list, each item at most once."""
+
+    def __call__(self, parser, namespace, values, option_string=None):
+        current = getattr(namespace, self.dest, None)
+        items = list(values) if current is self.default else list(current) + list(values)
+        twice = sorted({str(v) for v in items if items.count(v) > 1})
+        if twice:
+            parser.error(f"argument {option_string}: expected each item at most once, got {twice[0]!r} twice")
+        setattr(namespace, self.dest, items)
+
+
 def int_list(lo: int = 1):
     """An argparse type: a non-empty comma-separated list of integers >= ``lo``."""
     one = int_range(lo)

@@ -205,9 +205,9 @@ def parser() -> argparse.ArgumentParser:
     ap.add_argument("--data", type=_cli.path, default=Path("results/full/data"),
                     help="folder with the reproduction's data sets, one <benchmark>.npz per benchmark "
                          "(default results/full/data)")
-    ap.add_argument("--bands", type=_cli.names(datasets.BANDS, "band"), default=list(datasets.BANDS),
+    ap.add_argument("--bands", action=_cli.Extend, type=_cli.names(datasets.BANDS, "band"), default=list(datasets.BANDS),
                     help="comma-separated bands to run (default: all)")
-    ap.add_argument("--benchmark", type=_cli.names(datasets.BENCHMARKS, "benchmark"),
+    ap.add_argument("--benchmark", action=_cli.Extend, type=_cli.names(datasets.BENCHMARKS, "benchmark"),
                     default=list(datasets.BENCHMARKS), help="comma-separated benchmarks to run (default: all)")
     ap.add_argument("--sample", type=_cli.positive_int, default=20,
                     help="perturbations timed one at a time per band, >= 1 (default 20)")

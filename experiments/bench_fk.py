@@ -15,7 +15,7 @@ def parser() -> argparse.ArgumentParser:
     """The command line of ``python -m experiments bench-fk``."""
     ap = argparse.ArgumentParser(prog="python -m experiments bench-fk", description=__doc__)
     ap.add_argument("--robot", default="panda", choices=robots.available(), help="robot to time (default panda)")
-    ap.add_argument("--sizes", type=_cli.int_list(1), default=[50, 9000, 180000],
+    ap.add_argument("--sizes", action=_cli.Extend, type=_cli.int_list(1), default=[50, 9000, 180000],
                     help="comma-separated batch sizes, each >= 1 (default 50,9000,180000)")
     ap.add_argument("--repeats", type=_cli.positive_int, default=5,
                     help="timed calls per measurement (the median is reported), >= 1 (default 5)")

@@ -48,9 +48,9 @@ DENSE_LIMIT = 20_000_000  # B n^2 Hessian entries: n = 1000, B = 64 (6.4e7) take
 def parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="python -m experiments bench-generic", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--sizes", type=_cli.int_list(1), default=[50, 200, 1000],
+    ap.add_argument("--sizes", action=_cli.Extend, type=_cli.int_list(1), default=[50, 200, 1000],
                     help="variables n, comma-separated, each >= 1 (default 50,200,1000)")
-    ap.add_argument("--batches", type=_cli.int_list(1), default=[1, 64],
+    ap.add_argument("--batches", action=_cli.Extend, type=_cli.int_list(1), default=[1, 64],
                     help="batch sizes B, comma-separated, each >= 1 (default 1,64)")
     ap.add_argument("--repeats", type=_cli.positive_int, default=3, help="timed calls per measurement, >= 1 (default 3)")
     ap.add_argument("--dense-limit", type=_cli.positive_int, default=DENSE_LIMIT,

@@ -212,8 +212,8 @@ def parser() -> argparse.ArgumentParser:
     ap.add_argument("--data", type=_cli.path, default=Path("results/full/data"),
                     help="folder with the reproduction's data sets, one <benchmark>.npz per benchmark "
                          "(default results/full/data)")
-    ap.add_argument("--bands", nargs="+", default=["medium", "xlarge"], choices=list(datasets.BANDS),
-                    help="bands to re-solve (default: medium xlarge)")
+    ap.add_argument("--bands", action=_cli.Extend, type=_cli.names(datasets.BANDS, "band"), default=["medium", "xlarge"],
+                    help="comma-separated (or repeated) bands to re-solve (default: medium,xlarge)")
     ap.add_argument("--slsqp", type=_cli.nonnegative_int, default=2,
                     help="SLSQP re-solves per band (one problem each), >= 0 (default 2)")
     ap.add_argument("--limit", type=_cli.positive_int, default=None,

@@ -61,7 +61,7 @@ FAITHFUL_LABELS = {"paper-corrected": "paper-open-loop", "paper-1step-corrected"
 def parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="python -m experiments replan", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--benchmarks", type=_cli.names(BENCHMARKS, "benchmark"), default=list(BENCHMARKS),
+    ap.add_argument("--benchmark", action=_cli.Extend, type=_cli.names(BENCHMARKS, "benchmark"), default=list(BENCHMARKS),
                     help=f"comma-separated, from {list(BENCHMARKS)} (default both)")
     ap.add_argument("--steps", type=_cli.positive_int, default=500, help="control steps, >= 1 (default 500)")
     ap.add_argument("--batch", type=_cli.positive_int, default=16,
@@ -313,7 +313,7 @@ OUTPUT_FLAG = "--out"
 
 def outputs(args) -> list:
     """Every file the command writes."""
-    return [args.out / "replan.txt", args.out / "replan.json", *(args.out / f"replan-{b}.png" for b in args.benchmarks)]
+    return [args.out / "replan.txt", args.out / "replan.json", *(args.out / f"replan-{b}.png" for b in args.benchmark)]
 
 
 def main(argv=None) -> int:
@@ -326,7 +326,7 @@ def main(argv=None) -> int:
     jit = ipopt and not args.no_jit and ipopt_module.jit_available()
     robot = robots.load("panda")
     results, basins = {}, {}
-    for bench in args.benchmarks:
+    for bench in args.benchmark:
         for b in dict.fromkeys((1, batch)):
             t0 = time.perf_counter()
             results[(bench, b)], basins[(bench, b)] = run_case(robot, bench, b, steps, args.step_mm / 1e3, args.radius,
@@ -370,7 +370,7 @@ def main(argv=None) -> int:
                                                   "deadline")}
               for (bench, b), res in results.items() for label, e in res.items()}
     atomic_write(js, lambda fh: fh.write(json.dumps(series).encode()))
-    for bench, png in zip(args.benchmarks, pngs):
+    for bench, png in zip(args.benchmark, pngs):
         path = _figure(png, bench, {b: r for (bb, b), r in results.items() if bb == bench})
         print(f"wrote {path}")
     return 0

@@ -73,10 +73,10 @@ QUICK = dict(priors=2, per_band=6, slsqp_sample=1, latency_samples=3)
 def parser() -> argparse.ArgumentParser:
     """The command line of ``python -m experiments reproduce``."""
     ap = argparse.ArgumentParser(prog="python -m experiments reproduce", description=__doc__)
-    ap.add_argument("--benchmark", type=_cli.names(datasets.BENCHMARKS, "benchmark"),
+    ap.add_argument("--benchmark", action=_cli.Extend, type=_cli.names(datasets.BENCHMARKS, "benchmark"),
                     default=list(datasets.BENCHMARKS),
                     help=f"comma-separated benchmarks to run (default: all of {', '.join(datasets.BENCHMARKS)})")
-    ap.add_argument("--bands", type=_cli.names(datasets.BANDS, "band"), default=list(datasets.BANDS),
+    ap.add_argument("--bands", action=_cli.Extend, type=_cli.names(datasets.BANDS, "band"), default=list(datasets.BANDS),
                     help="comma-separated bands of end-effector displacement (default: all of "
                          f"{', '.join(datasets.BANDS)}); they are drawn in this order whatever the order given, so "
                          "bands can be added to an output folder later")
@@ -88,7 +88,7 @@ def parser() -> argparse.ArgumentParser:
     ap.add_argument("--slsqp-sample", type=_cli.nonnegative_int, default=None,
                     help=f"SLSQP re-solves per band, >= 0 (default {FULL['slsqp_sample']}; {QUICK['slsqp_sample']} "
                          "with --quick)")
-    ap.add_argument("--slsqp-bands", type=_cli.names(datasets.BANDS, "band"), default=None,
+    ap.add_argument("--slsqp-bands", action=_cli.Extend, type=_cli.names(datasets.BANDS, "band"), default=None,
                     help="comma-separated bands, among --bands, that get SLSQP samples (default: all of --bands; "
                          "with --quick: medium, or the first of --bands without it)")
     ap.add_argument("--latency-samples", type=_cli.nonnegative_int, default=None,

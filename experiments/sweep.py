@@ -262,13 +262,13 @@ def write_summary(cells, results: dict, failed: dict, store: Path) -> Path:
 def parser() -> argparse.ArgumentParser:
     """The command line of ``python -m experiments sweep``."""
     ap = argparse.ArgumentParser(prog="python -m experiments sweep", description=__doc__.split("\n\n")[0])
-    ap.add_argument("--robots", type=_cli.names(ROBOTS, "robot"), default=["panda"],
+    ap.add_argument("--robots", action=_cli.Extend, type=_cli.names(ROBOTS, "robot"), default=["panda"],
                     help=f"comma-separated arms, of {', '.join(ROBOTS)} (default panda)")
-    ap.add_argument("--benchmark", type=_cli.names(datasets.BENCHMARKS, "benchmark"),
+    ap.add_argument("--benchmark", action=_cli.Extend, type=_cli.names(datasets.BENCHMARKS, "benchmark"),
                     default=list(datasets.BENCHMARKS), help="comma-separated benchmarks (default: all)")
-    ap.add_argument("--bands", type=_cli.names(datasets.BANDS, "band"), default=["medium"],
+    ap.add_argument("--bands", action=_cli.Extend, type=_cli.names(datasets.BANDS, "band"), default=["medium"],
                     help="comma-separated bands (default medium)")
-    ap.add_argument("--seeds", type=_cli.int_list(0), default=[0], help="comma-separated seeds (default 0)")
+    ap.add_argument("--seeds", action=_cli.Extend, type=_cli.int_list(0), default=[0], help="comma-separated seeds (default 0)")
     ap.add_argument("--priors", type=_cli.positive_int, default=6, help="priors per cell, >= 1 (default 6)")
     ap.add_argument("--per-band", type=_cli.positive_int, default=60,
                     help="perturbations per cell, >= 1 (default 60)")

@@ -78,8 +78,8 @@ BAD = [
     ("replan-batch", ["replan", "--batch", "-3"], r"argument --batch: expected an integer >= 1"),
     ("replan-step-mm", ["replan", "--step-mm", "-5"], r"argument --step-mm: expected a finite number > 0, got '-5'"),
     ("replan-radius", ["replan", "--radius", "inf"], r"argument --radius: expected a finite number > 0"),
-    ("replan-benchmarks", ["replan", "--benchmarks", "final-configuration"],
-     r"argument --benchmarks: expected a benchmark from \['via-point', 'final-position'\]"),
+    ("replan-benchmarks", ["replan", "--benchmark", "final-configuration"],
+     r"argument --benchmark: expected a benchmark from \['via-point', 'final-position'\]"),
     ("replan-out-file", ["replan", "--out", "{file}"], r"--out: .*file.txt exists and is not a folder"),
 ]
 BAD_IDS = [case[0] for case in BAD]

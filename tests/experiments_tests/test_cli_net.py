@@ -138,7 +138,7 @@ def small_band_only(tmp_path_factory):
     return folder
 
 
-@pytest.mark.parametrize("argv", [["bench-solve", "--bands", "small", "medium", "--cold", "0"],
+@pytest.mark.parametrize("argv", [["bench-solve", "--bands", "small", "--bands", "medium", "--cold", "0"],
                                   ["bench-adapt", "--bands", "small,medium"]])
 def test_a_bench_asked_for_bands_its_data_lacks_ends_before_the_work(small_band_only, tmp_path, argv):
     extra = ["--figures", str(tmp_path / "figures")] if argv[0] == "bench-adapt" else []
@@ -176,3 +176,18 @@ def test_a_sweep_cleans_every_cell_of_its_store(tmp_path):
     mine.write_bytes(b"busy")
     sweep.run([], tmp_path)
     assert not any(p.exists() for p in stale) and mine.exists()
+
+
+@pytest.mark.parametrize("command", ["reproduce", "sweep", "bench-adapt", "replan"])
+def test_one_spelling_of_the_benchmark_flag_a_comma_list_also_repeated(command):
+    """Every command that takes benchmarks spells the flag ``--benchmark``; a comma list and the flag
+    repeated are the same; an item given twice, either way, is refused."""
+    import importlib
+
+    ap = importlib.import_module(COMMANDS[command][0]).parser()
+    choices = ["via-point", "final-position"]
+    a = ap.parse_args(["--benchmark", ",".join(choices)])
+    b = ap.parse_args(["--benchmark", choices[0], "--benchmark", choices[1]])
+    assert a.benchmark == b.benchmark == choices
+    with pytest.raises(SystemExit):
+        ap.parse_args(["--benchmark", choices[0], "--benchmark", choices[0]])

@@ -27,7 +27,7 @@ def test_the_command_writes_the_table_series_and_figures(tmp_path, ipopt):
     if ipopt:
         pytest.importorskip("casadi")
     out = tmp_path / "out"
-    args = ["--benchmarks", "via-point", "--steps", "3", "--batch", "1" if ipopt else "2", "--out", str(out)]
+    args = ["--benchmark", "via-point", "--steps", "3", "--batch", "1" if ipopt else "2", "--out", str(out)]
     args += ["--no-jit"] if ipopt else ["--no-ipopt"]
     assert replan.main(args) == 0
     text = (out / "replan.txt").read_text()
