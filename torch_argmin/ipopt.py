@@ -292,33 +292,44 @@ def _params(problem, p, names, i):
     return np.concatenate(cols)
 
 
-def solve_batch(problem, p, xi, lo, hi, gradient, max_iters: int, options: dict):
+def solve_batch(problem, p, xi, lo, hi, max_iters: int, options: dict):
     """IPOPT on every problem of the batch, one at a time, warm-started at ``xi``.
 
-    ``gradient (B, T, d)`` at ``xi`` gives the bound-multiplier estimate. Returns the solutions
-    ``(B, T, d)``, iterations, statuses and, per problem, IPOPT's wall time (the solver call,
-    without building the NLP)."""
-    solver, _, names = _build(problem, max_iters, options)
+    The bound-multiplier estimate comes from the cost's gradient at ``xi``, and the solutions'
+    costs and gradients (for their projected gradient and active set) from the same CasADi
+    function (cost and gradient in one call, float64 NumPy): no torch autograd around IPOPT.
+    Returns the solutions ``(B, T, d)``, iterations, statuses, per problem IPOPT's wall time (the
+    solver call, without building the NLP) and messages, and the solutions' costs ``(B,)`` and
+    gradients ``(B, T, d)`` (in ``xi``'s dtype and device)."""
+    solver, fn, names = _build(problem, max_iters, options)
     b = xi.shape[0]
     shape = xi.shape[1:]
     lo_np = lo.expand(shape).reshape(-1).cpu().double().numpy()
     hi_np = hi.expand(shape).reshape(-1).cpu().double().numpy()
-    out = np.empty((b,) + tuple(shape))
+    out, cost, grad = np.empty((b,) + tuple(shape)), np.empty(b), np.empty((b,) + tuple(shape))
     iters, status, seconds, messages = [], [], [], []
     xi_np = xi.detach().cpu().double().numpy().reshape(b, -1)
-    g_np = gradient.detach().cpu().double().numpy().reshape(b, -1)
     for i in range(b):
-        at_bound = (xi_np[i] <= lo_np) & (g_np[i] > 0) | (xi_np[i] >= hi_np) & (g_np[i] < 0)
-        lam = np.where(at_bound, -g_np[i], 0.0)
-        args = dict(x0=xi_np[i], p=_params(problem, p, names, i), lbx=lo_np, ubx=hi_np, lam_x0=lam)
+        par = _params(problem, p, names, i)
+        on = (xi_np[i] <= lo_np) | (xi_np[i] >= hi_np)
+        lam = np.zeros_like(xi_np[i])
+        if on.any():  # a start at a bound: its multipliers from the gradient there (else they are zero)
+            g0 = np.asarray(fn(xi_np[i], par)[1]).reshape(-1)
+            at_bound = (xi_np[i] <= lo_np) & (g0 > 0) | (xi_np[i] >= hi_np) & (g0 < 0)
+            lam = np.where(at_bound, -g0, 0.0)
+        args = dict(x0=xi_np[i], p=par, lbx=lo_np, ubx=hi_np, lam_x0=lam)
         t0 = time.perf_counter()
         sol = solver(**args)
         seconds.append(time.perf_counter() - t0)
         st = solver.stats()
-        out[i] = np.asarray(sol["x"]).reshape(shape)
+        x = np.minimum(np.maximum(np.asarray(sol["x"]).reshape(-1), lo_np), hi_np)
+        out[i] = x.reshape(shape)
+        fv, gv = fn(x, par)
+        cost[i], grad[i] = float(fv), np.asarray(gv).reshape(shape)
         iters.append(int(st.get("iter_count", 0)))
         ret = st.get("return_status", "")
         messages.append(ret)
         status.append("converged" if st.get("success", False) or ret in _AT_OPTIMUM else
                       "max_iters" if ret == "Maximum_Iterations_Exceeded" else "failed")
-    return torch.from_numpy(out).to(dtype=xi.dtype, device=xi.device), iters, status, seconds, messages
+    t = lambda a: torch.from_numpy(a).to(dtype=xi.dtype, device=xi.device)  # noqa: E731
+    return t(out), iters, status, seconds, messages, t(cost), t(grad)

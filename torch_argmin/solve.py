@@ -191,13 +191,12 @@ def _ipopt(problem, p, xi, lo, hi, max_iters, options, offers: P.Offers):
     from . import ipopt
 
     ipopt.check_problem(problem, offers)  # a clear error for problems without a CasADi form
-    g = D.gradient(problem, xi, p)
     with _one_thread():
-        out, iters, status, seconds, messages = ipopt.solve_batch(problem, p, xi, lo, hi, g, max_iters, options)
-    out = clip(out, lo, hi)
+        out, iters, status, seconds, messages, cost, g = ipopt.solve_batch(problem, p, xi, lo, hi, max_iters, options)
     b = xi.shape[0]
-    r = _finish(problem, p, out, lo, hi, torch.tensor(iters, dtype=torch.long, device=xi.device), status,
-                torch.zeros(b, dtype=torch.bool, device=xi.device))
+    pg = D.projected_gradient(out, g, lo, hi).flatten(1).abs().amax(1)  # (the CasADi form's gradient: no autograd)
+    r = _result(out, cost, torch.tensor(iters, dtype=torch.long, device=xi.device), status, pg,
+                D.active_set(out, g, lo, hi), torch.zeros(b, dtype=torch.bool, device=xi.device))
     r.info = {"solver_seconds": seconds, "messages": messages}
     return r
 
