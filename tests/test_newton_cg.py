@@ -111,3 +111,17 @@ def test_second_order_under_matrix_free_is_refused():
         torch.autograd.grad(xi.sum(), pp, create_graph=True)
     (g,) = torch.autograd.grad(ta.ArgminLayer(prob, hessian="matrix-free")(pp).sum(), pp)  # first order: fine
     assert bool(torch.isfinite(g).all())
+
+
+def test_matrix_free_is_refused_on_trajectory_problems_with_the_reason(panda):
+    """Newton-CG without a preconditioner does not converge on the trajectory problems' Hessians
+    (condition ~1e6): refused, saying why and what to use, instead of running to max_iters."""
+    import torch_argmin as ta
+    from torch_argmin import tasks
+
+    q0 = tasks.reference_configuration(panda)[None]
+    problem = ta.FinalConfiguration(panda, T=8)
+    with pytest.raises(ValueError, match="hessian: 'matrix-free' .* does not converge on the trajectory problems"):
+        ta.solve(problem, torch.cat([q0, q0 + 0.1], 1), hessian="matrix-free")
+    layer = ta.ArgminLayer(problem)
+    assert "FinalConfiguration(robot='panda', T=8" in repr(layer)  # the layer shows its problem

@@ -139,6 +139,11 @@ class ArgminLayer(nn.Module):
                                if solver_options.get("method", "newton") == "newton" else dict(solver_options))
         self.last_result: SolveResult | None = None
 
+    def extra_repr(self) -> str:
+        shown = repr(self.problem) if not isinstance(self.problem, nn.Module) else type(self.problem).__name__
+        opts = ", ".join(f"{k}={v!r}" for k, v in self.solver_options.items() if k != "hessian")
+        return f"problem={shown}, bounds={self.bounds!r}, hessian={self.hessian!r}" + (f", {opts}" if opts else "")
+
     def forward(self, p: torch.Tensor, xi0: torch.Tensor | None = None, return_info: bool = False,
                 params: dict | None = None):
         """``p (B, m)``, optional start ``xi0 (B, T, d)`` -> ``xi* (B, T, d)``, and the

@@ -111,6 +111,10 @@ def solve(problem, p: torch.Tensor, xi0: torch.Tensor | None = None, method: mod
     """
     max_iters, options = _options.check(method, tol, max_iters, options, engine, hessian)
     offers = P.offers(problem)  # what the problem offers, asked once and passed down
+    if hessian == "matrix-free" and method == "newton" and offers.structured:
+        raise ValueError("hessian: 'matrix-free' (Newton-CG without a preconditioner) does not converge on the "
+                         "trajectory problems (their Hessians' condition numbers reach ~1e6: measured 125 s to "
+                         "max_iters at B=4, T=50); use 'auto', which exploits their banded structure")
     xi0 = check_inputs(problem, p, xi0, offers)
     if tol is None:
         tol = default_tol(xi0.dtype)
