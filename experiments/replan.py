@@ -117,7 +117,8 @@ def _follow_ipopt(problem, stream, xi0, jit: bool):
     """IPOPT warm from its own previous step, one problem at a time: (seconds (S,), cost (S, B),
     ok (S, B), iterations (S, B)). The seconds are IPOPT's own calls (``info["solver_seconds"]``,
     as bench-solve counts them): a user calling CasADi directly pays no more; our ``solve``
-    wrapper adds ~8 ms a call around them (the warm start's multipliers, the conversions)."""
+    wrapper adds ~2 ms a call around them (the CasADi cost and gradient for the warm start's multipliers
+    and the solution's projected gradient)."""
     opts = ipopt_module.JIT if jit else None
     n, b = stream.shape[0] - 1, stream.shape[1]
     secs, costs, oks, iters = np.zeros(n), np.zeros((n, b)), np.zeros((n, b), dtype=bool), np.zeros((n, b))
