@@ -244,8 +244,9 @@ def test_a_cold_kernel_cache_is_announced(tmp_path, monkeypatch):
     pytest.importorskip("numba")
     from torch_argmin import _kernels as K
 
-    assert E.cold_cache(K) is None  # this suite's kernels are compiled and cached by now
     cache = K.newton_batch._cache._cache_file
+    monkeypatch.setattr(type(cache), "_load_index", lambda self: {"an entry": 1})  # as a warm cache reads
+    assert E.cold_cache(K) is None
     monkeypatch.setattr(type(cache), "_load_index", lambda self: {})  # as a fresh machine's cache reads
     assert E.cold_cache(K) == str(cache._cache_path)
     E._numba_reason.cache_clear()
