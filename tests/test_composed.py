@@ -301,3 +301,72 @@ def test_link_spheres_cover_each_arm(all_robots):
                 assert float(f.min()) == 0.0 and float(f.max()) == 1.0, name
                 assert float(torch.diff(f).max()) * length <= radius + 1e-12, name
         assert math.isclose(radius, 0.05)
+
+
+# ---- found in review: no assignment, copy or subclass of a term gives a stale answer -----------
+
+def test_a_term_subclass_that_changes_its_value_gets_the_generic_path(panda, scene):
+    class Shifted(tr.PositionTarget):  # the goal 10 cm higher than its target says
+        def value_at(self, position, p):
+            return super().value_at(position - torch.tensor([0.0, 0.0, 0.1], dtype=F64), p)
+
+        def pose_value(self, position, rotation, p):
+            return self.value_at(position[:, self.knot], p)
+
+    problem = tr.TrajectoryProblem(panda, T=T, terms={**via_terms(scene),
+                                                       "goal": Shifted(knot=-1, weight=1000.0, target=scene["x_goal"])})
+    offers = ta.protocols.offers(problem)
+    assert not offers.structured and not offers.closed_form
+    assert "is not a registered kind" in problem.why_not_compiled()
+    res = ta.solve(problem, scene["x_via"])
+    x = res.xi.clone().requires_grad_(True)
+    (g,) = torch.autograd.grad(problem.cost(x, scene["x_via"]).sum(), x)
+    pg = (res.xi - torch.maximum(torch.minimum(res.xi - g, problem.upper), problem.lower)).abs().max()
+    assert res.status == ["converged"] and float(pg) < 1e-6
+
+
+def test_a_re_attached_term_keeps_its_assigned_values_and_copies_keep_their_own(panda, scene):
+    import copy
+
+    first = tr.TrajectoryProblem(panda, T=T, terms=via_terms(scene))
+    first.terms["goal"].weight = 3.0
+    first.terms["goal"].target = scene["x0"]
+    first.terms["smooth"].jerk = 1.0
+    again = tr.TrajectoryProblem(panda, T=T, terms=dict(first.terms))
+    assert float(again.terms["goal"].weight) == 3.0 and float(again.terms["smooth"].jerk) == 1.0
+    torch.testing.assert_close(again.terms["goal"].target, scene["x0"])
+    shallow = copy.copy(first)
+    shallow.terms["goal"].weight = 5.0
+    assert float(first.terms["goal"].weight) == 3.0
+    first.terms |= {"goal": tr.PositionTarget(knot=-1, weight=7.0, target=scene["x_goal"])}  # attached, checked
+    assert float(first.terms["goal"].weight) == 7.0 and first.terms["goal"].knot == T - 1
+    with pytest.raises(ValueError, match="terms\\['goal'\\]: expected the columns of p of the term it replaces"):
+        first.terms |= {"goal": tr.PositionTarget(knot=-1, p=slice(0, 3))}
+
+
+def test_a_presets_terms_and_a_composed_problems_missing_names_refuse_assignment(panda, scene):
+    preset = ta.ViaPoint(panda, scene["q0"], scene["x_goal"], T=T)
+    with pytest.raises(AttributeError, match="orientation.weight: a ViaPoint's terms follow its weights"):
+        preset.terms["orientation"].weight = 0.0
+    with pytest.raises(AttributeError, match="terms: a ViaPoint's terms follow its weights"):
+        preset.terms["goal"] = tr.PositionTarget(knot=-1, target=scene["x_goal"])
+    composed = tr.TrajectoryProblem(panda, T=T, terms=via_terms(scene))
+    for name in ("roll", "weights"):
+        with pytest.raises(AttributeError, match=f"{name}: a TrajectoryProblem's cost is its terms"):
+            setattr(composed, name, 0.3)
+    for name in ("kernel_form", "achieved", "term_costs"):
+        with pytest.raises(AttributeError, match=f"{name}: a problem's {name} is its class's"):
+            setattr(composed, name, lambda *a: None)
+
+
+@pytest.mark.parametrize("engine", ["compiled", "torch"])
+def test_a_replanner_sees_a_changed_problem(panda, scene, engine):
+    problem = tr.TrajectoryProblem(panda, T=T, terms=via_terms(scene))
+    xi = ta.solve(problem, scene["x_via"]).xi
+    rp = ta.Replanner(problem, xi, scene["x_via"], method="solve", engine=engine)
+    problem.terms["orient"].weight = 0.0
+    out = rp.update(scene["x_via"] + 1e-3)
+    want = ta.solve(problem, scene["x_via"] + 1e-3, out, tol=1e-10)
+    assert abs(float(rp.last.cost - want.cost)) <= 1e-9 * float(want.cost)
+    out.add_(1.0)
+    assert not torch.equal(rp.last.xi, out)  # the record is not the returned tensor

@@ -135,7 +135,8 @@ def is_structured(obj) -> bool:
     (or after) the members they stand for (:data:`STANDS_FOR`). A subclass that redefines ``cost``
     alone is not structured: its cost is no longer the sum of the parts it inherited."""
     return (_has(obj, ("band", "waypoint_cost", "joint_cost", "T", "dof"))
-            and _stands_for(type(obj), ("band", "joint_cost", "waypoint_cost", "pose_cost")))
+            and _stands_for(type(obj), ("band", "joint_cost", "waypoint_cost", "pose_cost"))
+            and bool(getattr(obj, "structure_available", True)))  # (a composed problem's terms: registered kinds)
 
 
 def has_second_order_robot(obj) -> bool:

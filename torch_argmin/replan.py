@@ -238,8 +238,8 @@ class Replanner:
                 status[name] = status.get(name, 0) + 1
         return {"updates": len(secs), "median": float(np.median(secs)), "p99": float(np.quantile(secs, 0.99)),
                 "max": float(secs.max()),
-                "projected_gradient": max(float(s.projected_gradient.max()) for s in self.history),
-                "residual": max(float(s.residual.max()) for s in self.history), "status": status}
+                "projected_gradient": float(torch.cat([s.projected_gradient for s in self.history]).max()),
+                "residual": float(torch.cat([s.residual for s in self.history]).max()), "status": status}
 
     def update(self, p_new: torch.Tensor) -> torch.Tensor:
         """Adapt the current trajectories to ``p_new (B, m)``; returns the new ``xi (B, T, d)``
@@ -252,6 +252,9 @@ class Replanner:
         t_end = None if self.deadline is None else t0 + self.deadline
         target = p_new.detach()
         corrected = bool(self.correct_every) and (self.updates + 1) % self.correct_every == 0
+        if self._stream is not None and self._stream.key != _state_key(self._problem):
+            # the problem changed since the stream was prepared (a weight, a bound, a target): prepare again
+            self._stream = _CompiledStream(self, self._stream.xi(), self._p)
         if self._stream is not None:
             xi, cost, status, iters, corrected, pg = self._stream.update(target, corrected, t_end)
         else:
@@ -264,7 +267,7 @@ class Replanner:
                                    device=xi.device)
         self._p = target.clone()
         self.updates += 1
-        self.history.append(ReplanStep(xi, self._p.clone(), cost, status, ok, iters, corrected,
+        self.history.append(ReplanStep(xi.clone(), self._p.clone(), cost, status, ok, iters, corrected,
                                        time.perf_counter() - t0, self.updates, pg, self.reach_tol, self._problem))
         wants_grad = p_new.requires_grad or bool(P.grad_tensors(self._problem, warn=False))
         return implicit_grad(self._problem, xi, p_new, engine=self._engine) if wants_grad else xi
@@ -307,7 +310,7 @@ class Replanner:
         if corrected:
             opts["polish"] = 1
         if (corrected or self.method == "exact") and not cut:
-            opts["polish_tol"] = self.tol
+            opts.setdefault("polish_tol", self.tol)  # (a polish_tol given in the options wins, as on the compiled engine)
         res = adapt(self._problem, xi, p_prior, target, variant=self.method, engine=self._engine, **opts)
         xi, cost, status, engine = res.xi, res.cost, list(res.stop_reason), res.info["engine"]
         iters = res.iterations + (res.polish.iterations if res.polish is not None else 0)
@@ -320,6 +323,14 @@ class Replanner:
             status = ["converged" if s == "converged" else r for s, r in zip(status, list(res.stop_reason))]
             return xi, cost, status, iters + more, True, pg, engine
         return xi, cost, status, iters, corrected, pg, engine
+
+
+def _state_key(problem) -> tuple | None:
+    """What a compiled stream was prepared from, by value (the problem's constants and constant
+    targets), so that a change to the problem is seen; None for a problem without ``static_key``."""
+    if not P.provides(problem, "static_key"):
+        return None
+    return problem.static_key(targets=True)
 
 
 STREAM_OPTIONS = {"etas", "max_iters", "select", "bounds", "polish", "tol", "linear_solver", "polish_tol",
@@ -338,6 +349,7 @@ class _CompiledStream:
 
         self.method, self.dtype, self.device = rp.method, xi.dtype, xi.device
         self.max_iters, self.drift_tol = rp.max_iters, rp.drift_tol
+        self.key = _state_key(rp.problem)
         _, form = _engine.resolve(rp.problem, p, "compiled")
         self.prep = _engine.Prepared(rp.problem, form, p)
         self.form, self.tol = form, rp.tol

@@ -44,10 +44,16 @@ class _Preset(TrajectoryProblem):
         raise NotImplementedError
 
     def _rebuild(self) -> None:
-        self.__dict__["terms"] = _Entries(self, "terms", {k: self._attach(k, t) for k, t in self._terms().items()})
+        terms = {k: self._attach(k, t) for k, t in self._terms().items()}
+        for t in terms.values():  # they follow the preset's names: an assignment to one is refused
+            object.__setattr__(t, "_preset", type(self).__name__)
+        self.__dict__["terms"] = _Entries(self, "terms", terms)
 
     # -- attributes after construction ------------------------------------------------------------
     def _assign(self, name, value):
+        if name not in ("roll", "pitch", "wrap_roll", "weights", "context", "terms"):
+            object.__setattr__(self, name, value)
+            return
         if name in ("roll", "pitch"):
             value = self._scalar(name, value)
         elif name == "wrap_roll":
@@ -65,8 +71,8 @@ class _Preset(TrajectoryProblem):
 
     def _set_entry(self, kind: str, name: str, value):
         if kind == "terms":
-            raise TypeError(f"terms: a {type(self).__name__}'s terms follow its weights, roll, pitch and context: "
-                            "assign those")
+            raise AttributeError(f"terms: a {type(self).__name__}'s terms follow its weights, roll, pitch and "
+                                 "context: assign those")
         old = self.__dict__[kind]
         if name not in old:
             raise ValueError(f"{name}: not one of the problem's {kind} ({sorted(old)})")

@@ -21,7 +21,7 @@ from .. import _cache, _checks
 from .. import protocols as P
 from .._problem import clip
 from .kernel_form import KernelForm
-from .terms import Term
+from .terms import KINDS, Term
 
 PAPER_T = 50
 
@@ -162,7 +162,7 @@ class TrajectoryProblem:
         if name.startswith("_") or not self.__dict__.get("_ready", False):
             object.__setattr__(self, name, value)
             return
-        if name in P.STANDS_FOR or any(name in v for v in P.STANDS_FOR.values()):
+        if name in _METHODS_OF_THE_COST:
             raise AttributeError(f"{name}: a problem's {name} is its class's (the solvers read the class to "
                                  f"know which derivatives match the cost); subclass {type(self).__name__} instead")
         if name in FIXED:
@@ -177,6 +177,9 @@ class TrajectoryProblem:
 
     def _assign(self, name, value):
         """An attribute assigned after construction that is neither fixed nor the bounds."""
+        if name in _PRESET_NAMES:  # (a preset's names: here the terms hold the cost's numbers)
+            raise AttributeError(f"{name}: a {type(self).__name__}'s cost is its terms; assign a term's own "
+                                 f"(problem.terms[name].weight = ..., .roll = ..., .target = ...)")
         if name == "terms":
             checked = self._checked_entries("terms", value)
             old = self.param_dim
@@ -190,9 +193,12 @@ class TrajectoryProblem:
     def __copy__(self):
         new = type(self).__new__(type(self))
         new.__dict__.update(self.__dict__)
-        for kind in _ENTRIES:  # entries that tell their own problem, not this one
+        for kind in _ENTRIES:  # entries that tell their own problem, not this one (and terms of its own)
             if kind in self.__dict__:
-                new.__dict__[kind] = _Entries(new, kind, self.__dict__[kind])
+                entries = self.__dict__[kind]
+                if kind == "terms":
+                    entries = {k: copy.copy(t) for k, t in entries.items()}
+                new.__dict__[kind] = _Entries(new, kind, entries)
         return new
 
     def __setstate__(self, state):  # unpickled or deep-copied: the entries tell this problem
@@ -251,8 +257,16 @@ class TrajectoryProblem:
     @property
     def closed_form_available(self) -> bool:
         """Whether the derivatives are in closed form: every pose term's kind has them (the knot
-        terms, obstacles, then join them by autograd: ``derivatives.structured.knot_part``)."""
-        return all(t.closed_form for t in self._role("pose"))
+        terms, obstacles, then join them by autograd: ``derivatives.structured.knot_part``) and
+        every term is a registered kind (a subclass of a kind is not trusted with its parent's)."""
+        return self.structure_available and all(t.closed_form for t in self._role("pose"))
+
+    @property
+    def structure_available(self) -> bool:
+        """Whether every term is a registered kind (``terms.KINDS``): a subclass that changes a kind's
+        value would otherwise be solved with its parent's band, closed forms and kernels; such a
+        problem takes the generic autograd path."""
+        return all(_registered(t) for t in self.terms.values())
 
     @property
     def knot_terms(self) -> list:
@@ -506,14 +520,14 @@ class TrajectoryProblem:
         p_way, p_rho, p_tgt = _kernel_rows(self.position_terms(p), b, 3)
         return KernelForm(a_way=a_way, a_rho=a_rho, a_tgt=a_tgt, p_way=p_way, p_rho=p_rho, p_tgt=p_tgt, **static)
 
-    def static_key(self) -> tuple:
+    def static_key(self, targets: bool = False) -> tuple:
         """What the problem's cached constants (the band, the compiled form's static arrays) are
         made of, by value: the terms' kinds, knots and numbers (not their constant targets, which
-        the compiled form takes at every call) and the bounds' bytes. Never by the
+        the compiled form takes at every call, unless ``targets``) and the bounds' bytes. Never by the
         tensors' identities or versions: a fresh tensor can get a freed one's ``id``, and a solve
         must see every replacement and every in-place change."""
         bounds = tuple(t.detach().cpu().contiguous().numpy().tobytes() for t in (self.lower, self.upper))
-        return (self.T, tuple(t.key(targets=False) for t in self.terms.values())) + bounds
+        return (self.T, tuple(t.key(targets=targets) for t in self.terms.values())) + bounds
 
     def kernel_achieved(self) -> np.ndarray:
         """:meth:`achieved` as rows ``(kind, knot)`` ``(K, 2)`` int64, the parameter being their
@@ -580,6 +594,8 @@ def _compiled_reason(cls, layout: tuple, chain: bool, m: int) -> str | None:
     if not chain:
         return "its robot gives no folded_chain"
     for name, kind, _, _ in layout:
+        if kind not in KINDS.values():
+            return f"its term {name!r} ({kind.__name__}) is not a registered kind (terms.KINDS)"
         if not kind.kernel:
             return f"its term {name!r} ({kind.__name__}) has no compiled form yet"
     kinds = [kind.kind for _, kind, _, _ in layout]
@@ -605,6 +621,10 @@ def _kernel_achieved_rows(layout: tuple, m: int):
     out = np.array(rows, dtype=np.int64).reshape(-1, 2)
     out.flags.writeable = False
     return out
+
+
+def _registered(term) -> bool:
+    return type(term) in KINDS.values()
 
 
 def _total(values: dict, like: torch.Tensor) -> torch.Tensor:
@@ -675,6 +695,10 @@ class _Entries(dict):
         for name, value in dict(*args, **kwargs).items():
             self[name] = value
 
+    def __ior__(self, other):
+        self.update(other)
+        return self
+
     def _fixed(self, *args, **kwargs):
         raise TypeError(f"{self._kind}: the names of a problem's {self._kind} are fixed; assign an entry "
                         f"(problem.{self._kind}[name] = value) or build a new problem")
@@ -695,7 +719,12 @@ def _library_cost(cls) -> bool:
 
 
 _LIBRARY_PROBLEMS: tuple = (TrajectoryProblem,)  # the presets add themselves (presets.py)
+_PRESET_NAMES = frozenset({"weights", "roll", "pitch", "wrap_roll", "context"})
 # the members a subclass may not redefine for the compiled kernels and the CasADi form to compute its cost
 _COST_MEMBERS = ("cost", "term_costs", "joint_cost", "waypoint_cost", "joint_terms", "waypoint_terms", "knot_values",
                  "pose_terms", "pose_cost", "anchor_terms", "position_terms", "symbolic_cost", "joint_derivatives",
                  "pose_derivatives", "target_tangents", "band", "achieved", "kernel_achieved", "_rebuild")
+# the methods that define the cost or what the solvers read of it: refused as instance attributes
+_METHODS_OF_THE_COST = frozenset(_COST_MEMBERS) | frozenset(P.STANDS_FOR) | frozenset(
+    m for v in P.STANDS_FOR.values() for m in v) | {"kernel_form", "static_key", "clearance", "why_not_compiled",
+                                                    "library_cost"}

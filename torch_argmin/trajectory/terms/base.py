@@ -80,6 +80,14 @@ class Term:
         if self._target is not None and self._target.constant is not None:
             new.target = new._constant(self._target.constant)
         new._attach_more(self)
+        if self._attached:  # a term of another problem: its current values, not its spec's
+            for name in self._assignable:
+                if name == "target":
+                    if self.target is not None and new.columns is None:
+                        object.__setattr__(new, "target", new._constant(self.target))
+                else:
+                    object.__setattr__(new, name, new._checked(name, getattr(self, name)))
+        object.__setattr__(new, "_preset", None)
         object.__setattr__(new, "_attached", True)
         return new
 
@@ -90,6 +98,9 @@ class Term:
         if name.startswith("_") or not self.__dict__.get("_attached", False):
             object.__setattr__(self, name, value)
             return
+        if self.__dict__.get("_preset"):
+            raise AttributeError(f"{self.name}.{name}: a {self._preset}'s terms follow its weights, roll, pitch and "
+                                 "context: assign those")
         if name not in self._assignable:
             raise AttributeError(f"{self.name}.{name}: fixed when the term was given to its problem; build the "
                                  f"problem with a new {type(self).__name__}")
@@ -183,7 +194,11 @@ class Term:
             if name == "target" and not targets:
                 continue
             if isinstance(t, torch.Tensor):
-                parts.append(t.item() if t.ndim == 0 else t.detach().cpu().contiguous().numpy().tobytes())
+                if t.ndim == 0:
+                    parts.append(t.item())
+                else:
+                    t = t.detach() if t.requires_grad else t
+                    parts.append((t if t.device.type == "cpu" else t.cpu()).numpy().tobytes())
             elif isinstance(t, bool):
                 parts.append(t)
         return tuple(parts)
