@@ -72,7 +72,9 @@ def jit_directory() -> str:
     """Where CasADi's JIT writes its C files and libraries, unless the caller gives
     ``jit_options["directory"]``: a folder of this process under the system's temporary folder,
     removed at exit. (CasADi writes the generated C into the current directory whatever its
-    options say, and a killed process left it there: the solvers are built from this folder.)"""
+    options say, and a killed process left it there: the solvers are built from this folder, one
+    build at a time; while a JIT build compiles, the process's working directory is this folder,
+    which other threads resolving relative paths then see.)"""
     if not _JIT_DIRECTORY:
         import atexit
         import shutil
