@@ -11,7 +11,6 @@ from __future__ import annotations
 import copy
 import functools
 import math
-import weakref
 from dataclasses import dataclass
 
 import numpy as np
@@ -20,7 +19,8 @@ import torch
 from .. import _cache, _checks
 from .. import protocols as P
 from .._problem import clip
-from .kernel_form import KernelForm
+from .entries import _ENTRIES, _Entries
+from .kernel_form import KernelForm, _compiled_reason, _kernel_achieved_rows, _kernel_rows
 from .terms import KINDS, Term
 
 PAPER_T = 50
@@ -585,44 +585,6 @@ class TrajectoryProblem:
         return f"{term.name}.target"
 
 
-@functools.lru_cache(maxsize=256)
-def _compiled_reason(cls, layout: tuple, chain: bool, m: int) -> str | None:
-    """:meth:`TrajectoryProblem.why_not_compiled` for a class and a layout of terms ``((name, kind
-    class, columns, knot), ...)``."""
-    if not cls.library_cost_of_class():
-        return f"{cls.__name__} redefines a cost member (the kernels compute the library's terms)"
-    if not chain:
-        return "its robot gives no folded_chain"
-    for name, kind, _, _ in layout:
-        if kind not in KINDS.values():
-            return f"its term {name!r} ({kind.__name__}) is not a registered kind (terms.KINDS)"
-        if not kind.kernel:
-            return f"its term {name!r} ({kind.__name__}) has no compiled form yet"
-    kinds = [kind.kind for _, kind, _, _ in layout]
-    for kind in ("smoothness", "orientation"):
-        if kinds.count(kind) > 1:
-            return f"it has {kinds.count(kind)} {kind} terms (the kernels take one)"
-    if _kernel_achieved_rows(layout, m) is None:
-        return "its parameter's columns are not what the kernels' forward roll gives"
-    return None
-
-
-@functools.lru_cache(maxsize=256)
-def _kernel_achieved_rows(layout: tuple, m: int):
-    rows, c = [], 0
-    while c < m:
-        hit = next(((kind, knot, cols) for _, kind, cols, knot in layout if cols is not None and cols[0] == c
-                    and kind.kind in ("joint_target", "position_target")), None)
-        if hit is None:
-            return None
-        kind, knot, cols = hit
-        rows.append((0 if kind.kind == "joint_target" else 1, knot))
-        c = cols[1]
-    out = np.array(rows, dtype=np.int64).reshape(-1, 2)
-    out.flags.writeable = False
-    return out
-
-
 def _registered(term) -> bool:
     return type(term) in KINDS.values()
 
@@ -632,15 +594,6 @@ def _total(values: dict, like: torch.Tensor) -> torch.Tensor:
     for v in values.values():
         out = v if out is None else out + v
     return torch.zeros(like.shape[0], dtype=like.dtype, device=like.device) if out is None else out
-
-
-def _kernel_rows(terms, b: int, width: int) -> tuple:
-    way = np.array([t.knot for t, _ in terms], dtype=np.int64)
-    rho = np.array([float(t.weight.detach()) for t, _ in terms], dtype=np.float64)
-    if not terms:
-        return way, rho, np.zeros((b, 0, width))
-    ys = torch.stack([y.detach().to("cpu", torch.float64).expand(b, width) for _, y in terms], 1)
-    return way, rho, np.ascontiguousarray(ys.numpy())
 
 
 def _check_replacements(problem, mapping: dict) -> None:
@@ -670,46 +623,6 @@ def _check_T(T) -> int:
     if not isinstance(T, int) or isinstance(T, bool) or T < 4:
         raise ValueError(f"T: expected an int >= 4 (third differences need four way-points), got {T!r}")
     return T
-
-
-_ENTRIES = ("weights", "context", "terms")
-
-
-class _Entries(dict):
-    """A problem's ``terms`` (or a preset's ``weights`` / ``context``): a dict whose assigned entries
-    are checked as the constructor checks them and honoured (never silently ignored); its names are
-    fixed. Holds its problem by weak reference."""
-
-    def __init__(self, owner, kind: str, entries: dict):
-        super().__init__(entries)
-        self._owner, self._kind = weakref.ref(owner), kind
-
-    def __setitem__(self, name, value):
-        owner = self._owner()
-        if owner is None:
-            return super().__setitem__(name, value)
-        super().__setitem__(name, owner._set_entry(self._kind, name, value))
-        owner._rebuild()
-
-    def update(self, *args, **kwargs):
-        for name, value in dict(*args, **kwargs).items():
-            self[name] = value
-
-    def __ior__(self, other):
-        self.update(other)
-        return self
-
-    def _fixed(self, *args, **kwargs):
-        raise TypeError(f"{self._kind}: the names of a problem's {self._kind} are fixed; assign an entry "
-                        f"(problem.{self._kind}[name] = value) or build a new problem")
-
-    __delitem__ = pop = popitem = clear = setdefault = _fixed
-
-    def __copy__(self):
-        return dict(self)
-
-    def __reduce__(self):
-        return (dict, (dict(self),))
 
 
 @functools.lru_cache(maxsize=256)

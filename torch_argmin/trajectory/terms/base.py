@@ -149,6 +149,14 @@ class Term:
                              "got an empty batch")
         return v
 
+    @property
+    def waypoint(self):  # the names the structured derivatives read
+        return self.knot
+
+    @property
+    def rho(self):
+        return self.weight
+
     # -- targets -----------------------------------------------------------------------------
     def target_at(self, p: torch.Tensor) -> torch.Tensor:
         """The target at ``p (B, m)``: ``(B | 1, width)``."""

@@ -32,14 +32,6 @@ class JointTarget(Term):
         object.__setattr__(self, "_target", Target(d, *self._given, name=f"{name}.target"))
         return super().attach(name, T, d, dtype, device)
 
-    @property
-    def waypoint(self) -> int:  # the name the structured derivatives read
-        return self.knot
-
-    @property
-    def rho(self) -> torch.Tensor:
-        return self.weight
-
     def value(self, xi: torch.Tensor, p: torch.Tensor) -> torch.Tensor:
         """``xi (B, T, d)``, ``p (B, m)`` -> ``(B,)``."""
         return self.weight * (xi[:, self.knot] - self.target_at(p)).square().sum(-1)

@@ -56,10 +56,6 @@ class Orientation(Term):
             return value
         return self._scalar(name, value, nonnegative=name == "weight")
 
-    @property
-    def rho(self) -> torch.Tensor:
-        return self.weight
-
     def describe(self) -> str:
         return (f"Orientation(weight={float(self.weight):g}, roll={float(self.roll):.4f}, "
                 f"pitch={float(self.pitch):.4f}{', wrap_roll' if self.wrap_roll else ''})")

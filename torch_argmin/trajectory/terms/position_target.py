@@ -26,14 +26,6 @@ class PositionTarget(Term):
     def __init__(self, knot: int, weight=1000.0, target=None, p=None):
         super().__init__(weight, knot=knot, target=target, p=p)
 
-    @property
-    def waypoint(self) -> int:  # the name the structured derivatives read
-        return self.knot
-
-    @property
-    def rho(self) -> torch.Tensor:
-        return self.weight
-
     def pose_value(self, position: torch.Tensor, rotation, p: torch.Tensor) -> torch.Tensor:
         """``position (B, T, 3)`` of every knot -> ``(B,)``."""
         return self.value_at(position[:, self.knot], p)
