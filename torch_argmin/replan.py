@@ -279,18 +279,11 @@ class Replanner:
         if t_end is None:
             res = solve(self._problem, target, xi, tol=tol, max_iters=max_iters, engine=self._engine)
             return res.xi, res.cost, list(res.status), res.iterations, res.projected_gradient, res
-        iters = torch.zeros(xi.shape[0], dtype=torch.long, device=xi.device)
-        for _ in range(max_iters):
-            t0 = time.perf_counter()
-            res = solve(self._problem, target, xi, tol=tol, max_iters=1, engine=self._engine)
-            xi, iters = res.xi, iters + res.iterations
-            status = list(res.status)
-            if all(s != "max_iters" for s in status):
-                break
-            now = time.perf_counter()
-            if now + (now - t0) > t_end:  # the next iteration, as long as this one, would end past the deadline
-                status = ["deadline" if s == "max_iters" else s for s in status]
-                break
+        def one(x):
+            res = solve(self._problem, target, x, tol=tol, max_iters=1, engine=self._engine)
+            return res.xi, res.iterations, list(res.status), res
+
+        xi, iters, status, res = _until_deadline(one, xi, max_iters, t_end)
         return xi, res.cost, status, iters, res.projected_gradient, res
 
     def _torch_update(self, xi, p_prior, target, corrected, t_end):
@@ -323,6 +316,25 @@ class Replanner:
             status = ["converged" if s == "converged" else r for s, r in zip(status, list(res.stop_reason))]
             return xi, cost, status, iters + more, True, pg, engine
         return xi, cost, status, iters, corrected, pg, engine
+
+
+def _until_deadline(one, x, max_iters: int, t_end: float):
+    """Newton one iteration at a time, ``one(x) -> (x, iterations, status names, extra)``, until every
+    problem stopped or the next iteration, as long as the last, would end past ``t_end`` (the still
+    running problems then say ``deadline``); at least one runs. Returns (x, iterations summed,
+    status names, the last call's extra)."""
+    iters = 0
+    for _ in range(max_iters):
+        t0 = time.perf_counter()
+        x, n, status, extra = one(x)
+        iters = iters + n
+        if all(s != "max_iters" for s in status):
+            break
+        now = time.perf_counter()
+        if now + (now - t0) > t_end:
+            status = ["deadline" if s == "max_iters" else s for s in status]
+            break
+    return x, iters, status, extra
 
 
 def _state_key(problem) -> tuple | None:
@@ -380,18 +392,11 @@ class _CompiledStream:
         if t_end is None:
             out = self._newton(x, pt, tol, max_iters)
             return out[0], out[2], out[3], [_engine.STATUS_NAMES[c] for c in out[4].tolist()], out[7]
-        iters = np.zeros(x.shape[0], dtype=np.int64)
-        for _ in range(max_iters):
-            t0 = time.perf_counter()
-            out = self._newton(x, pt, tol, 1)
-            x, iters = out[0], iters + out[3]
-            status = [_engine.STATUS_NAMES[c] for c in out[4].tolist()]
-            if all(s != "max_iters" for s in status):
-                break
-            now = time.perf_counter()
-            if now + (now - t0) > t_end:  # the next iteration, as long as this one, would end past the deadline
-                status = ["deadline" if s == "max_iters" else s for s in status]
-                break
+        def one(x0):
+            out = self._newton(x0, pt, tol, 1)
+            return out[0], out[3], [_engine.STATUS_NAMES[c] for c in out[4].tolist()], out
+
+        x, iters, status, out = _until_deadline(one, x, max_iters, t_end)
         return x, out[2], iters, status, out[7]
 
     def update(self, target: torch.Tensor, corrected: bool, t_end=None):
