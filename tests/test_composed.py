@@ -5,7 +5,7 @@
 - The presets equal the same terms composed by hand, on the compiled engine too.
 - Structured derivatives of a problem with every kind against dense autograd; its CasADi form
   against its torch cost and gradient.
-- Obstacles: a solve clears them; the layer's gradient with respect to an obstacle's centre against
+- Obstacles: a solve clears them, on both engines at the same optimum; the layer's gradient with respect to an obstacle's centre against
   finite differences of re-solves; the exact adaptation to a moved obstacle lands on the re-solve;
   the Replanner follows a moving obstacle.
 - Construction errors, assignments to attached terms, float32.
@@ -160,11 +160,15 @@ def test_the_casadi_form_of_every_kind_is_the_torch_cost(panda, scene):
     torch.testing.assert_close(grad, derivatives.gradient(problem, xi, p), rtol=1e-9, atol=1e-8)
 
 
-def test_a_solve_clears_the_obstacle(obstacle_case):
+def test_a_solve_clears_the_obstacle_on_both_engines_at_the_same_optimum(obstacle_case):
     problem, prior, p, solved = obstacle_case
     assert float(problem.clearance(prior, p)) < -0.02  # the prior runs through it by centimetres
-    assert solved.status == ["converged"] and solved.info["engine"] == "torch"
+    assert solved.status == ["converged"] and solved.info["engine"] == "compiled"
     assert float(problem.clearance(solved.xi, p)) >= -0.002
+    on_torch = ta.solve(problem, p, prior, tol=1e-10, engine="torch")
+    assert on_torch.status == ["converged"] and on_torch.info["engine"] == "torch"
+    torch.testing.assert_close(on_torch.xi, solved.xi, rtol=0, atol=1e-8)
+    torch.testing.assert_close(on_torch.cost, solved.cost, rtol=1e-10, atol=0)
 
 
 def test_the_layers_gradient_in_the_obstacle_centre_matches_finite_differences(obstacle_case):
@@ -244,11 +248,31 @@ def test_term_specs_refuse_bad_arguments(make, match):
         make()
 
 
-def test_an_obstacle_keeps_the_problem_off_the_compiled_engine_and_says_why(obstacle_case):
-    problem, prior, p, _ = obstacle_case
-    assert "its term 'obstacle' (SphereObstacles) has no compiled form yet" in problem.why_not_compiled()
-    with pytest.raises(ValueError, match="obstacle"):
-        ta.solve(problem, p, prior, engine="compiled")
+def test_a_pose_target_keeps_the_problem_off_the_compiled_engine_and_says_why(panda, scene):
+    problem = every_kind(scene, panda)
+    assert "its term 'pose' (PoseTarget) has no compiled form yet" in problem.why_not_compiled()
+    p = torch.cat((scene["x_via"], scene["x_via"] + 0.1), 1)
+    with pytest.raises(ValueError, match="pose"):
+        ta.solve(problem, p, engine="compiled")
+    assert ta.solve(problem, p, max_iters=2).info["engine"] == "torch"
+
+
+def test_two_obstacle_terms_and_a_constant_obstacle_run_compiled(panda, scene, obstacle_case):
+    """Several SphereObstacles terms (their own link spheres, constant or bound centres) share the
+    kernels' table; the engines reach the same optimum."""
+    _, prior, p, _ = obstacle_case
+    far = p[:, 3:6] + torch.tensor([[0.0, 0.12, -0.05]], dtype=F64)
+    problem = tr.TrajectoryProblem(panda, T=T, terms={
+        **via_terms(scene),
+        "obstacle": tr.SphereObstacles(weight=1e4, radius=0.05, margin=0.03, p=slice(3, 6)),
+        "wall": tr.SphereObstacles(weight=3e3, radius=[0.04, 0.06], margin=0.02, link_radius=0.04, spacing=0.03,
+                                   centers=torch.cat((far, far + 0.1), 0))})
+    assert problem.why_not_compiled() is None
+    rc = ta.solve(problem, p, prior, tol=1e-10, engine="compiled")
+    rt = ta.solve(problem, p, prior, tol=1e-10, engine="torch")
+    assert rc.status == rt.status == ["converged"]
+    torch.testing.assert_close(rc.xi, rt.xi, rtol=0, atol=1e-8)
+    assert float(problem.clearance(rc.xi, p)) >= -0.002
 
 
 @pytest.mark.parametrize("engine", ["compiled", "torch"])

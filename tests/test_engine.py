@@ -242,7 +242,7 @@ def test_a_cold_kernel_cache_is_announced(tmp_path, monkeypatch):
     """The first use on a machine compiles the kernels for about a minute: it says so, once, where
     numba's cache holds no valid compilation of the kernels a first call runs."""
     pytest.importorskip("numba")
-    from torch_argmin import _kernels as K
+    from torch_argmin import kernels as K
 
     cache = K.newton_batch._cache._cache_file
     monkeypatch.setattr(type(cache), "_load_index", lambda self: {"an entry": 1})  # as a warm cache reads

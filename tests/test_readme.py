@@ -60,7 +60,7 @@ def test_readme_composition_example_runs(capsys):
     exec(compile(blocks[0], str(README), "exec"), scope)
     exec(compile(next(b for b in blocks if "tr.SphereObstacles" in b), str(README), "exec"), scope)
     free, around, exact, problem_o = scope["free"], scope["around"], scope["exact"], scope["problem_o"]
-    assert free.info["engine"] == "compiled" and around.info["engine"] == "torch"
+    assert free.info["engine"] == "compiled" and around.info["engine"] == "compiled"
     assert around.status == ["converged"] and exact.stop_reason == ["converged"]
     assert float(problem_o.clearance(free.xi, scope["p_o"])) < -0.01
     assert float(problem_o.clearance(around.xi, scope["p_o"])) >= -0.002

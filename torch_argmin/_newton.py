@@ -49,7 +49,7 @@ EXTRAPOLATE = torch.tensor([2.0, 4.0, 8.0])  # longer steps tried after a damped
 MAX_DAMPING = 1e8  # relative to the median curvature: beyond it a rejected step ends the solve
 # The damping's control from one Newton step to the next (_next_damping; docs/design.md, the
 # damping). Scales are relative to s = 1 + the median curvature. The compiled kernels get these
-# very names (engine._newton_constants, in the order of _kernels.NEWTON_CONSTANTS).
+# very names (engine.constants: the fields of kernels.layout.NewtonConstants, lower case).
 GOOD_MODEL = 0.75  # actual / predicted decrease above this after a full step: relax the damping to a third
 FAIR_MODEL = 0.25  # above this (and at most GOOD_MODEL): halve it
 RELAX = 3.0  # a good full step divides the damping by this

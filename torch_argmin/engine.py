@@ -2,13 +2,13 @@
 
 Two engines run the same algorithm: ``"torch"`` (the reference: any problem, any device,
 autograd, batched tensor operations) and ``"compiled"`` (numba kernels of
-:mod:`torch_argmin._kernels` for the library's own trajectory problems on CPU tensors: one
+:mod:`torch_argmin.kernels` for the library's own trajectory problems on CPU tensors: one
 compiled call per solve, problem by problem). ``"auto"`` takes the compiled engine wherever it
 applies: it is faster at every batch size measured (see docs/design.md).
 
 The compiled engine applies where the problem gives a :class:`~torch_argmin.trajectory.KernelForm`
-(``problem.kernel_form(p)``: the three trajectory problems, not subclasses that redefine a term,
-on a robot with ``folded_chain``), the tensors are on the CPU, ``hessian`` is ``"auto"`` or
+(``problem.kernel_form(p)``: a trajectory problem composed of the compiled term kinds, not a
+subclass that redefines a cost member, on a robot with ``folded_chain``), the tensors are on the CPU, ``hessian`` is ``"auto"`` or
 ``"structured"`` and numba can be imported (a missing or broken numba falls back to the torch
 engine with one warning naming the reason). It computes in float64; a float32 problem gets its
 results in float32, with the float32 tolerances and round-off floors of the torch engine. A
@@ -28,19 +28,17 @@ from . import modes
 from . import protocols as P
 
 
-STATUS_NAMES = ("max_iters", "converged", "line_search_failed", "nonfinite")  # the kernels' codes
-
-
 @functools.lru_cache(maxsize=1)
 def _numba_reason() -> str | None:
     """None where numba and the kernels import, else why not (once per process)."""
     if os.environ.get("TORCH_ARGMIN_NO_NUMBA"):
         return "TORCH_ARGMIN_NO_NUMBA is set"
     try:
-        from . import _kernels
+        from . import kernels
+        from .kernels import algorithm1, newton  # noqa: F401  (what needs numba)
     except Exception as exc:  # ImportError, or numba refusing this numpy
         return f"numba could not be imported ({type(exc).__name__}: {exc})"
-    folder = cold_cache(_kernels)
+    folder = cold_cache(kernels)
     if folder is not None:
         warnings.warn(f"torch_argmin: compiling the compiled engine's CPU kernels for this machine (the first use "
                       f"after an install or an update: about a minute, once; then cached in {folder})",
@@ -52,15 +50,12 @@ class CompileWarning(UserWarning):
     """The compiled engine's kernels are being compiled (a minute, once per machine and version)."""
 
 
-ENTRY_KERNELS = ("newton_batch", "adapt_batch", "hessian_solve_batch")  # what the first calls compile
-
-
 def cold_cache(kernels) -> str | None:
     """numba's cache folder where one of the kernels a first call runs has no valid cached
     compilation there (so that the call compiles it), else None (also where numba's cache cannot be
     read: then nothing is announced)."""
     try:
-        for name in ENTRY_KERNELS:
+        for name in kernels.ENTRY_KERNELS:
             cache = getattr(kernels, name)._cache._cache_file
             if not cache._load_index():  # missing, or stale (another source): compiled at the first call
                 return str(cache._cache_path)
@@ -126,14 +121,16 @@ THREADS = os.cpu_count() or 1  # threads for a batch (set torch_argmin.engine.TH
 _POOL: dict = {}
 
 
-def _run_batch(kernel, b: int, args: tuple, batched: tuple, outputs: tuple) -> None:
-    """``kernel(*args, *outputs)`` over a batch of ``b`` problems: at once below
+def _run_batch(kernel, b: int, batched: tuple, fixed: tuple, out) -> None:
+    """``kernel(*batched, *fixed, out)`` over a batch of ``b`` problems: at once below
     ``THREADED_FROM`` problems (or with one thread), else in slices of ``CHUNK`` problems taken
-    by ``THREADS`` threads as they come free (the kernels release the GIL). ``batched``: the
-    positions in ``args`` whose leading dimension is the batch (sliced with the outputs)."""
+    by ``THREADS`` threads as they come free (the kernels release the GIL). ``batched``: arrays and
+    NamedTuples of arrays whose leading dimension is the batch, sliced with ``out`` (a NamedTuple)."""
+    from .kernels.layout import rows
+
     threads = min(THREADS, -(-b // CHUNK))
     if b < THREADED_FROM or threads <= 1:
-        kernel(*args, *outputs)
+        kernel(*batched, *fixed, out)
         return
     from concurrent.futures import ThreadPoolExecutor
 
@@ -142,8 +139,7 @@ def _run_batch(kernel, b: int, args: tuple, batched: tuple, outputs: tuple) -> N
         pool = _POOL[threads] = ThreadPoolExecutor(max_workers=threads, thread_name_prefix="torch_argmin")
 
     def part(lo: int, hi: int) -> None:
-        a = tuple(v[lo:hi] if i in batched else v for i, v in enumerate(args))
-        kernel(*a, *(o[lo:hi] for o in outputs))
+        kernel(*(rows(v, lo, hi) for v in batched), *fixed, rows(out, lo, hi))
 
     for f in [pool.submit(part, lo, min(lo + CHUNK, b)) for lo in range(0, b, CHUNK)]:
         f.result()
@@ -158,21 +154,24 @@ def arrays(t: torch.Tensor) -> np.ndarray:
 
 
 @functools.lru_cache(maxsize=1)
-def _newton_constants():
-    """The torch engine's constants as the kernels take them, float64 arrays: ``consts`` the
-    values of the names ``_kernels.NEWTON_CONSTANTS`` of :mod:`torch_argmin._newton` (Armijo,
-    halvings, box-QP rounds, and the damping control of ``_newton._next_damping``), ``lc`` those
-    of ``_kernels.LADDER_CONSTANTS`` of :mod:`torch_argmin.derivatives.linalg` (the factorisation's
-    damping ladder; ``LADDER`` spread over three entries), in those orders (the kernels read entry
-    ``C_<name>``, ``L_<name>``). The numbers are typed in those modules only."""
-    from . import _kernels as K
+def constants():
+    """The torch engine's constants as the kernels take them: ``(NewtonConstants, LadderConstants)``,
+    each field the value of the upper-case name in :mod:`torch_argmin._newton` or
+    :mod:`torch_argmin.derivatives.damping` (the numbers are typed there only)."""
     from . import _newton
-    from .derivatives import linalg
+    from .derivatives import damping
+    from .kernels.layout import LadderConstants, NewtonConstants
 
-    consts = np.array([v for name in K.NEWTON_CONSTANTS for v in np.ravel(np.asarray(getattr(_newton, name)))],
-                      dtype=np.float64)  # (EXTRAPOLATE's three factors last)
-    lc = np.array([v for name in K.LADDER_CONSTANTS for v in np.ravel(getattr(linalg, name))], dtype=np.float64)
-    return consts, lc
+    def read(cls, module):
+        out = {}
+        for name, kind in cls.__annotations__.items():  # (the annotations' names: "float", "int", "np.ndarray")
+            v = getattr(module, name.upper())
+            kind = kind.__forward_arg__ if hasattr(kind, "__forward_arg__") else str(getattr(kind, "__name__", kind))
+            out[name] = (np.ascontiguousarray(np.ravel(np.asarray(v, dtype=np.float64))) if kind.endswith("ndarray")
+                         else int(v) if kind == "int" else float(v))
+        return cls(**out)
+
+    return read(NewtonConstants, _newton), read(LadderConstants, damping)
 
 
 def gauss_newton(problem, form, hessian: str = "auto", offers: P.Offers | None = None) -> bool:
@@ -192,33 +191,31 @@ def newton(form, xi: torch.Tensor, tol: float, max_iters: int, gauss_newton: boo
     compiled kernels: a :class:`~torch_argmin._newton.NewtonOutput` in the dtype of ``xi``, the
     projected gradient's infinity norm ``(B,)`` and the active set ``(B, T, d)`` bool."""
     from ._newton import NewtonOutput
+    from .kernels.layout import status_names
 
     dt, dev = xi.dtype, xi.device
     eps = float(torch.finfo(dt).eps)
-    x, g, f, iters, status, rounds, damped, pg, active = newton_arrays(
-        form, arrays(xi), form.a_tgt, form.p_tgt, tol, max_iters, gauss_newton, eps, active_tol)
-    t = lambda a, dtype=dt: torch.from_numpy(a).to(dtype=dtype, device=dev)
-    out = NewtonOutput(t(x), t(f), t(g), t(iters, torch.long), [STATUS_NAMES[s] for s in status.tolist()],
-                       t(damped, torch.bool), t(rounds, torch.long))
-    return out, t(pg), t(active, torch.bool)
+    out = newton_arrays(form, arrays(xi), form.targets, tol, max_iters, gauss_newton, eps, active_tol)
+    t = lambda a, dtype=dt: torch.from_numpy(a).to(dtype=dtype, device=dev)  # noqa: E731
+    res = NewtonOutput(t(out.x), t(out.f), t(out.g), t(out.iters, torch.long), status_names(out.status),
+                       t(out.damped, torch.bool), t(out.rounds, torch.long))
+    return res, t(out.pg), t(out.active, torch.bool)
 
 
-def newton_arrays(form, x0: np.ndarray, a_tgt: np.ndarray, p_tgt: np.ndarray, tol: float, max_iters: int,
-                  gauss_newton: bool, eps: float, active_tol: float) -> tuple:
+def newton_arrays(form, x0: np.ndarray, targets, tol: float, max_iters: int, gauss_newton: bool, eps: float,
+                  active_tol: float):
     """:func:`newton` on arrays: from ``x0 (B, T, d)`` float64 (inside the box) with the targets
-    ``a_tgt (B, A, d)``, ``p_tgt (B, P, 3)`` in place of the form's; ``eps``: the round-off of
-    the caller's dtype. Returns arrays: x, gradient, cost, iterations, status codes
-    (:data:`STATUS_NAMES`), factorisations, damped, projected gradient, active set."""
-    from . import _kernels as K
+    ``targets`` (a batch of :class:`~torch_argmin.kernels.layout.Targets`) in place of the form's;
+    ``eps``: the round-off of the caller's dtype. Returns a
+    :class:`~torch_argmin.kernels.layout.NewtonOut`."""
+    from .kernels import newton as kernels
+    from .kernels.layout import NewtonOut, NewtonRun
 
-    consts, lc = _newton_constants()
-    b = x0.shape[0]
-    out = (np.empty_like(x0), np.empty_like(x0), np.empty(b), np.empty(b, dtype=np.int64), np.empty(b, dtype=np.int64),
-           np.empty(b, dtype=np.int64), np.empty(b, dtype=np.bool_), np.empty(b), np.empty(x0.shape, dtype=np.bool_))
-    args = (x0, form.lower, form.upper, *form.chain(), form.band, form.rho_s, form.a_way, form.a_rho, a_tgt,
-            form.orient, form.p_way, form.p_rho, p_tgt, bool(gauss_newton), float(tol), int(max_iters), float(eps),
-            consts, lc, float(active_tol))
-    _run_batch(K.newton_batch, b, args, (0, 12, 16), out)
+    nc, lc = constants()
+    b, T, d = x0.shape
+    out = NewtonOut.empty(b, T, d)
+    run = NewtonRun(bool(gauss_newton), float(tol), int(max_iters), float(eps), float(active_tol))
+    _run_batch(kernels.newton_batch, b, (x0, targets), (form.problem(), run, nc, lc), out)
     return out
 
 
@@ -227,17 +224,16 @@ def hessian_solve(form, xi: torch.Tensor, rhs: torch.Tensor, bounds: str, active
     the form's problems, ``rhs (B, n, K)``, by the compiled kernels (the torch engine's damping
     ladder where ``H_FF`` is not positive definite): the solutions ``(B, n, K)`` in the dtype
     of ``rhs``, the damping used and ok ``(B,)``."""
-    from . import _kernels as K
+    from .kernels import newton as kernels
 
     x0 = arrays(xi)
     b = x0.shape[0]
     sol = np.ascontiguousarray(arrays(rhs))
     damping, ok = np.zeros(b), np.zeros(b, dtype=np.bool_)
-    _, lc = _newton_constants()
-    K.hessian_solve_batch(x0, form.lower, form.upper, *form.chain(), form.band, form.rho_s, form.a_way, form.a_rho,
-                          form.a_tgt, form.orient, form.p_way, form.p_rho, form.p_tgt, bounds == "ignore",
-                          float(active_tol), lc, sol, damping, ok)
-    t = lambda a, dtype=rhs.dtype: torch.from_numpy(a).to(dtype=dtype, device=rhs.device)
+    _, lc = constants()
+    kernels.hessian_solve_batch(x0, form.targets, form.problem(), bounds == "ignore", float(active_tol), lc, sol,
+                                damping, ok)
+    t = lambda a, dtype=rhs.dtype: torch.from_numpy(a).to(dtype=dtype, device=rhs.device)  # noqa: E731
     return t(sol), t(damping), t(ok, torch.bool)
 
 
@@ -247,15 +243,18 @@ def evaluation_seconds(form, xi: torch.Tensor, reps: int = 200) -> float:
     import statistics
     import time
 
-    from . import _kernels as K
+    from .kernels import evaluate as kernels
+    from .kernels.layout import rows
 
     x = arrays(xi[0])
-    args = (x, *form.chain(), *form.terms(0))
-    K.evaluate_repeat(1, *args)
+    tg = rows(form.targets, 0, 1)
+    tg = type(tg)(*(a[0] for a in tg))
+    args = (x, form.chain, form.table, tg)
+    kernels.evaluate_repeat(1, *args)
     times = []
     for _ in range(5):
         t0 = time.perf_counter()
-        K.evaluate_repeat(reps, *args)
+        kernels.evaluate_repeat(reps, *args)
         times.append((time.perf_counter() - t0) / reps)
     return statistics.median(times)
 
@@ -263,48 +262,39 @@ def evaluation_seconds(form, xi: torch.Tensor, reps: int = 200) -> float:
 class Prepared:
     """A batch of the form's problems prepared once for many compiled calls at changing ``p``
     (the steps of a re-planning stream): the targets split into the part the problem fixes and
-    the part linear in ``p`` (``problem.kernel_parametrisation()``), so that a call at a new
-    ``p (B, m)`` costs two small products instead of a new form. ``p``: the parameter the form
-    was built at."""
+    the part linear in ``p`` (``form.maps``), so that a call at a new ``p (B, m)`` costs small
+    products instead of a new form. ``p``: the parameter the form was built at."""
 
     def __init__(self, problem, form, p: torch.Tensor):
-        maps = form.derived.get("maps")
-        if maps is None:  # the problem's structure: once per weights
-            maps = form.derived["maps"] = problem.kernel_parametrisation()
-        self.form = form
-        self.a_map, self.p_map = maps
-        pn = arrays(p)
-        self.a_base = np.ascontiguousarray(form.a_tgt - np.einsum("adm,bm->bad", self.a_map, pn))
-        self.p_base = np.ascontiguousarray(form.p_tgt - np.einsum("adm,bm->bad", self.p_map, pn))
-        parts = form.derived.get("achieved")
-        if parts is None:
-            parts = form.derived["achieved"] = problem.kernel_achieved()
-        self.achieved = parts
+        from .kernels.layout import Targets
 
-    def targets(self, p: np.ndarray) -> tuple:
-        """The form's targets ``a_tgt (B, A, d)``, ``p_tgt (B, P, 3)`` at ``p (B, m)``."""
-        return (self.a_base + np.einsum("adm,bm->bad", self.a_map, p),
-                self.p_base + np.einsum("adm,bm->bad", self.p_map, p))
+        self.form = form
+        self.maps = form.maps
+        pn = arrays(p)
+        self.base = Targets(*(np.ascontiguousarray(t - np.einsum("rwm,bm->brw", mp, pn))
+                              for t, mp in zip(form.targets, form.maps)))
+
+    def targets(self, p: np.ndarray):
+        """The form's targets (a batch of :class:`~torch_argmin.kernels.layout.Targets`) at ``p (B, m)``."""
+        return type(self.base)(*(b + np.einsum("rwm,bm->brw", mp, p) for b, mp in zip(self.base, self.maps)))
 
     def algorithm1(self, x0: np.ndarray, p_prior: np.ndarray, p_target: np.ndarray, eta: np.ndarray,
-                   max_iters: int, tol: float, select: str, bounds: str, linear_solver: str) -> tuple:
+                   max_iters: int, tol: float, select: str, bounds: str, linear_solver: str):
         """Algorithm 1 on arrays from ``x0 (B, T, d)`` float64 (inside the box), the step scales
-        ``eta`` in the order they are tried (largest first for ``"max-eta"``). Returns arrays: x,
-        p reached, cost, iterations, stop codes (``modes.STOP_REASONS``), damped, eta history,
-        cost history, candidates scored."""
-        from . import _kernels as K
+        ``eta`` in the order they are tried (largest first for ``"max-eta"``). Returns a
+        :class:`~torch_argmin.kernels.layout.AdaptOut` (stop codes: ``modes.STOP_REASONS``'
+        order, :class:`~torch_argmin.kernels.layout.Stop`)."""
+        from .derivatives import ACTIVE_TOL
+        from .kernels import algorithm1 as kernels
+        from .kernels.layout import AdaptOut, AdaptRun
 
-        form = self.form
-        _, lc = _newton_constants()
-        b, m = x0.shape[0], p_target.shape[1]
-        out = (np.empty_like(x0), np.empty((b, m)), np.empty(b), np.empty(b, dtype=np.int64),
-               np.empty(b, dtype=np.int64), np.empty(b, dtype=np.bool_), np.full((b, max_iters), np.nan),
-               np.full((b, max_iters + 1), np.nan), np.empty(b, dtype=np.int64))
-        args = (x0, p_prior, p_target, form.lower, form.upper, *form.chain(), form.band, form.rho_s,
-                form.a_way, form.a_rho, self.a_base, self.a_map, form.orient, form.p_way, form.p_rho, self.p_base,
-                self.p_map, self.achieved, eta, int(max_iters), float(tol), select == "min-cost", bounds == "ignore",
-                linear_solver == "lu", lc)
-        _run_batch(K.adapt_batch, b, args, (0, 1, 2, 14, 19), out)
+        _, lc = constants()
+        b, T, d = x0.shape
+        out = AdaptOut.empty(b, T, d, p_target.shape[1], int(max_iters))
+        run = AdaptRun(np.ascontiguousarray(eta, dtype=np.float64), int(max_iters), float(tol),
+                       select == "min-cost", bounds == "ignore", linear_solver == "lu", float(ACTIVE_TOL))
+        _run_batch(kernels.adapt_batch, b, (x0, p_prior, p_target, self.base), (self.maps, self.form.problem(), run, lc),
+                   out)
         return out
 
 
@@ -319,17 +309,18 @@ def algorithm1(problem, form, xi_prior: torch.Tensor, p_prior: torch.Tensor, p_t
     ``p_prior`` to ``p_target (B, m)`` by the compiled kernels: the fields of ``adapt``'s state
     (xi, p, f, eta_hist, cost_hist, iters, damped, clipped, reason, candidates) in the dtype of
     ``xi_prior``."""
+    from .kernels.layout import stop_names
+
     dt, dev = xi_prior.dtype, xi_prior.device
     prep = Prepared(problem, form, p_target)
     x0 = np.minimum(np.maximum(arrays(xi_prior), form.lower), form.upper)
     clipped = torch.from_numpy((x0 != arrays(xi_prior)).reshape(x0.shape[0], -1).any(1)).to(dev)
-    x, p, f, iters, codes, damped, eta_hist, cost_hist, scored = prep.algorithm1(
-        x0, arrays(p_prior), arrays(p_target), eta_order(arrays(eta), select), max_iters, tol, select, bounds,
-        linear_solver)
-    t = lambda a, dtype=dt: torch.from_numpy(a).to(dtype=dtype, device=dev)
-    return dict(xi=t(x), p=t(p), f=t(f), eta_hist=t(eta_hist), cost_hist=t(cost_hist), iters=t(iters, torch.long),
-                damped=t(damped, torch.bool), clipped=clipped, reason=[modes.STOP_REASONS[c] for c in codes.tolist()],
-                candidates=int(scored.sum()))
+    out = prep.algorithm1(x0, arrays(p_prior), arrays(p_target), eta_order(arrays(eta), select), max_iters, tol,
+                          select, bounds, linear_solver)
+    t = lambda a, dtype=dt: torch.from_numpy(a).to(dtype=dtype, device=dev)  # noqa: E731
+    return dict(xi=t(out.x), p=t(out.p), f=t(out.f), eta_hist=t(out.eta_hist), cost_hist=t(out.cost_hist),
+                iters=t(out.iters, torch.long), damped=t(out.damped, torch.bool), clipped=clipped,
+                reason=stop_names(out.codes), candidates=int(out.scored.sum()))
 
 
 __all__ = ["Prepared", "algorithm1", "eta_order", "hessian_solve", "resolve", "compiled_available", "newton",

@@ -27,9 +27,10 @@ import torch
 
 import numpy as np
 
-from . import _checks, _repr, modes
+from . import _checks, _repr
 from . import engine as _engine
 from . import protocols as P
+from .kernels.layout import Status, status_names, stop_names
 from .adapt import PAPER_ETAS, POLISH_CAP, VARIANTS, adapt, options
 from .layer import implicit_grad
 from .solve import default_tol, solve
@@ -383,21 +384,22 @@ class _CompiledStream:
         return torch.from_numpy(self.x.copy()).to(self.dtype)
 
     def _newton(self, x, pt, tol, max_iters):
-        a_tgt, p_tgt = self.prep.targets(pt)
-        return _engine.newton_arrays(self.form, x, a_tgt, p_tgt, tol, max_iters, self.gn, self.eps, self.active_tol)
+        return _engine.newton_arrays(self.form, x, self.prep.targets(pt), tol, max_iters, self.gn, self.eps,
+                                     self.active_tol)
 
     def _newton_cut(self, x, pt, tol, max_iters, t_end):
         """Newton from ``x`` at ``pt``, cut into single iterations checked against ``t_end`` where
         given: (x, cost, iterations, status names, projected gradient)."""
         if t_end is None:
             out = self._newton(x, pt, tol, max_iters)
-            return out[0], out[2], out[3], [_engine.STATUS_NAMES[c] for c in out[4].tolist()], out[7]
+            return out.x, out.f, out.iters, status_names(out.status), out.pg
+
         def one(x0):
             out = self._newton(x0, pt, tol, 1)
-            return out[0], out[3], [_engine.STATUS_NAMES[c] for c in out[4].tolist()], out
+            return out.x, out.iters, status_names(out.status), out
 
         x, iters, status, out = _until_deadline(one, x, max_iters, t_end)
-        return x, out[2], iters, status, out[7]
+        return x, out.f, iters, status, out.pg
 
     def update(self, target: torch.Tensor, corrected: bool, t_end=None):
         pt = _engine.arrays(target)
@@ -406,9 +408,9 @@ class _CompiledStream:
             x, f, iters, status, pg = self._newton_cut(self.x, pt, self.tol, cap, t_end)
         else:
             o = self.opts
-            x, _, f, iters, codes = self.prep.algorithm1(self.x, self.p, pt, self.eta, o["max_iters"], self.reach_tol,
-                                                         o["select"], o["bounds"], o["linear_solver"])[:5]
-            status = [modes.STOP_REASONS[c] for c in codes.tolist()]
+            res = self.prep.algorithm1(self.x, self.p, pt, self.eta, o["max_iters"], self.reach_tol, o["select"],
+                                       o["bounds"], o["linear_solver"])
+            x, f, iters, status = res.x, res.f, res.iters, stop_names(res.codes)
             cut = self.method == "exact" and t_end is not None
             polish = 1 if corrected else (0 if cut else o["polish"])
             if self.method == "exact" and self.max_iters is not None:
@@ -421,10 +423,10 @@ class _CompiledStream:
             else:
                 if polish:
                     x, f, iters, status = self._polish(x, f, iters, status, pt, polish, steps_cap)
-                pg = self._newton(x, pt, self.polish_tol, 0)[7]
+                pg = self._newton(x, pt, self.polish_tol, 0).pg
                 if self.method != "exact" and not corrected and bool((pg > self.drift_tol).any()):
                     x, f, iters, status = self._polish(x, f, iters, status, pt, 1, steps_cap)
-                    pg = self._newton(x, pt, self.polish_tol, 0)[7]
+                    pg = self._newton(x, pt, self.polish_tol, 0).pg
                     corrected = True
         self.x, self.p = x, pt
         t = lambda a, dtype=self.dtype: torch.from_numpy(a).to(dtype=dtype, device=self.device)  # noqa: E731
@@ -434,8 +436,8 @@ class _CompiledStream:
         """Newton steps after Algorithm 1 (``polish`` of them, or until convergence within ``cap``);
         each problem keeps the lower cost, as adapt's polishing does."""
         steps = cap if polish == "converge" else polish
-        xn, _, fn, itn, cn = self._newton(x, pt, self.polish_tol, steps)[:5]
-        better = fn <= f
-        x, f, iters = np.where(better[:, None, None], xn, x), np.where(better, fn, f), iters + itn
-        status = ["converged" if _engine.STATUS_NAMES[c] == "converged" else s for s, c in zip(status, cn.tolist())]
+        out = self._newton(x, pt, self.polish_tol, steps)
+        better = out.f <= f
+        x, f, iters = np.where(better[:, None, None], out.x, x), np.where(better, out.f, f), iters + out.iters
+        status = ["converged" if c == Status.CONVERGED else s for s, c in zip(status, out.status.tolist())]
         return x, f, iters, status

@@ -4,10 +4,10 @@ Two levels decide it. This module holds the first, the retry of one factorisatio
 (:func:`damped_retry`, used by ``DenseSymmetric.factor`` and both routes of
 ``BlockBanded.factor``); the Newton solve holds the second, the damping each step starts from
 (``torch_argmin._newton._next_damping``), summarised below so that the whole policy is read in
-one place. The compiled engine mirrors both (``torch_argmin._kernels.factor`` and its Newton
+one place. The compiled engine mirrors both (``torch_argmin.kernels.linalg.factor`` and its Newton
 loop): the ladder's levels, ``DAMPING_START``, ``DAMPING_GROWTH``, ``DAMPING_TRIES``,
-``SAFETY``, ``RETRY_ABOVE_START`` and ``SCALE_OFFSET`` are passed to it from here
-(``engine._newton_constants``, in the order of ``_kernels.LADDER_CONSTANTS``).
+``SAFETY``, ``RETRY_ABOVE_START`` and ``SCALE_OFFSET`` are passed to it from here by name
+(``engine.constants``: the fields of ``kernels.layout.LadderConstants``).
 
 Rules of one factorisation, per problem of the batch (``damped_retry``):
 

@@ -1,6 +1,6 @@
 """The public home of the linear-algebra names of :mod:`torch_argmin.derivatives`: the damping
 constants (``DAMPING_START``, ``DAMPING_GROWTH``, ``DAMPING_TRIES``, ``LADDER``, ``SAFETY``, public
-since the compiled engine, which reads them from here: ``engine._newton_constants``), the matrices
+since the compiled engine reads them: ``engine.constants``), the matrices
 and their factor. The code lives in modules with one job each; this module only re-exports:
 
 - :mod:`.damping`: the damping policy (its constants, ``damped_retry``, the rules);

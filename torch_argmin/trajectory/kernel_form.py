@@ -1,8 +1,11 @@
-"""A trajectory problem as plain float64 arrays: what the compiled engine's kernels take.
+"""A trajectory problem as the compiled kernels' data: what the compiled engine takes.
 
-A problem gives its own form (:meth:`TrajectoryProblem.kernel_form`); the engine never reads
-its terms. Shapes: ``B`` problems, ``T`` way-points, ``d`` joints, ``A`` joint anchors, ``P``
-position terms; way-point indices are non-negative.
+A problem gives its own form (:meth:`TrajectoryProblem.kernel_form`); the engine never reads its
+terms. Each compiled term kind lowers itself onto the kernels' term table (its ``lower(rows)``
+method adds its rows to a :class:`TableRows`); its targets fill one of the table's target slots
+(``kernel_slot``: ``"a"`` joint targets, ``"p"`` positions, ``"o"`` obstacle centres), a constant or
+columns of ``p``. Shapes: ``B`` problems, ``T`` knots, ``d`` joints; the layouts are those of
+:mod:`torch_argmin.kernels.layout` (numpy only: building a form needs no numba).
 """
 from __future__ import annotations
 
@@ -12,43 +15,107 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
+from ..kernels.layout import PART_CONTINUATION, PART_JOINTS, PART_POSITION, Chain, Problem, Table, Targets
+
+SLOT_WIDTH = {"a": None, "p": 3, "o": 3}  # a target row's width (None: the robot's dof)
+
 
 @dataclass(frozen=True)
 class KernelForm:
-    """The chain (``robots.Robot.folded_chain``): ``k (d, 3, 3)``, ``u (d, 3)``, ``w (d, 3)``,
-    ``tail (4, 4)``, ``rev (d,)`` 1.0 revolute / 0.0 prismatic. The joint terms: ``band (T, W)``
-    (the lower band of ``Q``), ``rho_s (3,)`` smoothness weights, anchors ``a_way (A,)`` int64,
-    ``a_rho (A,)``, ``a_tgt (B, A, d)``. The way-point terms: ``orient (4,)`` = (rho, roll,
-    pitch, wrap), positions ``p_way (P,)`` int64, ``p_rho (P,)``, ``p_tgt (B, P, 3)``. The box
-    ``lower``, ``upper (T, d)``. ``derived``: a dict for what a caller derives from these
-    constants alone (shared by every form of the same weights and bounds; e.g. the engine's
-    Gauss-Newton test), so that it is derived once."""
+    """``chain``, ``table`` (the terms' weights, knots and link spheres), ``band (T, W)`` the lower
+    band of the joint terms' Hessian ``Q``, the box ``lower``, ``upper (T, d)``, ``parts (R, 2)`` what
+    the parameter is made of (:data:`~torch_argmin.kernels.layout.PART_JOINTS` ...), ``maps`` how
+    the targets follow ``p`` (``Targets`` of ``(rows, width, m)``: the targets at ``p + dp`` are
+    those at ``p`` plus ``maps dp``), ``targets`` at the form's ``p`` (a batch: ``(B, rows,
+    width)`` each). ``derived``: a dict for what a caller derives from these constants alone
+    (shared by every form of the same weights and bounds), so that it is derived once."""
 
-    k: np.ndarray
-    u: np.ndarray
-    w: np.ndarray
-    tail: np.ndarray
-    rev: np.ndarray
+    chain: Chain
+    table: Table
     band: np.ndarray
-    rho_s: np.ndarray
-    a_way: np.ndarray
-    a_rho: np.ndarray
-    a_tgt: np.ndarray
-    orient: np.ndarray
-    p_way: np.ndarray
-    p_rho: np.ndarray
-    p_tgt: np.ndarray
     lower: np.ndarray
     upper: np.ndarray
+    parts: np.ndarray
+    maps: Targets
+    targets: Targets
     derived: dict
 
-    def chain(self) -> tuple:
-        return self.k, self.u, self.w, self.tail, self.rev
+    def problem(self) -> Problem:
+        """The fixed part as the kernels take it."""
+        return Problem(self.chain, self.table, self.band, self.lower, self.upper, self.parts)
 
-    def terms(self, b: int) -> tuple:
-        """The cost terms' arrays of problem ``b``, in the kernels' argument order."""
-        return (self.rho_s, self.a_way, self.a_rho, self.a_tgt[b], self.orient, self.p_way,
-                self.p_rho, self.p_tgt[b])
+
+class TableRows:
+    """The rows the compiled term kinds lower onto (:meth:`Term.lower`), then :meth:`table`."""
+
+    def __init__(self):
+        self.rho_s = np.zeros(3)
+        self.orient = np.zeros(4)
+        self.joint, self.position = [], []  # (knot, weight)
+        self.s_seg, self.s_frac = [], []
+        self.obstacles = []  # (first sphere, last sphere, weight, reach)
+
+    def smoothness(self, rho) -> None:
+        self.rho_s = self.rho_s + np.asarray(rho, dtype=np.float64)
+
+    def joint_target(self, knot: int, weight: float) -> None:
+        self.joint.append((knot, weight))
+
+    def position_target(self, knot: int, weight: float) -> None:
+        self.position.append((knot, weight))
+
+    def orientation(self, weight: float, roll: float, pitch: float, wrap: bool) -> None:
+        self.orient = np.array([weight, roll, pitch, 1.0 if wrap else 0.0])
+
+    def spheres(self, segment, fraction, weight: float, reach) -> None:
+        """Link spheres ``segment``, ``fraction (S,)`` kept clear of one obstacle per ``reach`` entry."""
+        first = len(self.s_seg)
+        self.s_seg.extend(int(s) for s in segment)
+        self.s_frac.extend(float(f) for f in fraction)
+        for r in reach:
+            self.obstacles.append((first, len(self.s_seg), weight, float(r)))
+
+    def table(self) -> Table:
+        i64 = lambda v: np.array(v, dtype=np.int64).reshape(-1)  # noqa: E731
+        f64 = lambda v: np.array(v, dtype=np.float64).reshape(-1)  # noqa: E731
+        ob = self.obstacles
+        return Table(self.rho_s, i64([k for k, _ in self.joint]), f64([w for _, w in self.joint]), self.orient,
+                     i64([k for k, _ in self.position]), f64([w for _, w in self.position]), i64(self.s_seg),
+                     f64(self.s_frac), i64([o[0] for o in ob]), i64([o[1] for o in ob]), f64([o[2] for o in ob]),
+                     f64([o[3] for o in ob]))
+
+
+def lowered(problem) -> tuple:
+    """The static part of ``problem``'s form: ``(table, parts, maps)``."""
+    rows = TableRows()
+    for t in problem.terms.values():
+        t.lower(rows)
+    m, d = problem.param_dim, problem.dof
+    maps = {}
+    for slot, width in SLOT_WIDTH.items():
+        width = width or d
+        terms = [t for t in problem.terms.values() if t.kernel_slot == slot]
+        mp = np.zeros((sum(t.kernel_rows for t in terms), width, m))
+        r = 0
+        for t in terms:
+            if t.columns is not None:
+                for k in range(t.kernel_rows):
+                    mp[r + k, :, t.columns.start + k * width:t.columns.start + (k + 1) * width] = np.eye(width)
+            r += t.kernel_rows
+        maps[slot] = mp
+    return rows.table(), problem.kernel_achieved(), Targets(maps["a"], maps["p"], maps["o"])
+
+
+def targets(problem, p: torch.Tensor) -> Targets:
+    """The targets at ``p (B, m)``, slot by slot: ``(B, rows, width)`` float64 each."""
+    b, d = p.shape[0], problem.dof
+    out = {}
+    for slot, width in SLOT_WIDTH.items():
+        width = width or d
+        ys = [t.target_at(p).detach().to("cpu", torch.float64).expand(b, t.kernel_rows * width)
+              .reshape(b, t.kernel_rows, width) for t in problem.terms.values() if t.kernel_slot == slot]
+        out[slot] = np.ascontiguousarray(torch.cat(ys, 1).numpy()) if ys else np.zeros((b, 0, width))
+    return Targets(out["a"], out["p"], out["o"])
 
 
 def _kinds():
@@ -57,7 +124,7 @@ def _kinds():
     return KINDS.values()
 
 
-# -- lowering a composed problem onto the kernels' table (TrajectoryProblem.kernel_form) -------------
+# -- which compositions the kernels compute (TrajectoryProblem.why_not_compiled) ----------------------
 @functools.lru_cache(maxsize=256)
 def _compiled_reason(cls, layout: tuple, chain: bool, m: int) -> str | None:
     """:meth:`TrajectoryProblem.why_not_compiled` for a class and a layout of terms ``((name, kind
@@ -82,25 +149,25 @@ def _compiled_reason(cls, layout: tuple, chain: bool, m: int) -> str | None:
 
 @functools.lru_cache(maxsize=256)
 def _kernel_achieved_rows(layout: tuple, m: int):
+    """What the parameter is made of, column block by column block, as rows ``(part, knot or
+    width)``: the joints or the end position at a knot (a term that achieves its target), or
+    continuation columns (an obstacle's centres); None where the blocks do not tile ``0 .. m``."""
     rows, c = [], 0
     while c < m:
         hit = next(((kind, knot, cols) for _, kind, cols, knot in layout if cols is not None and cols[0] == c
-                    and kind.kind in ("joint_target", "position_target")), None)
+                    and kind.kernel), None)
         if hit is None:
             return None
         kind, knot, cols = hit
-        rows.append((0 if kind.kind == "joint_target" else 1, knot))
+        if kind.kind == "joint_target":
+            rows.append((PART_JOINTS, knot))
+        elif kind.kind == "position_target":
+            rows.append((PART_POSITION, knot))
+        elif not kind.achieves:
+            rows.append((PART_CONTINUATION, cols[1] - cols[0]))
+        else:
+            return None
         c = cols[1]
     out = np.array(rows, dtype=np.int64).reshape(-1, 2)
     out.flags.writeable = False
     return out
-
-
-
-def _kernel_rows(terms, b: int, width: int) -> tuple:
-    way = np.array([t.knot for t, _ in terms], dtype=np.int64)
-    rho = np.array([float(t.weight.detach()) for t, _ in terms], dtype=np.float64)
-    if not terms:
-        return way, rho, np.zeros((b, 0, width))
-    ys = torch.stack([y.detach().to("cpu", torch.float64).expand(b, width) for _, y in terms], 1)
-    return way, rho, np.ascontiguousarray(ys.numpy())

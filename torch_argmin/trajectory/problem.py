@@ -20,8 +20,10 @@ from .. import _cache, _checks
 from .. import protocols as P
 from .._problem import clip
 from .entries import _ENTRIES, _Entries
-from .kernel_form import KernelForm, _compiled_reason, _kernel_achieved_rows, _kernel_rows
-from .terms import KINDS, Term
+from . import kernel_form as _kernel_form
+from ..kernels.layout import Chain
+from .kernel_form import KernelForm, _compiled_reason, _kernel_achieved_rows
+from .terms import BAND_WIDTH, KINDS, Term
 
 PAPER_T = 50
 
@@ -411,7 +413,10 @@ class TrajectoryProblem:
     # -- closed-form derivatives (the structured path's fast form) ------------------------------
     def band(self) -> torch.Tensor:
         """Lower band ``(T, 4)`` of ``Q``, where the joint terms' Hessian is ``kron(Q, I_d)``."""
-        return sum(t.band(self.T) for t in self._role("joint"))
+        joint = self._role("joint")
+        if not joint:  # (no joint term: Q = 0)
+            return torch.zeros(self.T, BAND_WIDTH, dtype=self.dtype, device=self.device)
+        return sum(t.band(self.T) for t in joint)
 
     def joint_derivatives(self, xi, p):
         """Value ``(B,)`` and gradient ``(B, T, d)`` of the joint terms, in closed form."""
@@ -495,30 +500,22 @@ class TrajectoryProblem:
         return _compiled_reason(type(self), layout, P.provides(self.robot, "folded_chain"), self.param_dim)
 
     def kernel_form(self, p: torch.Tensor) -> KernelForm | None:
-        """This problem at ``p (B, m)`` as plain float64 arrays (:class:`KernelForm`), what the
-        compiled engine's kernels take; None where they would not compute this cost
-        (:meth:`why_not_compiled`)."""
+        """This problem at ``p (B, m)`` as the kernels' data (:class:`KernelForm`), what the compiled
+        engine takes; None where they would not compute this cost (:meth:`why_not_compiled`). Each
+        term lowers itself onto the kernels' table (``Term.lower``)."""
         if self.why_not_compiled() is not None:
             return None
-        b = p.shape[0]
 
         def make():  # what does not depend on p or the constant targets, once per values
             chain = self.robot.folded_chain()
             arr = lambda t: np.ascontiguousarray(t.detach().to("cpu", torch.float64).numpy())  # noqa: E731
-            smooth = next((t for t in self.terms.values() if t.kind == "smoothness"), None)
-            o = next((t for t in self.terms.values() if t.kind == "orientation"), None)
-            rho_s = np.zeros(3) if smooth is None else np.array([float(r.detach()) for r in smooth.rho])
-            orient = (np.zeros(4) if o is None else
-                      np.array([float(o.weight.detach()), float(o.roll.detach()), float(o.pitch.detach()),
-                                1.0 if o.wrap_roll else 0.0]))
-            return dict(k=chain.k, u=chain.u, w=chain.w, tail=chain.tail,
-                        rev=np.array(chain.revolute, dtype=np.float64), band=arr(self.band()),
-                        rho_s=rho_s, orient=orient, lower=arr(self.lower), upper=arr(self.upper), derived={})
+            table, parts, maps = _kernel_form.lowered(self)
+            return dict(chain=Chain(chain.k, chain.u, chain.w, chain.tail, np.array(chain.revolute, dtype=np.float64)),
+                        table=table, band=arr(self.band()), lower=arr(self.lower), upper=arr(self.upper),
+                        parts=parts, maps=maps, derived={})
 
         static = self.cache.get("kernel form", self.static_key(), make)
-        a_way, a_rho, a_tgt = _kernel_rows(self.anchor_terms(p), b, self.dof)
-        p_way, p_rho, p_tgt = _kernel_rows(self.position_terms(p), b, 3)
-        return KernelForm(a_way=a_way, a_rho=a_rho, a_tgt=a_tgt, p_way=p_way, p_rho=p_rho, p_tgt=p_tgt, **static)
+        return KernelForm(targets=_kernel_form.targets(self, p), **static)
 
     def static_key(self, targets: bool = False) -> tuple:
         """What the problem's cached constants (the band, the compiled form's static arrays) are
@@ -530,27 +527,14 @@ class TrajectoryProblem:
         return (self.T, tuple(t.key(targets=targets) for t in self.terms.values())) + bounds
 
     def kernel_achieved(self) -> np.ndarray:
-        """:meth:`achieved` as rows ``(kind, knot)`` ``(K, 2)`` int64, the parameter being their
-        values in order: kind 0 the joints ``(d,)`` at the knot, kind 1 its end-effector position ``(3,)``."""
+        """What the parameter is made of, as the kernels' rows ``(part, knot or width)`` ``(R, 2)``
+        int64 in column order: the joints ``(d,)`` at a knot, its end-effector position ``(3,)``
+        (what :meth:`achieved` gives), or continuation columns (:attr:`continuation`)."""
         layout = tuple((k, type(t), t.columns and (t.columns.start, t.columns.stop), t.knot) for k, t in self.terms.items())
         rows = _kernel_achieved_rows(layout, self.param_dim)
         if rows is None:
-            raise ValueError("kernel_achieved: the parameter's columns are not joint or position targets in order")
+            raise ValueError("kernel_achieved: the parameter's columns are not what the kernels' forward roll gives")
         return rows
-
-    def kernel_parametrisation(self) -> tuple:
-        """How the targets in :meth:`kernel_form` follow the parameter (they are linear in it):
-        ``a_map (A, d, m)``, ``p_map (P, 3, m)``, the targets at ``p + dp`` being those at ``p``
-        plus ``a_map dp`` and ``p_map dp``."""
-        m = self.param_dim
-        maps = []
-        for terms, width in ((self.anchor_terms(torch.zeros(1, m)), self.dof), (self.position_terms(torch.zeros(1, m)), 3)):
-            mp = np.zeros((len(terms), width, m))
-            for i, (t, _) in enumerate(terms):
-                if t.columns is not None:
-                    mp[i, :, t.columns] = np.eye(width)
-            maps.append(mp)
-        return maps[0], maps[1]
 
     def library_cost(self) -> bool:
         """Whether every member that defines this cost is the library class's own (so that the

@@ -55,7 +55,8 @@ class Term:
     role = "joint"
     kind = "term"
     width = 0
-    kernel = False  # whether the compiled kernels evaluate this kind (a row of the kernels' term table)
+    kernel = False  # whether the compiled kernels evaluate this kind (rows of the kernels' term table: lower)
+    kernel_slot = None  # the kernels' target slot of its target: "a" joints, "p" positions, "o" obstacle centres
     closed_form = False  # whether its pose derivatives are given in closed form (role "pose")
     achieves = False  # whether a trajectory achieves this term's target (Algorithm 1's forward roll)
     tensors_named = ("weight",)  # the tensors a problem lists for this term (besides its target)
@@ -156,6 +157,17 @@ class Term:
     @property
     def rho(self):
         return self.weight
+
+    # -- the compiled kernels' table (trajectory.kernel_form) --------------------------------------
+    @property
+    def kernel_rows(self) -> int:
+        """How many rows of its ``kernel_slot`` its target fills."""
+        return 1
+
+    def lower(self, rows) -> None:
+        """Add this term's rows to the kernels' table (a :class:`~..kernel_form.TableRows`); a kind
+        with ``kernel = True`` defines it."""
+        raise NotImplementedError(f"{type(self).__name__} has no compiled form")
 
     # -- targets -----------------------------------------------------------------------------
     def target_at(self, p: torch.Tensor) -> torch.Tensor:

@@ -18,6 +18,7 @@ class JointTarget(Term):
     role = "joint"
     kind = "joint_target"
     kernel = True
+    kernel_slot = "a"
     achieves = True
 
     def __init__(self, knot: int, weight=1000.0, target=None, p=None):
@@ -47,6 +48,9 @@ class JointTarget(Term):
         band = torch.zeros(T, BAND_WIDTH, dtype=torch.float64)
         band[self.knot, 0] = 2.0 * float(self.weight.detach())
         return band
+
+    def lower(self, rows) -> None:
+        rows.joint_target(self.knot, float(self.weight.detach()))
 
     def achieved(self, xi: torch.Tensor, robot) -> torch.Tensor:
         return xi[:, self.knot]

@@ -56,6 +56,10 @@ class Orientation(Term):
             return value
         return self._scalar(name, value, nonnegative=name == "weight")
 
+    def lower(self, rows) -> None:
+        rows.orientation(float(self.weight.detach()), float(self.roll.detach()), float(self.pitch.detach()),
+                         self.wrap_roll)
+
     def describe(self) -> str:
         return (f"Orientation(weight={float(self.weight):g}, roll={float(self.roll):.4f}, "
                 f"pitch={float(self.pitch):.4f}{', wrap_roll' if self.wrap_roll else ''})")

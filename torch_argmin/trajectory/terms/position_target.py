@@ -19,6 +19,7 @@ class PositionTarget(Term):
     kind = "position_target"
     width = 3
     kernel = True
+    kernel_slot = "p"
     closed_form = True
     achieves = True
     reads = "position"  # of the pose: the position at its knot only
@@ -39,6 +40,9 @@ class PositionTarget(Term):
         ``2 weight``."""
         r = position[:, self.knot] - self.target_at(p)
         return self.weight * r.square().sum(-1), 2.0 * self.weight * r, 2.0 * self.weight
+
+    def lower(self, rows) -> None:
+        rows.position_target(self.knot, float(self.weight.detach()))
 
     def achieved(self, xi: torch.Tensor, robot) -> torch.Tensor:
         return robot.fk(xi[:, self.knot]).position

@@ -46,6 +46,9 @@ class Smoothness(Term):
     def _checked(self, name, value):
         return self._scalar(name, value, nonnegative=True)
 
+    def lower(self, rows) -> None:
+        rows.smoothness([float(torch.as_tensor(r).detach()) for r in self.rho])
+
     @property
     def rho(self) -> tuple:
         return self.velocity, self.acceleration, self.jerk

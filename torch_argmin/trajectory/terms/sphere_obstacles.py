@@ -18,8 +18,13 @@ is a task parameter. ``radius``: one for all or ``(K,)``.
 is more than ``margin`` apart, a smooth squared hinge inside. Its Hessian in ``xi`` is one
 ``d x d`` block per knot (a knot term). An obstacle's centre is not something the trajectory
 achieves: in Algorithm 1 those columns of ``p`` are a continuation parameter (they move with the
-step, ``p_{k+1} = p_k + eta (p_bar - p_k)``; see :func:`torch_argmin.adapt`). No compiled form yet
-(a problem with it runs on the torch engine's structured path).
+step, ``p_{k+1} = p_k + eta (p_bar - p_k)``; see :func:`torch_argmin.adapt`).
+
+**Compiled**: the link spheres and one row per obstacle (its weight and reach ``link_radius +
+radius + margin``) in the kernels' table, the centres in its ``"o"`` target slot;
+``torch_argmin.kernels.terms`` computes, for each link sphere within reach of an obstacle, the
+hinge's gradient and Hessian in the sphere's centre and joins them through the centre's Jacobian
+(``z_j x (c - o_j)`` for the joints before it) and the second-order kinematics.
 """
 from __future__ import annotations
 
@@ -63,6 +68,8 @@ class SphereObstacles(Term):
 
     role = "knot"
     kind = "sphere_obstacles"
+    kernel = True
+    kernel_slot = "o"
     tensors_named = ("weight", "radius", "margin")
     _assignable = ("weight", "target", "radius", "margin")
 
@@ -115,6 +122,15 @@ class SphereObstacles(Term):
         object.__setattr__(self, "segment", segment.to(self.device))
         object.__setattr__(self, "fraction", fraction.to(dtype=self.dtype, device=self.device))
         object.__setattr__(self, "sphere_radius", radius)
+
+    @property
+    def kernel_rows(self) -> int:
+        return self.count
+
+    def lower(self, rows) -> None:
+        radius = self.radius.detach().to("cpu", torch.float64).reshape(-1).expand(self.count)
+        reach = [self.sphere_radius + float(r) + float(self.margin.detach()) for r in radius]
+        rows.spheres(self.segment.tolist(), self.fraction.tolist(), float(self.weight.detach()), reach)
 
     def describe(self) -> str:
         where = (f"p[:, {self.columns.start}:{self.columns.stop}]" if self.columns is not None else "constant")
