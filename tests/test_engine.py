@@ -1,8 +1,10 @@
-"""The compiled engine against the torch engine: the same iterates, the same choices.
+"""The compiled engine against the torch engine: the same optima (Newton), the same choices
+(Algorithm 1: the paper's algorithm is a sequence of discrete choices, which both engines must
+make alike).
 
 Every benchmark, bounds active, starts outside the bounds, float32, every registry arm, every
 option of Algorithm 1; and the engine's boundary: where it applies, what it says where it does
-not, the fallback without numba.
+not, the fallback without numba. Each kernel on its own: test_kernels.py.
 """
 from __future__ import annotations
 
@@ -40,16 +42,14 @@ def tasks(panda):
 
 
 def _same_solve(prob, p, xi0, tol, **kw):
+    """Both engines solve the problems to the same optimum and say the same of them. (Not the same
+    iterates: the kernels are free to take another path; each kernel is tested on its own in
+    test_kernels.py.)"""
     rt = ta.solve(prob, p, xi0, engine="torch", **kw)
     rc = ta.solve(prob, p, xi0, engine="compiled", **kw)
     assert rt.info["engine"] == "torch" and rc.info["engine"] == "compiled"
-    assert rc.iterations.tolist() == rt.iterations.tolist()
     assert rc.status == rt.status
-    assert rc.damped.tolist() == rt.damped.tolist()
-    assert rc.info["factorisations"].tolist() == rt.info["factorisations"].tolist()
     assert rc.clipped_start.tolist() == rt.clipped_start.tolist()
-    # converged solutions agree to round-off; a problem stopped by the cap mid-crawl (a long run
-    # of damped steps amplifies round-off) only to the same iteration count and status
     done = rt.converged
     torch.testing.assert_close(rc.xi[done], rt.xi[done], rtol=0, atol=tol)
     torch.testing.assert_close(rc.cost[done], rt.cost[done], rtol=1e-12, atol=0)
@@ -59,7 +59,7 @@ def _same_solve(prob, p, xi0, tol, **kw):
 
 
 @pytest.mark.parametrize("name", BENCHMARKS)
-def test_newton_engines_take_the_same_iterates(tasks, name):
+def test_newton_engines_reach_the_same_optimum(tasks, name):
     prob, p, xi0 = tasks[name]
     rt, _ = _same_solve(prob, p, xi0, _tol(name))
     assert rt.status == ["converged"] * 3
@@ -249,9 +249,14 @@ def test_a_cold_kernel_cache_is_announced(tmp_path, monkeypatch):
     assert E.cold_cache(K) is None
     monkeypatch.setattr(type(cache), "_load_index", lambda self: {})  # as a fresh machine's cache reads
     assert E.cold_cache(K) == str(cache._cache_path)
+    from torch_argmin import _compile
+
+    calls = []
+    monkeypatch.setattr(_compile, "compile_kernels", lambda: calls.append(1))  # (what test_compile.py runs)
     E._numba_reason.cache_clear()
     try:
         with pytest.warns(E.CompileWarning, match="compiling the compiled engine's CPU kernels for this machine"):
             assert E._numba_reason() is None
     finally:
         E._numba_reason.cache_clear()
+    assert calls == [1]  # and compiled at once, on two processes where there are two cores

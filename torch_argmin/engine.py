@@ -41,8 +41,11 @@ def _numba_reason() -> str | None:
     folder = cold_cache(kernels)
     if folder is not None:
         warnings.warn(f"torch_argmin: compiling the compiled engine's CPU kernels for this machine (the first use "
-                      f"after an install or an update: about a minute, once; then cached in {folder})",
+                      f"after an install or an update: under a minute on two cores, once; then cached in {folder})",
                       CompileWarning, stacklevel=4)
+        from . import _compile
+
+        _compile.compile_kernels()
     return None
 
 
@@ -249,7 +252,7 @@ def evaluation_seconds(form, xi: torch.Tensor, reps: int = 200) -> float:
     x = arrays(xi[0])
     tg = rows(form.targets, 0, 1)
     tg = type(tg)(*(a[0] for a in tg))
-    args = (x, form.chain, form.table, tg)
+    args = (x, form.chain, form.table, tg, False)
     kernels.evaluate_repeat(1, *args)
     times = []
     for _ in range(5):

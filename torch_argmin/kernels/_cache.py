@@ -18,6 +18,7 @@ import functools
 import hashlib
 import os
 
+from numba import njit
 from numba.core import caching, config
 
 HERE = os.path.dirname(os.path.abspath(__file__))
@@ -87,3 +88,15 @@ def install(folder: str = HERE) -> None:
 
 
 install()
+
+
+# The kernels' compilation settings, defined once: cached (stamped by the hash above), numpy's error
+# model (a division by zero gives inf or NaN, which the kernels report as nonfinite, instead of
+# Python's exception, whose raising code would be compiled into every kernel: a third of the cold
+# compile), and the entry kernels without the GIL (the engine runs slices of a batch on threads).
+kernel = njit(cache=True, error_model="numpy")
+entry = njit(cache=True, error_model="numpy", nogil=True)
+# A step of one kernel's loop (called from that kernel only): inlined into it by numba, so that it is
+# not compiled and optimised on its own with everything it calls (numba optimises each kernel's code
+# with its callees' linked in: a chain of small kernels re-optimises the same code at every link).
+step = njit(cache=True, error_model="numpy", inline="always")

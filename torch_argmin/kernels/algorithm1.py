@@ -8,17 +8,15 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from numba import njit
-
-from . import _cache  # noqa: F401  (first: numba's cache keyed on all the kernels' sources)
+from ._cache import entry, kernel, step  # (first: numba's cache keyed on all the kernels' sources)
 
 from .evaluate import achieved, cost, cross_jvp, evaluate, line_costs
 from .layout import (GOES_ON, NO_DECREASE, PART_CONTINUATION, PART_JOINTS, PART_POSITION, REACHED, SINGULAR,
                      STOP_MAX_ITERS, STOP_NONFINITE, Targets)
-from .linalg import band_cholesky, band_lu_solve, band_matrix, band_solve, factor
+from .linalg import assign, band_cholesky, band_lu_solve, band_matrix, band_solve, factor
 
 
-@njit(cache=True)
+@kernel
 def _affine(base, mp, p, out):
     """``out = base + mp p``: ``base (R, width)``, ``mp (R, width, m)``, ``p (m,)``."""
     for r in range(base.shape[0]):
@@ -29,7 +27,7 @@ def _affine(base, mp, p, out):
             out[r, i] = s
 
 
-@njit(cache=True)
+@kernel
 def targets_at(base, maps, p):
     """The targets ``base + maps p`` at ``p (m,)`` (new arrays)."""
     a = np.empty(base.a.shape)
@@ -41,7 +39,7 @@ def targets_at(base, maps, p):
     return Targets(a, q, o)
 
 
-@njit(cache=True)
+@step
 def _reached(p, p_target, tol):
     """The stop test: whether every entry of ``p (m,)`` is within ``tol`` of ``p_target (m,)``."""
     for j in range(p.shape[0]):
@@ -50,7 +48,7 @@ def _reached(p, p_target, tol):
     return True
 
 
-@njit(cache=True)
+@step
 def _system(x, p, p_target, pr, base, maps, grad, blocks, rhs):
     """The linear system ``H(x, p) delta = -C(x, p) (p_target - p)`` at ``x (T, d)``, ``p (m,)``:
     the gradient ``grad (T, d)`` and Hessian blocks ``blocks (T, d, d)`` of the problem at ``p`` and
@@ -65,7 +63,7 @@ def _system(x, p, p_target, pr, base, maps, grad, blocks, rhs):
     cross_jvp(x, pr.chain, pr.table, tg, targets_at(zero, maps, dp), rhs)
 
 
-@njit(cache=True)
+@step
 def _direction(x, grad, pr, blocks, run, lc, rhs):
     """The direction from the system (:func:`_system`): ``rhs (T, d)`` overwritten with ``delta =
     -H_FF^{-1} rhs_F`` (zero on the held variables: none with ``run.ignore_bounds``, else those at
@@ -115,7 +113,7 @@ def _direction(x, grad, pr, blocks, run, lc, rhs):
     return GOES_ON, damped
 
 
-@njit(cache=True)
+@step
 def _line_search(x, delta, f, pr, tg, run, best):
     """The line search over ``run.etas (E,)`` (in order) along ``delta (T, d)`` from ``x (T, d)``,
     every candidate ``clip(x + eta delta)`` scored on the perturbed problem (targets ``tg``): with
@@ -142,12 +140,12 @@ def _line_search(x, delta, f, pr, tg, run, best):
     return fb, eb, n_sc
 
 
-@njit(cache=True)
+@step
 def _roll_forward(x, best, pr, p, p_target, eta):
     """The step taken: ``x (T, d)`` set to ``best (T, d)``, ``p (m,)`` to the parameter it achieves
     (:func:`.evaluate.achieved`) and, in the continuation columns, ``p + eta (p_target - p)``."""
     d = x.shape[1]
-    x[:, :] = best
+    assign(x.reshape(-1), best.reshape(-1))
     achieved(x, pr.chain, pr.parts, p)
     c = 0
     for r in range(pr.parts.shape[0]):
@@ -162,7 +160,7 @@ def _roll_forward(x, best, pr, p, p_target, eta):
             c += width
 
 
-@njit(cache=True)
+@kernel
 def adapt_one(x0, p0, p_target, base, maps, pr, run, lc, eta_hist, cost_hist, x_out, p_out):
     """Algorithm 1 for one problem from the prior ``x0 (T, d)`` (inside the box) at ``p0 (m,)``
     towards ``p_target (m,)`` (targets ``base + maps p``): ``eta_hist (max_iters,)``, ``cost_hist
@@ -208,23 +206,17 @@ def adapt_one(x0, p0, p_target, base, maps, pr, run, lc, eta_hist, cost_hist, x_
             eta_hist[it] = eb
             cost_hist[it + 1] = f
             iters += 1
-    x_out[:, :] = x
-    p_out[:] = p
+    assign(x_out.reshape(-1), x.reshape(-1))
+    assign(p_out, p)
     return f, iters, code, damped, scored
 
 
-@njit(cache=True)
-def _adapt_row(i, x0, p0, p_target, base, maps, pr, run, lc, out):
-    """Problem ``i`` of :func:`adapt_batch`, its outputs written in row ``i``."""
-    row = Targets(base.a[i], base.p[i], base.o[i])
-    out.f[i], out.iters[i], out.codes[i], out.damped[i], out.scored[i] = adapt_one(
-        x0[i], p0[i], p_target[i], row, maps, pr, run, lc, out.eta_hist[i], out.cost_hist[i], out.x[i], out.p[i])
-
-
-@njit(cache=True, nogil=True)
+@entry
 def adapt_batch(x0, p0, p_target, base, maps, pr, run, lc, out):
     """:func:`adapt_one` for every problem of ``x0 (B, T, d)`` (``p0``, ``p_target (B, m)``, ``base``
     a batch), one after another (without the GIL, as :func:`.newton.newton_batch`), into the rows
     of ``out`` (:class:`~.layout.AdaptOut`; the histories NaN-filled by the caller)."""
     for i in range(x0.shape[0]):
-        _adapt_row(i, x0, p0, p_target, base, maps, pr, run, lc, out)
+        row = Targets(base.a[i], base.p[i], base.o[i])
+        out.f[i], out.iters[i], out.codes[i], out.damped[i], out.scored[i] = adapt_one(
+            x0[i], p0[i], p_target[i], row, maps, pr, run, lc, out.eta_hist[i], out.cost_hist[i], out.x[i], out.p[i])

@@ -7,16 +7,14 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from numba import njit
-
-from . import _cache  # noqa: F401  (first: numba's cache keyed on all the kernels' sources)
+from ._cache import kernel  # (first: numba's cache keyed on all the kernels' sources)
 
 from . import kinematics as kin
 from . import terms as tm
 from .layout import PART_JOINTS, PART_POSITION
 
 
-@njit(cache=True)
+@kernel
 def _positions_value(value, x, chain, table, p_tgt, pos, rot, axes, origins, scratch):
     """``value`` plus the position targets' values (added in turn, as :func:`evaluate` does)."""
     for m in range(table.p_way.shape[0]):
@@ -27,7 +25,7 @@ def _positions_value(value, x, chain, table, p_tgt, pos, rot, axes, origins, scr
     return value
 
 
-@njit(cache=True)
+@kernel
 def _obstacles_value(value, x, chain, table, o_ctr, pos, rot, axes, origins, scratch, c):
     """``value`` plus the obstacle terms' values at every knot (``c (3,)`` scratch)."""
     if table.o_first.shape[0] == 0:
@@ -38,7 +36,7 @@ def _obstacles_value(value, x, chain, table, o_ctr, pos, rot, axes, origins, scr
     return value
 
 
-@njit(cache=True)
+@kernel
 def cost(x, chain, table, tg):
     """``f(x)`` of one trajectory ``x (T, d)`` with targets ``tg`` (the light path of line
     searches: no derivatives)."""
@@ -62,7 +60,7 @@ def cost(x, chain, table, tg):
     return value
 
 
-@njit(cache=True)
+@kernel
 def _first_trig(x, delta, eta, step, spaced, c, s, c1, s1):
     """``c``, ``s``: cosines and sines of ``x + eta delta``; with ``spaced``, ``c1``, ``s1``: of
     ``step delta`` (the rotation from one candidate to the next); all ``(T, d)``, written."""
@@ -76,7 +74,7 @@ def _first_trig(x, delta, eta, step, spaced, c, s, c1, s1):
                 c1[t, j], s1[t, j] = math.cos(h), math.sin(h)
 
 
-@njit(cache=True)
+@kernel
 def line_costs(x, delta, etas, lo, hi, chain, table, tg, out, stop_below):
     """Costs of the candidates ``clip(x + eta delta)`` ``(T, d)`` for the ``etas (K,)`` in order,
     ``out (K,)`` written; stops at the first finite cost below ``stop_below`` (-inf: never).
@@ -143,7 +141,7 @@ def line_costs(x, delta, etas, lo, hi, chain, table, tg, out, stop_below):
     return scored
 
 
-@njit(cache=True)
+@kernel
 def evaluate(x, chain, table, tg, grad, blocks, gn_blocks, want_gn):
     """Cost of ``x (T, d)``; gradient ``grad (T, d)``, Hessian blocks ``blocks (T, d, d)`` and
     (``want_gn``) Gauss-Newton blocks ``gn_blocks (T, d, d)`` written (the Hessian is
@@ -187,7 +185,7 @@ def evaluate(x, chain, table, tg, grad, blocks, gn_blocks, want_gn):
     return value
 
 
-@njit(cache=True)
+@kernel
 def cross_jvp(x, chain, table, tg, dy, out):
     """``C dp`` of one trajectory at targets ``tg``, the targets moving by ``dy`` (a
     :class:`~.layout.Targets`), ``out (T, d)`` written: a joint target moving by ``dy.a`` gives
@@ -225,7 +223,7 @@ def cross_jvp(x, chain, table, tg, dy, out):
         tm.obstacles_cross(table, tg.o, dy.o, pos, axes, origins, rev, out[t], c, g, hc, gnc, jac)
 
 
-@njit(cache=True)
+@kernel
 def achieved(x, chain, parts, out):
     """The parameter ``x (T, d)`` achieves, ``out (m,)``: the rows ``parts (R, 2)`` of kinds
     ``PART_JOINTS`` (the joints at a knot) and ``PART_POSITION`` (the end position at a knot) in
@@ -252,15 +250,16 @@ def achieved(x, chain, parts, out):
             c += t
 
 
-@njit(cache=True)
-def evaluate_repeat(reps, x, chain, table, tg):
+@kernel
+def evaluate_repeat(reps, x, chain, table, tg, want_gn):
     """:func:`evaluate` ``reps`` times at ``x (T, d)`` (for timing the evaluation alone, without
-    the call overhead of Python); returns the sum of the costs."""
+    the call overhead of Python; ``want_gn``: with the Gauss-Newton blocks); returns the sum of the
+    costs."""
     T, d = x.shape
     grad = np.empty((T, d))
     blocks = np.empty((T, d, d))
     gnb = np.empty((T, d, d))
     s = 0.0
     for _ in range(reps):
-        s += evaluate(x, chain, table, tg, grad, blocks, gnb, False)
+        s += evaluate(x, chain, table, tg, grad, blocks, gnb, want_gn)
     return s

@@ -5,12 +5,10 @@ from __future__ import annotations
 
 import math
 
-from numba import njit
-
-from . import _cache  # noqa: F401  (first: numba's cache keyed on all the kernels' sources)
+from ._cache import kernel  # (first: numba's cache keyed on all the kernels' sources)
 
 
-@njit(cache=True)
+@kernel
 def fk_frames(q, chain, pos, rot, axes, origins, scratch):
     """Pose of the end link and the world joint axes and origins of one configuration ``q (d,)``:
     ``pos (3,)``, ``rot (3, 3)``, ``axes (d, 3)``, ``origins (d, 3)`` written; ``scratch (7, 3)``.
@@ -53,7 +51,7 @@ def fk_frames(q, chain, pos, rot, axes, origins, scratch):
             rot[i, c] = r[i, 0] * tail[0, c] + r[i, 1] * tail[1, c] + r[i, 2] * tail[2, c]
 
 
-@njit(cache=True)
+@kernel
 def last_row_trig(c, s, chain, row, scratch):
     """The last row of the end link's rotation (what roll and pitch need: one row through the
     chain, ``row_j = row_{j-1} k_j Rz(q_j)``), ``row (3,)`` written, from the joints' cosines and
@@ -76,7 +74,7 @@ def last_row_trig(c, s, chain, row, scratch):
     row[0], row[1], row[2] = scratch[0], scratch[1], scratch[2]
 
 
-@njit(cache=True)
+@kernel
 def jacobian_columns(pos, rot, axes, origins, rev, dpos, ju):
     """The end position's and the rotation's last row's derivatives in every joint, ``dpos``, ``ju
     (d, 3)`` written: ``z_j x (x - o_j)`` and ``z_j0 R[1] - z_j1 R[0]`` (revolute), ``z_j`` and 0
@@ -95,7 +93,7 @@ def jacobian_columns(pos, rot, axes, origins, rev, dpos, ju):
             ju[j, 0] = ju[j, 1] = ju[j, 2] = 0.0
 
 
-@njit(cache=True)
+@kernel
 def point_columns(point, last, axes, origins, rev, jac):
     """The derivatives of a point fixed to the link after joint ``last`` (moved by joints ``0 ..
     last``) in every joint, ``jac (d, 3)`` written: ``z_j x (point - o_j)`` (revolute), ``z_j``
@@ -113,7 +111,7 @@ def point_columns(point, last, axes, origins, rev, jac):
             jac[j, 0], jac[j, 1], jac[j, 2] = z0, z1, z2
 
 
-@njit(cache=True)
+@kernel
 def second_order(rot, axes, rev, dpos, ju, g_pos, g_row, h_row, rw, wj, hj):
     """The second-order kinematics contracted with the pose gradient at one knot
     (``contract_second_row``): ``wj (d, 3)``, ``w_j = dx/dq_j x g_pos + (v_j1, -v_j0, 0)``,
@@ -138,7 +136,7 @@ def second_order(rot, axes, rev, dpos, ju, g_pos, g_row, h_row, rw, wj, hj):
             hj[j, c] = h_row[c, 0] * ju[j, 0] + h_row[c, 1] * ju[j, 1] + h_row[c, 2] * ju[j, 2]
 
 
-@njit(cache=True)
+@kernel
 def pose_blocks(axes, rev, dpos, ju, wj, hj, gn_row, curv, want_gn, block, gn_block):
     """The pose terms' Hessian block ``block (d, d)`` at one knot, ``h_ij = z_i . w_j``
     (revolute ``i``) ``+ curv J_x^T J_x + J_u^T H_row J_u``, and (``want_gn``) its Gauss-Newton
@@ -163,7 +161,7 @@ def pose_blocks(axes, rev, dpos, ju, wj, hj, gn_row, curv, want_gn, block, gn_bl
                 gn_block[j, i] = curv * jj + gu
 
 
-@njit(cache=True)
+@kernel
 def point_blocks(axes, rev, jac, last, g, hc, gnc, want_gn, block, gn_block):
     """A cost of a link point's position added to one knot's Hessian block ``block (d, d)``: with
     the point's columns ``jac (d, 3)`` (:func:`point_columns`, joints ``0 .. last``), its gradient

@@ -9,12 +9,18 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from numba import njit
-
-from . import _cache  # noqa: F401  (first: numba's cache keyed on all the kernels' sources)
+from ._cache import kernel  # (first: numba's cache keyed on all the kernels' sources)
 
 
-@njit(cache=True)
+@kernel
+def assign(dst, src):
+    """``dst[:] = src`` for flat arrays of one size (a loop: numba's slice assignment compiles its
+    shape-mismatch message's string formatting into every caller)."""
+    for i in range(dst.shape[0]):
+        dst[i] = src[i]
+
+
+@kernel
 def band_matrix(band, blocks, free, lam, ab):
     """``kron(Q, I_d) + blockdiag(blocks) + lam I`` restricted to the ``free (n,)`` variables
     (fixed ones get an identity row and column), in lower band storage ``ab (n, W d)``."""
@@ -44,7 +50,7 @@ def band_matrix(band, blocks, free, lam, ab):
             ab[j, 0] = 1.0
 
 
-@njit(cache=True)
+@kernel
 def band_cholesky(ab):
     """In place: the lower Cholesky factor of the band matrix ``ab (n, kd + 1)``. Returns False
     (and leaves ``ab`` partly factored) where the matrix is not positive definite."""
@@ -69,7 +75,7 @@ def band_cholesky(ab):
     return True
 
 
-@njit(cache=True)
+@kernel
 def band_solve(l, r):
     """``L L^T x = r`` with a factor of :func:`band_cholesky`; ``r (n,)`` overwritten with x."""
     n, kw = l.shape
@@ -87,7 +93,7 @@ def band_solve(l, r):
         r[j] = s / l[j, 0]
 
 
-@njit(cache=True)
+@kernel
 def band_matvec(band, blocks, x, out):
     """``(kron(Q, I_d) + blockdiag(blocks)) x`` for flat ``x (n,)``; ``out (n,)`` written."""
     T, d = blocks.shape[0], blocks.shape[1]
@@ -106,7 +112,7 @@ def band_matvec(band, blocks, x, out):
 
 
 # -- factorisations with the damping ladder -------------------------------------------------------
-@njit(cache=True)
+@kernel
 def _positive_definite(a, work):
     """Whether the small symmetric ``a (d, d)`` has a Cholesky factor (``work (d, d)`` scratch)."""
     d = a.shape[0]
@@ -126,7 +132,7 @@ def _positive_definite(a, work):
     return True
 
 
-@njit(cache=True)
+@kernel
 def _safe_damping(blocks, safety):
     """``safety`` x minus the least eigenvalue of the way-point blocks (0 if none is negative):
     with ``kron(Q, I_d)`` positive semi-definite, a damping that makes the matrix positive
@@ -149,7 +155,7 @@ def _safe_damping(blocks, safety):
     return safety * max(-least, 0.0) if math.isfinite(least) else 0.0
 
 
-@njit(cache=True)
+@kernel
 def factor(band, blocks, free, start, ladder, ab, lc):
     """Cholesky of ``H_FF + lambda I`` into ``ab (n, W d)``; returns (ok, lambda).
 
@@ -187,7 +193,7 @@ def factor(band, blocks, free, start, ladder, ab, lc):
     return False, start
 
 
-@njit(cache=True)
+@kernel
 def _first_sets(g, l, u, guess_lo, guess_hi, has_guess, lo_s, hi_s):
     """The box QP's first active sets ``lo_s``, ``hi_s (n,)`` (written): the guess, or the
     variables at a bound with the gradient pushing outward."""
@@ -198,7 +204,7 @@ def _first_sets(g, l, u, guess_lo, guess_hi, has_guess, lo_s, hi_s):
         hi_s[i] = ghi and math.isfinite(u[i]) and not glo
 
 
-@njit(cache=True)
+@kernel
 def _finish_qp(dd, g, l, u, c, lo_s, hi_s, fallback, d_out, at_lo, at_hi):
     """The step clipped into ``[l, u]``, ``d_out``, and the sets it ended with (written); where it
     does not descend (a cycling active set) and ``fallback``, a scaled projected gradient step."""
@@ -215,7 +221,7 @@ def _finish_qp(dd, g, l, u, c, lo_s, hi_s, fallback, d_out, at_lo, at_hi):
             d_out[i] = min(max(-g[i] / c[i], l[i]), u[i])
 
 
-@njit(cache=True)
+@kernel
 def box_qp(band, blocks, g, l, u, guess_lo, guess_hi, has_guess, damping, ladder, rounds, tiny_eps, ab, lc,
            d_out, at_lo, at_hi):
     """``min_d g.d + 1/2 d.H d`` s.t. ``l <= d <= u`` for one problem, by the torch engine's
@@ -282,14 +288,14 @@ def box_qp(band, blocks, g, l, u, guess_lo, guess_hi, has_guess, damping, ladder
         if stable or r == rounds - 1 or failed:
             exact = stable
             break
-        lo_s[:] = new_lo
-        hi_s[:] = new_hi
+        assign(lo_s, new_lo)
+        assign(hi_s, new_hi)
     _finish_qp(dd, g, l, u, c, lo_s, hi_s, math.isfinite(used_damping), d_out, at_lo, at_hi)
     return used_damping, exact, used
 
 
 
-@njit(cache=True)
+@kernel
 def band_lu_solve(band, blocks, free, r):
     """``A x = r`` by banded LU with partial pivoting and no damping (LAPACK's ``gbsv``; an
     indefinite matrix is fine), ``A`` the free-restricted ``kron(Q, I_d) + blockdiag(blocks)``:

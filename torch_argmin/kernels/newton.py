@@ -8,33 +8,56 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from numba import njit
-
-from . import _cache  # noqa: F401  (first: numba's cache keyed on all the kernels' sources)
+from ._cache import entry, kernel, step  # (first: numba's cache keyed on all the kernels' sources)
 
 from .evaluate import cost, evaluate
 from .layout import CONVERGED, GOES_ON, LINE_SEARCH_FAILED, MAX_ITERS, NONFINITE, Targets
-from .linalg import band_matvec, band_solve, box_qp, factor
+from .linalg import assign, band_matvec, band_solve, box_qp, factor
 
 
-@njit(cache=True)
+@kernel
 def _clip_step(x, alpha, s, lo, hi, out):
     """``out = clip(x + alpha s, lo, hi)`` (flat)."""
     for i in range(x.shape[0]):
         out[i] = min(max(x[i] + alpha * s[i], lo[i]), hi[i])
 
 
-@njit(cache=True)
+@kernel
+def _select(v, k):
+    """The ``k``-th smallest entry of ``v (n,)`` (reordered in place; Hoare's selection)."""
+    lo, hi = 0, v.shape[0] - 1
+    while lo < hi:
+        pivot = v[(lo + hi) // 2]
+        i, j = lo, hi
+        while i <= j:
+            while v[i] < pivot:
+                i += 1
+            while v[j] > pivot:
+                j -= 1
+            if i <= j:
+                v[i], v[j] = v[j], v[i]
+                i += 1
+                j -= 1
+        if k <= j:
+            hi = j
+        elif k >= i:
+            lo = i
+        else:
+            break
+    return v[k]
+
+
+@kernel
 def _lower_median_abs_diag(band, blocks, scratch):
+    """The lower median of ``|diag H|`` (``scratch (n,)``), the curvature scale of the tests."""
     T, d = blocks.shape[0], blocks.shape[1]
     for t in range(T):
         for a in range(d):
             scratch[t * d + a] = abs(blocks[t, a, a] + band[t, 0])
-    s = np.sort(scratch)
-    return s[(s.shape[0] - 1) // 2]
+    return _select(scratch, (scratch.shape[0] - 1) // 2)
 
 
-@njit(cache=True)
+@step
 def _convergence(x, g, f, f_prev, lof, hif, band, blocks, tol, eps, nc):
     """The convergence test at the flat iterate ``x (n,)`` inside ``lof``, ``hif (n,)`` with
     gradient ``g (n,)``, cost ``f`` (``f_prev`` the last iterate's) and Hessian blocks ``blocks (T,
@@ -59,7 +82,7 @@ def _convergence(x, g, f, f_prev, lof, hif, band, blocks, tol, eps, nc):
     return GOES_ON, pg, xmax, curvature, floor
 
 
-@njit(cache=True)
+@step
 def _newton_step(band, blocks, gnb, g, x, lof, hif, lam, gn_on, has_guess, eps, ab, nc, lc, step, at_lo, at_hi):
     """The Newton step from the flat ``x (n,)`` inside ``lof``, ``hif (n,)``: the box QP of the
     model ``g (n,)``, ``kron(Q, I_d) + blockdiag(blocks (T, d, d))`` damped by at least ``lam``
@@ -89,14 +112,14 @@ def _newton_step(band, blocks, gnb, g, x, lof, hif, lam, gn_on, has_guess, eps, 
             hi2 = np.zeros(n, dtype=np.bool_)
             lam_used, _, used2 = box_qp(band, gnb, g, l, uu, at_lo, at_hi, True, 0.0, True, rounds, tiny_eps, ab, lc,
                                         s2, lo2, hi2)
-            step[:] = s2
-            at_lo[:] = lo2
-            at_hi[:] = hi2
+            assign(step, s2)
+            assign(at_lo, lo2)
+            assign(at_hi, hi2)
             used += used2
     return lam_used, took, used
 
 
-@njit(cache=True)
+@step
 def _model(band, blocks, g, step):
     """The quadratic model along the flat ``step (n,)``: returns (slope ``g.step``, curvature
     ``step.H step``, ``max |step|``), ``g (n,)``, ``H = kron(Q, I_d) + blockdiag(blocks (T, d, d))``."""
@@ -114,7 +137,7 @@ def _model(band, blocks, g, step):
     return slope, curv, length
 
 
-@njit(cache=True)
+@step
 def _extrapolate(x, step, f1, lof, hif, chain, table, tg, gn_eval, x1, g1, blocks1, gnb1, nc):
     """After a damped full step the model predicted well: the costs of the longer steps
     ``clip(x + alpha step)`` (``nc.extrapolate``: 2x, 4x, 8x; flat, ``(n,)``); where the least is
@@ -129,14 +152,14 @@ def _extrapolate(x, step, f1, lof, hif, chain, table, tg, gn_eval, x1, g1, block
         fc = cost(cand.reshape(T, d), chain, table, tg)
         if math.isfinite(fc) and fc < fb:
             fb = fc
-            best[:] = cand
+            assign(best, cand)
     if fb < f1:
-        x1[:] = best
+        assign(x1, best)
         f1 = evaluate(x1.reshape(T, d), chain, table, tg, g1.reshape(T, d), blocks1, gnb1, gn_eval)
     return f1
 
 
-@njit(cache=True)
+@step
 def _halvings(x, step, f, f1, slope, slack, lof, hif, chain, table, tg, gn_eval, x1, g1, blocks1, gnb1, nc):
     """After a rejected full step: the steps ``alpha = 1/2, 1/4, ...`` (``nc.halvings`` of them)
     along the flat ``step (n,)`` from ``x (n,)``, the largest that passes the Armijo test
@@ -149,13 +172,13 @@ def _halvings(x, step, f, f1, slope, slack, lof, hif, chain, table, tg, gn_eval,
         _clip_step(x, alpha, step, lof, hif, cand)
         fc = cost(cand.reshape(T, d), chain, table, tg)
         if math.isfinite(fc) and fc <= f + nc.armijo * alpha * slope + slack:
-            x1[:] = cand
+            assign(x1, cand)
             f1 = evaluate(x1.reshape(T, d), chain, table, tg, g1.reshape(T, d), blocks1, gnb1, gn_eval)
             return True, f1
     return False, f1
 
 
-@njit(cache=True)
+@step
 def _line_search(x, step, f, slope, predicted, longer, eps, lof, hif, chain, table, tg, gn_eval, x1, g1, blocks1,
                  gnb1, nc):
     """The line search along ``clip(x + alpha step)`` (flat, ``(n,)``; ``_newton._line_search``):
@@ -177,7 +200,7 @@ def _line_search(x, step, f, slope, predicted, longer, eps, lof, hif, chain, tab
     return ok, full, f1
 
 
-@njit(cache=True)
+@step
 def _next_damping(lam_used, ok, full, ratio, curvature, nc):
     """The next step's least damping (Levenberg-Marquardt control, ``_newton._next_damping``)
     after a step damped by ``lam_used``: relaxed after a full step the model predicted well
@@ -200,7 +223,7 @@ def _next_damping(lam_used, ok, full, ratio, curvature, nc):
     return lam
 
 
-@njit(cache=True)
+@step
 def _retry(lam_used, length, xmax, curvature, nc):
     """After a rejected step damped by ``lam_used`` (its length ``max |step|``; ``xmax = max |x|``):
     returns (whether it is retried: not negligible and the damping not exhausted, the retry's
@@ -211,7 +234,7 @@ def _retry(lam_used, length, xmax, curvature, nc):
     return retry, max(nc.retry_growth * lam_used, nc.retry_floor * scale)
 
 
-@njit(cache=True)
+@kernel
 def newton_one(x0, pr, tg, run, nc, lc, x_out, g_out):
     """The Newton solve of one problem (``pr``: :class:`~.layout.Problem`, targets ``tg``) from
     ``x0 (T, d)`` inside its box: ``x_out``, ``g_out (T, d)`` written; returns (cost, iterations,
@@ -266,54 +289,48 @@ def newton_one(x0, pr, tg, run, nc, lc, x_out, g_out):
         if ok:
             iterations += 1
             f_prev, f = f, f1
-            x[:] = x1
-            g[:] = g1
-            blocks[:, :, :] = blocks1
-            gnb[:, :, :] = gnb1
+            assign(x, x1)
+            assign(g, g1)
+            assign(blocks.reshape(-1), blocks1.reshape(-1))
+            assign(gnb.reshape(-1), gnb1.reshape(-1))
             continue
         retry, lam = _retry(lam_used, length, xmax, curvature, nc)
         if not retry:
             status = CONVERGED if pg <= 10.0 * floor else LINE_SEARCH_FAILED
             break
-    x_out[:, :] = x.reshape(T, d)
-    g_out[:, :] = g.reshape(T, d)
+    assign(x_out.reshape(-1), x)
+    assign(g_out.reshape(-1), g)
     return f, iterations, status, damped, rounds
 
 
-@njit(cache=True)
+@step
 def row_targets(tg, i):
     """Problem ``i``'s targets of a batch's ``tg``."""
     return Targets(tg.a[i], tg.p[i], tg.o[i])
 
 
-@njit(cache=True)
-def _newton_row(i, x0, tg, pr, run, nc, lc, out):
-    """Problem ``i`` of :func:`newton_batch`, its outputs written in row ``i``."""
-    T, d = x0.shape[1], x0.shape[2]
-    lo, hi = pr.lo, pr.hi
-    out.f[i], out.iters[i], out.status[i], out.damped[i], out.rounds[i] = newton_one(
-        x0[i], pr, row_targets(tg, i), run, nc, lc, out.x[i], out.g[i])
-    pg = 0.0
-    for t in range(T):
-        for j in range(d):
-            xv, gv = out.x[i, t, j], out.g[i, t, j]
-            pg = max(pg, abs(xv - min(max(xv - gv, lo[t, j]), hi[t, j])))
-            out.active[i, t, j] = ((xv <= lo[t, j] + run.active_tol and gv > 0)
-                                   or (xv >= hi[t, j] - run.active_tol and gv < 0))
-    out.pg[i] = pg
-
-
-@njit(cache=True, nogil=True)
+@entry
 def newton_batch(x0, tg, pr, run, nc, lc, out):
     """:func:`newton_one` for every problem of ``x0 (B, T, d)`` (targets ``tg``: a batch), one after
     another, into the rows of ``out`` (:class:`~.layout.NewtonOut`; the active set: within
     ``run.active_tol`` of a bound with the gradient pushing outward, ``derivatives.active_set``).
     Without the GIL: the engine runs slices of a batch on several threads."""
+    T, d = x0.shape[1], x0.shape[2]
+    lo, hi = pr.lo, pr.hi
     for i in range(x0.shape[0]):
-        _newton_row(i, x0, tg, pr, run, nc, lc, out)
+        out.f[i], out.iters[i], out.status[i], out.damped[i], out.rounds[i] = newton_one(
+            x0[i], pr, row_targets(tg, i), run, nc, lc, out.x[i], out.g[i])
+        pg = 0.0
+        for t in range(T):
+            for j in range(d):
+                xv, gv = out.x[i, t, j], out.g[i, t, j]
+                pg = max(pg, abs(xv - min(max(xv - gv, lo[t, j]), hi[t, j])))
+                out.active[i, t, j] = ((xv <= lo[t, j] + run.active_tol and gv > 0)
+                                       or (xv >= hi[t, j] - run.active_tol and gv < 0))
+        out.pg[i] = pg
 
 
-@njit(cache=True, nogil=True)
+@entry
 def hessian_solve_batch(x0, tg, pr, ignore_bounds, active_tol, lc, rhs, damping, ok):
     """``H_FF^{-1} rhs_F`` (zero on the active variables) at every solution ``x0 (B, T, d)``
     (targets ``tg``: a batch): ``rhs (B, n, K)`` overwritten with the solutions; ``damping``, ``ok

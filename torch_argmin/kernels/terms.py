@@ -6,15 +6,13 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from numba import njit
-
-from . import _cache  # noqa: F401  (first: numba's cache keyed on all the kernels' sources)
+from ._cache import kernel  # (first: numba's cache keyed on all the kernels' sources)
 
 from . import kinematics as kin
 
 
 # -- Smoothness and JointTarget -----------------------------------------------------------------
-@njit(cache=True)
+@kernel
 def _adjoint_add(r, scale, extra, extra_scale, out):
     """``out = D_1^T (scale r) + extra_scale extra`` along time for one joint: ``r (L,)`` ->
     ``out (L + 1,)`` (``D_1^T r [t] = r[t - 1] - r[t]``, zero outside), ``extra (L + 1,)``."""
@@ -25,7 +23,7 @@ def _adjoint_add(r, scale, extra, extra_scale, out):
         out[t] = (a - b) + extra_scale * extra[t] if extra.shape[0] else a - b
 
 
-@njit(cache=True)
+@kernel
 def joint_terms(x, table, a_tgt, grad):
     """Smoothness plus joint targets at ``x (T, d)`` (targets ``a_tgt (A, d)``): value; gradient
     ``(T, d)`` written (or skipped where ``grad`` has no rows). The gradient as
@@ -73,7 +71,7 @@ def joint_terms(x, table, a_tgt, grad):
 
 
 # -- Orientation (the paper's roll/pitch form) ------------------------------------------------------
-@njit(cache=True)
+@kernel
 def _roll_error(roll, target, wrap):
     e = roll - target
     if wrap:
@@ -83,7 +81,7 @@ def _roll_error(roll, target, wrap):
     return e
 
 
-@njit(cache=True)
+@kernel
 def orientation(row, orient, grad, hess, gn, want_gn):
     """Value of the roll/pitch term at one knot from the rotation's last row ``(3,)``; its
     gradient ``(3,)``, Hessian ``(3, 3)`` and (``want_gn``) Gauss-Newton part in the row (written).
@@ -116,7 +114,7 @@ def orientation(row, orient, grad, hess, gn, want_gn):
     return rho * (er * er + ep * ep)
 
 
-@njit(cache=True)
+@kernel
 def orientation_value(row, orient):
     """The roll/pitch term at one knot (what ``Orientation.per_waypoint_row`` computes)."""
     rho, roll_d, pitch_d, wrap = orient[0], orient[1], orient[2], orient[3] > 0.5
@@ -131,7 +129,7 @@ def orientation_value(row, orient):
 
 
 # -- PositionTarget ------------------------------------------------------------------------------
-@njit(cache=True)
+@kernel
 def position_terms(t, pos, table, p_tgt, value, g_pos):
     """The position targets at knot ``t`` (targets ``p_tgt (P, 3)``): ``value`` plus their values,
     each added in turn; their gradient in the position ``g_pos (3,)`` written; returns (value, the
@@ -153,7 +151,7 @@ def position_terms(t, pos, table, p_tgt, value, g_pos):
 OVERLAP_SMOOTHING = 1e-18  # |c - o| = sqrt(|c - o|^2 + this): smooth where centres coincide (1e-9 m)
 
 
-@njit(cache=True)
+@kernel
 def link_point(s, table, pos, origins, c):
     """The centre ``c (3,)`` of link sphere ``s`` (written) from the joint origins ``(d, 3)`` and the
     end position ``pos (3,)``: ``o_i + f (o_{i+1} - o_i)``; returns ``i``, the last joint moving it."""
@@ -167,7 +165,7 @@ def link_point(s, table, pos, origins, c):
     return i
 
 
-@njit(cache=True)
+@kernel
 def _hinge(c, o, reach):
     """``(h, n, c - o)``: the hinge's depth ``reach - n`` and the distance ``n = |c - o|`` between a
     link sphere's centre ``c (3,)`` and an obstacle's ``o (3,)``."""
@@ -176,7 +174,7 @@ def _hinge(c, o, reach):
     return reach - n, n, e0, e1, e2
 
 
-@njit(cache=True)
+@kernel
 def obstacle_pair(c, o, rho, reach, g, hc, gnc):
     """One link sphere centred at ``c (3,)`` and one obstacle at ``o (3,)``: the squared hinge
     ``rho max(0, reach - |c - o|)^2``; where it acts, its gradient ``g (3,)``, Hessian ``hc (3, 3)``
@@ -198,7 +196,7 @@ def obstacle_pair(c, o, rho, reach, g, hc, gnc):
     return rho * h * h, True
 
 
-@njit(cache=True)
+@kernel
 def obstacles_value(table, o_ctr, pos, origins, c):
     """The obstacle terms at one knot from its joint origins and end position (``c (3,)`` scratch)."""
     value = 0.0
@@ -211,7 +209,7 @@ def obstacles_value(table, o_ctr, pos, origins, c):
     return value
 
 
-@njit(cache=True)
+@kernel
 def obstacles_at_knot(table, o_ctr, pos, axes, origins, rev, grad_t, block, gn_block, want_gn, c, g, hc, gnc, jac):
     """The obstacle terms at one knot: value returned; their gradient added to ``grad_t (d,)``,
     their Hessian to ``block (d, d)`` and (``want_gn``) Gauss-Newton part to ``gn_block (d, d)``.
@@ -232,7 +230,7 @@ def obstacles_at_knot(table, o_ctr, pos, axes, origins, rev, grad_t, block, gn_b
     return value
 
 
-@njit(cache=True)
+@kernel
 def obstacles_cross(table, o_ctr, o_dy, pos, axes, origins, rev, out_t, c, g, hc, gnc, jac):
     """``C dp`` of the obstacle terms at one knot, the centres moving by ``o_dy (K, 3)``: ``-J^T hc
     dy`` of each acting pair added to ``out_t (d,)`` (the gradient in ``c`` depends on ``c - o``)."""
