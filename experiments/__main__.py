@@ -20,6 +20,7 @@ COMMANDS = {
     "bench-hessian": ("experiments.bench_hessian", "dense vs structured Hessian + solve"),
     "bench-solve": ("experiments.bench_solve", "warm re-solves: IPOPT vs Newton vs SciPy SLSQP"),
     "bench-adapt": ("experiments.bench_adapt", "Algorithm 1 latency and throughput vs re-solves"),
+    "bench-obstacles": ("experiments.bench_obstacles", "the via point around an obstacle: composed terms vs the preset"),
     "bench-generic": ("experiments.bench_generic", "the generic autograd path on a user's problem: Hessians by torch.func vs vjp"),
     "learn": ("experiments.learn", "train a network through ArgminLayer"),
     "learn-weights": ("experiments.learn_weights", "recover hidden cost weights from demonstrations through ArgminLayer"),

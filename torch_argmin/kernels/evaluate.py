@@ -166,7 +166,8 @@ def evaluate(x, chain, table, tg, grad, blocks, gn_blocks, want_gn):
     scratch = np.empty((7, 3))
     oc, og = np.empty(3), np.empty(3)
     ohc, ognc = np.empty((3, 3)), np.empty((3, 3))
-    ojac = np.empty((d, 3))
+    mo = tm.moments(d)
+    uz = np.empty((2, d, 3))
     obstacles = table.o_first.shape[0] > 0
     for t in range(T):
         kin.fk_frames(x[t], chain, pos, rot, axes, origins, scratch)
@@ -181,7 +182,7 @@ def evaluate(x, chain, table, tg, grad, blocks, gn_blocks, want_gn):
         kin.pose_blocks(axes, rev, dpos, ju, wj, hj, gn_row, curv, want_gn, blocks[t], gn_blocks[t])
         if obstacles:
             value += tm.obstacles_at_knot(table, tg.o, pos, axes, origins, rev, grad[t], blocks[t], gn_blocks[t],
-                                          want_gn, oc, og, ohc, ognc, ojac)
+                                          want_gn, mo, oc, og, ohc, ognc, uz)
     return value
 
 

@@ -159,34 +159,3 @@ def pose_blocks(axes, rev, dpos, ju, wj, hj, gn_row, curv, want_gn, block, gn_bl
                     gu += ju[i, a] * (gn_row[a, 0] * ju[j, 0] + gn_row[a, 1] * ju[j, 1] + gn_row[a, 2] * ju[j, 2])
                 gn_block[i, j] = curv * jj + gu
                 gn_block[j, i] = curv * jj + gu
-
-
-@kernel
-def point_blocks(axes, rev, jac, last, g, hc, gnc, want_gn, block, gn_block):
-    """A cost of a link point's position added to one knot's Hessian block ``block (d, d)``: with
-    the point's columns ``jac (d, 3)`` (:func:`point_columns`, joints ``0 .. last``), its gradient
-    ``g (3,)`` and Hessian ``hc (3, 3)`` in the point, ``h_ab += z_a . (J_b x g)`` (revolute ``a``,
-    ``a <= b``; the second-order kinematics) ``+ J_a^T hc J_b``, and (``want_gn``) ``gn_block +=
-    J_a^T gnc J_b``."""
-    for a in range(last + 1):
-        for b in range(a, last + 1):
-            h = 0.0
-            if rev[a] > 0.5:
-                c0 = jac[b, 1] * g[2] - jac[b, 2] * g[1]
-                c1 = jac[b, 2] * g[0] - jac[b, 0] * g[2]
-                c2 = jac[b, 0] * g[1] - jac[b, 1] * g[0]
-                h = axes[a, 0] * c0 + axes[a, 1] * c1 + axes[a, 2] * c2
-            q = 0.0
-            gq = 0.0
-            for i in range(3):
-                hb = hc[i, 0] * jac[b, 0] + hc[i, 1] * jac[b, 1] + hc[i, 2] * jac[b, 2]
-                q += jac[a, i] * hb
-                if want_gn:
-                    gq += jac[a, i] * (gnc[i, 0] * jac[b, 0] + gnc[i, 1] * jac[b, 1] + gnc[i, 2] * jac[b, 2])
-            block[a, b] += h + q
-            if a != b:
-                block[b, a] += h + q
-            if want_gn:
-                gn_block[a, b] += gq
-                if a != b:
-                    gn_block[b, a] += gq

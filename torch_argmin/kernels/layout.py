@@ -77,7 +77,8 @@ class Table(NamedTuple):
     ``a_way (A,)`` int64 knots, ``a_rho (A,)``. The orientation at every knot ``orient (4,)`` =
     (rho, roll, pitch, wrap). Position targets ``p_way (P,)`` int64, ``p_rho (P,)``. Link spheres
     ``s_seg (S,)`` int64 (the segment from joint origin ``i`` to ``i + 1``, the last to the end
-    effector), ``s_frac (S,)`` along it. Obstacles: ``o_first``, ``o_last (K,)`` int64 (the link
+    effector), ``s_frac (S,)`` along it, ``s_next (S,)`` int64 the first sphere after its segment's
+    (the spheres of a segment are consecutive: a segment out of reach is skipped at once). Obstacles: ``o_first``, ``o_last (K,)`` int64 (the link
     spheres ``[first, last)`` kept clear of each), ``o_rho (K,)`` weights, ``o_reach (K,)`` the
     distance between centres below which the hinge acts (link radius + obstacle radius + margin)."""
 
@@ -89,6 +90,7 @@ class Table(NamedTuple):
     p_rho: np.ndarray
     s_seg: np.ndarray
     s_frac: np.ndarray
+    s_next: np.ndarray
     o_first: np.ndarray
     o_last: np.ndarray
     o_rho: np.ndarray

@@ -4,9 +4,10 @@ are those of the kinds' own modules; :mod:`.evaluate` sums them over a :class:`~
 from __future__ import annotations
 
 import math
+from typing import NamedTuple
 
 import numpy as np
-from ._cache import kernel  # (first: numba's cache keyed on all the kernels' sources)
+from ._cache import kernel, step  # (first: numba's cache keyed on all the kernels' sources)
 
 from . import kinematics as kin
 
@@ -151,7 +152,7 @@ def position_terms(t, pos, table, p_tgt, value, g_pos):
 OVERLAP_SMOOTHING = 1e-18  # |c - o| = sqrt(|c - o|^2 + this): smooth where centres coincide (1e-9 m)
 
 
-@kernel
+@step
 def link_point(s, table, pos, origins, c):
     """The centre ``c (3,)`` of link sphere ``s`` (written) from the joint origins ``(d, 3)`` and the
     end position ``pos (3,)``: ``o_i + f (o_{i+1} - o_i)``; returns ``i``, the last joint moving it."""
@@ -165,7 +166,24 @@ def link_point(s, table, pos, origins, c):
     return i
 
 
-@kernel
+@step
+def segment_out_of_reach(i, pos, origins, o, reach):
+    """Whether every point of segment ``i`` (joint origin ``i`` to ``i + 1``, the last to the end
+    position) is at least ``reach`` from ``o (3,)``: then none of its link spheres acts (their
+    centres lie on it), and they are skipped."""
+    last = i + 1 >= origins.shape[0]
+    a0, a1, a2 = origins[i, 0], origins[i, 1], origins[i, 2]
+    e0 = (pos[0] if last else origins[i + 1, 0]) - a0
+    e1 = (pos[1] if last else origins[i + 1, 1]) - a1
+    e2 = (pos[2] if last else origins[i + 1, 2]) - a2
+    den = e0 * e0 + e1 * e1 + e2 * e2
+    num = (o[0] - a0) * e0 + (o[1] - a1) * e1 + (o[2] - a2) * e2
+    f = min(max(num / den, 0.0), 1.0) if den > 0.0 else 0.0
+    x0, x1, x2 = a0 + f * e0 - o[0], a1 + f * e1 - o[1], a2 + f * e2 - o[2]
+    return x0 * x0 + x1 * x1 + x2 * x2 >= reach * reach
+
+
+@step
 def _hinge(c, o, reach):
     """``(h, n, c - o)``: the hinge's depth ``reach - n`` and the distance ``n = |c - o|`` between a
     link sphere's centre ``c (3,)`` and an obstacle's ``o (3,)``."""
@@ -174,7 +192,7 @@ def _hinge(c, o, reach):
     return reach - n, n, e0, e1, e2
 
 
-@kernel
+@step
 def obstacle_pair(c, o, rho, reach, g, hc, gnc):
     """One link sphere centred at ``c (3,)`` and one obstacle at ``o (3,)``: the squared hinge
     ``rho max(0, reach - |c - o|)^2``; where it acts, its gradient ``g (3,)``, Hessian ``hc (3, 3)``
@@ -196,37 +214,193 @@ def obstacle_pair(c, o, rho, reach, g, hc, gnc):
     return rho * h * h, True
 
 
-@kernel
+@step
 def obstacles_value(table, o_ctr, pos, origins, c):
     """The obstacle terms at one knot from its joint origins and end position (``c (3,)`` scratch)."""
     value = 0.0
     for kk in range(table.o_first.shape[0]):
-        for s in range(table.o_first[kk], table.o_last[kk]):
-            link_point(s, table, pos, origins, c)
-            h = _hinge(c, o_ctr[kk], table.o_reach[kk])[0]
-            if h > 0.0:
-                value += table.o_rho[kk] * h * h
+        s = table.o_first[kk]
+        while s < table.o_last[kk]:
+            nxt = table.s_next[s]
+            if not segment_out_of_reach(table.s_seg[s], pos, origins, o_ctr[kk], table.o_reach[kk]):
+                for q in range(s, nxt):
+                    link_point(q, table, pos, origins, c)
+                    h = _hinge(c, o_ctr[kk], table.o_reach[kk])[0]
+                    if h > 0.0:
+                        value += table.o_rho[kk] * h * h
+            s = nxt
     return value
 
 
+class Moments(NamedTuple):
+    """One knot's acting pairs summed by the segment ``i`` of their link sphere (moved by joints ``0
+    .. i``): what the obstacle terms' gradient and Hessian block are made of. With each pair's
+    centre ``c``, gradient ``g``, Hessian ``H`` and Gauss-Newton part ``N`` in ``c`` and ``K = [c]x``
+    (``K v = c x v``): sums of ``g``, ``c x g`` ``(d, 3)``, ``c . g`` ``(d,)``, ``c g^T``, ``H``, ``H K``,
+    ``K^T H K``, ``N``, ``N K``, ``K^T N K`` ``(d, 3, 3)``; then summed from the last segment down
+    (a pair of segment ``i`` reaches the block's entries ``a, b <= i``)."""
+
+    g: np.ndarray
+    cxg: np.ndarray
+    cg: np.ndarray
+    cgt: np.ndarray
+    h0: np.ndarray
+    h1: np.ndarray
+    h2: np.ndarray
+    n0: np.ndarray
+    n1: np.ndarray
+    n2: np.ndarray
+    hk: np.ndarray  # (3, 3) scratch
+
+
 @kernel
-def obstacles_at_knot(table, o_ctr, pos, axes, origins, rev, grad_t, block, gn_block, want_gn, c, g, hc, gnc, jac):
-    """The obstacle terms at one knot: value returned; their gradient added to ``grad_t (d,)``,
-    their Hessian to ``block (d, d)`` and (``want_gn``) Gauss-Newton part to ``gn_block (d, d)``.
-    Only the acting pairs (within reach) have derivatives."""
+def moments(d):
+    """Scratch :class:`Moments` for ``d`` joints."""
+    return Moments(np.zeros((d, 3)), np.zeros((d, 3)), np.zeros(d), np.zeros((d, 3, 3)), np.zeros((d, 3, 3)),
+                   np.zeros((d, 3, 3)), np.zeros((d, 3, 3)), np.zeros((d, 3, 3)), np.zeros((d, 3, 3)),
+                   np.zeros((d, 3, 3)), np.zeros((3, 3)))
+
+
+@step
+def _clear(mo):
+    mo.g[:, :] = 0.0
+    mo.cxg[:, :] = 0.0
+    mo.cg[:] = 0.0
+    for a in (mo.cgt, mo.h0, mo.h1, mo.h2, mo.n0, mo.n1, mo.n2):
+        a[:, :, :] = 0.0
+
+
+@step
+def _add_curvature(src, c, m0, m1, m2, hk):
+    """``m0 += H``, ``m1 += H K``, ``m2 += K^T H K`` (``H = src (3, 3)``, ``K = [c]x``; ``hk (3, 3)``
+    scratch)."""
+    c0, c1, c2 = c[0], c[1], c[2]
+    for r in range(3):  # (H K)[:, q] = H (e_q x ...): K's columns are c x e_q
+        hk[r, 0] = src[r, 1] * c2 - src[r, 2] * c1
+        hk[r, 1] = src[r, 2] * c0 - src[r, 0] * c2
+        hk[r, 2] = src[r, 0] * c1 - src[r, 1] * c0
+    for q in range(3):  # K^T (H K) = -(c x (H K)[:, q]) column by column
+        a0, a1, a2 = hk[0, q], hk[1, q], hk[2, q]
+        m2[0, q] -= c1 * a2 - c2 * a1
+        m2[1, q] -= c2 * a0 - c0 * a2
+        m2[2, q] -= c0 * a1 - c1 * a0
+        for r in range(3):
+            m0[r, q] += src[r, q]
+            m1[r, q] += hk[r, q]
+
+
+@step
+def _add_pair(mo, i, c, g, hc, gnc, want_gn):
+    """One acting pair of segment ``i`` added to the moments ``mo``."""
+    mo.g[i, 0] += g[0]
+    mo.g[i, 1] += g[1]
+    mo.g[i, 2] += g[2]
+    mo.cxg[i, 0] += c[1] * g[2] - c[2] * g[1]
+    mo.cxg[i, 1] += c[2] * g[0] - c[0] * g[2]
+    mo.cxg[i, 2] += c[0] * g[1] - c[1] * g[0]
+    mo.cg[i] += c[0] * g[0] + c[1] * g[1] + c[2] * g[2]
+    for r in range(3):
+        for q in range(3):
+            mo.cgt[i, r, q] += c[r] * g[q]
+    _add_curvature(hc, c, mo.h0[i], mo.h1[i], mo.h2[i], mo.hk)
+    if want_gn:
+        _add_curvature(gnc, c, mo.n0[i], mo.n1[i], mo.n2[i], mo.hk)
+
+
+@step
+def _suffix(mo):
+    """Each segment's moments plus those of the segments after it."""
+    d = mo.g.shape[0]
+    for i in range(d - 2, -1, -1):
+        for r in range(3):
+            mo.g[i, r] += mo.g[i + 1, r]
+            mo.cxg[i, r] += mo.cxg[i + 1, r]
+            for q in range(3):
+                for a in (mo.cgt, mo.h0, mo.h1, mo.h2, mo.n0, mo.n1, mo.n2):
+                    a[i, r, q] += a[i + 1, r, q]
+        mo.cg[i] += mo.cg[i + 1]
+
+
+@step
+def _quad(m0, m1, m2, ua, za, ub, zb):
+    """``sum J_a(c)^T M J_b(c)`` over the pairs from their moments, ``J_j(c) = u_j - c x z_j``:
+    ``u_a^T M0 u_b - u_a^T M1 z_b - z_a^T M1^T u_b + z_a^T M2 z_b``."""
+    s = 0.0
+    for r in range(3):
+        s += ua[r] * (m0[r, 0] * ub[0] + m0[r, 1] * ub[1] + m0[r, 2] * ub[2])
+        s -= ua[r] * (m1[r, 0] * zb[0] + m1[r, 1] * zb[1] + m1[r, 2] * zb[2])
+        s -= ub[r] * (m1[r, 0] * za[0] + m1[r, 1] * za[1] + m1[r, 2] * za[2])
+        s += za[r] * (m2[r, 0] * zb[0] + m2[r, 1] * zb[1] + m2[r, 2] * zb[2])
+    return s
+
+
+@step
+def obstacles_at_knot(table, o_ctr, pos, axes, origins, rev, grad_t, block, gn_block, want_gn, mo, c, g, hc, gnc,
+                      uz):
+    """The obstacle terms at one knot: value returned; their gradient added to ``grad_t (d,)``, their
+    Hessian to ``block (d, d)`` and (``want_gn``) Gauss-Newton part to ``gn_block (d, d)``.
+
+    A link point's derivative in joint ``j`` is ``J_j(c) = u_j - c x z_j`` (revolute: ``u_j = o_j x
+    z_j``; prismatic: ``u_j`` the axis, ``z_j = 0``), affine in ``c``: the acting pairs are summed
+    into :class:`Moments` by segment and the block is formed once per knot from them, ``O(d^2)``
+    whatever the number of pairs. Its second-order part ``z_a . sum J_b(c) x g`` (revolute ``a``, ``a
+    <= b``) is ``z_a . (u_b x G - z_b (c . g) + (c g^T) z_b)`` summed. ``mo``: :func:`moments` scratch,
+    ``uz (2, d, 3)`` scratch."""
     value = 0.0
     d = axes.shape[0]
+    acting_here = False
     for kk in range(table.o_first.shape[0]):
-        for s in range(table.o_first[kk], table.o_last[kk]):
-            last = link_point(s, table, pos, origins, c)
-            v, acting = obstacle_pair(c, o_ctr[kk], table.o_rho[kk], table.o_reach[kk], g, hc, gnc)
-            value += v
-            if not acting:
+        s = table.o_first[kk]
+        while s < table.o_last[kk]:
+            nxt = table.s_next[s]
+            if segment_out_of_reach(table.s_seg[s], pos, origins, o_ctr[kk], table.o_reach[kk]):
+                s = nxt
                 continue
-            kin.point_columns(c, last, axes, origins, rev, jac)
-            for j in range(d):
-                grad_t[j] += jac[j, 0] * g[0] + jac[j, 1] * g[1] + jac[j, 2] * g[2]
-            kin.point_blocks(axes, rev, jac, last, g, hc, gnc, want_gn, block, gn_block)
+            for q in range(s, nxt):
+                last = link_point(q, table, pos, origins, c)
+                v, acting = obstacle_pair(c, o_ctr[kk], table.o_rho[kk], table.o_reach[kk], g, hc, gnc)
+                if not acting:
+                    continue
+                if not acting_here:
+                    _clear(mo)
+                    acting_here = True
+                value += v
+                _add_pair(mo, last, c, g, hc, gnc, want_gn)
+            s = nxt
+    if not acting_here:
+        return value
+    _suffix(mo)
+    u, z = uz[0], uz[1]
+    for j in range(d):
+        for r in range(3):
+            z[j, r] = axes[j, r] if rev[j] > 0.5 else 0.0
+        if rev[j] > 0.5:
+            o = origins[j]
+            u[j, 0] = o[1] * axes[j, 2] - o[2] * axes[j, 1]
+            u[j, 1] = o[2] * axes[j, 0] - o[0] * axes[j, 2]
+            u[j, 2] = o[0] * axes[j, 1] - o[1] * axes[j, 0]
+        else:
+            u[j, 0], u[j, 1], u[j, 2] = axes[j, 0], axes[j, 1], axes[j, 2]
+    for b in range(d):
+        G, ub, zb = mo.g[b], u[b], z[b]
+        grad_t[b] += (ub[0] * G[0] + ub[1] * G[1] + ub[2] * G[2]
+                      + zb[0] * mo.cxg[b, 0] + zb[1] * mo.cxg[b, 1] + zb[2] * mo.cxg[b, 2])
+        cg, cgt = mo.cg[b], mo.cgt[b]
+        v0 = ub[1] * G[2] - ub[2] * G[1] - zb[0] * cg + cgt[0, 0] * zb[0] + cgt[0, 1] * zb[1] + cgt[0, 2] * zb[2]
+        v1 = ub[2] * G[0] - ub[0] * G[2] - zb[1] * cg + cgt[1, 0] * zb[0] + cgt[1, 1] * zb[1] + cgt[1, 2] * zb[2]
+        v2 = ub[0] * G[1] - ub[1] * G[0] - zb[2] * cg + cgt[2, 0] * zb[0] + cgt[2, 1] * zb[1] + cgt[2, 2] * zb[2]
+        for a in range(b + 1):
+            h = _quad(mo.h0[b], mo.h1[b], mo.h2[b], u[a], z[a], ub, zb)
+            if rev[a] > 0.5:
+                h += axes[a, 0] * v0 + axes[a, 1] * v1 + axes[a, 2] * v2
+            block[a, b] += h
+            if a != b:
+                block[b, a] += h
+            if want_gn:
+                gh = _quad(mo.n0[b], mo.n1[b], mo.n2[b], u[a], z[a], ub, zb)
+                gn_block[a, b] += gh
+                if a != b:
+                    gn_block[b, a] += gh
     return value
 
 
@@ -237,13 +411,20 @@ def obstacles_cross(table, o_ctr, o_dy, pos, axes, origins, rev, out_t, c, g, hc
     d = axes.shape[0]
     for kk in range(table.o_first.shape[0]):
         dy = o_dy[kk]
-        for s in range(table.o_first[kk], table.o_last[kk]):
-            last = link_point(s, table, pos, origins, c)
-            _, acting = obstacle_pair(c, o_ctr[kk], table.o_rho[kk], table.o_reach[kk], g, hc, gnc)
-            if not acting:
+        s = table.o_first[kk]
+        while s < table.o_last[kk]:
+            nxt = table.s_next[s]
+            if segment_out_of_reach(table.s_seg[s], pos, origins, o_ctr[kk], table.o_reach[kk]):
+                s = nxt
                 continue
-            kin.point_columns(c, last, axes, origins, rev, jac)
-            for a in range(3):
-                hd = hc[a, 0] * dy[0] + hc[a, 1] * dy[1] + hc[a, 2] * dy[2]
-                for j in range(d):
-                    out_t[j] -= jac[j, a] * hd
+            for q in range(s, nxt):
+                last = link_point(q, table, pos, origins, c)
+                _, acting = obstacle_pair(c, o_ctr[kk], table.o_rho[kk], table.o_reach[kk], g, hc, gnc)
+                if not acting:
+                    continue
+                kin.point_columns(c, last, axes, origins, rev, jac)
+                for a in range(3):
+                    hd = hc[a, 0] * dy[0] + hc[a, 1] * dy[1] + hc[a, 2] * dy[2]
+                    for j in range(d):
+                        out_t[j] -= jac[j, a] * hd
+            s = nxt

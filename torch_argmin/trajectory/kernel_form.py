@@ -52,7 +52,7 @@ class TableRows:
         self.rho_s = np.zeros(3)
         self.orient = np.zeros(4)
         self.joint, self.position = [], []  # (knot, weight)
-        self.s_seg, self.s_frac = [], []
+        self.s_seg, self.s_frac, self.s_next = [], [], []
         self.obstacles = []  # (first sphere, last sphere, weight, reach)
 
     def smoothness(self, rho) -> None:
@@ -70,7 +70,11 @@ class TableRows:
     def spheres(self, segment, fraction, weight: float, reach) -> None:
         """Link spheres ``segment``, ``fraction (S,)`` kept clear of one obstacle per ``reach`` entry."""
         first = len(self.s_seg)
-        self.s_seg.extend(int(s) for s in segment)
+        segment = [int(s) for s in segment]
+        for k in range(len(segment)):  # the first sphere of the next segment
+            nxt = next((j for j in range(k, len(segment)) if segment[j] != segment[k]), len(segment))
+            self.s_next.append(first + nxt)
+        self.s_seg.extend(segment)
         self.s_frac.extend(float(f) for f in fraction)
         for r in reach:
             self.obstacles.append((first, len(self.s_seg), weight, float(r)))
@@ -81,7 +85,7 @@ class TableRows:
         ob = self.obstacles
         return Table(self.rho_s, i64([k for k, _ in self.joint]), f64([w for _, w in self.joint]), self.orient,
                      i64([k for k, _ in self.position]), f64([w for _, w in self.position]), i64(self.s_seg),
-                     f64(self.s_frac), i64([o[0] for o in ob]), i64([o[1] for o in ob]), f64([o[2] for o in ob]),
+                     f64(self.s_frac), i64(self.s_next), i64([o[0] for o in ob]), i64([o[1] for o in ob]), f64([o[2] for o in ob]),
                      f64([o[3] for o in ob]))
 
 
