@@ -50,14 +50,17 @@ def cost(x, chain, table, tg):
     row = np.empty(3)
     c = np.empty(d)
     s = np.empty(d)
+    if table.o_first.shape[0] > 0:  # the whole kinematics at every knot: the orientation from it too
+        for t in range(T):
+            kin.fk_frames(x[t], chain, pos, rot, axes, origins, scratch)
+            value += tm.orientation_value(rot[2], table.orient) + tm.obstacles_value(table, tg.o, pos, origins, row)
+        return _positions_value(value, x, chain, table, tg.p, pos, rot, axes, origins, scratch)
     for t in range(T):
         for j in range(d):
             c[j], s[j] = math.cos(x[t, j]), math.sin(x[t, j])
         kin.last_row_trig(c, s, chain, row, scratch[0])
         value += tm.orientation_value(row, table.orient)
-    value = _positions_value(value, x, chain, table, tg.p, pos, rot, axes, origins, scratch)
-    value = _obstacles_value(value, x, chain, table, tg.o, pos, rot, axes, origins, scratch, row)
-    return value
+    return _positions_value(value, x, chain, table, tg.p, pos, rot, axes, origins, scratch)
 
 
 @kernel

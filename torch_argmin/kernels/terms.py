@@ -170,25 +170,35 @@ def link_point(s, table, pos, origins, c):
 def segment_out_of_reach(i, pos, origins, o, reach):
     """Whether every point of segment ``i`` (joint origin ``i`` to ``i + 1``, the last to the end
     position) is at least ``reach`` from ``o (3,)``: then none of its link spheres acts (their
-    centres lie on it), and they are skipped."""
+    centres lie on it), and they are skipped. (The distance to the segment without a division:
+    with ``w = o - a``, ``e = b - a``, inside it ``|w|^2 - (w.e)^2 / |e|^2``.)"""
     last = i + 1 >= origins.shape[0]
     a0, a1, a2 = origins[i, 0], origins[i, 1], origins[i, 2]
     e0 = (pos[0] if last else origins[i + 1, 0]) - a0
     e1 = (pos[1] if last else origins[i + 1, 1]) - a1
     e2 = (pos[2] if last else origins[i + 1, 2]) - a2
+    w0, w1, w2 = o[0] - a0, o[1] - a1, o[2] - a2
+    ww = w0 * w0 + w1 * w1 + w2 * w2
+    num = w0 * e0 + w1 * e1 + w2 * e2
     den = e0 * e0 + e1 * e1 + e2 * e2
-    num = (o[0] - a0) * e0 + (o[1] - a1) * e1 + (o[2] - a2) * e2
-    f = min(max(num / den, 0.0), 1.0) if den > 0.0 else 0.0
-    x0, x1, x2 = a0 + f * e0 - o[0], a1 + f * e1 - o[1], a2 + f * e2 - o[2]
-    return x0 * x0 + x1 * x1 + x2 * x2 >= reach * reach
+    r2 = reach * reach
+    if num <= 0.0:
+        return ww >= r2
+    if num >= den:  # beyond the far end: |o - b|^2 = |w|^2 - 2 w.e + |e|^2
+        return ww - 2.0 * num + den >= r2
+    return ww * den - num * num >= r2 * den
 
 
 @step
 def _hinge(c, o, reach):
     """``(h, n, c - o)``: the hinge's depth ``reach - n`` and the distance ``n = |c - o|`` between a
-    link sphere's centre ``c (3,)`` and an obstacle's ``o (3,)``."""
+    link sphere's centre ``c (3,)`` and an obstacle's ``o (3,)`` (no square root out of reach: ``h
+    = -1`` there)."""
     e0, e1, e2 = c[0] - o[0], c[1] - o[1], c[2] - o[2]
-    n = math.sqrt(e0 * e0 + e1 * e1 + e2 * e2 + OVERLAP_SMOOTHING)
+    n2 = e0 * e0 + e1 * e1 + e2 * e2 + OVERLAP_SMOOTHING
+    if n2 >= reach * reach:
+        return -1.0, reach, e0, e1, e2
+    n = math.sqrt(n2)
     return reach - n, n, e0, e1, e2
 
 
