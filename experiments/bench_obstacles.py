@@ -38,7 +38,7 @@ F64 = torch.float64
 def parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="python -m experiments bench-obstacles", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--robot", default="panda", choices=robots.available())
+    ap.add_argument("--robot", default="panda", choices=robots.available(), help="the arm (default: panda)")
     ap.add_argument("--T", type=_cli.int_range(4, 400), default=50, help="way-points (default: the paper's 50)")
     ap.add_argument("--tasks", type=_cli.int_range(1, 200), default=8, help="start / goal pairs (default 8)")
     ap.add_argument("--repeats", type=_cli.int_range(1, 1000), default=7, help="timed calls per task (median)")
