@@ -64,6 +64,11 @@ def _per_iteration(problem, p, xi, repeats, **kw):
     return whole, res, (whole - fixed) / max(iters, 1)
 
 
+def _per(res) -> str:
+    """Factorisations per iteration (box-QP rounds and damping retries: what an iteration repeats)."""
+    return f"{float(res.info['factorisations'][0]) / max(int(res.iterations[0]), 1):.1f}"
+
+
 def scene(robot, T: int, n: int, seed: int = 0):
     """``n`` tasks: (preset, its p, the prior, the composed problem, its p)."""
     q_start, q_goal = sampling.endpoints(robot, n, seed=seed, bounds=registry.bounds(robot))
@@ -111,7 +116,8 @@ def main(argv=None) -> int:
         e_o = E.evaluation_seconds(composed.kernel_form(po), prior)
         t_torch = ta.solve(composed, po, prior, engine="torch")
         row = [i, f"{1e3 * t_v:.2f} ({int(r_v.iterations[0])})", f"{1e3 * t_o:.2f} ({int(r_o.iterations[0])})",
-               f"{1e3 * it_v:.3f}", f"{1e3 * it_o:.3f}", f"{it_o / it_v:.2f}x", f"{1e6 * e_v:.0f}", f"{1e6 * e_o:.0f}",
+               f"{1e3 * it_v:.3f}", f"{1e3 * it_o:.3f}", f"{it_o / it_v:.2f}x", _per(r_v), _per(r_o),
+               f"{1e6 * e_v:.0f}", f"{1e6 * e_o:.0f}",
                f"{1e3 * t_torch.seconds:.0f}"]
         if jit:
             opts = dict(ipopt.JIT)
@@ -126,7 +132,8 @@ def main(argv=None) -> int:
         ratios.append(it_o / it_v)
         eval_ratios.append(e_o / e_v)
     head = ["task", "ViaPoint ms (iters)", "+obstacle ms (iters)", "ViaPoint ms/iter", "+obstacle ms/iter",
-            "iter ratio", "ViaPoint eval us", "+obstacle eval us", "torch engine ms"]
+            "iter ratio", "ViaPoint factorisations/iter", "+obstacle factorisations/iter", "ViaPoint eval us",
+            "+obstacle eval us", "torch engine ms"]
     if jit:
         head += ["IPOPT-jit ms", "ours / IPOPT", "cost gap vs IPOPT"]
     head += ["prior clearance m", "clearance m", "status"]

@@ -167,8 +167,7 @@ def evaluate(x, chain, table, tg, grad, blocks, gn_blocks, want_gn):
     wj = np.empty((d, 3))
     hj = np.empty((d, 3))
     scratch = np.empty((7, 3))
-    oc, og = np.empty(3), np.empty(3)
-    ohc, ognc = np.empty((3, 3)), np.empty((3, 3))
+    oc, og, ou = np.empty(3), np.empty(3), np.empty(3)
     mo = tm.moments(d)
     uz = np.empty((2, d, 3))
     obstacles = table.o_first.shape[0] > 0
@@ -185,7 +184,7 @@ def evaluate(x, chain, table, tg, grad, blocks, gn_blocks, want_gn):
         kin.pose_blocks(axes, rev, dpos, ju, wj, hj, gn_row, curv, want_gn, blocks[t], gn_blocks[t])
         if obstacles:
             value += tm.obstacles_at_knot(table, tg.o, pos, axes, origins, rev, grad[t], blocks[t], gn_blocks[t],
-                                          want_gn, mo, oc, og, ohc, ognc, uz)
+                                          want_gn, mo, oc, og, ou, uz)
     return value
 
 
@@ -219,12 +218,11 @@ def cross_jvp(x, chain, table, tg, dy, out):
             out[t, j] -= 2.0 * table.p_rho[m] * (c0 * dy.p[m, 0] + c1 * dy.p[m, 1] + c2 * dy.p[m, 2])
     if table.o_first.shape[0] == 0:
         return
-    c, g = np.empty(3), np.empty(3)
-    hc, gnc = np.empty((3, 3)), np.empty((3, 3))
+    c, g, u = np.empty(3), np.empty(3), np.empty(3)
     jac = np.empty((d, 3))
     for t in range(T):
         kin.fk_frames(x[t], chain, pos, rot, axes, origins, scratch)
-        tm.obstacles_cross(table, tg.o, dy.o, pos, axes, origins, rev, out[t], c, g, hc, gnc, jac)
+        tm.obstacles_cross(table, tg.o, dy.o, pos, axes, origins, rev, out[t], c, g, u, jac)
 
 
 @kernel

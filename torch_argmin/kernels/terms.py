@@ -203,25 +203,20 @@ def _hinge(c, o, reach):
 
 
 @step
-def obstacle_pair(c, o, rho, reach, g, hc, gnc):
+def obstacle_pair(c, o, rho, reach, g, u):
     """One link sphere centred at ``c (3,)`` and one obstacle at ``o (3,)``: the squared hinge
-    ``rho max(0, reach - |c - o|)^2``; where it acts, its gradient ``g (3,)``, Hessian ``hc (3, 3)``
-    and Gauss-Newton part ``gnc (3, 3)`` in ``c`` written (``-2 rho h u``, ``2 rho ((1 + h / n) u
-    u^T - (h / n) I)``, ``2 rho u u^T``; ``u`` the unit vector from the obstacle, ``n`` the
-    distance, ``h = reach - n``). Returns (value, acting)."""
+    ``rho max(0, reach - |c - o|)^2``; where it acts, its gradient ``g (3,)`` in ``c`` (``-2 rho h
+    u``) and the unit vector ``u (3,)`` from the obstacle written. Its Hessian in ``c`` is ``alpha u
+    u^T - beta I`` (``alpha = 2 rho (1 + h / n)``, ``beta = 2 rho h / n``; ``n`` the distance, ``h =
+    reach - n``), its Gauss-Newton part ``2 rho u u^T``. Returns (value, acting, alpha, beta)."""
     h, n, e0, e1, e2 = _hinge(c, o, reach)
     if not (h > 0.0):
-        return 0.0, False
-    u0, u1, u2 = e0 / n, e1 / n, e2 / n
+        return 0.0, False, 0.0, 0.0
+    u[0], u[1], u[2] = e0 / n, e1 / n, e2 / n
     two = 2.0 * rho
-    g[0], g[1], g[2] = -two * h * u0, -two * h * u1, -two * h * u2
+    g[0], g[1], g[2] = -two * h * u[0], -two * h * u[1], -two * h * u[2]
     r = h / n
-    uu = (u0, u1, u2)
-    for a in range(3):
-        for b in range(3):
-            gnc[a, b] = two * uu[a] * uu[b]
-            hc[a, b] = gnc[a, b] * (1.0 + r) - (two * r if a == b else 0.0)
-    return rho * h * h, True
+    return rho * h * h, True, two * (1.0 + r), two * r
 
 
 @step
@@ -260,7 +255,6 @@ class Moments(NamedTuple):
     n0: np.ndarray
     n1: np.ndarray
     n2: np.ndarray
-    hk: np.ndarray  # (3, 3) scratch
 
 
 @kernel
@@ -268,7 +262,7 @@ def moments(d):
     """Scratch :class:`Moments` for ``d`` joints."""
     return Moments(np.zeros((d, 3)), np.zeros((d, 3)), np.zeros(d), np.zeros((d, 3, 3)), np.zeros((d, 3, 3)),
                    np.zeros((d, 3, 3)), np.zeros((d, 3, 3)), np.zeros((d, 3, 3)), np.zeros((d, 3, 3)),
-                   np.zeros((d, 3, 3)), np.zeros((3, 3)))
+                   np.zeros((d, 3, 3)))
 
 
 @step
@@ -281,40 +275,41 @@ def _clear(mo):
 
 
 @step
-def _add_curvature(src, c, m0, m1, m2, hk):
-    """``m0 += H``, ``m1 += H K``, ``m2 += K^T H K`` (``H = src (3, 3)``, ``K = [c]x``; ``hk (3, 3)``
-    scratch)."""
+def _add_pair(mo, i, c, g, u, alpha, beta, gn_alpha, want_gn):
+    """One acting pair of segment ``i`` added to the moments ``mo``: its centre ``c``, gradient ``g``,
+    and Hessian ``H = alpha u u^T - beta I`` (Gauss-Newton part ``gn_alpha u u^T``), so that with
+    ``K = [c]x`` and ``w = u x c`` (``= K^T u``): ``H K = alpha u w^T - beta K`` and ``K^T H K = alpha
+    w w^T - beta (|c|^2 I - c c^T)``."""
     c0, c1, c2 = c[0], c[1], c[2]
-    for r in range(3):  # (H K)[:, q] = H (e_q x ...): K's columns are c x e_q
-        hk[r, 0] = src[r, 1] * c2 - src[r, 2] * c1
-        hk[r, 1] = src[r, 2] * c0 - src[r, 0] * c2
-        hk[r, 2] = src[r, 0] * c1 - src[r, 1] * c0
-    for q in range(3):  # K^T (H K) = -(c x (H K)[:, q]) column by column
-        a0, a1, a2 = hk[0, q], hk[1, q], hk[2, q]
-        m2[0, q] -= c1 * a2 - c2 * a1
-        m2[1, q] -= c2 * a0 - c0 * a2
-        m2[2, q] -= c0 * a1 - c1 * a0
-        for r in range(3):
-            m0[r, q] += src[r, q]
-            m1[r, q] += hk[r, q]
-
-
-@step
-def _add_pair(mo, i, c, g, hc, gnc, want_gn):
-    """One acting pair of segment ``i`` added to the moments ``mo``."""
     mo.g[i, 0] += g[0]
     mo.g[i, 1] += g[1]
     mo.g[i, 2] += g[2]
-    mo.cxg[i, 0] += c[1] * g[2] - c[2] * g[1]
-    mo.cxg[i, 1] += c[2] * g[0] - c[0] * g[2]
-    mo.cxg[i, 2] += c[0] * g[1] - c[1] * g[0]
-    mo.cg[i] += c[0] * g[0] + c[1] * g[1] + c[2] * g[2]
+    mo.cxg[i, 0] += c1 * g[2] - c2 * g[1]
+    mo.cxg[i, 1] += c2 * g[0] - c0 * g[2]
+    mo.cxg[i, 2] += c0 * g[1] - c1 * g[0]
+    mo.cg[i] += c0 * g[0] + c1 * g[1] + c2 * g[2]
+    w0, w1, w2 = u[1] * c2 - u[2] * c1, u[2] * c0 - u[0] * c2, u[0] * c1 - u[1] * c0
+    w = (w0, w1, w2)
+    cc = c0 * c0 + c1 * c1 + c2 * c2
     for r in range(3):
         for q in range(3):
             mo.cgt[i, r, q] += c[r] * g[q]
-    _add_curvature(hc, c, mo.h0[i], mo.h1[i], mo.h2[i], mo.hk)
-    if want_gn:
-        _add_curvature(gnc, c, mo.n0[i], mo.n1[i], mo.n2[i], mo.hk)
+            uu, uw, ww = u[r] * u[q], u[r] * w[q], w[r] * w[q]
+            eye = 1.0 if r == q else 0.0
+            mo.h0[i, r, q] += alpha * uu - beta * eye
+            mo.h1[i, r, q] += alpha * uw
+            mo.h2[i, r, q] += alpha * ww - beta * (cc * eye - c[r] * c[q])
+            if want_gn:
+                mo.n0[i, r, q] += gn_alpha * uu
+                mo.n1[i, r, q] += gn_alpha * uw
+                mo.n2[i, r, q] += gn_alpha * ww
+    # H K's - beta K, K = [c]x = ((0, -c2, c1), (c2, 0, -c0), (-c1, c0, 0))
+    mo.h1[i, 0, 1] += beta * c2
+    mo.h1[i, 0, 2] -= beta * c1
+    mo.h1[i, 1, 0] -= beta * c2
+    mo.h1[i, 1, 2] += beta * c0
+    mo.h1[i, 2, 0] += beta * c1
+    mo.h1[i, 2, 1] -= beta * c0
 
 
 @step
@@ -345,8 +340,7 @@ def _quad(m0, m1, m2, ua, za, ub, zb):
 
 
 @step
-def obstacles_at_knot(table, o_ctr, pos, axes, origins, rev, grad_t, block, gn_block, want_gn, mo, c, g, hc, gnc,
-                      uz):
+def obstacles_at_knot(table, o_ctr, pos, axes, origins, rev, grad_t, block, gn_block, want_gn, mo, c, g, u, uz):
     """The obstacle terms at one knot: value returned; their gradient added to ``grad_t (d,)``, their
     Hessian to ``block (d, d)`` and (``want_gn``) Gauss-Newton part to ``gn_block (d, d)``.
 
@@ -354,8 +348,8 @@ def obstacles_at_knot(table, o_ctr, pos, axes, origins, rev, grad_t, block, gn_b
     z_j``; prismatic: ``u_j`` the axis, ``z_j = 0``), affine in ``c``: the acting pairs are summed
     into :class:`Moments` by segment and the block is formed once per knot from them, ``O(d^2)``
     whatever the number of pairs. Its second-order part ``z_a . sum J_b(c) x g`` (revolute ``a``, ``a
-    <= b``) is ``z_a . (u_b x G - z_b (c . g) + (c g^T) z_b)`` summed. ``mo``: :func:`moments` scratch,
-    ``uz (2, d, 3)`` scratch."""
+    <= b``) is ``z_a . (u_b x G - z_b (c . g) + (c g^T) z_b)`` summed. ``mo``: :func:`moments` scratch;
+    ``c``, ``g``, ``u (3,)``, ``uz (2, d, 3)`` scratch."""
     value = 0.0
     d = axes.shape[0]
     acting_here = False
@@ -368,19 +362,19 @@ def obstacles_at_knot(table, o_ctr, pos, axes, origins, rev, grad_t, block, gn_b
                 continue
             for q in range(s, nxt):
                 last = link_point(q, table, pos, origins, c)
-                v, acting = obstacle_pair(c, o_ctr[kk], table.o_rho[kk], table.o_reach[kk], g, hc, gnc)
+                v, acting, alpha, beta = obstacle_pair(c, o_ctr[kk], table.o_rho[kk], table.o_reach[kk], g, u)
                 if not acting:
                     continue
                 if not acting_here:
                     _clear(mo)
                     acting_here = True
                 value += v
-                _add_pair(mo, last, c, g, hc, gnc, want_gn)
+                _add_pair(mo, last, c, g, u, alpha, beta, 2.0 * table.o_rho[kk], want_gn)
             s = nxt
     if not acting_here:
         return value
     _suffix(mo)
-    u, z = uz[0], uz[1]
+    u, z = uz[0], uz[1]  # (now the joints' u_j and z_j)
     for j in range(d):
         for r in range(3):
             z[j, r] = axes[j, r] if rev[j] > 0.5 else 0.0
@@ -415,8 +409,8 @@ def obstacles_at_knot(table, o_ctr, pos, axes, origins, rev, grad_t, block, gn_b
 
 
 @kernel
-def obstacles_cross(table, o_ctr, o_dy, pos, axes, origins, rev, out_t, c, g, hc, gnc, jac):
-    """``C dp`` of the obstacle terms at one knot, the centres moving by ``o_dy (K, 3)``: ``-J^T hc
+def obstacles_cross(table, o_ctr, o_dy, pos, axes, origins, rev, out_t, c, g, u, jac):
+    """``C dp`` of the obstacle terms at one knot, the centres moving by ``o_dy (K, 3)``: ``-J^T H
     dy`` of each acting pair added to ``out_t (d,)`` (the gradient in ``c`` depends on ``c - o``)."""
     d = axes.shape[0]
     for kk in range(table.o_first.shape[0]):
@@ -429,12 +423,13 @@ def obstacles_cross(table, o_ctr, o_dy, pos, axes, origins, rev, out_t, c, g, hc
                 continue
             for q in range(s, nxt):
                 last = link_point(q, table, pos, origins, c)
-                _, acting = obstacle_pair(c, o_ctr[kk], table.o_rho[kk], table.o_reach[kk], g, hc, gnc)
+                _, acting, alpha, beta = obstacle_pair(c, o_ctr[kk], table.o_rho[kk], table.o_reach[kk], g, u)
                 if not acting:
                     continue
                 kin.point_columns(c, last, axes, origins, rev, jac)
+                ud = u[0] * dy[0] + u[1] * dy[1] + u[2] * dy[2]
                 for a in range(3):
-                    hd = hc[a, 0] * dy[0] + hc[a, 1] * dy[1] + hc[a, 2] * dy[2]
+                    hd = alpha * u[a] * ud - beta * dy[a]  # (H dy)
                     for j in range(d):
                         out_t[j] -= jac[j, a] * hd
             s = nxt

@@ -111,14 +111,23 @@ def lowered(problem) -> tuple:
 
 
 def targets(problem, p: torch.Tensor) -> Targets:
-    """The targets at ``p (B, m)``, slot by slot: ``(B, rows, width)`` float64 each."""
+    """The targets at ``p (B, m)``, slot by slot: ``(B, rows, width)`` float64 each (in numpy: this
+    runs at every compiled call)."""
     b, d = p.shape[0], problem.dof
+    pn = p.detach().to("cpu", torch.float64).numpy()
     out = {}
     for slot, width in SLOT_WIDTH.items():
         width = width or d
-        ys = [t.target_at(p).detach().to("cpu", torch.float64).expand(b, t.kernel_rows * width)
-              .reshape(b, t.kernel_rows, width) for t in problem.terms.values() if t.kernel_slot == slot]
-        out[slot] = np.ascontiguousarray(torch.cat(ys, 1).numpy()) if ys else np.zeros((b, 0, width))
+        ys = []
+        for t in problem.terms.values():
+            if t.kernel_slot != slot:
+                continue
+            if t.columns is not None:
+                y = pn[:, t.columns]
+            else:
+                y = t.target.detach().to("cpu", torch.float64).numpy()
+            ys.append(np.broadcast_to(y, (b, t.kernel_rows * width)).reshape(b, t.kernel_rows, width))
+        out[slot] = np.ascontiguousarray(np.concatenate(ys, 1)) if ys else np.zeros((b, 0, width))
     return Targets(out["a"], out["p"], out["o"])
 
 

@@ -24,6 +24,7 @@ from . import kernel_form as _kernel_form
 from ..kernels.layout import Chain
 from .kernel_form import KernelForm, _compiled_reason, _kernel_achieved_rows
 from .terms import BAND_WIDTH, KINDS, Term
+from .terms.base import values_bytes
 
 PAPER_T = 50
 
@@ -523,8 +524,12 @@ class TrajectoryProblem:
         the compiled form takes at every call, unless ``targets``) and the bounds' bytes. Never by the
         tensors' identities or versions: a fresh tensor can get a freed one's ``id``, and a solve
         must see every replacement and every in-place change."""
-        bounds = tuple(t.detach().cpu().contiguous().numpy().tobytes() for t in (self.lower, self.upper))
-        return (self.T, tuple(t.key(targets=targets) for t in self.terms.values())) + bounds
+        structure, tensors = [], [self.lower, self.upper]
+        for t in self.terms.values():
+            s, ts = t.key_parts(targets)
+            structure.append(s)
+            tensors.extend(ts)
+        return (self.T, tuple(structure), values_bytes(tensors))
 
     def kernel_achieved(self) -> np.ndarray:
         """What the parameter is made of, as the kernels' rows ``(part, knot or width)`` ``(R, 2)``

@@ -48,6 +48,16 @@ class Target:
             self.columns = slice(p.start, p.stop)
 
 
+def values_bytes(tensors) -> bytes:
+    """The values of ``tensors`` as bytes (what a cache key compares; their dtypes and shapes are in the
+    key's structure)."""
+    out = []
+    for t in tensors:
+        t = t.detach() if t.requires_grad else t
+        out.append((t.numpy() if t.device.type == "cpu" else t.cpu().numpy()).tobytes())
+    return b"".join(out)
+
+
 class Term:
     """Base of the term kinds. Subclasses set :attr:`role`, :attr:`kind` (their registered name) and
     :attr:`width` (of the target, 0 for a term without one), and implement the forms of their role."""
@@ -206,22 +216,29 @@ class Term:
             out["target"] = self.target
         return out
 
-    def key(self, targets: bool = True) -> tuple:
-        """This term by value (its kind, knot, columns, its tensors' bytes; ``targets=False``: without
-        the constant target's): what the problem's caches are keyed on, never tensors' identities."""
-        parts = [self.kind, self.knot, None if self.columns is None else (self.columns.start, self.columns.stop)]
+    def key_parts(self, targets: bool = True) -> tuple:
+        """This term by value, in two parts: its structure (kind, knot, columns, its tensors' names
+        and shapes, its flags) and its tensors (``targets=False``: without the constant target), whose
+        values a problem's :meth:`static_key` reads in one pass."""
+        names, tensors, flags = [], [], []
         for name, t in vars(self).items():  # (the attributes' order is the attachment's: the same for a kind)
-            if name == "target" and not targets:
-                continue
             if isinstance(t, torch.Tensor):
-                if t.ndim == 0:
-                    parts.append(t.item())
-                else:
-                    t = t.detach() if t.requires_grad else t
-                    parts.append((t if t.device.type == "cpu" else t.cpu()).numpy().tobytes())
+                if name != "target" or targets:
+                    names.append((name, tuple(t.shape), t.dtype))
+                    tensors.append(t)
             elif isinstance(t, bool):
-                parts.append(t)
-        return tuple(parts)
+                flags.append(t)
+        cols = None if self.columns is None else (self.columns.start, self.columns.stop)
+        return (self.kind, self.knot, cols, tuple(names), tuple(flags)) + self._key_extra(), tensors
+
+    def _key_extra(self) -> tuple:
+        return ()
+
+    def key(self, targets: bool = True) -> tuple:
+        """This term by value (its structure and its tensors' bytes; ``targets=False``: without the
+        constant target's): what the problem's caches are keyed on, never tensors' identities."""
+        structure, tensors = self.key_parts(targets)
+        return structure + (values_bytes(tensors),)
 
     def describe(self) -> str:
         at = "" if self.knot is None else f" at knot {self.knot}"

@@ -137,8 +137,8 @@ class SphereObstacles(Term):
         return (f"SphereObstacles(weight={float(self.weight):g}, {self.count} obstacle(s) at {where}, "
                 f"margin={float(self.margin):g}, {self.segment.numel()} link spheres)")
 
-    def key(self, targets: bool = True) -> tuple:
-        return super().key(targets) + (self.link_radius, self.spacing)
+    def _key_extra(self) -> tuple:
+        return (self.link_radius, self.spacing)
 
     def centers(self, p: torch.Tensor) -> torch.Tensor:
         """The obstacles' centres at ``p``: ``(B | 1, K, 3)``."""
