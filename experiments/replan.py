@@ -212,6 +212,36 @@ def cold_start(runs: int) -> dict:
             "after import torch": float(med[1:].sum())}
 
 
+def fixed_costs(robot, benchmark: str, reps: int = 300) -> dict:
+    """What a call costs besides its iterations, B=1 (medians of ``reps`` calls, seconds): ``solve``
+    started at the optimum (no iteration), the compiled kernel alone there, and a ``Replanner``
+    update at an unchanged ``p`` from a converged state."""
+    import statistics
+
+    from torch_argmin import engine as E
+    from torch_argmin.derivatives import ACTIVE_TOL
+
+    problem, p, _, xi = tasks_for(robot, benchmark, 1)
+    form = problem.kernel_form(p)
+    x0 = E.arrays(xi)
+    rp = ta.Replanner(problem, xi, p, method="solve")
+    rp.update(p)
+
+    def med(fn):
+        fn()
+        times = []
+        for _ in range(reps):
+            t0 = time.perf_counter()
+            fn()
+            times.append(time.perf_counter() - t0)
+        return statistics.median(times)
+
+    return {"solve at the optimum": med(lambda: ta.solve(problem, p, xi)),
+            "its kernel call": med(lambda: E.newton_arrays(form, x0, form.targets, 1e-8, 100, False, 2.2e-16,
+                                                           ACTIVE_TOL)),
+            "update at an unchanged p": med(lambda: rp.update(p))}
+
+
 def _stats(secs: np.ndarray) -> dict:
     rest = secs[1:] if secs.size > 1 else secs
     return dict(first_ms=1e3 * secs[0], median_ms=1e3 * float(np.median(rest)),
@@ -334,6 +364,7 @@ def main(argv=None) -> int:
                                                                ipopt, jit)
             print(f"{bench}, B={b}: {time.perf_counter() - t0:.1f} s", flush=True)
     cold = cold_start(args.cold_runs) if args.cold_runs else None
+    fixed = {bench: fixed_costs(robot, bench) for bench in args.benchmark}
     rows = [r for (bench, b), res in results.items() for r in _rows(bench, b, res, steps)]
     head = (f"Re-planning along a moving task: Panda, T={T}, {steps} steps of {args.step_mm:g} mm on a circle of "
             f"radius {args.radius:g} m, float64, {torch.get_num_threads()} torch thread(s), the compiled engine. "
@@ -354,6 +385,10 @@ def main(argv=None) -> int:
                       "they start in):",
                       *[f"{bench}, B={b}: {v['steps_fresh_lower']} of {steps} steps, by up to "
                         f"{100 * v['fresh_lower_max']:.1f} %" for (bench, b), v in basins.items()],
+                      "", "Fixed cost per call (B=1, medians of 300 calls; targets: solve at the optimum <= 0.15 ms, "
+                      "an update at an unchanged p <= 0.05 ms):",
+                      *[f"{bench}: " + ", ".join(f"{k} {1e3 * v:.3f} ms" for k, v in f.items())
+                        for bench, f in fixed.items()],
                       "", "Targets (B=1):", *_targets(results, steps),
                       *([] if cold is None else [
                           "", f"Cold start (a fresh process to its first adapted trajectory, {args.cold_runs} runs, "

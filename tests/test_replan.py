@@ -303,3 +303,27 @@ def test_the_new_options_are_checked_and_named(task, kwargs, match):
     prob, xi, stream = task
     with pytest.raises(ValueError, match=match):
         Replanner(prob, xi, stream[0], **kwargs)
+
+
+def test_an_update_at_an_unchanged_parameter_from_a_converged_state_does_nothing_but_records(task):
+    """The same p again after a converged update: the same trajectories, no iteration, a record;
+    a changed problem at that p is not skipped, nor a p that differs by one ulp."""
+    prob, xi, path = task
+    prob = ViaPoint(prob.robot, q_start=prob.context["q_start"], x_goal=prob.context["x_goal"], T=prob.T,
+                    bounds="paper")  # (a problem of its own: its weight changes below)
+    rp = Replanner(prob, xi, path[0], method="solve")
+    first = rp.update(path[1])
+    assert rp.last.status == ["converged"] * 2 and rp.engine == "compiled"
+    again = rp.update(path[1].clone())
+    assert torch.equal(again, first) and again is not first
+    assert rp.last.iterations.tolist() == [0, 0] and rp.last.status == ["converged"] * 2 and rp.updates == 2
+    torch.testing.assert_close(rp.last.cost, solve(prob, path[1], first).cost)
+    nudged = path[1].clone()
+    nudged[0, 0] = torch.nextafter(nudged[0, 0], nudged[0, 0] + 1)
+    rp.update(nudged)
+    assert float(rp.last.projected_gradient.max()) <= rp.tol
+    prob.weights["rho_o"] = prob.weights["rho_o"] * 2  # the problem changed at the same p: solved again
+    changed = rp.update(nudged)
+    assert not torch.equal(changed, first)
+    want = solve(prob, nudged, changed)
+    assert want.iterations.tolist() == [0, 0] and want.status == ["converged"] * 2

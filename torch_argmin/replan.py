@@ -253,9 +253,12 @@ class Replanner:
         t_end = None if self.deadline is None else t0 + self.deadline
         target = p_new.detach()
         corrected = bool(self.correct_every) and (self.updates + 1) % self.correct_every == 0
-        if self._stream is not None and self._stream.key != _state_key(self._problem):
+        key = _state_key(self._problem) if self._stream is not None else None
+        if self._stream is not None and self._stream.key != key:
             # the problem changed since the stream was prepared (a weight, a bound, a target): prepare again
             self._stream = _CompiledStream(self, self._stream.xi(), self._p)
+        elif self._stream is not None and self._unchanged(target) and not corrected:
+            return self._again(p_new, t0)
         if self._stream is not None:
             xi, cost, status, iters, corrected, pg = self._stream.update(target, corrected, t_end)
         else:
@@ -270,6 +273,25 @@ class Replanner:
         self.updates += 1
         self.history.append(ReplanStep(xi.clone(), self._p.clone(), cost, status, ok, iters, corrected,
                                        time.perf_counter() - t0, self.updates, pg, self.reach_tol, self._problem))
+        wants_grad = p_new.requires_grad or bool(P.grad_tensors(self._problem, warn=False))
+        return implicit_grad(self._problem, xi, p_new, engine=self._engine) if wants_grad else xi
+
+    def _unchanged(self, target: torch.Tensor) -> bool:
+        """Whether an update to ``target`` has nothing to do: the same ``p`` as the last update's, every
+        problem converged there (and the problem unchanged: the caller checked)."""
+        last = self.last
+        return (last is not None and all(s == "converged" for s in last.status) and torch.equal(target, self._p))
+
+    def _again(self, p_new: torch.Tensor, t0: float) -> torch.Tensor:
+        """The update at an unchanged ``p`` from a converged state: the same trajectories, no
+        iteration (what a solve from there would give), recorded as an update."""
+        last = self.last
+        xi = last.xi.clone()
+        self.updates += 1
+        self.history.append(ReplanStep(xi.clone(), last.p.clone(), last.cost.clone(), list(last.status), last.ok.clone(),
+                                       torch.zeros_like(last.iterations), False, time.perf_counter() - t0,
+                                       self.updates, last.projected_gradient.clone(), self.reach_tol, self._problem,
+                                       last._residual))
         wants_grad = p_new.requires_grad or bool(P.grad_tensors(self._problem, warn=False))
         return implicit_grad(self._problem, xi, p_new, engine=self._engine) if wants_grad else xi
 

@@ -114,21 +114,28 @@ def targets(problem, p: torch.Tensor) -> Targets:
     """The targets at ``p (B, m)``, slot by slot: ``(B, rows, width)`` float64 each (in numpy: this
     runs at every compiled call)."""
     b, d = p.shape[0], problem.dof
-    pn = p.detach().to("cpu", torch.float64).numpy()
-    out = {}
+    pn = None
+    slots = {slot: [] for slot in SLOT_WIDTH}
+    for t in problem.terms.values():
+        if t.kernel_slot is not None:
+            slots[t.kernel_slot].append(t)
+    out = []
     for slot, width in SLOT_WIDTH.items():
         width = width or d
-        ys = []
-        for t in problem.terms.values():
-            if t.kernel_slot != slot:
-                continue
+        terms = slots[slot]
+        arr = np.empty((b, sum(t.kernel_rows for t in terms), width))
+        r = 0
+        for t in terms:
             if t.columns is not None:
+                if pn is None:
+                    pn = p.detach().to("cpu", torch.float64).numpy()
                 y = pn[:, t.columns]
             else:
                 y = t.target.detach().to("cpu", torch.float64).numpy()
-            ys.append(np.broadcast_to(y, (b, t.kernel_rows * width)).reshape(b, t.kernel_rows, width))
-        out[slot] = np.ascontiguousarray(np.concatenate(ys, 1)) if ys else np.zeros((b, 0, width))
-    return Targets(out["a"], out["p"], out["o"])
+            arr[:, r:r + t.kernel_rows, :] = y.reshape(y.shape[0], t.kernel_rows, width)  # (a constant: broadcast)
+            r += t.kernel_rows
+        out.append(arr)
+    return Targets(*out)
 
 
 def _kinds():

@@ -220,16 +220,22 @@ class Term:
         """This term by value, in two parts: its structure (kind, knot, columns, its tensors' names
         and shapes, its flags) and its tensors (``targets=False``: without the constant target), whose
         values a problem's :meth:`static_key` reads in one pass."""
-        names, tensors, flags = [], [], []
-        for name, t in vars(self).items():  # (the attributes' order is the attachment's: the same for a kind)
-            if isinstance(t, torch.Tensor):
-                if name != "target" or targets:
-                    names.append((name, tuple(t.shape), t.dtype))
-                    tensors.append(t)
-            elif isinstance(t, bool):
-                flags.append(t)
+        attrs = vars(self)
+        layout = attrs.get("_key_layout")
+        if layout is None or layout[0] != len(attrs):  # which attributes are tensors and flags: once per layout
+            tensor_names = tuple(n for n, t in attrs.items() if isinstance(t, torch.Tensor))
+            flag_names = tuple(n for n, t in attrs.items() if isinstance(t, bool))
+            layout = (len(attrs) + (0 if "_key_layout" in attrs else 1), tensor_names, flag_names)
+            object.__setattr__(self, "_key_layout", layout)
+        tensors = [attrs[n] for n in layout[1] if n != "target" or targets]
+        if any(not isinstance(t, torch.Tensor) for t in tensors):  # (an attribute that is no longer a tensor)
+            object.__delattr__(self, "_key_layout")
+            return self.key_parts(targets)
+        names = tuple((n, tuple(t.shape), t.dtype) for n, t in zip((n for n in layout[1] if n != "target" or targets),
+                                                                     tensors))
+        flags = tuple(attrs[n] for n in layout[2])
         cols = None if self.columns is None else (self.columns.start, self.columns.stop)
-        return (self.kind, self.knot, cols, tuple(names), tuple(flags)) + self._key_extra(), tensors
+        return (self.kind, self.knot, cols, names, flags) + self._key_extra(), tensors
 
     def _key_extra(self) -> tuple:
         return ()
