@@ -36,7 +36,7 @@ from torch_argmin import tasks
 
 from . import _cli, registry
 from ._files import atomic_write
-from ._timing import table
+from ._timing import median_time, table
 
 BENCHMARKS = ("via-point", "final-position")
 T = 50
@@ -216,8 +216,6 @@ def fixed_costs(robot, benchmark: str, reps: int = 300) -> dict:
     """What a call costs besides its iterations, B=1 (medians of ``reps`` calls, seconds): ``solve``
     started at the optimum (no iteration), the compiled kernel alone there, and a ``Replanner``
     update at an unchanged ``p`` from a converged state."""
-    import statistics
-
     from torch_argmin import engine as E
     from torch_argmin.derivatives import ACTIVE_TOL
 
@@ -227,19 +225,10 @@ def fixed_costs(robot, benchmark: str, reps: int = 300) -> dict:
     rp = ta.Replanner(problem, xi, p, method="solve")
     rp.update(p)
 
-    def med(fn):
-        fn()
-        times = []
-        for _ in range(reps):
-            t0 = time.perf_counter()
-            fn()
-            times.append(time.perf_counter() - t0)
-        return statistics.median(times)
-
-    return {"solve at the optimum": med(lambda: ta.solve(problem, p, xi)),
-            "its kernel call": med(lambda: E.newton_arrays(form, x0, form.targets, 1e-8, 100, False, 2.2e-16,
-                                                           ACTIVE_TOL)),
-            "update at an unchanged p": med(lambda: rp.update(p))}
+    return {"solve at the optimum": median_time(lambda: ta.solve(problem, p, xi), reps),
+            "its kernel call": median_time(lambda: E.newton_arrays(form, x0, form.targets, 1e-8, 100, False, 2.2e-16,
+                                                                   ACTIVE_TOL), reps),
+            "update at an unchanged p": median_time(lambda: rp.update(p), reps)}
 
 
 def _stats(secs: np.ndarray) -> dict:

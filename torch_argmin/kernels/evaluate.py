@@ -30,9 +30,10 @@ def _obstacles_value(value, x, chain, table, o_ctr, pos, rot, axes, origins, scr
     """``value`` plus the obstacle terms' values at every knot (``c (3,)`` scratch)."""
     if table.o_first.shape[0] == 0:
         return value
+    idx = np.empty(table.s_seg.shape[0], dtype=np.int64)
     for t in range(x.shape[0]):
         kin.fk_frames(x[t], chain, pos, rot, axes, origins, scratch)
-        value += tm.obstacles_value(table, o_ctr, pos, origins, c)
+        value += tm.obstacles_value(table, o_ctr, pos, origins, c, idx)
     return value
 
 
@@ -51,9 +52,10 @@ def cost(x, chain, table, tg):
     c = np.empty(d)
     s = np.empty(d)
     if table.o_first.shape[0] > 0:  # the whole kinematics at every knot: the orientation from it too
+        idx = np.empty(table.s_seg.shape[0], dtype=np.int64)
         for t in range(T):
             kin.fk_frames(x[t], chain, pos, rot, axes, origins, scratch)
-            value += tm.orientation_value(rot[2], table.orient) + tm.obstacles_value(table, tg.o, pos, origins, row)
+            value += tm.orientation_value(rot[2], table.orient) + tm.obstacles_value(table, tg.o, pos, origins, row, idx)
         return _positions_value(value, x, chain, table, tg.p, pos, rot, axes, origins, scratch)
     for t in range(T):
         for j in range(d):
@@ -170,6 +172,7 @@ def evaluate(x, chain, table, tg, grad, blocks, gn_blocks, want_gn):
     oc, og, ou = np.empty(3), np.empty(3), np.empty(3)
     mo = tm.moments(d)
     uz = np.empty((2, d, 3))
+    idx = np.empty(table.s_seg.shape[0], dtype=np.int64)
     obstacles = table.o_first.shape[0] > 0
     for t in range(T):
         kin.fk_frames(x[t], chain, pos, rot, axes, origins, scratch)
@@ -184,7 +187,7 @@ def evaluate(x, chain, table, tg, grad, blocks, gn_blocks, want_gn):
         kin.pose_blocks(axes, rev, dpos, ju, wj, hj, gn_row, curv, want_gn, blocks[t], gn_blocks[t])
         if obstacles:
             value += tm.obstacles_at_knot(table, tg.o, pos, axes, origins, rev, grad[t], blocks[t], gn_blocks[t],
-                                          want_gn, mo, oc, og, ou, uz)
+                                          want_gn, mo, oc, og, ou, uz, idx)
     return value
 
 
@@ -220,9 +223,10 @@ def cross_jvp(x, chain, table, tg, dy, out):
         return
     c, g, u = np.empty(3), np.empty(3), np.empty(3)
     jac = np.empty((d, 3))
+    idx = np.empty(table.s_seg.shape[0], dtype=np.int64)
     for t in range(T):
         kin.fk_frames(x[t], chain, pos, rot, axes, origins, scratch)
-        tm.obstacles_cross(table, tg.o, dy.o, pos, axes, origins, rev, out[t], c, g, u, jac)
+        tm.obstacles_cross(table, tg.o, dy.o, pos, axes, origins, rev, out[t], c, g, u, jac, idx)
 
 
 @kernel

@@ -190,6 +190,22 @@ def segment_out_of_reach(i, pos, origins, o, reach):
 
 
 @step
+def spheres_in_reach(table, kk, pos, origins, o, idx):
+    """The link spheres of obstacle ``kk`` on segments within its reach of ``o (3,)``, written to
+    ``idx (S,)`` (the others are skipped a segment at a time); returns how many."""
+    n = 0
+    s = table.o_first[kk]
+    while s < table.o_last[kk]:
+        nxt = table.s_next[s]
+        if not segment_out_of_reach(table.s_seg[s], pos, origins, o, table.o_reach[kk]):
+            for q in range(s, nxt):
+                idx[n] = q
+                n += 1
+        s = nxt
+    return n
+
+
+@step
 def _hinge(c, o, reach):
     """``(h, n, c - o)``: the hinge's depth ``reach - n`` and the distance ``n = |c - o|`` between a
     link sphere's centre ``c (3,)`` and an obstacle's ``o (3,)`` (no square root out of reach: ``h
@@ -220,20 +236,16 @@ def obstacle_pair(c, o, rho, reach, g, u):
 
 
 @step
-def obstacles_value(table, o_ctr, pos, origins, c):
-    """The obstacle terms at one knot from its joint origins and end position (``c (3,)`` scratch)."""
+def obstacles_value(table, o_ctr, pos, origins, c, idx):
+    """The obstacle terms at one knot from its joint origins and end position (``c (3,)``, ``idx (S,)``
+    scratch)."""
     value = 0.0
     for kk in range(table.o_first.shape[0]):
-        s = table.o_first[kk]
-        while s < table.o_last[kk]:
-            nxt = table.s_next[s]
-            if not segment_out_of_reach(table.s_seg[s], pos, origins, o_ctr[kk], table.o_reach[kk]):
-                for q in range(s, nxt):
-                    link_point(q, table, pos, origins, c)
-                    h = _hinge(c, o_ctr[kk], table.o_reach[kk])[0]
-                    if h > 0.0:
-                        value += table.o_rho[kk] * h * h
-            s = nxt
+        for j in range(spheres_in_reach(table, kk, pos, origins, o_ctr[kk], idx)):
+            link_point(idx[j], table, pos, origins, c)
+            h = _hinge(c, o_ctr[kk], table.o_reach[kk])[0]
+            if h > 0.0:
+                value += table.o_rho[kk] * h * h
     return value
 
 
@@ -340,7 +352,8 @@ def _quad(m0, m1, m2, ua, za, ub, zb):
 
 
 @step
-def obstacles_at_knot(table, o_ctr, pos, axes, origins, rev, grad_t, block, gn_block, want_gn, mo, c, g, u, uz):
+def obstacles_at_knot(table, o_ctr, pos, axes, origins, rev, grad_t, block, gn_block, want_gn, mo, c, g, u, uz,
+                      idx):
     """The obstacle terms at one knot: value returned; their gradient added to ``grad_t (d,)``, their
     Hessian to ``block (d, d)`` and (``want_gn``) Gauss-Newton part to ``gn_block (d, d)``.
 
@@ -349,28 +362,21 @@ def obstacles_at_knot(table, o_ctr, pos, axes, origins, rev, grad_t, block, gn_b
     into :class:`Moments` by segment and the block is formed once per knot from them, ``O(d^2)``
     whatever the number of pairs. Its second-order part ``z_a . sum J_b(c) x g`` (revolute ``a``, ``a
     <= b``) is ``z_a . (u_b x G - z_b (c . g) + (c g^T) z_b)`` summed. ``mo``: :func:`moments` scratch;
-    ``c``, ``g``, ``u (3,)``, ``uz (2, d, 3)`` scratch."""
+    ``c``, ``g``, ``u (3,)``, ``uz (2, d, 3)``, ``idx (S,)`` scratch."""
     value = 0.0
     d = axes.shape[0]
     acting_here = False
     for kk in range(table.o_first.shape[0]):
-        s = table.o_first[kk]
-        while s < table.o_last[kk]:
-            nxt = table.s_next[s]
-            if segment_out_of_reach(table.s_seg[s], pos, origins, o_ctr[kk], table.o_reach[kk]):
-                s = nxt
+        for j in range(spheres_in_reach(table, kk, pos, origins, o_ctr[kk], idx)):
+            last = link_point(idx[j], table, pos, origins, c)
+            v, acting, alpha, beta = obstacle_pair(c, o_ctr[kk], table.o_rho[kk], table.o_reach[kk], g, u)
+            if not acting:
                 continue
-            for q in range(s, nxt):
-                last = link_point(q, table, pos, origins, c)
-                v, acting, alpha, beta = obstacle_pair(c, o_ctr[kk], table.o_rho[kk], table.o_reach[kk], g, u)
-                if not acting:
-                    continue
-                if not acting_here:
-                    _clear(mo)
-                    acting_here = True
-                value += v
-                _add_pair(mo, last, c, g, u, alpha, beta, 2.0 * table.o_rho[kk], want_gn)
-            s = nxt
+            if not acting_here:
+                _clear(mo)
+                acting_here = True
+            value += v
+            _add_pair(mo, last, c, g, u, alpha, beta, 2.0 * table.o_rho[kk], want_gn)
     if not acting_here:
         return value
     _suffix(mo)
@@ -409,27 +415,20 @@ def obstacles_at_knot(table, o_ctr, pos, axes, origins, rev, grad_t, block, gn_b
 
 
 @kernel
-def obstacles_cross(table, o_ctr, o_dy, pos, axes, origins, rev, out_t, c, g, u, jac):
+def obstacles_cross(table, o_ctr, o_dy, pos, axes, origins, rev, out_t, c, g, u, jac, idx):
     """``C dp`` of the obstacle terms at one knot, the centres moving by ``o_dy (K, 3)``: ``-J^T H
     dy`` of each acting pair added to ``out_t (d,)`` (the gradient in ``c`` depends on ``c - o``)."""
     d = axes.shape[0]
     for kk in range(table.o_first.shape[0]):
         dy = o_dy[kk]
-        s = table.o_first[kk]
-        while s < table.o_last[kk]:
-            nxt = table.s_next[s]
-            if segment_out_of_reach(table.s_seg[s], pos, origins, o_ctr[kk], table.o_reach[kk]):
-                s = nxt
+        for i in range(spheres_in_reach(table, kk, pos, origins, o_ctr[kk], idx)):
+            last = link_point(idx[i], table, pos, origins, c)
+            _, acting, alpha, beta = obstacle_pair(c, o_ctr[kk], table.o_rho[kk], table.o_reach[kk], g, u)
+            if not acting:
                 continue
-            for q in range(s, nxt):
-                last = link_point(q, table, pos, origins, c)
-                _, acting, alpha, beta = obstacle_pair(c, o_ctr[kk], table.o_rho[kk], table.o_reach[kk], g, u)
-                if not acting:
-                    continue
-                kin.point_columns(c, last, axes, origins, rev, jac)
-                ud = u[0] * dy[0] + u[1] * dy[1] + u[2] * dy[2]
-                for a in range(3):
-                    hd = alpha * u[a] * ud - beta * dy[a]  # (H dy)
-                    for j in range(d):
-                        out_t[j] -= jac[j, a] * hd
-            s = nxt
+            kin.point_columns(c, last, axes, origins, rev, jac)
+            ud = u[0] * dy[0] + u[1] * dy[1] + u[2] * dy[2]
+            for a in range(3):
+                hd = alpha * u[a] * ud - beta * dy[a]  # (H dy)
+                for j in range(d):
+                    out_t[j] -= jac[j, a] * hd
