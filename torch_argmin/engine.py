@@ -252,7 +252,7 @@ def evaluation_seconds(form, xi: torch.Tensor, reps: int = 200) -> float:
     x = arrays(xi[0])
     tg = rows(form.targets, 0, 1)
     tg = type(tg)(*(a[0] for a in tg))
-    args = (x, form.chain, form.table, tg, False)
+    args = (x, form.chain, form.table, tg)
     kernels.evaluate_repeat(1, *args)
     times = []
     for _ in range(5):

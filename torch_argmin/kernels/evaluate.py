@@ -150,8 +150,10 @@ def line_costs(x, delta, etas, lo, hi, chain, table, tg, out, stop_below):
 def evaluate(x, chain, table, tg, grad, blocks, gn_blocks, want_gn):
     """Cost of ``x (T, d)``; gradient ``grad (T, d)``, Hessian blocks ``blocks (T, d, d)`` and
     (``want_gn``) Gauss-Newton blocks ``gn_blocks (T, d, d)`` written (the Hessian is
-    ``kron(Q, I_d) + blockdiag(blocks)``): the joint terms, then knot by knot the orientation,
-    position and obstacle terms and their blocks."""
+    ``kron(Q, I_d) + blockdiag(blocks)``): the joint terms, then knot by knot the orientation and
+    position terms and their blocks, then (where the table has obstacles) the obstacle terms from
+    the knots' frames kept by the first pass (a loop of their own: inside the first, their code
+    would slow the pose terms' loop of every problem)."""
     T, d = x.shape
     rev = chain.rev
     value = tm.joint_terms(x, table, tg.a, grad)
@@ -169,11 +171,8 @@ def evaluate(x, chain, table, tg, grad, blocks, gn_blocks, want_gn):
     wj = np.empty((d, 3))
     hj = np.empty((d, 3))
     scratch = np.empty((7, 3))
-    oc, og, ou = np.empty(3), np.empty(3), np.empty(3)
-    mo = tm.moments(d)
-    uz = np.empty((2, d, 3))
-    idx = np.empty(table.s_seg.shape[0], dtype=np.int64)
     obstacles = table.o_first.shape[0] > 0
+    frames = np.empty((T if obstacles else 0, 2 * d + 1, 3))  # per knot: the axes, the origins, the end position
     for t in range(T):
         kin.fk_frames(x[t], chain, pos, rot, axes, origins, scratch)
         kin.jacobian_columns(pos, rot, axes, origins, rev, dpos, ju)
@@ -186,8 +185,30 @@ def evaluate(x, chain, table, tg, grad, blocks, gn_blocks, want_gn):
         kin.second_order(rot, axes, rev, dpos, ju, g_pos, g_row, h_row, rw, wj, hj)
         kin.pose_blocks(axes, rev, dpos, ju, wj, hj, gn_row, curv, want_gn, blocks[t], gn_blocks[t])
         if obstacles:
-            value += tm.obstacles_at_knot(table, tg.o, pos, axes, origins, rev, grad[t], blocks[t], gn_blocks[t],
-                                          want_gn, mo, oc, og, ou, uz, idx)
+            for r in range(3):
+                for j in range(d):
+                    frames[t, j, r] = axes[j, r]
+                    frames[t, d + j, r] = origins[j, r]
+                frames[t, 2 * d, r] = pos[r]
+    if obstacles:
+        value += _obstacle_blocks(frames, table, tg.o, rev, grad, blocks, gn_blocks, want_gn)
+    return value
+
+
+@kernel
+def _obstacle_blocks(frames, table, o_ctr, rev, grad, blocks, gn_blocks, want_gn):
+    """The obstacle terms at every knot from its frames ``(T, 2 d + 1, 3)`` (the axes, the joint
+    origins, the end position): value returned, gradient and blocks added."""
+    T, d = grad.shape
+    buf = np.empty(9 + (tm.MOMENT_FLOATS + 6) * d)
+    c, g, u = buf[0:3], buf[3:6], buf[6:9]
+    mo = tm.moments(buf[9:9 + tm.MOMENT_FLOATS * d], d)
+    uz = buf[9 + tm.MOMENT_FLOATS * d:].reshape(2, d, 3)
+    idx = np.empty(table.s_seg.shape[0], dtype=np.int64)
+    value = 0.0
+    for t in range(T):
+        value += tm.obstacles_at_knot(table, o_ctr, frames[t, 2 * d], frames[t, :d], frames[t, d:2 * d], rev, grad[t],
+                                      blocks[t], gn_blocks[t], want_gn, mo, c, g, u, uz, idx)
     return value
 
 
@@ -257,15 +278,14 @@ def achieved(x, chain, parts, out):
 
 
 @kernel
-def evaluate_repeat(reps, x, chain, table, tg, want_gn):
-    """:func:`evaluate` ``reps`` times at ``x (T, d)`` (for timing the evaluation alone, without
-    the call overhead of Python; ``want_gn``: with the Gauss-Newton blocks); returns the sum of the
-    costs."""
+def evaluate_repeat(reps, x, chain, table, tg):
+    """:func:`evaluate` ``reps`` times at ``x (T, d)`` without the Gauss-Newton blocks (for timing
+    the evaluation alone, without the call overhead of Python); returns the sum of the costs."""
     T, d = x.shape
     grad = np.empty((T, d))
     blocks = np.empty((T, d, d))
     gnb = np.empty((T, d, d))
     s = 0.0
     for _ in range(reps):
-        s += evaluate(x, chain, table, tg, grad, blocks, gnb, want_gn)
+        s += evaluate(x, chain, table, tg, grad, blocks, gnb, False)
     return s

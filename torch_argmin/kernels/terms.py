@@ -269,12 +269,17 @@ class Moments(NamedTuple):
     n2: np.ndarray
 
 
+MOMENT_FLOATS = 70  # per joint: g, cxg (3 each), cg (1), the seven 3 x 3 sums
+
+
 @kernel
-def moments(d):
-    """Scratch :class:`Moments` for ``d`` joints."""
-    return Moments(np.zeros((d, 3)), np.zeros((d, 3)), np.zeros(d), np.zeros((d, 3, 3)), np.zeros((d, 3, 3)),
-                   np.zeros((d, 3, 3)), np.zeros((d, 3, 3)), np.zeros((d, 3, 3)), np.zeros((d, 3, 3)),
-                   np.zeros((d, 3, 3)))
+def moments(buf, d):
+    """:class:`Moments` for ``d`` joints as views of ``buf (MOMENT_FLOATS d,)`` (one allocation)."""
+    def sq(k):
+        return buf[(7 + 9 * k) * d:(16 + 9 * k) * d].reshape(d, 3, 3)
+
+    return Moments(buf[0:3 * d].reshape(d, 3), buf[3 * d:6 * d].reshape(d, 3), buf[6 * d:7 * d], sq(0), sq(1), sq(2),
+                   sq(3), sq(4), sq(5), sq(6))
 
 
 @step
