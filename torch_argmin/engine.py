@@ -50,7 +50,7 @@ def _numba_reason() -> str | None:
 
 
 class CompileWarning(UserWarning):
-    """The compiled engine's kernels are being compiled (a minute, once per machine and version)."""
+    """The compiled engine's kernels are being compiled (~30 s on two cores, once per machine and version)."""
 
 
 def cold_cache(kernels) -> str | None:
