@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import functools
 import os
+import typing
 import warnings
 
 import numpy as np
@@ -167,11 +168,10 @@ def constants():
 
     def read(cls, module):
         out = {}
-        for name, kind in cls.__annotations__.items():  # (the annotations' names: "float", "int", "np.ndarray")
+        for name, kind in typing.get_type_hints(cls).items():  # float, int or np.ndarray
             v = getattr(module, name.upper())
-            kind = kind.__forward_arg__ if hasattr(kind, "__forward_arg__") else str(getattr(kind, "__name__", kind))
-            out[name] = (np.ascontiguousarray(np.ravel(np.asarray(v, dtype=np.float64))) if kind.endswith("ndarray")
-                         else int(v) if kind == "int" else float(v))
+            out[name] = (np.ascontiguousarray(np.ravel(np.asarray(v, dtype=np.float64))) if kind is np.ndarray
+                         else kind(v))
         return cls(**out)
 
     return read(NewtonConstants, _newton), read(LadderConstants, damping)
@@ -247,12 +247,9 @@ def evaluation_seconds(form, xi: torch.Tensor, reps: int = 200) -> float:
     import time
 
     from .kernels import evaluate as kernels
-    from .kernels.layout import rows
 
     x = arrays(xi[0])
-    tg = rows(form.targets, 0, 1)
-    tg = type(tg)(*(a[0] for a in tg))
-    args = (x, form.chain, form.table, tg)
+    args = (x, form.chain, form.table, type(form.targets)(*(a[0] for a in form.targets)))
     kernels.evaluate_repeat(1, *args)
     times = []
     for _ in range(5):

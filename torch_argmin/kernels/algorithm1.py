@@ -10,7 +10,7 @@ import math
 import numpy as np
 from ._cache import entry, kernel, step  # (first: numba's cache keyed on all the kernels' sources)
 
-from .evaluate import achieved, cost, cross_jvp, evaluate, line_costs
+from .evaluate import achieved, cost, cross_jvp, evaluate, line_costs, row_targets
 from .layout import (GOES_ON, NO_DECREASE, PART_CONTINUATION, PART_JOINTS, PART_POSITION, REACHED, SINGULAR,
                      STOP_MAX_ITERS, STOP_NONFINITE, Targets)
 from .linalg import assign, band_cholesky, band_lu_solve, band_matrix, band_solve, factor
@@ -217,6 +217,6 @@ def adapt_batch(x0, p0, p_target, base, maps, pr, run, lc, out):
     a batch), one after another (without the GIL, as :func:`.newton.newton_batch`), into the rows
     of ``out`` (:class:`~.layout.AdaptOut`; the histories NaN-filled by the caller)."""
     for i in range(x0.shape[0]):
-        row = Targets(base.a[i], base.p[i], base.o[i])
+        row = row_targets(base, i)
         out.f[i], out.iters[i], out.codes[i], out.damped[i], out.scored[i] = adapt_one(
             x0[i], p0[i], p_target[i], row, maps, pr, run, lc, out.eta_hist[i], out.cost_hist[i], out.x[i], out.p[i])

@@ -7,11 +7,11 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from ._cache import kernel  # (first: numba's cache keyed on all the kernels' sources)
+from ._cache import kernel, step  # (first: numba's cache keyed on all the kernels' sources)
 
 from . import kinematics as kin
 from . import terms as tm
-from .layout import PART_JOINTS, PART_POSITION
+from .layout import PART_JOINTS, PART_POSITION, Targets
 
 
 @kernel
@@ -35,6 +35,12 @@ def _obstacles_value(value, x, chain, table, o_ctr, pos, rot, axes, origins, scr
         kin.fk_frames(x[t], chain, pos, rot, axes, origins, scratch)
         value += tm.obstacles_value(table, o_ctr, pos, origins, c, idx)
     return value
+
+
+@step
+def row_targets(tg, i):
+    """Problem ``i``'s targets of a batch's ``tg``."""
+    return Targets(tg.a[i], tg.p[i], tg.o[i])
 
 
 @kernel

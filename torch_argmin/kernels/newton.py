@@ -10,8 +10,8 @@ import math
 import numpy as np
 from ._cache import entry, kernel, step  # (first: numba's cache keyed on all the kernels' sources)
 
-from .evaluate import cost, evaluate
-from .layout import CONVERGED, GOES_ON, LINE_SEARCH_FAILED, MAX_ITERS, NONFINITE, Targets
+from .evaluate import cost, evaluate, row_targets
+from .layout import CONVERGED, GOES_ON, LINE_SEARCH_FAILED, MAX_ITERS, NONFINITE
 from .linalg import assign, band_matvec, band_solve, box_qp, factor
 
 
@@ -301,12 +301,6 @@ def newton_one(x0, pr, tg, run, nc, lc, x_out, g_out):
     assign(x_out.reshape(-1), x)
     assign(g_out.reshape(-1), g)
     return f, iterations, status, damped, rounds
-
-
-@step
-def row_targets(tg, i):
-    """Problem ``i``'s targets of a batch's ``tg``."""
-    return Targets(tg.a[i], tg.p[i], tg.o[i])
 
 
 @entry
