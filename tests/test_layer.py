@@ -432,4 +432,5 @@ def test_layer_return_info_and_to():
     out = layer32(p.float(), xi0.float())
     assert out.dtype == torch.float32
     torch.testing.assert_close(out.double(), xi, rtol=0, atol=2e-3)
-    assert prob.dtype == torch.float64  # the original problem is untouched
+    # a trajectory problem is an nn.Module: the layer's submodule, converted in place as nn.Module does
+    assert layer32.problem is prob and prob.dtype == torch.float32

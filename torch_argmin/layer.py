@@ -148,8 +148,8 @@ class ArgminLayer(nn.Module):
                 params: dict | None = None):
         """``p (B, m)``, optional start ``xi0 (B, T, d)`` -> ``xi* (B, T, d)``, and the
         :class:`SolveResult` with ``return_info=True``. ``params``: tensors by name (the names of
-        the problem's tensors: ``problem.tensors()``, an ``nn.Module``'s parameter names, or
-        attribute paths such as ``"lam"`` or ``"weights.rho"``) used in place of the problem's own
+        the problem's tensors: ``problem.tensors()``, an ``nn.Module``'s parameter names, also as
+        the layer names them (``"problem.<name>"``), or attribute paths such as ``"lam"``) used in place of the problem's own
         for this call only (the problem is not changed); gradients flow to them."""
         if not isinstance(return_info, bool):
             raise ValueError(f"return_info: expected True or False, got {return_info!r}")
@@ -157,7 +157,7 @@ class ArgminLayer(nn.Module):
         if params is not None:
             if not isinstance(params, dict):
                 raise ValueError(f"params: expected a dict of tensors by name, got {type(params).__name__}")
-            problem = _tensors.with_tensors(problem, params)
+            problem = _tensors.with_tensors(problem, _own_names(problem, params))
         res = solve(problem, p, xi0, **self.solver_options)  # validates; builds no graph
         self.last_result = res
         if not bool(res.converged.all()):
@@ -192,6 +192,16 @@ class ArgminLayer(nn.Module):
                           RuntimeWarning, stacklevel=3)
         self.problem = _tensors.with_tensors(self.problem, changed) if changed else self.problem
         return out
+
+
+def _own_names(problem, params: dict) -> dict:
+    """``params`` by the problem's names: the layer's parameter names (``"problem.<name>"``, as
+    ``layer.named_parameters()`` gives them) are the problem's ``<name>``."""
+    if not isinstance(problem, nn.Module):
+        return params
+    own = set(_tensors.named(problem))
+    return {(k[len("problem."):] if isinstance(k, str) and k.startswith("problem.") and k not in own else k): v
+            for k, v in params.items()}
 
 
 def sensitivity(problem, xi: torch.Tensor, p: torch.Tensor, bounds: modes.Bounds = "active",

@@ -23,6 +23,7 @@ from .entries import _ENTRIES, _Entries
 from . import kernel_form as _kernel_form
 from ..kernels.layout import Chain
 from .kernel_form import KernelForm, _compiled_reason, _kernel_achieved_rows
+from .parameters import ParameterModule
 from .terms import BAND_WIDTH, KINDS, Term
 from .terms.base import values_bytes
 
@@ -56,7 +57,7 @@ class PoseDerivatives:
 FIXED = frozenset({"robot", "T", "dof", "param_dim", "dtype", "device", "mid"})
 
 
-class TrajectoryProblem:
+class TrajectoryProblem(ParameterModule):
     """``TrajectoryProblem(robot, T, bounds="urdf", terms={name: term})``.
 
     ``terms``: the cost, a dict of named terms (:mod:`torch_argmin.trajectory.terms`: ``Smoothness``,
@@ -71,6 +72,12 @@ class TrajectoryProblem:
     checked, and honoured). ``cost``, ``term_costs`` (name -> ``(B,)``), ``achieved``, ``clearance``
     (with obstacles). Runs on the compiled engine where every term is one the kernels evaluate
     (:meth:`why_not_compiled` says which is not).
+
+    An ``nn.Module``: a term's weight (or target) given as an ``nn.Parameter`` is one of its
+    parameters, named as :meth:`tensors` names it (``"via.weight"``), listed by ``parameters()``
+    (and an ``ArgminLayer``'s), saved by ``state_dict()``; ``.double()``/``.float()`` and a layer's
+    ``.to()`` convert the problem in place (the parameters stay the caller's objects), while
+    :meth:`to` returns a converted copy (:mod:`torch_argmin.trajectory.parameters`).
     """
 
     gauss_newton_model = True  # pose_derivatives(..., gauss_newton=True) gives gauss_newton_row
@@ -84,6 +91,7 @@ class TrajectoryProblem:
 
     # -- construction -----------------------------------------------------------------------
     def _setup(self, robot, T, bounds):
+        ParameterModule.__init__(self)
         self.robot = _check_robot(robot)
         self.dof = int(robot.dof)
         self.dtype, self.device = robot.dtype, robot.device
@@ -328,6 +336,7 @@ class TrajectoryProblem:
         """Validate ``xi (B, T, d)`` and ``p (B, m)``; returns B. ``names``: how the caller calls
         them, for the error messages."""
         nx, np_ = names
+        self.check_parameters()
         b = None
         if xi is not None:
             _checks.tensor(nx, xi, ndim=3, last=(self.T, self.dof), dtype=self.dtype, device=self.device)
@@ -341,6 +350,13 @@ class TrajectoryProblem:
             for k, v in self._batched_named().items():
                 _checks.batch(k, v, b)
         return b
+
+    def check_parameters(self) -> None:
+        for term in self.terms.values():
+            for name in term._assignable:
+                value = term.__dict__.get(name)
+                if isinstance(value, torch.nn.Parameter):
+                    term._constant(value) if name == "target" else term._checked(name, value)
 
     def _batched_named(self) -> dict:
         return {f"{k}.{n}": v for k, term in self.terms.items() for n, v in term.batched().items()}

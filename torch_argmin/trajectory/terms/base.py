@@ -27,6 +27,7 @@ import math
 import torch
 
 from ... import _checks
+from ..parameters import refuse_reshaped
 
 BAND_WIDTH = 4  # diagonals of the joint terms' band: third differences couple four knots
 
@@ -134,6 +135,8 @@ class Term:
             if value.numel() != 1:
                 raise ValueError(f"{label}: expected a scalar, got shape {tuple(value.shape)}")
             _checks.tensor(label, value, dtype=self.dtype, device=self.device)
+            if value.ndim and isinstance(value, torch.nn.Parameter):
+                refuse_reshaped(label, value, "()")
             out = value if value.ndim == 0 else value.reshape(())  # (the tensor itself: its gradient is the caller's)
         elif isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value):
             out = torch.tensor(float(value), dtype=self.dtype, device=self.device)
@@ -154,6 +157,8 @@ class Term:
         """A constant target ``(width,)`` or ``(B, width)`` -> ``(1 | B, width)``."""
         label = f"{self.name}.target"
         v = _checks.tensor(label, value, last=(self.width,), dtype=self.dtype, device=self.device)
+        if v.ndim == 1 and isinstance(v, torch.nn.Parameter):
+            refuse_reshaped(label, v, f"(1, {self.width}) or (B, {self.width})")
         v = v.reshape(1, self.width) if v.ndim == 1 else _checks.tensor(label, v, ndim=2)
         if v.shape[0] == 0:
             raise ValueError(f"{label}: expected ({self.width},) or a batch of at least one, (B, {self.width}), "
@@ -250,7 +255,7 @@ class Term:
         at = "" if self.knot is None else f" at knot {self.knot}"
         tgt = "" if not self.width else (f", target p[:, {self.columns.start}:{self.columns.stop}]"
                                          if self.columns is not None else ", a constant target")
-        return f"{type(self).__name__}(weight={float(self.weight):g}{at}{tgt})"
+        return f"{type(self).__name__}(weight={float(self.weight.detach()):g}{at}{tgt})"
 
     # -- the symbolic (CasADi) form ----------------------------------------------------------------
     def symbolic(self, ca, sym) -> object:

@@ -56,4 +56,4 @@ class JointTarget(Term):
         return xi[:, self.knot]
 
     def symbolic(self, ca, sym):
-        return float(self.weight) * ca.sumsqr(sym.x[self.knot, :].T - self.symbolic_target(sym))
+        return float(self.weight.detach()) * ca.sumsqr(sym.x[self.knot, :].T - self.symbolic_target(sym))

@@ -61,8 +61,8 @@ class Orientation(Term):
                          self.wrap_roll)
 
     def describe(self) -> str:
-        return (f"Orientation(weight={float(self.weight):g}, roll={float(self.roll):.4f}, "
-                f"pitch={float(self.pitch):.4f}{', wrap_roll' if self.wrap_roll else ''})")
+        return (f"Orientation(weight={float(self.weight.detach()):g}, roll={float(self.roll.detach()):.4f}, "
+                f"pitch={float(self.pitch.detach()):.4f}{', wrap_roll' if self.wrap_roll else ''})")
 
     def _roll_error(self, roll: torch.Tensor) -> torch.Tensor:
         e = roll - self.roll
@@ -136,8 +136,8 @@ class Orientation(Term):
             rot = sym.pose(t)[1]
             roll = ca.atan2(rot[2, 1], rot[2, 2])
             pitch = -ca.atan2(rot[2, 0], ca.sqrt(rot[2, 1] ** 2 + rot[2, 2] ** 2))
-            er = roll - float(self.roll)
+            er = roll - float(self.roll.detach())
             if self.wrap_roll:
                 er = ca.atan2(ca.sin(er), ca.cos(er))
-            out = out + er ** 2 + (pitch - float(self.pitch)) ** 2
-        return float(self.weight) * out
+            out = out + er ** 2 + (pitch - float(self.pitch.detach())) ** 2
+        return float(self.weight.detach()) * out

@@ -70,5 +70,5 @@ class PoseTarget(Term):
         if self.rotation.shape[0] != 1:
             raise ValueError(f"{self.name}.rotation: the CasADi form takes one rotation for the whole batch")
         r_d = ca.DM(self.rotation[0].detach().cpu().double().numpy())
-        return (float(self.weight) * ca.sumsqr(pos - self.symbolic_target(sym))
-                + float(self.rotation_weight) * ca.sumsqr(rot - r_d))
+        return (float(self.weight.detach()) * ca.sumsqr(pos - self.symbolic_target(sym))
+                + float(self.rotation_weight.detach()) * ca.sumsqr(rot - r_d))

@@ -48,4 +48,4 @@ class PositionTarget(Term):
         return robot.fk(xi[:, self.knot]).position
 
     def symbolic(self, ca, sym):
-        return float(self.weight) * ca.sumsqr(sym.pose(self.knot)[0] - self.symbolic_target(sym))
+        return float(self.weight.detach()) * ca.sumsqr(sym.pose(self.knot)[0] - self.symbolic_target(sym))

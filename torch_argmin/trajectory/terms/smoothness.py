@@ -75,8 +75,8 @@ class Smoothness(Term):
         return lower_band(q)
 
     def describe(self) -> str:
-        return (f"Smoothness(velocity={float(self.velocity):g}, acceleration={float(self.acceleration):g}, "
-                f"jerk={float(self.jerk):g})")
+        return (f"Smoothness(velocity={float(self.velocity.detach()):g}, acceleration={float(self.acceleration.detach()):g}, "
+                f"jerk={float(self.jerk.detach()):g})")
 
     def symbolic(self, ca, sym):
         f, diff_ = 0, sym.x

@@ -134,8 +134,8 @@ class SphereObstacles(Term):
 
     def describe(self) -> str:
         where = (f"p[:, {self.columns.start}:{self.columns.stop}]" if self.columns is not None else "constant")
-        return (f"SphereObstacles(weight={float(self.weight):g}, {self.count} obstacle(s) at {where}, "
-                f"margin={float(self.margin):g}, {self.segment.numel()} link spheres)")
+        return (f"SphereObstacles(weight={float(self.weight.detach()):g}, {self.count} obstacle(s) at {where}, "
+                f"margin={float(self.margin.detach()):g}, {self.segment.numel()} link spheres)")
 
     def _key_extra(self) -> tuple:
         return (self.link_radius, self.spacing)
@@ -180,5 +180,5 @@ class SphereObstacles(Term):
                     o = centres[3 * k:3 * k + 3]
                     r = float(radius[k] if radius.size > 1 else radius[0])
                     gap = ca.sqrt(ca.sumsqr(c - o) + 1e-18) - self.sphere_radius - r
-                    out = out + ca.fmax(0, float(self.margin) - gap) ** 2
-        return float(self.weight) * out
+                    out = out + ca.fmax(0, float(self.margin.detach()) - gap) ** 2
+        return float(self.weight.detach()) * out
