@@ -25,6 +25,7 @@ def test_the_warm_up_compiles_the_signatures_a_real_problem_calls(panda):
     res = ta.solve(prob, p, line, engine="compiled")
     ta.adapt(prob, res.xi, p, p + 0.01, engine="compiled")
     ta.sensitivity(prob, res.xi, p, engine="compiled")
+    ta.ArgminLayer(prob, engine="compiled")(p.clone().requires_grad_(True), res.xi).sum().backward()
     for name in K.ENTRY_KERNELS:  # no new specialisation: the warm-up's are the real calls' own
         assert set(getattr(K, name).signatures) == seen[name], name
 

@@ -20,7 +20,7 @@ from torch_argmin import trajectory as tr  # noqa: E402
 from torch_argmin.kernels import evaluate as KE  # noqa: E402
 from torch_argmin.kernels import kinematics as KK  # noqa: E402
 from torch_argmin.kernels import linalg as KL  # noqa: E402
-from torch_argmin.kernels.layout import Targets  # noqa: E402
+from torch_argmin.kernels.layout import Partials, Targets  # noqa: E402
 
 F64 = torch.float64
 T, D_ = 6, 3  # a small banded system: 6 knots of 3 joints, band width 4 knots
@@ -270,6 +270,40 @@ def test_the_cross_term_against_autograd(panda, orient, name):
     ref = torch.autograd.functional.jvp(gradient, (p,), (dp,))[1][0].detach().numpy()  # d(grad f)/dp . dp
     assert np.abs(ref).max() > 0
     np.testing.assert_allclose(out, ref, rtol=1e-10, atol=1e-9 * max(1.0, np.abs(ref).max()))
+
+
+@pytest.mark.parametrize("name", list(TERMS))
+def test_the_cross_terms_transpose_and_the_weights_partials_against_autograd(panda, orient, name):
+    """``cross_vjp``: ``<d/d theta grad_x f, u>`` for each target and weight the kind lowers (the
+    orientation's roll and pitch too), against autograd of the term built from tensors."""
+    problem, xi = _single(panda, name, TERMS[name](orient))
+    p = _p_for(panda, name, xi)
+    form, tg, _, _, _ = _kernel_eval(problem, xi, p)
+    u = torch.linspace(-1.0, 0.7, xi[0].numel(), dtype=F64).reshape(xi.shape)
+    t = form.table
+    dt = Targets(np.empty_like(tg.a), np.empty_like(tg.p), np.empty_like(tg.o))
+    dw = Partials(np.empty(3), np.empty(t.a_way.shape[0]), np.empty(3), np.empty(t.p_way.shape[0]),
+                  np.empty(t.o_first.shape[0]))
+    KE.cross_vjp(xi[0].numpy().copy(), form.chain, t, tg, u[0].numpy().copy(), dt, dw)
+    term = problem.terms[name]
+    constants = {n: term.__dict__[n].detach().clone().requires_grad_(True) for n in term.kernel_partials
+                 if n != "target"}
+    pp = p.clone().requires_grad_(True)
+    rebuilt = problem.with_tensors({f"{name}.{n}": v for n, v in constants.items()})
+    x = xi.clone().requires_grad_(True)
+    (g,) = torch.autograd.grad(rebuilt.cost(x, pp).sum(), x, create_graph=True)
+    inputs = [pp] + list(constants.values())
+    refs = torch.autograd.grad((g * u).sum(), inputs, allow_unused=True, materialize_grads=True)
+    got_p = sum(np.einsum("rw,rwm->m", getattr(dt, s), getattr(form.maps, s)) for s in ("a", "p", "o"))
+    ref_p = refs[0][0].numpy()
+    if p.shape[1]:
+        assert np.abs(ref_p).max() > 0
+        np.testing.assert_allclose(got_p, ref_p, rtol=1e-10, atol=1e-10 * max(1.0, np.abs(ref_p).max()))
+    for (n, _), ref in zip(constants.items(), refs[1:]):
+        field, start, stop = form.owners[name][n]
+        got = getattr(dw, field)[start:stop].sum()
+        assert float(ref) != 0.0, n
+        np.testing.assert_allclose(got, float(ref), rtol=1e-10, atol=1e-12, err_msg=n)
 
 
 def test_line_costs_are_the_costs_of_the_clipped_candidates(panda, orient):

@@ -93,7 +93,7 @@ def test_composed_terms_parameters_are_named_as_their_tensors_and_saved(panda, s
     new = {k: v.clone() for k, v in state.items()}
     new["via.weight"] = torch.tensor(50.0, dtype=F64)
     problem.load_state_dict(new, strict=True)
-    assert float(via_w) == 50.0 and problem.terms["via"].weight is via_w
+    assert float(via_w.detach()) == 50.0 and problem.terms["via"].weight is via_w
     built = tr.TrajectoryProblem(panda, T, terms={
         "smooth": tr.Smoothness(velocity=100.0, acceleration=1e3, jerk=1e4),
         "start": tr.JointTarget(0, 1e3, target=q0), "goal": tr.PositionTarget(-1, 1e3, target=x_goal),
@@ -125,7 +125,7 @@ def test_params_takes_the_parameter_names_the_problems_and_the_layers(panda, set
         torch.testing.assert_close(got, want, rtol=0, atol=1e-10)
         got.sum().backward()
         assert w.grad is not None
-    assert float(problem.terms["via"].weight) == 1000.0  # the call's tensor, not the problem's
+    assert float(problem.terms["via"].weight.detach()) == 1000.0  # the call's tensor, not the problem's
     with pytest.raises(ValueError, match="via.weight.*expected a weight >= 0"):
         layer(p, params={"via.weight": torch.tensor(-1.0, dtype=F64)})
 
@@ -216,3 +216,12 @@ def test_an_optimizer_over_the_layers_parameters_learns_a_hidden_weight(panda, s
             rho_o.clamp_(min=1.0)
     assert min(losses[-5:]) < 0.1 * losses[0]  # (Adam's momentum oscillates about the optimum)
     assert min(abs(w - 100.0) for w in weights) < 25.0
+
+
+def test_a_presets_tensors_by_their_attribute_paths(panda, setup):
+    q0, x_goal, p = setup
+    layer = ta.ArgminLayer(ta.ViaPoint(panda, q0, x_goal, T=T), tol=1e-12)
+    want = ta.solve(ta.ViaPoint(panda, q0, x_goal + 0.01, T=T, rho_o=50.0), p, tol=1e-12).xi
+    for names in (("weight:rho_o", "x_goal"), ("weights.rho_o", "context.x_goal")):
+        got = layer(p, params={names[0]: torch.tensor(50.0, dtype=F64), names[1]: x_goal + 0.01})
+        torch.testing.assert_close(got, want, rtol=0, atol=1e-10)

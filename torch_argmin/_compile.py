@@ -2,7 +2,7 @@
 
 numba compiles a kernel at its first call and caches it on disk (``torch_argmin.kernels._cache``).
 On a machine with more than one core, :func:`compile_kernels` compiles the Newton kernels here
-while a second Python process compiles Algorithm 1's and the Hessian solves' (whose code numba
+while a second Python process compiles Algorithm 1's, the Hessian solves' and the backward's (whose code numba
 compiles apart: nothing is shared between the two but the callees, which each compiles): the
 first use then waits for the longer of the two instead of their sum. Both warm up on the same
 small problem (every compiled term kind, T = 4), whose arrays have the types of every problem's
@@ -40,7 +40,7 @@ def _problem():
 
 def warm_up(part: str) -> None:
     """Run (so compile, or load) the entry kernels of ``part``: ``"newton"`` (the Newton solve),
-    ``"adapt"`` (Algorithm 1 and the Hessian solves)."""
+    ``"adapt"`` (Algorithm 1, the Hessian solves and the layer's backward)."""
     from . import engine as E
     from .derivatives import ACTIVE_TOL
 
@@ -52,6 +52,7 @@ def warm_up(part: str) -> None:
         return
     E.hessian_solve(form, torch.from_numpy(x0), torch.zeros(1, x0[0].size, 1, dtype=torch.float64), "active",
                     ACTIVE_TOL)
+    E.vjp(form, torch.from_numpy(x0), torch.zeros(x0.shape, dtype=torch.float64), "active", ACTIVE_TOL)
     E.Prepared(problem, form, p).algorithm1(x0, E.arrays(p), E.arrays(p + 0.01), np.array([1.0, 0.5]), 2, 1e-6,
                                             "min-cost", "ignore", "lu")
 

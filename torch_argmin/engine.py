@@ -240,6 +240,23 @@ def hessian_solve(form, xi: torch.Tensor, rhs: torch.Tensor, bounds: str, active
     return t(sol), t(damping), t(ok, torch.bool)
 
 
+def vjp(form, xi: torch.Tensor, v: torch.Tensor, bounds: str, active_tol: float):
+    """The implicit backward at the solutions ``xi (B, T, d)`` of the form's problems for the
+    incoming gradient ``v (B, T, d)``, by the compiled kernels (:func:`.kernels.backward.vjp_batch`):
+    a :class:`~torch_argmin.kernels.layout.VjpOut` of numpy arrays (``u = -H_FF^{-1} v_F``, the
+    damping, ok, and the partials of ``<grad_x f, u>`` in the table's targets and weights)."""
+    from .kernels import backward as kernels
+    from .kernels.layout import VjpOut
+
+    x0 = arrays(xi)
+    b, T, d = x0.shape
+    out = VjpOut.empty(b, T, d, form.table)
+    _, lc = constants()
+    _run_batch(kernels.vjp_batch, b, (x0, form.targets, arrays(v)), (form.problem(), bounds == "ignore",
+                                                                     float(active_tol), lc), out)
+    return out
+
+
 def evaluation_seconds(form, xi: torch.Tensor, reps: int = 200) -> float:
     """Seconds of one compiled evaluation (cost, gradient, Hessian blocks) of the first problem
     at ``xi (B, T, d)``, timed inside compiled code (median of 5 runs of ``reps``)."""

@@ -109,6 +109,82 @@ def direction(problem, xi: torch.Tensor, p: torch.Tensor, dp: torch.Tensor, boun
     return -fac.solve(rhs), fac.damping, ~fac.ok
 
 
+def input_gradients(problem, xi: torch.Tensor, p: torch.Tensor, v: torch.Tensor, bounds: str, hessian: str,
+                    engine: str, want_p: bool, tensors) -> tuple:
+    """The first-order implicit backward for the incoming gradient ``v (B, T, d)`` at the solution
+    ``xi``: ``(grad_p (B, m) | None, [grad of each of tensors])``, ``d/d(p, theta) <grad_xi f, u>``
+    with ``u = -H_FF^{-1} v_F`` (:func:`vjp`). On the compiled engine, where every tensor is a target
+    or weight of a compiled term (``KernelForm.owners``), the Hessian solve and those partials are one
+    kernel call (:func:`torch_argmin.engine.vjp`); else ``u`` is solved for and the partials are
+    torch autograd of the cost's gradient."""
+    tensors = list(tensors)
+    if hessian != "matrix-free" and xi.shape[0] > 0:
+        which, form = _engine.resolve(problem, p, engine, hessian)
+        if which == "compiled":
+            owned = _owned(problem, form, tensors)
+            if owned is not None:
+                out = _engine.vjp(form, xi, v, bounds, D.ACTIVE_TOL)
+                _warn_damped(D.Factor(torch.from_numpy(out.damping), torch.from_numpy(out.ok), None), True,
+                             stacklevel=5)
+                return _assembled(form, out, p, want_p, tensors, owned)
+    u = vjp(problem, xi, p, v, bounds, hessian, engine)
+    with torch.enable_grad():
+        x = xi.detach().requires_grad_(True)
+        pp = p.detach().requires_grad_(want_p)
+        (g,) = torch.autograd.grad(problem.cost(x, pp).sum(), x, create_graph=True)
+        inputs = ([pp] if want_p else []) + tensors
+        grads = list(torch.autograd.grad((g * u).sum(), inputs, allow_unused=True,
+                                         materialize_grads=True)) if inputs else []
+    return (grads.pop(0) if want_p else None), grads
+
+
+def _owned(problem, form, tensors) -> list | None:
+    """For each tensor, where it sits in the form's table: ``[(field, start, stop, target), ...]``
+    (``target``: the term's constant target, whose rows a batch may broadcast); None where one of them
+    is held by a term attribute the kernels give no partial of (or by none)."""
+    out = []
+    terms = problem.terms.values()
+    for t in tensors:
+        places = []
+        for term in terms:
+            for attr, value in vars(term).items():
+                if value is t:
+                    where = form.owners.get(term.name, {}).get(attr)
+                    if where is None:
+                        return None
+                    places.append(where)
+        if not places:
+            return None
+        out.append(places)
+    return out
+
+
+def _assembled(form, out, p, want_p, tensors, owned) -> tuple:
+    """The kernels' partials (:class:`~torch_argmin.kernels.layout.VjpOut`) as the gradients of ``p``
+    (through the form's ``maps``) and of each tensor (the rows its term lowered, summed over the
+    batch where the tensor broadcasts)."""
+    import numpy as np
+
+    grad_p = None
+    if want_p:
+        g = sum(np.einsum("brw,rwm->bm", getattr(out, slot), getattr(form.maps, slot)) for slot in ("a", "p", "o"))
+        grad_p = torch.from_numpy(np.ascontiguousarray(g)).to(dtype=p.dtype, device=p.device)
+    grads = []
+    for t, places in zip(tensors, owned):
+        acc = None
+        for field, start, stop in places:
+            part = getattr(out, field)[:, start:stop]  # (B, rows) weights, (B, rows, width) targets
+            if t.ndim == 0:
+                part = part.sum()
+            else:  # a target (1 | B, rows * width)
+                part = part.reshape(part.shape[0], -1)
+                if t.shape[0] == 1:
+                    part = part.sum(0, keepdims=True)
+            acc = part if acc is None else acc + part
+        grads.append(torch.as_tensor(np.asarray(acc)).to(dtype=t.dtype, device=t.device).reshape(t.shape))
+    return grad_p, grads
+
+
 def vjp(problem, xi: torch.Tensor, p: torch.Tensor, v: torch.Tensor, bounds: str = "active",
         hessian: str = "auto", engine: str = "auto") -> torch.Tensor:
     """``u = -H_FF^{-1} v_F`` (``u_A = 0``), so that ``v^T d xi*/d theta = d/d theta <grad_xi f, u>``."""

@@ -39,15 +39,8 @@ class _ImplicitGrad(torch.autograd.Function):
                                            want_p))
             grad_p = grads.pop(0)
             return (None, None, None, None, None, None, grad_p, *grads)
-        u = implicit.vjp(problem, xi.detach(), p.detach(), grad_xi, ctx.bounds, ctx.hessian, ctx.engine)
-        with torch.enable_grad():
-            x = xi.detach().requires_grad_(True)
-            pp = p.detach().requires_grad_(want_p)
-            (g,) = torch.autograd.grad(problem.cost(x, pp).sum(), x, create_graph=True)
-            inputs = ([pp] if want_p else []) + list(tensors)
-            grads = list(torch.autograd.grad((g * u).sum(), inputs, allow_unused=True,
-                                             materialize_grads=True)) if inputs else []
-        grad_p = grads.pop(0) if want_p else None
+        grad_p, grads = implicit.input_gradients(problem, xi.detach(), p.detach(), grad_xi, ctx.bounds, ctx.hessian,
+                                                 ctx.engine, want_p, tensors)
         return (None, None, None, None, None, None, grad_p, *grads)
 
 

@@ -14,6 +14,7 @@ holds what:
 :mod:`.linalg`                banded Cholesky / LU, the damping ladder, the box QP
 :mod:`.newton`                the Newton solve (and the Hessian solves of implicit differentiation)
 :mod:`.algorithm1`            Algorithm 1
+:mod:`.backward`              the implicit backward: the Hessian solve and the constants' partials
 :mod:`._cache`                numba's cache keyed on all of these files (imported first by each)
 ============================  ====================================================================
 
@@ -26,7 +27,8 @@ from __future__ import annotations
 import importlib
 
 # what the first calls compile: name -> module (``engine.cold_cache`` asks their caches)
-ENTRY_KERNELS = {"newton_batch": "newton", "adapt_batch": "algorithm1", "hessian_solve_batch": "newton"}
+ENTRY_KERNELS = {"newton_batch": "newton", "adapt_batch": "algorithm1", "hessian_solve_batch": "newton",
+                 "vjp_batch": "backward"}
 
 
 def __getattr__(name: str):

@@ -257,6 +257,100 @@ def cross_jvp(x, chain, table, tg, dy, out):
 
 
 @kernel
+def _differences_dot(x, u, j, rx, ru):
+    """``(<D1 x, D1 u>, <D2 x, D2 u>, <D3 x, D3 u>)`` along time for joint ``j`` (``rx``, ``ru (T,)``
+    scratch)."""
+    T = x.shape[0]
+    for t in range(T):
+        rx[t], ru[t] = x[t, j], u[t, j]
+    out = np.zeros(3)
+    for k in range(3):
+        for t in range(T - 1 - k):
+            rx[t], ru[t] = rx[t + 1] - rx[t], ru[t + 1] - ru[t]
+            out[k] += rx[t] * ru[t]
+    return out[0], out[1], out[2]
+
+
+@kernel
+def cross_vjp(x, chain, table, tg, u, dt, dw):
+    """``<d/d theta grad_x f(x), u>`` for every constant ``theta`` of the table at one trajectory
+    ``x (T, d)``, ``u (T, d)`` (the transpose of :func:`cross_jvp`, and the weights' partials): the
+    targets' ``dt`` (a :class:`~.layout.Targets`) and the weights' ``dw`` (a :class:`~.layout.Partials`)
+    written. Each term is ``rho`` times a function of ``x`` and its target, so
+    a weight's partial is ``<grad_x (term / rho), u>`` and a target's ``-2 rho u_k`` (joints), ``-2
+    rho J u_k`` (positions), ``-H J u_k`` (obstacle centres, ``H`` the pair's Hessian in its sphere's
+    centre); the orientation's roll and pitch: ``-2 rho <grad roll, J_row u_k>`` (and pitch)."""
+    T, d = x.shape
+    rev = chain.rev
+    rx, ru = np.empty(T), np.empty(T)
+    dw.rho_s[:] = 0.0
+    for j in range(d):
+        s1, s2, s3 = _differences_dot(x, u, j, rx, ru)
+        dw.rho_s[0] += 2.0 * s1
+        dw.rho_s[1] += 2.0 * s2
+        dw.rho_s[2] += 2.0 * s3
+    for a in range(table.a_way.shape[0]):
+        t = table.a_way[a]
+        acc = 0.0
+        for j in range(d):
+            acc += 2.0 * (x[t, j] - tg.a[a, j]) * u[t, j]
+            dt.a[a, j] = -2.0 * table.a_rho[a] * u[t, j]
+        dw.a_rho[a] = acc
+    dw.orient[:] = 0.0
+    dt.p[:, :] = 0.0
+    dw.p_rho[:] = 0.0
+    dt.o[:, :] = 0.0
+    dw.o_rho[:] = 0.0
+    pos = np.empty(3)
+    rot = np.empty((3, 3))
+    axes = np.empty((d, 3))
+    origins = np.empty((d, 3))
+    dpos = np.empty((d, 3))
+    ju = np.empty((d, 3))
+    scratch = np.empty((7, 3))
+    w_row, w_pos = np.empty(3), np.empty(3)
+    c, g, uv, v = np.empty(3), np.empty(3), np.empty(3), np.empty(3)
+    jac = np.empty((d, 3))
+    idx = np.empty(table.s_seg.shape[0], dtype=np.int64)
+    rho_o = table.orient[0]
+    for t in range(T):
+        kin.fk_frames(x[t], chain, pos, rot, axes, origins, scratch)
+        kin.jacobian_columns(pos, rot, axes, origins, rev, dpos, ju)
+        for k in range(3):
+            w_row[k] = 0.0
+            w_pos[k] = 0.0
+            for j in range(d):
+                w_row[k] += ju[j, k] * u[t, j]
+                w_pos[k] += dpos[j, k] * u[t, j]
+        pa, rb, rc, er, ep = tm.orientation_parts(rot[2], table.orient)
+        roll_w = rb * w_row[1] + rc * w_row[2]
+        dw.orient[0] += 2.0 * (ep * pa * w_row[0] + er * roll_w)
+        dw.orient[1] -= 2.0 * rho_o * roll_w
+        dw.orient[2] -= 2.0 * rho_o * pa * w_row[0]
+        for m in range(table.p_way.shape[0]):
+            if table.p_way[m] == t:
+                for i in range(3):
+                    dw.p_rho[m] += 2.0 * (pos[i] - tg.p[m, i]) * w_pos[i]
+                    dt.p[m, i] = -2.0 * table.p_rho[m] * w_pos[i]
+        for kk in range(table.o_first.shape[0]):
+            rho = table.o_rho[kk]
+            for q in range(tm.spheres_in_reach(table, kk, pos, origins, tg.o[kk], idx)):
+                last = tm.link_point(idx[q], table, pos, origins, c)
+                _, acting, alpha, beta = tm.obstacle_pair(c, tg.o[kk], 1.0, table.o_reach[kk], g, uv)
+                if not acting:
+                    continue
+                kin.point_columns(c, last, axes, origins, rev, jac)
+                for a in range(3):
+                    v[a] = 0.0
+                    for j in range(d):
+                        v[a] += jac[j, a] * u[t, j]
+                uvv = uv[0] * v[0] + uv[1] * v[1] + uv[2] * v[2]
+                for a in range(3):
+                    dw.o_rho[kk] += g[a] * v[a]
+                    dt.o[kk, a] -= rho * (alpha * uv[a] * uvv - beta * v[a])
+
+
+@kernel
 def achieved(x, chain, parts, out):
     """The parameter ``x (T, d)`` achieves, ``out (m,)``: the rows ``parts (R, 2)`` of kinds
     ``PART_JOINTS`` (the joints at a knot) and ``PART_POSITION`` (the end position at a knot) in

@@ -231,6 +231,45 @@ class AdaptOut(NamedTuple):
                    np.empty(b, np.int64))
 
 
+class Partials(NamedTuple):
+    """A quantity's partials in the table's weights (one problem): smoothness ``rho_s (3,)``, joint
+    targets ``a_rho (A,)``, the orientation ``orient (3,)`` (its weight, roll and pitch), positions
+    ``p_rho (P,)``, obstacles ``o_rho (K,)`` (the entries of :class:`Table`)."""
+
+    rho_s: np.ndarray
+    a_rho: np.ndarray
+    orient: np.ndarray
+    p_rho: np.ndarray
+    o_rho: np.ndarray
+
+
+class VjpOut(NamedTuple):
+    """The backward of a batch: ``u = -H_FF^{-1} v`` ``(B, T, d)``; damping, ok ``(B,)``; then ``<d/d
+    theta grad_x f, u>`` for the table's constants ``theta``: the targets' ``a (B, A, d)``, ``p (B, P,
+    3)``, ``o (B, K, 3)`` (the rows of :class:`Targets`), the weights' ``rho_s (B, 3)``, ``a_rho (B,
+    A)``, ``orient (B, 3)`` (the orientation's weight, roll and pitch), ``p_rho (B, P)``, ``o_rho (B,
+    K)`` (the entries of :class:`Table`)."""
+
+    u: np.ndarray
+    damping: np.ndarray
+    ok: np.ndarray
+    a: np.ndarray
+    p: np.ndarray
+    o: np.ndarray
+    rho_s: np.ndarray
+    a_rho: np.ndarray
+    orient: np.ndarray
+    p_rho: np.ndarray
+    o_rho: np.ndarray
+
+    @classmethod
+    def empty(cls, b: int, T: int, d: int, table: Table) -> "VjpOut":
+        A, P, K = table.a_way.shape[0], table.p_way.shape[0], table.o_first.shape[0]
+        return cls(np.empty((b, T, d)), np.empty(b), np.empty(b, np.bool_), np.empty((b, A, d)), np.empty((b, P, 3)),
+                   np.empty((b, K, 3)), np.empty((b, 3)), np.empty((b, A)), np.empty((b, 3)), np.empty((b, P)),
+                   np.empty((b, K)))
+
+
 def rows(value, lo: int, hi: int):
     """Rows ``lo:hi`` of a batch: an array, or a NamedTuple of arrays (each sliced)."""
     if isinstance(value, tuple):

@@ -324,18 +324,42 @@ def newton_batch(x0, tg, pr, run, nc, lc, out):
         out.pg[i] = pg
 
 
+@kernel
+def free_solve(x, tg, pr, ignore_bounds, active_tol, lc, rhs, grad, blocks, gnb, free, ab, col):
+    """``H_FF^{-1} rhs_F`` (zero on the active variables) at one solution ``x (T, d)``: ``rhs (n,
+    K)`` overwritten; returns (ok, damping) (the damping ladder of :func:`.linalg.factor` where
+    ``H_FF`` is not positive definite; a total failure gives zeros and ok False). The free
+    variables: all with ``ignore_bounds``, else those not within ``active_tol`` of a bound with
+    the gradient pushing outward (``implicit.free_mask``). ``grad``, ``blocks``, ``gnb``, ``free``,
+    ``ab``, ``col``: scratch."""
+    T, d = x.shape
+    n = T * d
+    lo, hi = pr.lo, pr.hi
+    evaluate(x, pr.chain, pr.table, tg, grad, blocks, gnb, False)
+    xf = x.reshape(n)
+    gf = grad.reshape(n)
+    lf, hf = lo.reshape(n), hi.reshape(n)
+    for m in range(n):
+        at = (xf[m] <= lf[m] + active_tol and gf[m] > 0) or (xf[m] >= hf[m] - active_tol and gf[m] < 0)
+        free[m] = ignore_bounds or not at
+    ok, damping = factor(pr.band, blocks, free, 0.0, True, ab, lc)
+    for c in range(rhs.shape[1]):
+        for m in range(n):
+            col[m] = rhs[m, c] if free[m] else 0.0
+        if ok:
+            band_solve(ab, col)
+        for m in range(n):
+            rhs[m, c] = col[m] if (free[m] and ok) else 0.0
+    return ok, damping
+
+
 @entry
 def hessian_solve_batch(x0, tg, pr, ignore_bounds, active_tol, lc, rhs, damping, ok):
-    """``H_FF^{-1} rhs_F`` (zero on the active variables) at every solution ``x0 (B, T, d)``
-    (targets ``tg``: a batch): ``rhs (B, n, K)`` overwritten with the solutions; ``damping``, ``ok
-    (B,)`` written (the damping ladder of :func:`.linalg.factor` where ``H_FF`` is not positive
-    definite; a total failure gives zeros and ok False). The free variables: all with
-    ``ignore_bounds``, else those not within ``active_tol`` of a bound with the gradient pushing
-    outward (``implicit.free_mask``)."""
+    """:func:`free_solve` at every solution ``x0 (B, T, d)`` (targets ``tg``: a batch): ``rhs (B, n,
+    K)`` overwritten with the solutions; ``damping``, ``ok (B,)`` written."""
     b, T, d = x0.shape
     n = T * d
-    band, lo, hi = pr.band, pr.lo, pr.hi
-    W = band.shape[1]
+    W = pr.band.shape[1]
     grad = np.empty((T, d))
     blocks = np.empty((T, d, d))
     gnb = np.empty((T, d, d))
@@ -343,18 +367,5 @@ def hessian_solve_batch(x0, tg, pr, ignore_bounds, active_tol, lc, rhs, damping,
     ab = np.empty((n, W * d))
     col = np.empty(n)
     for i in range(b):
-        evaluate(x0[i], pr.chain, pr.table, row_targets(tg, i), grad, blocks, gnb, False)
-        xf = x0[i].reshape(n)
-        gf = grad.reshape(n)
-        lf, hf = lo.reshape(n), hi.reshape(n)
-        for m in range(n):
-            at = (xf[m] <= lf[m] + active_tol and gf[m] > 0) or (xf[m] >= hf[m] - active_tol and gf[m] < 0)
-            free[m] = ignore_bounds or not at
-        ok[i], damping[i] = factor(band, blocks, free, 0.0, True, ab, lc)
-        for c in range(rhs.shape[2]):
-            for m in range(n):
-                col[m] = rhs[i, m, c] if free[m] else 0.0
-            if ok[i]:
-                band_solve(ab, col)
-            for m in range(n):
-                rhs[i, m, c] = col[m] if (free[m] and ok[i]) else 0.0
+        ok[i], damping[i] = free_solve(x0[i], row_targets(tg, i), pr, ignore_bounds, active_tol, lc, rhs[i], grad,
+                                       blocks, gnb, free, ab, col)

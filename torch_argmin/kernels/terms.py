@@ -116,6 +116,23 @@ def orientation(row, orient, grad, hess, gn, want_gn):
 
 
 @kernel
+def orientation_parts(row, orient):
+    """What the orientation's partials are made of at one knot, from the rotation's last row
+    ``(3,)``: ``(pa, rb, rc, er, ep)``, the pitch's derivative in the row's first entry, the roll's
+    in its second and third, the roll's and the pitch's errors (so that the term's gradient in the
+    row is ``2 rho (ep pa, er rb, er rc)``, as :func:`orientation` gives it)."""
+    roll_d, pitch_d, wrap = orient[1], orient[2], orient[3] > 0.5
+    a, b, c = row[0], row[1], row[2]
+    s2 = b * b + c * c
+    ok = s2 > 0
+    inv = 1.0 / s2 if ok else 0.0
+    s = math.sqrt(s2)
+    er = _roll_error(math.atan2(b, c) if ok else 0.0, roll_d, wrap)
+    ep = -math.atan2(a, s) - pitch_d
+    return -s * inv, c * inv, -b * inv, er, ep
+
+
+@kernel
 def orientation_value(row, orient):
     """The roll/pitch term at one knot (what ``Orientation.per_waypoint_row`` computes)."""
     rho, roll_d, pitch_d, wrap = orient[0], orient[1], orient[2], orient[3] > 0.5

@@ -27,8 +27,12 @@ class KernelForm:
     the parameter is made of (:data:`~torch_argmin.kernels.layout.PART_JOINTS` ...), ``maps`` how
     the targets follow ``p`` (``Targets`` of ``(rows, width, m)``: the targets at ``p + dp`` are
     those at ``p`` plus ``maps dp``), ``targets`` at the form's ``p`` (a batch: ``(B, rows,
-    width)`` each). ``derived``: a dict for what a caller derives from these constants alone
-    (shared by every form of the same weights and bounds), so that it is derived once."""
+    width)`` each). ``owners``: where each term's tensors sit in the table, ``{term name: {attribute:
+    (field, start, stop)}}`` (a field of :class:`~torch_argmin.kernels.layout.Targets` or
+    :class:`~torch_argmin.kernels.layout.Partials`; the kinds' ``kernel_partials``): how the compiled
+    backward's partials become the tensors' gradients. ``derived``: a dict for what a caller
+    derives from these constants alone (shared by every form of the same weights and bounds), so
+    that it is derived once."""
 
     chain: Chain
     table: Table
@@ -38,6 +42,7 @@ class KernelForm:
     parts: np.ndarray
     maps: Targets
     targets: Targets
+    owners: dict
     derived: dict
 
     def problem(self) -> Problem:
@@ -89,11 +94,17 @@ class TableRows:
                      f64([o[3] for o in ob]))
 
 
+ROW_LISTS = {"a_rho": "joint", "p_rho": "position", "o_rho": "obstacles"}  # Partials field -> TableRows list
+
+
 def lowered(problem) -> tuple:
-    """The static part of ``problem``'s form: ``(table, parts, maps)``."""
+    """The static part of ``problem``'s form: ``(table, parts, maps, owners)``."""
     rows = TableRows()
+    spans = {}
     for t in problem.terms.values():
+        before = {f: len(getattr(rows, lst)) for f, lst in ROW_LISTS.items()}
         t.lower(rows)
+        spans[t.name] = {f: (before[f], len(getattr(rows, lst))) for f, lst in ROW_LISTS.items()}
     m, d = problem.param_dim, problem.dof
     maps = {}
     for slot, width in SLOT_WIDTH.items():
@@ -105,9 +116,19 @@ def lowered(problem) -> tuple:
             if t.columns is not None:
                 for k in range(t.kernel_rows):
                     mp[r + k, :, t.columns.start + k * width:t.columns.start + (k + 1) * width] = np.eye(width)
+            spans[t.name][slot] = (r, r + t.kernel_rows)
             r += t.kernel_rows
         maps[slot] = mp
-    return rows.table(), problem.kernel_achieved(), Targets(maps["a"], maps["p"], maps["o"])
+    owners = {}
+    for t in problem.terms.values():
+        own = {}
+        for attr, where in t.kernel_partials.items():
+            if isinstance(where, tuple):  # a fixed entry of a field
+                own[attr] = (where[0], where[1], where[1] + 1)
+            else:
+                own[attr] = (where, *spans[t.name][where])
+        owners[t.name] = own
+    return rows.table(), problem.kernel_achieved(), Targets(maps["a"], maps["p"], maps["o"]), owners
 
 
 def targets(problem, p: torch.Tensor) -> Targets:

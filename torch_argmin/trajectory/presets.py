@@ -140,7 +140,9 @@ class _Preset(TrajectoryProblem):
     def with_tensors(self, mapping: dict) -> "_Preset":
         """A copy whose tensors named in ``mapping`` (the names of :meth:`tensors`) are the given
         ones, each of the shape, dtype and device of the one it replaces; the terms are rebuilt,
-        this problem is unchanged."""
+        this problem is unchanged. The attribute paths ``"weights.rho_o"`` and ``"context.q_start"``
+        name the same tensors as ``"weight:rho_o"`` and ``"q_start"``."""
+        mapping = {_alias(k): v for k, v in mapping.items()}
         _problem._check_replacements(self, mapping)
         weights, context, attrs = dict(self.weights), dict(self.context), {}
         for k, t in mapping.items():
@@ -183,6 +185,15 @@ class _Preset(TrajectoryProblem):
     def _smoothness(self) -> Smoothness:
         w = self.weights
         return Smoothness(w["rho_v"], w["rho_a"], w["rho_j"])
+
+
+def _alias(name):
+    """A preset's tensor by its attribute path (``"weights.rho_o"``, ``"context.x_goal"``) -> its name."""
+    if isinstance(name, str) and name.startswith("weights."):
+        return "weight:" + name[len("weights."):]
+    if isinstance(name, str) and name.startswith("context."):
+        return name[len("context."):]
+    return name
 
 
 def _check_wrap(wrap_roll) -> bool:

@@ -526,10 +526,10 @@ class TrajectoryProblem(ParameterModule):
         def make():  # what does not depend on p or the constant targets, once per values
             chain = self.robot.folded_chain()
             arr = lambda t: np.ascontiguousarray(t.detach().to("cpu", torch.float64).numpy())  # noqa: E731
-            table, parts, maps = _kernel_form.lowered(self)
+            table, parts, maps, owners = _kernel_form.lowered(self)
             return dict(chain=Chain(chain.k, chain.u, chain.w, chain.tail, np.array(chain.revolute, dtype=np.float64)),
                         table=table, band=arr(self.band()), lower=arr(self.lower), upper=arr(self.upper),
-                        parts=parts, maps=maps, derived={})
+                        parts=parts, maps=maps, owners=owners, derived={})
 
         static = self.cache.get("kernel form", self.static_key(), make)
         return KernelForm(targets=_kernel_form.targets(self, p), **static)

@@ -68,6 +68,9 @@ class Term:
     width = 0
     kernel = False  # whether the compiled kernels evaluate this kind (rows of the kernels' term table: lower)
     kernel_slot = None  # the kernels' target slot of its target: "a" joints, "p" positions, "o" obstacle centres
+    # where the compiled backward gives the partials of its tensors: attribute -> a field of kernels.layout's
+    # Targets / Partials whose rows this term lowered ("a_rho"), or (field, entry) for a fixed entry
+    kernel_partials: dict = {}
     closed_form = False  # whether its pose derivatives are given in closed form (role "pose")
     achieves = False  # whether a trajectory achieves this term's target (Algorithm 1's forward roll)
     tensors_named = ("weight",)  # the tensors a problem lists for this term (besides its target)

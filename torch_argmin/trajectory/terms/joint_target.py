@@ -19,6 +19,7 @@ class JointTarget(Term):
     kind = "joint_target"
     kernel = True
     kernel_slot = "a"
+    kernel_partials = {"weight": "a_rho", "target": "a"}
     achieves = True
 
     def __init__(self, knot: int, weight=1000.0, target=None, p=None):

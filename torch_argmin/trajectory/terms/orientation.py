@@ -23,6 +23,7 @@ class Orientation(Term):
     role = "pose"
     kind = "orientation"
     kernel = True
+    kernel_partials = {"weight": ("orient", 0), "roll": ("orient", 1), "pitch": ("orient", 2)}
     closed_form = True
     reads = "last_row"  # of the pose: the rotation's last row at every knot
     tensors_named = ("weight", "roll", "pitch")

@@ -20,6 +20,7 @@ class PositionTarget(Term):
     width = 3
     kernel = True
     kernel_slot = "p"
+    kernel_partials = {"weight": "p_rho", "target": "p"}
     closed_form = True
     achieves = True
     reads = "position"  # of the pose: the position at its knot only

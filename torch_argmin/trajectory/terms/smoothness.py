@@ -31,6 +31,7 @@ class Smoothness(Term):
     role = "joint"
     kind = "smoothness"
     kernel = True
+    kernel_partials = {"velocity": ("rho_s", 0), "acceleration": ("rho_s", 1), "jerk": ("rho_s", 2)}
     tensors_named = ("velocity", "acceleration", "jerk")
     _assignable = ("velocity", "acceleration", "jerk")
 

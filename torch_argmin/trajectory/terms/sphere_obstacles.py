@@ -70,6 +70,7 @@ class SphereObstacles(Term):
     kind = "sphere_obstacles"
     kernel = True
     kernel_slot = "o"
+    kernel_partials = {"weight": "o_rho", "target": "o"}  # (radius and margin: by autograd)
     tensors_named = ("weight", "radius", "margin")
     _assignable = ("weight", "target", "radius", "margin")
 
