@@ -65,3 +65,14 @@ def test_readme_composition_example_runs(capsys):
     assert float(problem_o.clearance(free.xi, scope["p_o"])) < -0.01
     assert float(problem_o.clearance(around.xi, scope["p_o"])) >= -0.002
     assert scope["p_req"].grad is not None and bool(scope["p_req"].grad[:, 3:].abs().sum() > 0)
+
+
+def test_readme_learning_example_runs(capsys):
+    blocks = _python_blocks()
+    scope: dict = {}
+    exec(compile(blocks[0], str(README), "exec"), scope)
+    exec(compile(next(b for b in blocks if "rho_o = nn.Parameter" in b), str(README), "exec"), scope)
+    rho_o, layer = scope["rho_o"], scope["layer"]
+    assert [n for n, _ in layer.named_parameters()] == ["problem.weight:rho_o"]
+    assert abs(rho_o.item() - 200.0) < 40.0  # learnt from 1000 towards the hidden 200
+    assert "(hidden 200)" in capsys.readouterr().out

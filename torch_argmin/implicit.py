@@ -127,7 +127,13 @@ def input_gradients(problem, xi: torch.Tensor, p: torch.Tensor, v: torch.Tensor,
                 _warn_damped(D.Factor(torch.from_numpy(out.damping), torch.from_numpy(out.ok), None), True,
                              stacklevel=5)
                 return _assembled(form, out, p, want_p, tensors, owned)
-    u = vjp(problem, xi, p, v, bounds, hessian, engine)
+    return autograd_partials(problem, xi, p, vjp(problem, xi, p, v, bounds, hessian, engine), want_p, tensors)
+
+
+def autograd_partials(problem, xi: torch.Tensor, p: torch.Tensor, u: torch.Tensor, want_p: bool, tensors) -> tuple:
+    """``d/d(p, theta) <grad_xi f, u>`` by torch autograd of the cost's gradient (any problem):
+    ``(grad_p | None, [grad of each of tensors])``."""
+    tensors = list(tensors)
     with torch.enable_grad():
         x = xi.detach().requires_grad_(True)
         pp = p.detach().requires_grad_(want_p)
