@@ -23,6 +23,7 @@ COMMANDS = {
     "bench-obstacles": ("experiments.bench_obstacles", "the via point around an obstacle: composed terms vs the preset"),
     "bench-generic": ("experiments.bench_generic", "the generic autograd path on a user's problem: Hessians by torch.func vs vjp"),
     "bench-train": ("experiments.bench_train", "one training step through ArgminLayer: forward re-solve and backward, B = 1, 16, 256"),
+    "warm-start": ("experiments.warm_start", "a learned warm start p -> xi: Newton iterations and time saved on held-out tasks"),
     "learn": ("experiments.learn", "train a network through ArgminLayer"),
     "learn-weights": ("experiments.learn_weights", "recover hidden cost weights from demonstrations through ArgminLayer"),
     "reproduce": ("experiments.reproduce", "the paper's three benchmarks, metrics, table, figures"),

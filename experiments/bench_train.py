@@ -21,6 +21,7 @@ from __future__ import annotations
 import argparse
 import statistics
 import time
+import warnings
 
 import torch
 from torch import nn
@@ -139,7 +140,9 @@ def main(argv=None) -> int:
     robot = robots.load(args.robot)
     rows, measured = [], {}
     for b in args.batches:
-        r, m = rows_for(robot, args.T, b, args.repeats, not args.no_torch)
+        with warnings.catch_warnings():  # (the batches' unconverged rows: the table's converged % says so)
+            warnings.filterwarnings("ignore", message=r".*(did not converge|is not positive definite)", category=RuntimeWarning)
+            r, m = rows_for(robot, args.T, b, args.repeats, not args.no_torch)
         rows += r
         measured.update(m)
     head = ["B", "engine", "forward ms", "Newton iters (median)", "converged %", "backward p ms",

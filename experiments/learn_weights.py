@@ -5,7 +5,10 @@ trajectories of the via-point problem (B) for several via points under *hidden* 
 orientation, position and acceleration terms (``rho_o``, ``rho_x``, ``rho_a``). Starting from the
 paper's weights, the weights are learned by gradient descent on the trajectory error
 ``mean |xi*(weights) - xi_demo|^2``, with gradients through :class:`torch_argmin.ArgminLayer`
-with respect to the weights (implicit backward, no unrolled solver). A common scale of all
+with respect to the weights (implicit backward, no unrolled solver): the layer is built once and
+each step's weights go with the call (``layer(p, warm, params={"weight:rho_o": ...})``, fresh
+tensors of the log-weights; the weights given as ``nn.Parameter``\ s instead, an optimizer over
+``layer.parameters()`` learns them directly, as the README shows). A common scale of all
 weights leaves the optimum unchanged, so the learned weights are log-ratios to a fixed one
 (``rho_j``, kept at the paper's value).
 """
@@ -74,14 +77,15 @@ def learn(T: int = 20, demos: int = 8, steps: int = 150, lr: float = 0.15, seed:
     xi_demo = demo.xi
     log_w = torch.tensor([math.log(PAPER[k]) for k in LEARNED], dtype=robot.dtype, requires_grad=True)
     opt = torch.optim.Adam([log_w], lr=lr)
-    warm = ta.solve(_problem(robot, T, ctx, PAPER), p, line, tol=1e-10).xi
+    problem = _problem(robot, T, ctx, PAPER)  # built once: the weights of each step go with the call
+    layer = ta.ArgminLayer(problem, tol=1e-10, max_iters=100)
+    warm = ta.solve(problem, p, line, tol=1e-10).xi
     losses, history = [], []
     t0 = time.perf_counter()
     for step in range(steps + 1):
-        weights = dict(zip(LEARNED, log_w.exp().unbind()))
+        weights = dict(zip(LEARNED, log_w.exp().unbind()))  # fresh tensors each step, by name
         history.append({k: float(v.detach()) for k, v in weights.items()})
-        layer = ta.ArgminLayer(_problem(robot, T, ctx, weights), tol=1e-10, max_iters=100)
-        xi = layer(p, warm)
+        xi = layer(p, warm, params={f"weight:{k}": w for k, w in weights.items()})
         loss = (xi - xi_demo).square().mean()
         losses.append(float(loss.detach()))
         if log and (step % every == 0 or step == steps):

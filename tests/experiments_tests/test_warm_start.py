@@ -1,0 +1,44 @@
+"""``python -m experiments warm-start`` on a small case: the network's guess starts closer to the
+optimum than the straight line (fewer Newton iterations on held-out tasks), the table, the jump
+stream and the figure."""
+from __future__ import annotations
+
+import re
+import statistics
+
+import pytest
+import torch
+
+import robots
+import torch_argmin as ta
+from experiments import warm_start
+
+pytest.importorskip("numba")
+
+
+def test_the_network_learns_a_start_nearer_the_optimum_than_the_line():
+    robot = robots.load("panda")
+    problem, p, line = warm_start.tasks(robot, "final-position", 96, 12, 0)
+    solved = ta.solve(problem, p, line)
+    keep = solved.converged
+    net = warm_start.WarmStartNet(problem, p[keep], hidden=64)
+    torch.testing.assert_close(net.guess(p), problem.clip(problem.initial_guess(p)))  # untrained: the base
+    losses = warm_start.train_supervised(net, p[keep], solved.xi[keep], 300, 64, 3e-3, 0)
+    assert losses[-1] < 0.5 * losses[0]
+    _, p_test, line_test = warm_start.tasks(robot, "final-position", 24, 12, 1)
+    from_line = warm_start.measure(problem, p_test, line_test, None)
+    from_net = warm_start.measure(problem, p_test, net.guess(p_test), None)
+    assert statistics.mean(from_net.iters) < statistics.mean(from_line.iters)
+    assert all(from_net.converged)
+
+
+def test_warm_start_prints_its_table_stream_and_figure(tmp_path, capsys):
+    fig = tmp_path / "ws.png"
+    assert warm_start.main(["--T", "10", "--train", "48", "--held-out", "6", "--steps", "30", "--fine-tune", "2",
+                            "--batch", "16", "--stream", "3", "--figure", str(fig)]) == 0
+    out = capsys.readouterr().out
+    starts = [line.split("|")[1].strip() for line in out.splitlines() if re.match(r"\| (straight|nearest|network)", line)]
+    assert starts == ["straight line", "nearest prior", "network (supervised)", "network (fine-tuned)"]
+    jumps = [line for line in out.splitlines() if re.match(r"\| (Replanner|restart)", line)]
+    assert len(jumps) == 3
+    assert "saved); median B=1 time" in out and fig.stat().st_size > 10_000
