@@ -41,24 +41,42 @@ F64 = torch.float64
 
 
 class WarmStartNet(nn.Module):
-    """``p (B, m) -> xi (B, T, d)``: the problem's straight line (``initial_guess``) plus an MLP's
-    correction of it, from the parameter normalised by the training set's mean and spread; clipped to
-    the problem's bounds (:meth:`guess`; :meth:`forward` unclipped, what the loss sees)."""
+    """``p (B, m) -> xi (B, T, d)``: a base trajectory plus an MLP's correction of it, clipped to the
+    problem's bounds (:meth:`guess`; :meth:`forward` unclipped, what the loss sees). The base: the
+    problem's straight line (``initial_guess``), the MLP reading the parameter normalised by the
+    training set's mean and spread; or, given the training solutions ``xi_train``, the nearest prior
+    (the training solution whose parameter is nearest), the MLP also reading the parameter's offset
+    from the prior's (trained leaving each task's own solution out of the lookup)."""
 
-    def __init__(self, problem, p_train: torch.Tensor, hidden: int = 256):
+    def __init__(self, problem, p_train: torch.Tensor, hidden: int = 256, xi_train: torch.Tensor | None = None):
         super().__init__()
         self.problem = problem  # (an nn.Module without parameters: nothing of it is learned)
         self.register_buffer("mean", p_train.mean(0))
         self.register_buffer("scale", p_train.std(0).clamp_min(1e-6))
-        m, n = p_train.shape[1], problem.T * problem.dof
+        self.on_prior = xi_train is not None
+        if self.on_prior:
+            self.register_buffer("p_bank", p_train.clone())
+            self.register_buffer("xi_bank", xi_train.clone())
+        m, n = p_train.shape[1] * (2 if self.on_prior else 1), problem.T * problem.dof
         self.net = nn.Sequential(nn.Linear(m, hidden, dtype=F64), nn.Tanh(), nn.Linear(hidden, hidden, dtype=F64),
                                  nn.Tanh(), nn.Linear(hidden, n, dtype=F64))
         nn.init.zeros_(self.net[-1].weight)
-        nn.init.zeros_(self.net[-1].bias)  # the untrained network's guess is the straight line
+        nn.init.zeros_(self.net[-1].bias)  # the untrained network's guess is its base
 
-    def forward(self, p: torch.Tensor) -> torch.Tensor:
-        line = self.problem.initial_guess(p)
-        return line + self.net((p - self.mean) / self.scale).reshape(line.shape)
+    def base(self, p: torch.Tensor, leave_out: torch.Tensor | None = None) -> tuple:
+        """``(base (B, T, d), the MLP's input)``; ``leave_out``: each row's own index in the bank."""
+        z = (p - self.mean) / self.scale
+        if not self.on_prior:
+            return self.problem.initial_guess(p), z
+        dist = torch.cdist(p, self.p_bank)
+        if leave_out is not None:
+            dist[torch.arange(p.shape[0]), leave_out] = float("inf")
+        k = dist.argmin(1)
+        return self.xi_bank[k], torch.cat((z, (p - self.p_bank[k]) / self.scale), 1)
+
+    def forward(self, p: torch.Tensor, leave_out: torch.Tensor | None = None) -> torch.Tensor:
+        base, z = self.base(p, leave_out)
+        return base + self.net(z).reshape(base.shape)
 
     def guess(self, p: torch.Tensor) -> torch.Tensor:
         with torch.no_grad():
@@ -105,7 +123,7 @@ def train_supervised(net: WarmStartNet, p: torch.Tensor, xi: torch.Tensor, steps
     losses = []
     for _ in range(steps):
         idx = torch.randint(0, p.shape[0], (min(batch, p.shape[0]),), generator=g)
-        loss = (net(p[idx]) - xi[idx]).square().mean()
+        loss = (net(p[idx], idx if net.on_prior else None) - xi[idx]).square().mean()
         opt.zero_grad()
         loss.backward()
         opt.step()
@@ -173,8 +191,8 @@ def _row(name: str, s: StartStats, best: torch.Tensor) -> list:
             f"{1e3 * s.batch_seconds:.0f}", f"{100 * float(same):.0f}"]
 
 
-def jump_stream(problem, net: WarmStartNet, p_from: torch.Tensor, p_to: torch.Tensor, goal: slice, steps: int,
-                tol: float) -> list:
+def jump_stream(problem, nets: dict, p_from: torch.Tensor, p_to: torch.Tensor, line_to: torch.Tensor, goal: slice,
+                steps: int, tol: float) -> list:
     """A stream of ``steps`` small moves of the goal (``p[:, goal]``, 2 mrad or 2 mm each), then a jump of the task to
     ``p_to``: the jump's update by the Replanner across it, and by restarts (a solve from the straight
     line or from the network's guess, then a new Replanner): rows ``[how, ms, status, cost - re-solve
@@ -185,15 +203,16 @@ def jump_stream(problem, net: WarmStartNet, p_from: torch.Tensor, p_to: torch.Te
     for _ in range(steps):
         p[:, goal] += 0.002
         rp.update(p.clone())
-    best = ta.solve(problem, p_to, tol=1e-12)
+    best = ta.solve(problem, p_to, line_to, tol=1e-12)
     rows = []
     t0 = time.perf_counter()
     xi = rp.update(p_to)
     ms = 1e3 * (time.perf_counter() - t0)
     rows.append(["Replanner across the jump (exact)", f"{ms:.2f}", rp.last.status[0],
                  f"{float(problem.cost(xi, p_to) - best.cost[0]):+.1e}"])
-    for how, first in (("restart from the straight line", lambda: problem.initial_guess(p_to)),
-                       ("restart from the network's guess", lambda: net.guess(p_to))):
+    restarts = [("restart from the straight line", lambda: line_to)]
+    restarts += [(f"restart from the guess of the {label}", lambda net=net: net.guess(p_to)) for label, net in nets.items()]
+    for how, first in restarts:
         t0 = time.perf_counter()
         r = ta.solve(problem, p_to, first(), tol=tol)
         ta.Replanner(problem, r.xi, p_to, method="exact")
@@ -254,26 +273,29 @@ def main(argv=None) -> int:
     keep = solved.converged
     p_train, xi_train = p_train[keep], solved.xi[keep]
     data_s = time.perf_counter() - t0
-    net = WarmStartNet(problem, p_train)
-    t0 = time.perf_counter()
-    sup = train_supervised(net, p_train, xi_train, args.steps, args.batch, 3e-3, args.seed)
-    sup_s = time.perf_counter() - t0
     _, p_test, line_test = tasks(robot, args.benchmark, args.held_out, args.T, args.seed + 1)
-    starts = {"straight line": line_test, "nearest prior": nearest(p_train, xi_train, p_test),
-              "network (supervised)": net.guess(p_test)}
-    fine, fine_s = [], 0.0
-    if args.fine_tune:
+    starts = {"straight line": line_test, "nearest prior": nearest(p_train, xi_train, p_test)}
+    nets, log = {}, []
+    for label, bank in (("network", None), ("network on the nearest prior", xi_train)):
+        net = WarmStartNet(problem, p_train, xi_train=bank)
         t0 = time.perf_counter()
-        fine = fine_tune(net, robot, args.benchmark, args.T, args.fine_tune, min(args.batch, 64), 1e-4, args.seed)
-        fine_s = time.perf_counter() - t0
-        starts["network (fine-tuned)"] = net.guess(p_test)
+        sup = train_supervised(net, p_train, xi_train, args.steps, args.batch, 3e-3, args.seed)
+        log.append(f"{label}: supervised, {args.steps} Adam steps of {args.batch}, loss {sup[0]:.2e} -> {sup[-1]:.2e} "
+                   f"rad^2 ({time.perf_counter() - t0:.1f} s)")
+        starts[f"{label} (supervised)"] = net.guess(p_test)
+        if args.fine_tune:
+            t0 = time.perf_counter()
+            fine = fine_tune(net, robot, args.benchmark, args.T, args.fine_tune, min(args.batch, 64), 1e-4, args.seed)
+            log[-1] += (f"; fine-tuned, {args.fine_tune} rounds of {min(args.batch, 64)} fresh tasks labelled by the "
+                        f"layer, loss {fine[0]:.2e} -> {fine[-1]:.2e} ({time.perf_counter() - t0:.1f} s)")
+            starts[f"{label} (fine-tuned)"] = net.guess(p_test)
+        nets[label] = net
     stats = {name: measure(problem, p_test, s, tol) for name, s in starts.items()}
     best = torch.stack([s.costs for s in stats.values()]).amin(0)
     print(f"A learned warm start: {args.benchmark}, {args.robot}, T={args.T}, float64, one thread, compiled engine")
-    print(f"training set: {p_train.shape[0]} of {args.train} tasks solved from the straight line ({data_s:.1f} s); "
-          f"supervised: {args.steps} Adam steps of {args.batch}, loss {sup[0]:.2e} -> {sup[-1]:.2e} rad^2 "
-          f"({sup_s:.1f} s)" + (f"; fine-tuned: {args.fine_tune} rounds of {min(args.batch, 64)} fresh tasks labelled "
-                                f"by the layer, loss {fine[0]:.2e} -> {fine[-1]:.2e} ({fine_s:.1f} s)" if fine else ""))
+    print(f"training set: {p_train.shape[0]} of {args.train} tasks solved from the straight line ({data_s:.1f} s)")
+    for line in log:
+        print(line)
     guess_cost = {n: float(problem.cost(s, p_test).median()) for n, s in starts.items()}
     head = ["start", "Newton iters (median)", "mean", "max", "converged %", "B=1 ms (median)",
             f"B={args.held_out} ms", "same optimum %"]
@@ -290,10 +312,11 @@ def main(argv=None) -> int:
         goal = goal_columns(args.benchmark, robot.dof)
         p_to = p_test[:1].clone()
         p_to[:, goal] = p_test[1:2, goal]
-        rows = jump_stream(problem, net, p_test[:1], p_to, goal, args.stream, tol)
+        line_to = problem.initial_guess(p_to) if args.benchmark == "final-configuration" else line_test[1:2]
+        rows = jump_stream(problem, nets, p_test[:1], p_to, line_to, goal, args.stream, tol)
         print(f"\nA re-planning stream: {args.stream} updates of the goal (2 mrad per joint or 2 mm per axis), then "
               f"the goal jumps to another held-out task's (a restart: the solve and a new Replanner):")
-        print(table(["at the jump", "ms", "status", "cost - a re-solve's from initial_guess(p)"], rows))
+        print(table(["at the jump", "ms", "status", "cost - a re-solve's from the straight line"], rows))
     path = figure(stats, args.figure, f"{args.benchmark}, {args.robot}, T={args.T}")
     print(f"\nfigure: {path}")
     return 0

@@ -30,6 +30,10 @@ def test_the_network_learns_a_start_nearer_the_optimum_than_the_line():
     from_net = warm_start.measure(problem, p_test, net.guess(p_test), None)
     assert statistics.mean(from_net.iters) < statistics.mean(from_line.iters)
     assert all(from_net.converged)
+    on_prior = warm_start.WarmStartNet(problem, p[keep], hidden=64, xi_train=solved.xi[keep])
+    torch.testing.assert_close(on_prior.guess(p_test), problem.clip(warm_start.nearest(p[keep], solved.xi[keep], p_test)))
+    base, _ = on_prior.base(p[keep][:5], torch.arange(5))  # trained leaving each task's own solution out
+    assert not torch.equal(base, solved.xi[keep][:5])
 
 
 def test_warm_start_prints_its_table_stream_and_figure(tmp_path, capsys):
@@ -38,7 +42,8 @@ def test_warm_start_prints_its_table_stream_and_figure(tmp_path, capsys):
                             "--batch", "16", "--stream", "3", "--figure", str(fig)]) == 0
     out = capsys.readouterr().out
     starts = [line.split("|")[1].strip() for line in out.splitlines() if re.match(r"\| (straight|nearest|network)", line)]
-    assert starts == ["straight line", "nearest prior", "network (supervised)", "network (fine-tuned)"]
+    assert starts == ["straight line", "nearest prior", "network (supervised)", "network (fine-tuned)",
+                      "network on the nearest prior (supervised)", "network on the nearest prior (fine-tuned)"]
     jumps = [line for line in out.splitlines() if re.match(r"\| (Replanner|restart)", line)]
-    assert len(jumps) == 3
+    assert len(jumps) == 4
     assert "saved); median B=1 time" in out and fig.stat().st_size > 10_000
