@@ -22,6 +22,7 @@ network's guess (the jump's latency, its status, its cost against the re-solve's
 from __future__ import annotations
 
 import argparse
+import math
 import statistics
 import time
 from dataclasses import dataclass
@@ -48,7 +49,8 @@ class WarmStartNet(nn.Module):
     (the training solution whose parameter is nearest), the MLP also reading the parameter's offset
     from the prior's (trained leaving each task's own solution out of the lookup)."""
 
-    def __init__(self, problem, p_train: torch.Tensor, hidden: int = 256, xi_train: torch.Tensor | None = None):
+    def __init__(self, problem, p_train: torch.Tensor, hidden: int = 256, xi_train: torch.Tensor | None = None,
+                 seed: int = 0):
         super().__init__()
         self.problem = problem  # (an nn.Module without parameters: nothing of it is learned)
         self.register_buffer("mean", p_train.mean(0))
@@ -58,8 +60,10 @@ class WarmStartNet(nn.Module):
             self.register_buffer("p_bank", p_train.clone())
             self.register_buffer("xi_bank", xi_train.clone())
         m, n = p_train.shape[1] * (2 if self.on_prior else 1), problem.T * problem.dof
-        self.net = nn.Sequential(nn.Linear(m, hidden, dtype=F64), nn.Tanh(), nn.Linear(hidden, hidden, dtype=F64),
-                                 nn.Tanh(), nn.Linear(hidden, n, dtype=F64))
+        with torch.random.fork_rng(devices=[]):  # (the initial weights from the seed, not the global stream)
+            torch.manual_seed(seed)
+            self.net = nn.Sequential(nn.Linear(m, hidden, dtype=F64), nn.Tanh(), nn.Linear(hidden, hidden, dtype=F64),
+                                     nn.Tanh(), nn.Linear(hidden, n, dtype=F64))
         nn.init.zeros_(self.net[-1].weight)
         nn.init.zeros_(self.net[-1].bias)  # the untrained network's guess is its base
 
@@ -169,19 +173,31 @@ class StartStats:
     costs: torch.Tensor
 
 
-def measure(problem, p: torch.Tensor, starts: torch.Tensor, tol: float) -> StartStats:
-    iters, conv, secs, costs = [], [], [], []
-    ta.solve(problem, p[:1], starts[:1], tol=tol)  # (loaded and warm)
+def measure(problem, p: torch.Tensor, starts: dict, tol: float, repeats: int = 3) -> dict:
+    """Each start (name -> ``(B, T, d)``) solved on every task: ``{name: StartStats}``. The B = 1 times
+    are interleaved (task by task, every start in turn, the least of ``repeats`` calls), so that the
+    machine's load falls on every start alike."""
+    first = next(iter(starts.values()))
+    ta.solve(problem, p[:1], first[:1], tol=tol)  # (loaded and warm)
+    out = {name: StartStats([], [], [], 0.0, None) for name in starts}
+    costs = {name: [] for name in starts}
     for i in range(p.shape[0]):
+        for name, s in starts.items():
+            best = math.inf
+            for _ in range(repeats):
+                t0 = time.perf_counter()
+                r = ta.solve(problem, p[i:i + 1], s[i:i + 1], tol=tol)
+                best = min(best, time.perf_counter() - t0)
+            out[name].seconds.append(best)
+            out[name].iters.append(int(r.iterations[0]))
+            out[name].converged.append(bool(r.converged[0]))
+            costs[name].append(r.cost[0])
+    for name, s in starts.items():
         t0 = time.perf_counter()
-        r = ta.solve(problem, p[i:i + 1], starts[i:i + 1], tol=tol)
-        secs.append(time.perf_counter() - t0)
-        iters.append(int(r.iterations[0]))
-        conv.append(bool(r.converged[0]))
-        costs.append(r.cost[0])
-    t0 = time.perf_counter()
-    ta.solve(problem, p, starts, tol=tol)
-    return StartStats(iters, conv, secs, time.perf_counter() - t0, torch.stack(costs))
+        ta.solve(problem, p, s, tol=tol)
+        out[name].batch_seconds = time.perf_counter() - t0
+        out[name].costs = torch.stack(costs[name])
+    return out
 
 
 def _row(name: str, s: StartStats, best: torch.Tensor) -> list:
@@ -277,7 +293,7 @@ def main(argv=None) -> int:
     starts = {"straight line": line_test, "nearest prior": nearest(p_train, xi_train, p_test)}
     nets, log = {}, []
     for label, bank in (("network", None), ("network on the nearest prior", xi_train)):
-        net = WarmStartNet(problem, p_train, xi_train=bank)
+        net = WarmStartNet(problem, p_train, xi_train=bank, seed=args.seed)
         t0 = time.perf_counter()
         sup = train_supervised(net, p_train, xi_train, args.steps, args.batch, 3e-3, args.seed)
         log.append(f"{label}: supervised, {args.steps} Adam steps of {args.batch}, loss {sup[0]:.2e} -> {sup[-1]:.2e} "
@@ -290,14 +306,14 @@ def main(argv=None) -> int:
                         f"layer, loss {fine[0]:.2e} -> {fine[-1]:.2e} ({time.perf_counter() - t0:.1f} s)")
             starts[f"{label} (fine-tuned)"] = net.guess(p_test)
         nets[label] = net
-    stats = {name: measure(problem, p_test, s, tol) for name, s in starts.items()}
+    stats = measure(problem, p_test, starts, tol)
     best = torch.stack([s.costs for s in stats.values()]).amin(0)
     print(f"A learned warm start: {args.benchmark}, {args.robot}, T={args.T}, float64, one thread, compiled engine")
     print(f"training set: {p_train.shape[0]} of {args.train} tasks solved from the straight line ({data_s:.1f} s)")
     for line in log:
         print(line)
     guess_cost = {n: float(problem.cost(s, p_test).median()) for n, s in starts.items()}
-    head = ["start", "Newton iters (median)", "mean", "max", "converged %", "B=1 ms (median)",
+    head = ["start", "Newton iters (median)", "mean", "max", "converged %", "B=1 ms (median of the least of 3)",
             f"B={args.held_out} ms", "same optimum %"]
     print(f"\n{args.held_out} held-out tasks, each start solved to convergence:")
     print(table(head, [_row(n, s, best) for n, s in stats.items()]))
