@@ -38,9 +38,15 @@ class Held(nn.Module):
         return ", ".join(f"{k}: {tuple(t.shape)}" for k, t in self._parameters.items())
 
 
+def is_parameter(value) -> bool:
+    """Whether ``value`` is an ``nn.Parameter`` (a plain tensor answered at once: ``isinstance`` with
+    ``nn.Parameter`` runs Python code for every tensor, and the solvers ask at every call)."""
+    return type(value) is not torch.Tensor and isinstance(value, nn.Parameter)
+
+
 def learnable(problem) -> dict[str, nn.Parameter]:
     """The problem's tensors that are ``nn.Parameter``\\ s, by the names of ``tensors()``."""
-    return {k: t for k, t in problem.tensors().items() if isinstance(t, nn.Parameter)}
+    return {k: t for k, t in problem.tensors().items() if is_parameter(t)}
 
 
 def refuse_reshaped(label: str, value, want: str) -> None:

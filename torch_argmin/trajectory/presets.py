@@ -13,7 +13,7 @@ from __future__ import annotations
 import torch
 
 from .. import _checks
-from .parameters import refuse_reshaped
+from .parameters import is_parameter, refuse_reshaped
 from . import problem as _problem
 from .problem import PAPER_T, TrajectoryProblem, _Entries, _check_robot, _check_T
 from .terms import JointTarget, Orientation, PositionTarget, Smoothness, radians_from_degrees
@@ -88,7 +88,7 @@ class _Preset(TrajectoryProblem):
             if value.numel() != 1:
                 raise ValueError(f"{name}: expected a scalar, got shape {tuple(value.shape)}")
             _checks.tensor(name, value, dtype=self.dtype, device=self.device)
-            if value.ndim and isinstance(value, torch.nn.Parameter):
+            if value.ndim and is_parameter(value):
                 refuse_reshaped(name, value, "()")
             return value if value.ndim == 0 else value.reshape(())
         if not isinstance(value, (int, float)) or not math.isfinite(value):
@@ -107,7 +107,7 @@ class _Preset(TrajectoryProblem):
         for name, value in context.items():
             want = 3 if name.startswith("x_") else self.dof
             v = _checks.tensor(name, value, last=(want,), dtype=self.dtype, device=self.device)
-            if v.ndim == 1 and isinstance(v, torch.nn.Parameter):
+            if v.ndim == 1 and is_parameter(v):
                 refuse_reshaped(name, v, f"(1, {want}) or (B, {want})")
             out[name] = v.reshape(1, want) if v.ndim == 1 else _checks.tensor(name, v, ndim=2)
             if out[name].shape[0] == 0:
@@ -158,13 +158,17 @@ class _Preset(TrajectoryProblem):
         return self._put(weights=weights, context=context, **attrs)
 
     def check_parameters(self) -> None:
-        params = {k: v for k, v in self.weights.items() if isinstance(v, torch.nn.Parameter)}
+        plain = torch.Tensor
+        if (all(type(v) is plain for v in self.weights.values()) and type(self.roll) is plain
+                and type(self.pitch) is plain and all(type(v) is plain for v in self.context.values())):
+            return  # (no parameter: nothing written since construction)
+        params = {k: v for k, v in self.weights.items() if is_parameter(v)}
         if params:
             self._checked_weights(params)
         for name in ("roll", "pitch"):
-            if isinstance(getattr(self, name), torch.nn.Parameter):
+            if is_parameter(getattr(self, name)):
                 self._scalar(name, getattr(self, name))
-        if any(isinstance(v, torch.nn.Parameter) for v in self.context.values()):
+        if any(is_parameter(v) for v in self.context.values()):
             self._checked_context(dict(self.context))
 
     def _batched_named(self) -> dict:

@@ -23,7 +23,7 @@ from .entries import _ENTRIES, _Entries
 from . import kernel_form as _kernel_form
 from ..kernels.layout import Chain
 from .kernel_form import KernelForm, _compiled_reason, _kernel_achieved_rows
-from .parameters import ParameterModule
+from .parameters import ParameterModule, is_parameter
 from .terms import BAND_WIDTH, KINDS, Term
 from .terms.base import values_bytes
 
@@ -336,7 +336,8 @@ class TrajectoryProblem(ParameterModule):
         """Validate ``xi (B, T, d)`` and ``p (B, m)``; returns B. ``names``: how the caller calls
         them, for the error messages."""
         nx, np_ = names
-        self.check_parameters()
+        if p is not None:  # (once a call: the entry points check p once)
+            self.check_parameters()
         b = None
         if xi is not None:
             _checks.tensor(nx, xi, ndim=3, last=(self.T, self.dof), dtype=self.dtype, device=self.device)
@@ -355,7 +356,7 @@ class TrajectoryProblem(ParameterModule):
         for term in self.terms.values():
             for name in term._assignable:
                 value = term.__dict__.get(name)
-                if isinstance(value, torch.nn.Parameter):
+                if is_parameter(value):
                     term._constant(value) if name == "target" else term._checked(name, value)
 
     def _batched_named(self) -> dict:

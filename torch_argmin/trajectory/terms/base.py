@@ -27,7 +27,7 @@ import math
 import torch
 
 from ... import _checks
-from ..parameters import refuse_reshaped
+from ..parameters import is_parameter, refuse_reshaped
 
 BAND_WIDTH = 4  # diagonals of the joint terms' band: third differences couple four knots
 
@@ -138,7 +138,7 @@ class Term:
             if value.numel() != 1:
                 raise ValueError(f"{label}: expected a scalar, got shape {tuple(value.shape)}")
             _checks.tensor(label, value, dtype=self.dtype, device=self.device)
-            if value.ndim and isinstance(value, torch.nn.Parameter):
+            if value.ndim and is_parameter(value):
                 refuse_reshaped(label, value, "()")
             out = value if value.ndim == 0 else value.reshape(())  # (the tensor itself: its gradient is the caller's)
         elif isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value):
@@ -160,7 +160,7 @@ class Term:
         """A constant target ``(width,)`` or ``(B, width)`` -> ``(1 | B, width)``."""
         label = f"{self.name}.target"
         v = _checks.tensor(label, value, last=(self.width,), dtype=self.dtype, device=self.device)
-        if v.ndim == 1 and isinstance(v, torch.nn.Parameter):
+        if v.ndim == 1 and is_parameter(v):
             refuse_reshaped(label, v, f"(1, {self.width}) or (B, {self.width})")
         v = v.reshape(1, self.width) if v.ndim == 1 else _checks.tensor(label, v, ndim=2)
         if v.shape[0] == 0:
