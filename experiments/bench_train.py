@@ -1,7 +1,7 @@
 """``python -m experiments bench-train``: one training step through ``ArgminLayer``, timed.
 
 A training step of a pipeline that learns through the layer (the via-point problem (B), the paper's
-T = 50, its weights ``rho_o``, ``rho_x``, ``rho_a`` as ``nn.Parameter``\\ s, the via point ``p`` the
+T = 50, its weights ``rho_o``, ``rho_x``, ``rho_a`` as ``nn.Parameter`` objects, the via point ``p`` the
 output of an upstream model): the forward re-solve warm from the previous step's solutions (the
 weights moved by 1 %, as an optimizer step moves them), then the backward of a trajectory loss with
 respect to ``p`` and the weights. Measured side by side in one run at each batch size, float64, one

@@ -100,7 +100,13 @@ def generate(benchmark: str, robot, seed: int = 0, priors: int = 6, per_band: in
         raise ValueError(f"direction: expected one of {list(DIRECTIONS)}, got {direction!r}")
     gen = sampling.stream(seed, BENCHMARKS.index(benchmark))
     lo, hi = sampling.problem_box(robot, T, bounds)
-    kept, rejected = sampling.draw_priors(benchmark, robot, priors, gen, lo, hi, T, bounds, progress)
+    if benchmark in registry.OBSTACLES:  # the via-point priors, then an obstacle placed beside each
+        from .obstacle_task import place
+
+        kept, rejected = sampling.draw_priors("via-point", robot, priors, gen, lo, hi, T, bounds, progress)
+        kept = place(robot, kept, gen, T, bounds)
+    else:
+        kept, rejected = sampling.draw_priors(benchmark, robot, priors, gen, lo, hi, T, bounds, progress)
     configuration = registry.target_is_configuration(registry.context_problem(benchmark, robot, T, bounds,
                                                                               kept["context"]))
     out_bands = {}

@@ -7,7 +7,7 @@ paper's weights, the weights are learned by gradient descent on the trajectory e
 ``mean |xi*(weights) - xi_demo|^2``, with gradients through :class:`torch_argmin.ArgminLayer`
 with respect to the weights (implicit backward, no unrolled solver): the layer is built once and
 each step's weights go with the call (``layer(p, warm, params={"weight:rho_o": ...})``, fresh
-tensors of the log-weights; the weights given as ``nn.Parameter``\ s instead, an optimizer over
+tensors of the log-weights; the weights given as ``nn.Parameter`` objects instead, an optimizer over
 ``layer.parameters()`` learns them directly, as the README shows). A common scale of all
 weights leaves the optimum unchanged, so the learned weights are log-ratios to a fixed one
 (``rho_j``, kept at the paper's value).

@@ -57,7 +57,9 @@ def smoothness_gap(xi_a: torch.Tensor, xi_r: torch.Tensor, squared: bool = False
 
 def compare(problem, xi_a, xi_r, p_target) -> dict:
     """All metrics of ``xi_a`` against the reference ``xi_r`` on ``problem`` (a benchmark's, see
-    :mod:`experiments.registry`), as float64 numpy arrays ``(N,)``."""
+    :mod:`experiments.registry`), as float64 numpy arrays ``(N,)``; with obstacles also the
+    clearance of each (``clearance``, ``clearance_ref``: the smallest surface distance between the
+    link spheres and the obstacle along the trajectory, negative where they overlap)."""
     robot = problem.robot
     with torch.no_grad():
         res_a = residual(problem, xi_a, p_target)
@@ -71,6 +73,9 @@ def compare(problem, xi_a, xi_r, p_target) -> dict:
                "residual_authors": auth_a, "residual_ref_authors": auth_r,
                "residual_ratio_authors": auth_a / auth_r.clamp(min=1e-12),
                "smoothness_gap_squared": smoothness_gap(xi_a, xi_r, squared=True)}
+        if registry.benchmark_of(problem) in registry.OBSTACLES:  # the smallest surface distance (m)
+            out["clearance"] = problem.clearance(xi_a, p_target)
+            out["clearance_ref"] = problem.clearance(xi_r, p_target)
     return {k: v.double().cpu().numpy() for k, v in out.items()}
 
 

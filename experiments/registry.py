@@ -14,13 +14,18 @@ from torch_argmin import tasks
 from torch_argmin.adapt import VARIANTS
 from torch_argmin.trajectory import FinalConfiguration, FinalPosition, ViaPoint
 
+from .obstacle_task import ViaPointObstacle
+
 # benchmark -> its problem class and the names of its context, each computed from a task's start
-# and goal configurations by _CONTEXT; (A) final-configuration, (B) via-point, (C) final-position
+# and goal configurations by _CONTEXT; (A) final-configuration, (B) via-point, (C) final-position,
+# and ours, (B) around a sphere obstacle (experiments.obstacle_task; p = (obstacle centre, via point))
 PROBLEMS = {
     "final-configuration": (FinalConfiguration, ()),
     "via-point": (ViaPoint, ("q_start", "x_goal")),
     "final-position": (FinalPosition, ("x_start",)),
+    "via-point-obstacle": (ViaPointObstacle, ("q_start", "x_goal")),
 }
+OBSTACLES = ("via-point-obstacle",)  # the benchmarks with obstacles (their metrics add the clearance)
 BENCHMARKS = tuple(PROBLEMS)
 _CONTEXT = {  # a context entry of the task from q_start to q_goal
     "q_start": lambda robot, q_start, q_goal: q_start,
@@ -30,7 +35,8 @@ _CONTEXT = {  # a context entry of the task from q_start to q_goal
 # how the authors' code measured each benchmark's task residual: "largest" the largest difference
 # of the target's coordinates (joints (A), metres (B)), "distance" (no other form in their code)
 # the end-effector distance, as ours (see metrics.residual_authors)
-AUTHORS_RESIDUAL = {"final-configuration": "largest", "via-point": "largest", "final-position": "distance"}
+AUTHORS_RESIDUAL = {"final-configuration": "largest", "via-point": "largest", "final-position": "distance",
+                    "via-point-obstacle": "largest"}
 
 # name -> adapt() options: each of torch_argmin.adapt.VARIANTS as "alg1-<variant>" ("alg1-paper": the
 # paper's algorithm as the authors ran it; "alg1-exact": our exact adaptation)
@@ -42,6 +48,7 @@ PAPER = {  # Table I of the paper (JAX on an RTX 2080, one perturbation at a tim
     "final-configuration": dict(slsqp_s=43.91, alg1_s=0.039, orientation=100.0, residual=97.05),
     "via-point": dict(slsqp_s=53.05, alg1_s=0.09, orientation=100.0, residual=62.50),
     "final-position": dict(slsqp_s=35.91, alg1_s=0.18, orientation=69.41, residual=82.94),
+    "via-point-obstacle": None,  # (not in the paper)
 }
 
 
@@ -60,7 +67,11 @@ def check_benchmark(benchmark: str) -> str:
 
 
 def benchmark_of(problem) -> str:
-    """The benchmark whose problem class ``problem`` is an instance of."""
+    """The benchmark whose problem class ``problem`` is an instance of (its own class first: the
+    obstacle benchmark's is a ``ViaPoint``)."""
+    for name, (cls, _) in PROBLEMS.items():
+        if type(problem) is cls:
+            return name
     for name, (cls, _) in PROBLEMS.items():
         if isinstance(problem, cls):
             return name
@@ -109,14 +120,20 @@ def task_problem(benchmark: str, robot, q_start: torch.Tensor, q_goal: torch.Ten
     (A) no context; (B) the context is ``q_start`` and the goal's end-effector position; (C) the
     start's end-effector position. ``p`` is what the straight line achieves
     (``problem.achieved``), its ends exactly ``q_start`` and ``q_goal``: (A) ``(q_start,
-    q_goal)``, (B) the end-effector position of its via way-point ``problem.mid``, (C) the goal's."""
+    q_goal)``, (B) the end-effector position of its via way-point ``problem.mid``, (C) the goal's;
+    the obstacle benchmark: ``(an obstacle centre beside the line, the via point)``."""
     check_benchmark(benchmark)
     line = tasks.straight_line(q_start, q_goal, T)
     ctx = {name: _CONTEXT[name](robot, q_start, q_goal) for name in PROBLEMS[benchmark][1]}
     problem = context_problem(benchmark, robot, T, bounds, ctx, **kwargs)
     ends = line.clone()  # (the line's last way-point is q_goal up to rounding)
     ends[:, 0], ends[:, -1] = q_start, q_goal
-    return problem, problem.achieved(ends), line, ctx
+    p = problem.achieved(ends)
+    if benchmark in OBSTACLES:  # the obstacle beside the straight line (the data sets place it from the prior)
+        from .obstacle_task import beside
+
+        p[:, :3] = beside(problem, line, p[:, 3:])
+    return problem, p, line, ctx
 
 
 def ipopt_available() -> bool:

@@ -100,6 +100,8 @@ def summarize(found: dict) -> dict:
                    for m in METHODS}
             for band, e in per_band.items()}
         summary["newton"][bench] = {band: _reference_row(e) for band, e in per_band.items()}
+        if "clearance" in next(iter(per_band.values()))["metrics"][FAITHFUL]:
+            summary.setdefault("obstacles", {})[bench] = {band: _obstacle_row(e) for band, e in per_band.items()}
         vs = {}
         for m in (*METHODS, REFERENCE):
             parts = [e["slsqp"][m] for e in per_band.values() if e["slsqp"]]
@@ -138,6 +140,52 @@ def _reference_row(e) -> dict:
                    ipopt_at_best=int(np.sum(ic - best <= 1e-8 * np.abs(best))),
                    newton_worse=int(np.sum(nc > ic * (1 + 1e-8) + 1e-12)))
     return row
+
+
+CLEARANCE_TOL = 0.002  # a clearance above -2 mm counts as clear (the hinge's round-off and the link spheres' size)
+COST_TOL = 1e-6  # an adaptation "at the re-solve's optimum": cost within this (relative) of the re-solve's
+
+
+def _obstacle_row(e) -> dict:
+    """With obstacles, per method and the re-solve: the clearance's median (mm), the share below zero,
+    the share of the tasks the re-solve clears (above -2 mm) that the method does not, and the share
+    of the adaptations at the re-solve's cost (within 1e-6, relative)."""
+    run, out = e["run"], {}
+    ref_clear = e["metrics"][FAITHFUL]["clearance_ref"]
+    clears = ref_clear >= -CLEARANCE_TOL
+    ref_cost = np.asarray(run["newton/cost"], dtype=np.float64)
+    out["newton"] = {"clearance_mm_median": 1e3 * float(np.median(ref_clear)),
+                     "below_zero": float(100 * np.mean(ref_clear < 0)), "cleared": int(clears.sum()), "n": e["n"]}
+    for m in METHODS:
+        c = e["metrics"][m]["clearance"]
+        cost = np.asarray(run[f"{m}/cost"], dtype=np.float64)
+        out[m] = {"clearance_mm_median": 1e3 * float(np.median(c)), "below_zero": float(100 * np.mean(c < 0)),
+                  "lost": float(100 * np.mean(c[clears] < -CLEARANCE_TOL)) if clears.any() else float("nan"),
+                  "at_resolve_cost": float(100 * np.mean(cost - ref_cost <= COST_TOL * np.abs(ref_cost)))}
+    return out
+
+
+def _obstacles(summary: dict) -> list:
+    """The obstacle benchmarks' clearance, per band and method."""
+    if not summary.get("obstacles"):
+        return []
+    lines = ["## Obstacles: clearance and optimality", "",
+             "Clearance: the smallest surface distance between the arm's link spheres and the obstacle along the "
+             "trajectory (negative: they overlap). 'lost': the share of the tasks the Newton re-solve clears "
+             f"(clearance above -{1e3 * CLEARANCE_TOL:g} mm) where the method's trajectory does not; 'at the "
+             f"re-solve's cost': cost within {COST_TOL:g} (relative) of the re-solve's.", "",
+             "| benchmark | band | method | clearance mm, median | below zero | lost | at the re-solve's cost |",
+             "|---|---|---|---|---|---|---|"]
+    for bench, per_band in summary["obstacles"].items():
+        for band, rows in per_band.items():
+            r = rows["newton"]
+            lines.append(f"| {bench} | {band} | Newton re-solve | {r['clearance_mm_median']:.1f} | "
+                         f"{r['below_zero']:.1f} % | - | - |")
+            for m in METHODS:
+                r = rows[m]
+                lines.append(f"| {bench} | {band} | {m} | {r['clearance_mm_median']:.1f} | {r['below_zero']:.1f} % | "
+                             f"{_f(r['lost'], '{:.1f}')} % | {r['at_resolve_cost']:.1f} % |")
+    return lines
 
 
 def _f(x, fmt="{:.3g}"):
@@ -205,7 +253,7 @@ def _table1(summary: dict, machine: str) -> list:
                 f"{_f(m.get('residual_mm_median'), '{:.1f}')} / {_mm(t.get('resolve_residual_mm'))} | "
                 f"{_both(m, 'smoothness_gap')} | "
                 + (f"{p['slsqp_s']} / {p['alg1_s']} / {p['orientation']} % / {p['residual']} % |"
-                   if name == "alg1-paper" else "- |"))
+                   if name == "alg1-paper" and p else "- |"))
     return lines
 
 
@@ -285,8 +333,10 @@ def markdown(summary: dict, settings: dict, machine: str | None = None) -> str:
     machine = describe_machine() if machine is None else machine
     lines = ["# torch_argmin: reproduction of the paper's benchmarks", "", f"Settings: {json.dumps(settings)}", ""]
     lines += _table1(summary, machine) + [""]
-    for section in (_variants, _per_band, _vs_slsqp, _newton_vs_ipopt):
-        lines += section(summary) + [""]
+    for section in (_variants, _per_band, _vs_slsqp, _newton_vs_ipopt, _obstacles):
+        part = section(summary)
+        if part:
+            lines += part + [""]
     return "\n".join(lines[:-1]) + "\n"
 
 

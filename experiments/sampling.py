@@ -305,7 +305,7 @@ def perturbations(robot, band: str, per_band: int, priors: dict, gen, lo, hi, co
     spread evenly over them, drawn from ``gen``: ``(prior (N,), p_target (N, m), displacement (N,)
     metres)``. ``configuration``: the task's target is a configuration ((A): the goal moved by IK,
     :func:`_configuration_targets`), else a point ((B), (C): moved by ``direction``, "random" or
-    "authors")."""
+    "authors"; with an obstacle, its centre also moves as far, in a random direction)."""
     b_lo, b_hi = BANDS[band]
     n_priors = priors["xi"].shape[0]
     prior = torch.arange(per_band) % n_priors
@@ -318,7 +318,10 @@ def perturbations(robot, band: str, per_band: int, priors: dict, gen, lo, hi, co
         p_target, length = _configuration_targets(robot, priors["q_start"], priors["q_goal"], prior, length, gen,
                                                   b_lo, b_hi, lo, hi, shift if direction == "authors" else None)
     else:
-        p_target = priors["p"][prior] + shift
+        p_target = priors["p"][prior].clone()
+        p_target[:, -3:] += shift  # the task's target (the last block: the via point or the goal)
+        if p_target.shape[1] > 3:  # the obstacle benchmark: its centre moves as far, in a direction of its own
+            p_target[:, :-3] += _unit_vectors(per_band, gen, robot.dtype) * shift.norm(dim=1, keepdim=True)
         length = shift.norm(dim=1).double()
     return prior, p_target, length
 

@@ -122,7 +122,7 @@ def test_a_file_in_place_of_the_output_folder_ends_the_command(tmp_path, command
 
 @pytest.fixture(scope="module")
 def small_band_only(tmp_path_factory):
-    """A data folder whose three data sets hold the small band only (arrays of the right shapes:
+    """A data folder whose data sets (one per benchmark) hold the small band only (arrays of the right shapes:
     the check reads the files' bands, no solve runs)."""
     import numpy as np
 
@@ -130,7 +130,7 @@ def small_band_only(tmp_path_factory):
 
     folder = tmp_path_factory.mktemp("small-only")
     T, d = 8, 7
-    for bench, m in zip(datasets.BENCHMARKS, (2 * d, 3, 3)):
+    for bench, m in zip(datasets.BENCHMARKS, (2 * d, 3, 3, 6), strict=True):
         band = {"prior": np.zeros(2, dtype=np.int64), "p_target": np.zeros((2, m)), "displacement": np.zeros(2)}
         ds = datasets.Dataset(bench, 0, T, "paper", np.zeros((1, T, d)), np.zeros((1, m)), np.zeros((1, d)),
                               np.zeros((1, d)), {}, {"small": band})

@@ -1,8 +1,8 @@
-"""Trajectory problems as ``nn.Module``\\ s: the weights (and targets) given as ``nn.Parameter``.
+"""Trajectory problems as ``nn.Module`` objects: the weights (and targets) given as ``nn.Parameter``.
 
 A trajectory problem's tensors are its terms' (``problem.tensors()``: ``"via.weight"``,
 ``"smoothness.jerk"``, a preset's ``"weight:rho_o"``, ``"q_start"``). Those that are
-``nn.Parameter``\\ s are the module's parameters, under the same names (a dotted name ``"via.weight"``
+``nn.Parameter`` objects are the module's parameters, under the same names (a dotted name ``"via.weight"``
 is the parameter ``weight`` of the submodule ``via``), so that
 
 - ``problem.parameters()`` and the ``ArgminLayer``'s list them (an optimizer over
@@ -45,7 +45,7 @@ def is_parameter(value) -> bool:
 
 
 def learnable(problem) -> dict[str, nn.Parameter]:
-    """The problem's tensors that are ``nn.Parameter``\\ s, by the names of ``tensors()``."""
+    """The problem's tensors that are ``nn.Parameter`` objects, by the names of ``tensors()``."""
     return {k: t for k, t in problem.tensors().items() if is_parameter(t)}
 
 

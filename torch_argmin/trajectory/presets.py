@@ -254,6 +254,7 @@ class ViaPoint(_Preset):
     """
 
     param_dim = 3
+    WEIGHTS = dict(rho_b=1000.0, rho_o=1000.0, rho_x=1000.0)  # the paper's (a subclass may add its own)
 
     def __init__(self, robot, q_start: torch.Tensor, x_goal: torch.Tensor, mid: int | None = None,
                  T: int = PAPER_T, preset: str = "paper", bounds="urdf", roll=PAPER_ROLL,
@@ -263,7 +264,7 @@ class ViaPoint(_Preset):
         if not isinstance(mid, int) or isinstance(mid, bool) or not 0 <= mid < T:
             raise ValueError(f"mid: expected a way-point index in [0, {T}), got {mid!r}")
         self.mid = mid
-        w = _preset_weights(preset, dict(rho_b=1000.0, rho_o=1000.0, rho_x=1000.0), weights)
+        w = _preset_weights(preset, dict(self.WEIGHTS), weights)
         super().__init__(robot, T, w, bounds, roll, pitch, {"q_start": q_start, "x_goal": x_goal}, wrap_roll)
 
     def _terms(self):
