@@ -70,8 +70,29 @@ def _quartiles(path: Path, bench: str, per_band: dict, methods) -> Path:
     return save(fig, path, dpi=120)
 
 
-def _paths3d(path: Path, bench: str, band: str, entry: dict, robot, index: int = 0) -> Path:
+def _sphere(ax, centre, radius, color, label):
+    """A wireframe sphere of ``radius`` at ``centre (3,)`` on the 3-D axes."""
+    u, v = np.meshgrid(np.linspace(0, 2 * np.pi, 16), np.linspace(0, np.pi, 9))
+    ax.plot_wireframe(centre[0] + radius * np.cos(u) * np.sin(v), centre[1] + radius * np.sin(u) * np.sin(v),
+                      centre[2] + radius * np.cos(v), color=color, lw=0.5, alpha=0.6, label=label)
+
+
+def _most_obstructed(ds, band: str, robot) -> int:
+    """The perturbation whose moved obstacle comes nearest the prior (the smallest clearance of the
+    prior at the perturbation's parameter): where the adaptation has to go round it."""
+    as_t = lambda a: torch.as_tensor(a, dtype=robot.dtype)  # noqa: E731
+    prior = ds.bands[band]["prior"]
+    problem = ds.problem(robot, prior)
+    with torch.no_grad():
+        clear = problem.clearance(as_t(ds.xi_prior)[torch.as_tensor(prior)], as_t(ds.bands[band]["p_target"]))
+    return int(clear.argmin())
+
+
+def _paths3d(path: Path, bench: str, band: str, entry: dict, robot, index: int | None = None) -> Path:
     ds, run = entry["ds"], entry["run"]
+    obstacle = bench in registry.OBSTACLES
+    if index is None:
+        index = _most_obstructed(ds, band, robot) if obstacle else 0
     prior = int(ds.bands[band]["prior"][index])
     as_t = lambda a: torch.as_tensor(a, dtype=robot.dtype)
     curves = {"prior": as_t(ds.xi_prior[prior]), "adapted (Alg. 1, paper)": as_t(run["alg1-paper/xi"][index]),
@@ -90,6 +111,11 @@ def _paths3d(path: Path, bench: str, band: str, entry: dict, robot, index: int =
         p = as_t(ds.bands[band]["p_target"][index : index + 1])
         tgt = registry.target_position(ds.problem(robot, [prior]), p)[0].numpy()
         ax.scatter(*tgt, color="k", marker="*", s=80, label="target")
+        if obstacle:  # the obstacle where the prior was planned, and where it moved
+            from .obstacle_task import RADIUS
+
+            _sphere(ax, ds.p_prior[prior][:3], RADIUS, "tab:gray", "obstacle (prior)")
+            _sphere(ax, ds.bands[band]["p_target"][index][:3], RADIUS, "k", "obstacle (moved)")
     ax.set_xlabel("x (m)")
     ax.set_ylabel("y (m)")
     ax.set_zlabel("z (m)")

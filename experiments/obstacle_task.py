@@ -22,7 +22,7 @@ RADIUS = 0.05  # the obstacle's radius (m)
 MARGIN = 0.03  # the distance the link spheres keep from its surface (the hinge acts within it)
 CLEARANCE = 0.02  # how far beyond the margin the prior clears the obstacle (m)
 RHO_C = 1e4  # the obstacle term's weight
-PLACE_ROUNDS = 8  # pushes of the obstacle until the prior's clearance is what it should be
+PLACE_ROUNDS = 40  # pushes of the obstacle (at most 5 cm each) until the clearance is what it should be
 
 
 class ViaPointObstacle(ViaPoint):
@@ -79,6 +79,11 @@ def beside(problem: ViaPointObstacle, xi: torch.Tensor, p_via: torch.Tensor, gen
         if bool((gap.abs() < 1e-4).all()):
             break
         centre = centre + gap.clamp(-0.05, 0.05)[:, None] * side
+    else:
+        gap = want - problem.clearance(xi, torch.cat((centre, p_via), 1))
+        if not bool((gap.abs() < 1e-3).all()):
+            raise RuntimeError(f"via-point-obstacle: the obstacle could not be placed {1e3 * want:.0f} mm clear of "
+                               f"trajectories {torch.nonzero(gap.abs() >= 1e-3).flatten().tolist()}")
     return centre
 
 
