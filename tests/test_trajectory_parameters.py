@@ -225,3 +225,18 @@ def test_a_presets_tensors_by_their_attribute_paths(panda, setup):
     for names in (("weight:rho_o", "x_goal"), ("weights.rho_o", "context.x_goal")):
         got = layer(p, params={names[0]: torch.tensor(50.0, dtype=F64), names[1]: x_goal + 0.01})
         torch.testing.assert_close(got, want, rtol=0, atol=1e-10)
+
+
+def test_second_order_gradients_through_params_on_a_trajectory_module(panda, setup):
+    """A trajectory problem is an nn.Module now: params= and create_graph=True through it (gradcheck
+    and gradgradcheck with respect to p and a weight given with the call)."""
+    q0, x_goal, p = setup
+    layer = ta.ArgminLayer(ta.ViaPoint(panda, q0, x_goal, T=5, rho_o=weight(300.0)), tol=1e-13)
+
+    def f(pp, w):
+        return layer(pp, params={"weight:rho_o": w})
+
+    pp = p[:1].clone().requires_grad_(True)
+    w = torch.tensor(300.0, dtype=F64, requires_grad=True)
+    assert torch.autograd.gradcheck(f, (pp, w), eps=1e-6, atol=1e-4, rtol=1e-3)
+    assert torch.autograd.gradgradcheck(f, (pp, w), eps=1e-6, atol=1e-4, rtol=1e-3)
