@@ -38,8 +38,10 @@ from . import _cli, registry
 from ._files import atomic_write
 from ._timing import median_time, table
 
-BENCHMARKS = ("via-point", "final-position")
+BENCHMARKS = ("via-point", "final-position", "moving-obstacle")
 T = 50
+OBSTACLE_START = 0.25  # the moving obstacle starts this far (m) beside the prior's path and crosses it to as far
+OBSTACLE_BENCHMARK = "via-point-obstacle"  # the moving-obstacle stream's problem (registry)
 # (label, Replanner method, correct_every, options); IPOPT is the row "ipopt-warm". "1step": one
 # Algorithm 1 step an update (max_iters=1: in a stream the next update goes on from here), where the
 # paper's loop goes on until no candidate lowers the cost (its last step scores 20 candidates to
@@ -62,7 +64,9 @@ def parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="python -m experiments replan", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--benchmark", action=_cli.Extend, type=_cli.names(BENCHMARKS, "benchmark"), default=list(BENCHMARKS),
-                    help=f"comma-separated, from {list(BENCHMARKS)} (default both)")
+                    help=f"comma-separated, from {list(BENCHMARKS)} (default all); moving-obstacle: the via-point "
+                         f"task whose obstacle crosses the arm's path at --step-mm a step (the goal and via point "
+                         f"stay), from {OBSTACLE_START:g} m on one side to as far on the other (at most --steps steps)")
     ap.add_argument("--steps", type=_cli.positive_int, default=500, help="control steps, >= 1 (default 500)")
     ap.add_argument("--batch", type=_cli.positive_int, default=16,
                     help="arms in the batched run, >= 1 (default 16; 1 runs B=1 only)")
@@ -92,9 +96,44 @@ def curve(p0: torch.Tensor, steps: int, step_m: float, radius: float, phase: tor
     return p0[None] + rot
 
 
+def _across(problem, xi: torch.Tensor) -> tuple:
+    """Where the moving obstacle crosses the end-effector path of ``xi (B, T, d)``: the point at the knot
+    halfway to the via point ``(B, 3)`` and the horizontal direction across the path there ``(B, 3)``."""
+    robot = problem.robot
+    k = max(1, problem.mid // 2)
+    x = robot.fk(xi[:, k]).position
+    tangent = robot.fk(xi[:, k + 1]).position - robot.fk(xi[:, k - 1]).position
+    side = torch.linalg.cross(tangent, torch.tensor([[0.0, 0.0, 1.0]], dtype=xi.dtype).expand_as(tangent))
+    return x, side / side.norm(dim=1, keepdim=True).clamp_min(1e-12)
+
+
+def obstacle_stream(problem, p0: torch.Tensor, xi: torch.Tensor, steps: int, step_m: float) -> torch.Tensor:
+    """``(steps + 1, B, 6)``: the obstacle of ``p0 (B, 6)`` (its centre, then the via point) moved
+    ``step_m`` a step across the end-effector path of ``xi`` (:func:`_across`; it starts
+    :data:`OBSTACLE_START` beside the path, :func:`tasks_for`); the via point stays."""
+    _, side = _across(problem, xi)
+    travel = torch.arange(steps + 1, dtype=xi.dtype)[:, None, None] * step_m
+    centre = p0[None, :, :3] - travel * side[None]
+    return torch.cat((centre, p0[None, :, 3:].expand(steps + 1, -1, -1)), -1)
+
+
+def obstacle_steps(steps: int, step_m: float) -> int:
+    """The moving-obstacle stream's steps: ``steps``, at most what it takes to cross to the other side."""
+    return min(steps, int(round(2 * OBSTACLE_START / step_m)))
+
+
 def tasks_for(robot, benchmark: str, b: int, seed: int = 0):
     """``b`` tasks of ``benchmark``: start at the reference configuration (perturbed for b > 1),
-    goal 0.2-0.35 m forward and 0.25 m lower, at the task orientation. Returns (problem, p (b, 3), straight line, prior xi)."""
+    goal 0.2-0.35 m forward and 0.25 m lower, at the task orientation. Returns (problem, p (b, 3), straight line, prior xi).
+    ``moving-obstacle``: the via-point task around an obstacle :data:`OBSTACLE_START` beside the
+    via-point prior (``p (b, 6)``: the obstacle's centre, the via point), the prior re-solved with it."""
+    if benchmark == "moving-obstacle":
+        via, p_via, line, xi = tasks_for(robot, "via-point", b, seed)
+        problem = registry.context_problem(OBSTACLE_BENCHMARK, robot, T, registry.bounds(robot), dict(via.context))
+        x, side = _across(problem, xi)
+        p = torch.cat((x + OBSTACLE_START * side, p_via), 1)
+        prior = ta.solve(problem, p, xi, tol=1e-10)
+        return problem, p, line, prior.xi
     g = torch.Generator().manual_seed(seed)
     q_ref = tasks.reference_configuration(robot)[None].expand(b, -1).clone()
     if b > 1:
@@ -122,7 +161,7 @@ def _follow_ipopt(problem, stream, xi0, jit: bool):
     opts = ipopt_module.JIT if jit else None
     n, b = stream.shape[0] - 1, stream.shape[1]
     secs, costs, oks, iters = np.zeros(n), np.zeros((n, b)), np.zeros((n, b), dtype=bool), np.zeros((n, b))
-    xi = xi0.clone()
+    xi, xis = xi0.clone(), []
     for k in range(n):
         for i in range(b):
             res = ta.solve(problem.take(torch.tensor([i])), stream[k + 1, i:i + 1], xi[i:i + 1], method="ipopt",
@@ -130,7 +169,8 @@ def _follow_ipopt(problem, stream, xi0, jit: bool):
             xi[i] = res.xi[0]
             costs[k, i], oks[k, i], iters[k, i] = float(res.cost[0]), bool(res.converged[0]), int(res.iterations[0])
             secs[k] += sum(res.info["solver_seconds"])  # IPOPT's own call, not our wrapper's set-up around it
-    return secs, costs, oks, iters
+        xis.append(xi.clone())
+    return secs, costs, oks, iters, xis
 
 
 def _follow(problem, stream, xi0, method: str, correct_every, options):
@@ -237,27 +277,45 @@ def _stats(secs: np.ndarray) -> dict:
                 p99_ms=1e3 * float(np.percentile(rest, 99)), max_ms=1e3 * float(rest.max()))
 
 
+def _clearance(problem, stream, xis) -> np.ndarray:
+    """``(S, B)``: the clearance of each step's trajectories (m; negative where the arm overlaps the obstacle)."""
+    with torch.no_grad():
+        return np.stack([problem.clearance(xi, stream[k + 1]).numpy() for k, xi in enumerate(xis)])
+
+
 def run_case(robot, benchmark: str, b: int, steps: int, step_m: float, radius: float, ipopt: bool, jit: bool):
     """Every method on one stream of ``b`` problems: {label: series and statistics}."""
     problem, p0, line, xi0 = tasks_for(robot, benchmark, b)
-    phase = torch.linspace(0, 2 * math.pi, b + 1, dtype=p0.dtype)[:-1]
-    stream = curve(p0, steps, step_m, radius, phase)
+    obstacle = benchmark == "moving-obstacle"
+    if obstacle:
+        stream = obstacle_stream(problem, p0, xi0, steps, step_m)
+    else:
+        phase = torch.linspace(0, 2 * math.pi, b + 1, dtype=p0.dtype)[:-1]
+        stream = curve(p0, steps, step_m, radius, phase)
     out, costs, exact_xis = {}, {}, None
     for label, method, every, opts in METHODS:
         secs, cost, ok, corr, iters, xis, quality = _follow(problem, stream, xi0, method, every, opts)
         costs[label] = cost
         exact_xis = xis if label == "exact" else exact_xis
         out[label] = dict(seconds=secs, cost=cost, ok=ok, corrected=corr, iterations=iters, **quality)
+        if obstacle:
+            out[label]["clearance"] = _clearance(problem, stream, xis)
+            out[label]["xi"] = xis if label == "solve" else None
     if ipopt:
-        secs, cost, ok, iters = _follow_ipopt(problem, stream, xi0, jit)
+        secs, cost, ok, iters, xis = _follow_ipopt(problem, stream, xi0, jit)
         costs[IPOPT] = cost
         out[IPOPT] = dict(seconds=secs, cost=cost, ok=ok, corrected=np.zeros(steps, dtype=bool), iterations=iters)
+        if obstacle:
+            out[IPOPT]["clearance"] = _clearance(problem, stream, xis)
     best, fresh = _references(problem, stream, line, exact_xis, costs)
     for label, e in out.items():
         gap = np.clip((e["cost"] - best) / np.abs(best), 0.0, None)
         e.update(gap=gap, **_stats(e["seconds"]))
     lower = (best - fresh) / np.abs(best)  # > 0 where the fresh solve found a lower minimum
-    return out, dict(steps_fresh_lower=int((lower > 1e-6).any(1).sum()), fresh_lower_max=float(max(lower.max(), 0.0)))
+    info = dict(steps_fresh_lower=int((lower > 1e-6).any(1).sum()), fresh_lower_max=float(max(lower.max(), 0.0)))
+    if obstacle:
+        info.update(problem=problem, stream=stream, prior=xi0)
+    return out, info
 
 
 def _rows(benchmark, b, res, steps):
@@ -270,8 +328,20 @@ def _rows(benchmark, b, res, steps):
                      f"{float(e['ok'].mean()) * 100:.1f}", int(e["corrected"].sum()),
                      f"{e['pg'].max():.1e}" if "pg" in e else "-",
                      f"{1e3 * e['residual'].max():.1f}" if "residual" in e else "-",
-                     int(e["deadline"].sum()) if "deadline" in e else "-"])
+                     int(e["deadline"].sum()) if "deadline" in e else "-",
+                     f"{1e3 * e['clearance'].min():+.1f}" if "clearance" in e else "-",
+                     _lost(e, res) if "clearance" in e else "-"])
     return rows
+
+
+CLEAR_TOL = 0.0  # a step "overlaps" where the clearance is below this (m)
+
+
+def _lost(e, res) -> int:
+    """Steps where this method's trajectory overlaps the obstacle (a problem of the batch) while the warm
+    re-solve's (``solve``) does not."""
+    ref = res["solve"]["clearance"] >= CLEAR_TOL
+    return int(((e["clearance"] < CLEAR_TOL) & ref).any(1).sum())
 
 
 def _targets(results: dict, steps: int) -> list[str]:
@@ -279,6 +349,16 @@ def _targets(results: dict, steps: int) -> list[str]:
     for (bench, b), res in results.items():
         if b != 1:
             continue
+        if bench == "moving-obstacle":
+            e = res["solve"]
+            lines.append(f"{bench}: solve median {e['median_ms']:.3f} ms an update (target <= 0.6 ms): "
+                         f"{'met' if e['median_ms'] <= 0.6 else 'missed'}; its smallest clearance "
+                         f"{1e3 * e['clearance'].min():+.1f} mm")
+            for label in ("exact", "rti", IPOPT):
+                if label in res:
+                    lost = _lost(res[label], res)
+                    lines.append(f"{bench}: {label}: steps overlapping the obstacle where the re-solve clears it: "
+                                 f"{lost} (target 0): {'met' if lost == 0 else 'missed'}")
         best_exact = min(EXACT_LABELS, key=lambda m: res[m]["median_ms"])
         e = res[best_exact]
         worst = float(e["gap"].max())
@@ -310,8 +390,15 @@ def _figure(path: Path, bench: str, by_b: dict) -> Path:
 
     from .figures import save
 
-    fig, axes = plt.subplots(len(by_b), 3, figsize=(15, 3.8 * len(by_b)), squeeze=False)
+    cols = 4 if any("clearance" in e for res in by_b.values() for e in res.values()) else 3
+    fig, axes = plt.subplots(len(by_b), cols, figsize=(5 * cols, 3.8 * len(by_b)), squeeze=False)
     for row, (b, res) in zip(axes, by_b.items()):
+        if cols == 4:
+            for label, e in res.items():
+                row[3].plot(np.arange(1, e["clearance"].shape[0] + 1), 1e3 * e["clearance"].min(1), lw=0.8, label=label)
+            row[3].axhline(0.0, color="k", lw=0.6)
+            row[3].set(xlabel="step", ylabel="clearance (mm, the worst of the batch)",
+                       title="clearance from the moving obstacle")
         rest = np.concatenate([1e3 * e["seconds"][1:] for e in res.values()])
         bins = np.geomspace(max(rest.min(), 1e-2) if rest.size else 1e-2, rest.max() * 1.01 if rest.size else 1.0, 50)
         for label, e in res.items():
@@ -347,16 +434,18 @@ def main(argv=None) -> int:
     robot = robots.load("panda")
     results, basins = {}, {}
     for bench in args.benchmark:
+        n = obstacle_steps(steps, args.step_mm / 1e3) if bench == "moving-obstacle" else steps
         for b in dict.fromkeys((1, batch)):
             t0 = time.perf_counter()
-            results[(bench, b)], basins[(bench, b)] = run_case(robot, bench, b, steps, args.step_mm / 1e3, args.radius,
+            results[(bench, b)], basins[(bench, b)] = run_case(robot, bench, b, n, args.step_mm / 1e3, args.radius,
                                                                ipopt, jit)
             print(f"{bench}, B={b}: {time.perf_counter() - t0:.1f} s", flush=True)
     cold = cold_start(args.cold_runs) if args.cold_runs else None
     fixed = {bench: fixed_costs(robot, bench) for bench in args.benchmark}
     rows = [r for (bench, b), res in results.items() for r in _rows(bench, b, res, steps)]
     head = (f"Re-planning along a moving task: Panda, T={T}, {steps} steps of {args.step_mm:g} mm on a circle of "
-            f"radius {args.radius:g} m, float64, {torch.get_num_threads()} torch thread(s), the compiled engine. "
+            f"radius {args.radius:g} m (moving-obstacle: the obstacle crosses the path, "
+            f"{obstacle_steps(steps, args.step_mm / 1e3)} steps), float64, {torch.get_num_threads()} torch thread(s), the compiled engine. "
             f"Latency: one update of the whole batch; first = the first update, the others over the steps after it. "
             f"Iterations: the median per problem and update (Algorithm 1's steps plus Newton's; IPOPT's). "
             f"Quality (each update's ReplanStep): the worst projected gradient and task residual (the via point's or "
@@ -368,12 +457,13 @@ def main(argv=None) -> int:
                "compiles once before the first call)." if ipopt else "IPOPT: not run."))
     text = "\n".join([head, "", table(["benchmark", "B", "method", "first ms", "median ms", "p99 ms", "max ms",
                                        "median ms/problem", "iterations", "max gap", "final gap", "ok %",
-                                       "corrections", "worst proj. grad", "worst residual mm", "deadline hits"], rows),
+                                       "corrections", "worst proj. grad", "worst residual mm", "deadline hits",
+                                       "min clearance mm", "steps overlapping where solve clears"], rows),
                       "", "Other local minima: steps where a fresh solve from the straight line found a cost lower "
                       "than every chain's (by > 1e-6, relative; the chains, IPOPT's included, stay in the basin "
                       "they start in):",
-                      *[f"{bench}, B={b}: {v['steps_fresh_lower']} of {steps} steps, by up to "
-                        f"{100 * v['fresh_lower_max']:.1f} %" for (bench, b), v in basins.items()],
+                      *[f"{bench}, B={b}: {v['steps_fresh_lower']} of {len(results[(bench, b)]['solve']['seconds'])} "
+                        f"steps, by up to {100 * v['fresh_lower_max']:.1f} %" for (bench, b), v in basins.items()],
                       "", "Fixed cost per call (B=1, medians of 300 calls; targets: solve at the optimum <= 0.15 ms, "
                       "an update at an unchanged p <= 0.05 ms):",
                       *[f"{bench}: " + ", ".join(f"{k} {1e3 * v:.3f} ms" for k, v in f.items())
@@ -392,7 +482,7 @@ def main(argv=None) -> int:
     atomic_write(txt, lambda fh: fh.write((text + "\n").encode()))
     series = {f"{bench}/B={b}/{label}": {k: np.asarray(v).tolist() for k, v in e.items()
                                          if k in ("seconds", "gap", "ok", "corrected", "iterations", "pg", "residual",
-                                                  "deadline")}
+                                                  "deadline", "clearance")}
               for (bench, b), res in results.items() for label, e in res.items()}
     atomic_write(js, lambda fh: fh.write(json.dumps(series).encode()))
     for bench, png in zip(args.benchmark, pngs):

@@ -50,3 +50,31 @@ def test_a_folder_in_the_way_of_an_output_file_is_refused_before_any_work(tmp_pa
         replan.main(["--steps", "2", "--no-ipopt", "--out", str(out)])
     assert exc.value.code == 2
     assert "--out: " in capsys.readouterr().err and "replan.txt" not in [p.name for p in out.iterdir() if p.is_file()]
+
+
+def test_the_moving_obstacle_crosses_the_path_while_the_via_point_stays(panda):
+    problem, p0, line, prior = replan.tasks_for(panda, "moving-obstacle", 1)
+    assert p0.shape == (1, 6) and problem.param_dim == 6
+    stream = replan.obstacle_stream(problem, p0, prior, 100, 0.005)
+    assert stream.shape == (101, 1, 6) and torch.equal(stream[0], p0)
+    assert torch.equal(stream[:, :, 3:], p0[None, :, 3:].expand(101, -1, -1))  # the via point stays
+    moves = (stream[1:, :, :3] - stream[:-1, :, :3]).norm(dim=-1)
+    torch.testing.assert_close(moves, torch.full_like(moves, 0.005))
+    clear = torch.stack([problem.clearance(prior, stream[k]) for k in (0, 50, 100)])
+    assert float(clear[0]) > 0.1 and float(clear[1]) < 0.0 and float(clear[2]) > 0.0  # through the prior's path
+    assert replan.obstacle_steps(500, 0.005) == 100 and replan.obstacle_steps(30, 0.005) == 30
+
+
+def test_the_moving_obstacle_stream_reports_clearance(tmp_path):
+    out = tmp_path / "out"
+    assert replan.main(["--benchmark", "moving-obstacle", "--steps", "4", "--step-mm", "30", "--batch", "1",
+                        "--no-ipopt", "--cold-runs", "0", "--out", str(out)]) == 0
+    text = (out / "replan.txt").read_text()
+    row = next(line for line in text.splitlines() if line.startswith("| moving-obstacle | 1 | solve "))
+    cells = [c.strip() for c in row.strip("|").split("|")]
+    assert float(cells[-2]) == pytest.approx(float(cells[-2]))  # the smallest clearance (mm)
+    assert cells[-1] == "0"  # (the re-solve is its own reference)
+    assert "moving-obstacle: exact: steps overlapping the obstacle where the re-solve clears it" in text
+    series = json.loads((out / "replan.json").read_text())
+    assert len(series["moving-obstacle/B=1/exact"]["clearance"]) == 4
+    assert (out / "replan-moving-obstacle.png").stat().st_size > 1000
