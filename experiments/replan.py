@@ -420,7 +420,9 @@ OUTPUT_FLAG = "--out"
 
 def outputs(args) -> list:
     """Every file the command writes."""
-    return [args.out / "replan.txt", args.out / "replan.json", *(args.out / f"replan-{b}.png" for b in args.benchmark)]
+    gif = [args.out / "replan-moving-obstacle.gif"] if "moving-obstacle" in args.benchmark else []
+    return [args.out / "replan.txt", args.out / "replan.json", *(args.out / f"replan-{b}.png" for b in args.benchmark),
+            *gif]
 
 
 def main(argv=None) -> int:
@@ -478,7 +480,7 @@ def main(argv=None) -> int:
                           f"{'met' if cold['after import torch'] < 0.5 else 'missed'})"])])
     print(text)
     args.out.mkdir(parents=True, exist_ok=True)
-    txt, js, *pngs = outputs(args)
+    txt, js, *pngs = outputs(args)[:2 + len(args.benchmark)]
     atomic_write(txt, lambda fh: fh.write((text + "\n").encode()))
     series = {f"{bench}/B={b}/{label}": {k: np.asarray(v).tolist() for k, v in e.items()
                                          if k in ("seconds", "gap", "ok", "corrected", "iterations", "pg", "residual",
@@ -487,5 +489,11 @@ def main(argv=None) -> int:
     atomic_write(js, lambda fh: fh.write(json.dumps(series).encode()))
     for bench, png in zip(args.benchmark, pngs):
         path = _figure(png, bench, {b: r for (bb, b), r in results.items() if bb == bench})
+        print(f"wrote {path}")
+    if ("moving-obstacle", 1) in results:  # the stream at B=1 as an animation
+        from .animation import obstacle_gif
+
+        info, e = basins[("moving-obstacle", 1)], results[("moving-obstacle", 1)]["solve"]
+        path = obstacle_gif(outputs(args)[-1], info["problem"], info["stream"], e["xi"], info["prior"], e["seconds"])
         print(f"wrote {path}")
     return 0

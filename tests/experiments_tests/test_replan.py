@@ -78,3 +78,5 @@ def test_the_moving_obstacle_stream_reports_clearance(tmp_path):
     series = json.loads((out / "replan.json").read_text())
     assert len(series["moving-obstacle/B=1/exact"]["clearance"]) == 4
     assert (out / "replan-moving-obstacle.png").stat().st_size > 1000
+    gif = (out / "replan-moving-obstacle.gif").read_bytes()
+    assert gif[:6] in (b"GIF87a", b"GIF89a") and len(gif) > 10_000
