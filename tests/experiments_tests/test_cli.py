@@ -79,7 +79,7 @@ BAD = [
     ("replan-step-mm", ["replan", "--step-mm", "-5"], r"argument --step-mm: expected a finite number > 0, got '-5'"),
     ("replan-radius", ["replan", "--radius", "inf"], r"argument --radius: expected a finite number > 0"),
     ("replan-benchmarks", ["replan", "--benchmark", "final-configuration"],
-     r"argument --benchmark: expected a benchmark from \['via-point', 'final-position'\]"),
+     r"argument --benchmark: expected a benchmark from \['via-point', 'final-position', 'moving-obstacle'\]"),
     ("replan-out-file", ["replan", "--out", "{file}"], r"--out: .*file.txt exists and is not a folder"),
 ]
 BAD_IDS = [case[0] for case in BAD]
