@@ -86,13 +86,36 @@ def test_newton_engines_agree_in_float32(tasks):
     prob32 = prob.to(torch.float32)
     rc = ta.solve(prob32, p32, x32, engine="compiled")
     rt = ta.solve(prob32, p32, x32, engine="torch")
-    # the compiled engine computes in float64 with float32's tolerance and round-off floors:
-    # both converge, to the float64 optimum within float32's resolution
+    # the compiled engine computes in float64 with float32's tolerance (and float64's round-off
+    # floors, its arithmetic's): both converge, to the float64 optimum within float32's resolution
     assert rc.xi.dtype == torch.float32 and rc.cost.dtype == torch.float32
     assert rc.status == ["converged"] * 3 and rt.status == ["converged"] * 3
     ref = ta.solve(prob, p, xi0, engine="torch")
     torch.testing.assert_close(rc.xi.double(), ref.xi, rtol=0, atol=2e-3)
     torch.testing.assert_close(rc.cost.double(), ref.cost, rtol=1e-4, atol=0)
+
+
+def test_a_float32_problem_on_the_compiled_engine_converges_truly(panda):
+    """The compiled engine's arithmetic is float64 whatever the problem's dtype: its round-off floor
+    is float64's, so a float32 problem stops where the projected gradient is within the tolerance
+    (its status true of the answer), not at float32's floor (a FinalPosition from its default start
+    was reported converged with a projected gradient of 0.4-2, 1 % costlier than the optimum)."""
+    from torch_argmin import tasks as T
+
+    robot = panda.to(dtype=torch.float32)
+    q0 = T.reference_configuration(robot)[None]
+    x0 = robot.fk(q0).position
+    g = torch.Generator().manual_seed(0)
+    d = torch.randn(4, 3, generator=g, dtype=torch.float64).float()
+    goals = x0 + 0.3 * d / d.norm(dim=1, keepdim=True)
+    prob = ta.FinalPosition(robot, x_start=x0, T=30)
+    res = ta.solve(prob, goals, engine="compiled")
+    ref = ta.solve(prob.to(torch.float64), goals.double(), engine="compiled")
+    done = torch.tensor([s == "converged" for s in res.status])
+    assert int(done.sum()) >= 3
+    assert bool((res.projected_gradient[done] <= 1e-3).all()), res.projected_gradient
+    same = ref.converged & done
+    torch.testing.assert_close(res.cost[same].double(), ref.cost[same], rtol=1e-4, atol=0)
 
 
 @pytest.mark.parametrize("arm", [a for a in robots.available() if a != "panda"])

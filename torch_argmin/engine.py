@@ -119,6 +119,7 @@ def resolve(problem, p: torch.Tensor, engine: str, hessian: str = "auto", offers
     return "torch", None
 
 
+KERNEL_EPS = float(np.finfo(np.float64).eps)  # the kernels compute in float64 whatever the inputs' dtype: their round-off
 THREADED_FROM = 16  # problems from which a batch is split over threads
 CHUNK = 8  # problems a thread takes at a time (the slow problems of a batch then even out)
 THREADS = os.cpu_count() or 1  # threads for a batch (set torch_argmin.engine.THREADS = 1 for none)
@@ -197,8 +198,7 @@ def newton(form, xi: torch.Tensor, tol: float, max_iters: int, gauss_newton: boo
     from .kernels.layout import status_names
 
     dt, dev = xi.dtype, xi.device
-    eps = float(torch.finfo(dt).eps)
-    out = newton_arrays(form, arrays(xi), form.targets, tol, max_iters, gauss_newton, eps, active_tol)
+    out = newton_arrays(form, arrays(xi), form.targets, tol, max_iters, gauss_newton, KERNEL_EPS, active_tol)
     t = lambda a, dtype=dt: torch.from_numpy(a).to(dtype=dtype, device=dev)  # noqa: E731
     res = NewtonOutput(t(out.x), t(out.f), t(out.g), t(out.iters, torch.long), status_names(out.status),
                        t(out.damped, torch.bool), t(out.rounds, torch.long))

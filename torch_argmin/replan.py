@@ -389,7 +389,7 @@ class _CompiledStream:
         self.prep = _engine.Prepared(rp.problem, form, p)
         self.form, self.tol = form, rp.tol
         self.gn = _engine.gauss_newton(rp.problem, form)
-        self.eps, self.active_tol = float(torch.finfo(xi.dtype).eps), D.ACTIVE_TOL
+        self.eps, self.active_tol = _engine.KERNEL_EPS, D.ACTIVE_TOL  # (the kernels' float64 round-off)
         self.x = np.minimum(np.maximum(_engine.arrays(xi), form.lower), form.upper)
         self.p = _engine.arrays(p)
         if rp.method not in ("solve", "rti"):
