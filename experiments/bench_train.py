@@ -20,7 +20,6 @@ from __future__ import annotations
 
 import argparse
 import statistics
-import time
 import warnings
 
 import torch
@@ -32,7 +31,7 @@ from torch_argmin import implicit
 
 from . import _cli
 from ._problems import make_problem
-from ._timing import table
+from ._timing import median_time, table
 
 F64 = torch.float64
 LEARNED = ("rho_o", "rho_x", "rho_a")
@@ -48,16 +47,6 @@ def parser() -> argparse.ArgumentParser:
     ap.add_argument("--repeats", type=_cli.int_range(1, 1000), default=15, help="timed calls (median; default 15)")
     ap.add_argument("--no-torch", action="store_true", help="leave the torch engine's rows out")
     return ap
-
-
-def _median(fn, repeats: int) -> float:
-    fn()
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t0)
-    return statistics.median(times)
 
 
 class Step:
@@ -112,17 +101,17 @@ def rows_for(robot, T: int, b: int, repeats: int, torch_rows: bool) -> tuple[lis
     for engine in ("compiled", "torch") if torch_rows else ("compiled",):
         step = Step(robot, T, b, engine)
         reps = repeats if (engine == "compiled" or b <= 16) else max(1, repeats // 5)
-        forward = _median(step.forward, reps)
+        forward = median_time(step.forward, reps)
         _, _, res = step.forward()
         iters = statistics.median(res.iterations.tolist())
         conv = float(res.converged.double().mean()) * 100
-        back_p = _median(step.backward(False, "kernels"), reps)
-        back_all = _median(step.backward(True, "kernels"), reps)
+        back_p = median_time(step.backward(False, "kernels"), reps)
+        back_all = median_time(step.backward(True, "kernels"), reps)
         row = [b, engine, f"{1e3 * forward:.2f}", f"{iters:g}", f"{conv:.0f}", f"{1e3 * back_p:.3f}",
                f"{1e3 * back_p / b:.4f}", f"{1e3 * back_all:.3f}"]
         if engine == "compiled":
-            old_p = _median(step.backward(False, "autograd"), reps)
-            old_all = _median(step.backward(True, "autograd"), reps)
+            old_p = median_time(step.backward(False, "autograd"), reps)
+            old_all = median_time(step.backward(True, "autograd"), reps)
             row += [f"{1e3 * old_p:.3f}", f"{old_p / back_p:.1f}x", f"{1e3 * old_all:.3f}"]
             measured[b] = back_p
             measured[("agree", b)] = step.agreement()

@@ -425,6 +425,27 @@ def outputs(args) -> list:
             *gif]
 
 
+def _write(args, text: str, results: dict, basins: dict) -> None:
+    """The table, the per-step series, the figures and (moving-obstacle) the animation, into ``--out``."""
+    args.out.mkdir(parents=True, exist_ok=True)
+    txt, js, *pngs = outputs(args)[:2 + len(args.benchmark)]
+    atomic_write(txt, lambda fh: fh.write((text + "\n").encode()))
+    series = {f"{bench}/B={b}/{label}": {k: np.asarray(v).tolist() for k, v in e.items()
+                                         if k in ("seconds", "gap", "ok", "corrected", "iterations", "pg", "residual",
+                                                  "deadline", "clearance")}
+              for (bench, b), res in results.items() for label, e in res.items()}
+    atomic_write(js, lambda fh: fh.write(json.dumps(series).encode()))
+    for bench, png in zip(args.benchmark, pngs):
+        path = _figure(png, bench, {b: r for (bb, b), r in results.items() if bb == bench})
+        print(f"wrote {path}")
+    if ("moving-obstacle", 1) in results:  # the stream at B=1 as an animation
+        from .animation import obstacle_gif
+
+        info, e = basins[("moving-obstacle", 1)], results[("moving-obstacle", 1)]["solve"]
+        path = obstacle_gif(outputs(args)[-1], info["problem"], info["stream"], e["xi"], info["prior"], e["seconds"])
+        print(f"wrote {path}")
+
+
 def main(argv=None) -> int:
     ap = parser()
     args = ap.parse_args(argv)
@@ -479,21 +500,5 @@ def main(argv=None) -> int:
                           f"ms (target < 500 ms on the compiled engine: "
                           f"{'met' if cold['after import torch'] < 0.5 else 'missed'})"])])
     print(text)
-    args.out.mkdir(parents=True, exist_ok=True)
-    txt, js, *pngs = outputs(args)[:2 + len(args.benchmark)]
-    atomic_write(txt, lambda fh: fh.write((text + "\n").encode()))
-    series = {f"{bench}/B={b}/{label}": {k: np.asarray(v).tolist() for k, v in e.items()
-                                         if k in ("seconds", "gap", "ok", "corrected", "iterations", "pg", "residual",
-                                                  "deadline", "clearance")}
-              for (bench, b), res in results.items() for label, e in res.items()}
-    atomic_write(js, lambda fh: fh.write(json.dumps(series).encode()))
-    for bench, png in zip(args.benchmark, pngs):
-        path = _figure(png, bench, {b: r for (bb, b), r in results.items() if bb == bench})
-        print(f"wrote {path}")
-    if ("moving-obstacle", 1) in results:  # the stream at B=1 as an animation
-        from .animation import obstacle_gif
-
-        info, e = basins[("moving-obstacle", 1)], results[("moving-obstacle", 1)]["solve"]
-        path = obstacle_gif(outputs(args)[-1], info["problem"], info["stream"], e["xi"], info["prior"], e["seconds"])
-        print(f"wrote {path}")
+    _write(args, text, results, basins)
     return 0

@@ -9,7 +9,7 @@ from ._cache import entry  # (first: numba's cache keyed on all the kernels' sou
 
 from .evaluate import cross_vjp, row_targets
 from .layout import Partials, Targets
-from .newton import free_solve
+from .newton import free_solve, solve_scratch
 
 
 @entry
@@ -20,13 +20,7 @@ def vjp_batch(x0, tg, v, pr, ignore_bounds, active_tol, lc, out):
     ``<grad_x f, u>`` (``out``'s other fields, :func:`.evaluate.cross_vjp`)."""
     b, T, d = x0.shape
     n = T * d
-    W = pr.band.shape[1]
-    grad = np.empty((T, d))
-    blocks = np.empty((T, d, d))
-    gnb = np.empty((T, d, d))
-    free = np.ones(n, dtype=np.bool_)
-    ab = np.empty((n, W * d))
-    col = np.empty(n)
+    grad, blocks, gnb, free, ab, col = solve_scratch(T, d, pr.band.shape[1])
     rhs = np.empty((n, 1))
     for i in range(b):
         vf = v[i].reshape(n)

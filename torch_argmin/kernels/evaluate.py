@@ -272,16 +272,10 @@ def _differences_dot(x, u, j, rx, ru):
 
 
 @kernel
-def cross_vjp(x, chain, table, tg, u, dt, dw):
-    """``<d/d theta grad_x f(x), u>`` for every constant ``theta`` of the table at one trajectory
-    ``x (T, d)``, ``u (T, d)`` (the transpose of :func:`cross_jvp`, and the weights' partials): the
-    targets' ``dt`` (a :class:`~.layout.Targets`) and the weights' ``dw`` (a :class:`~.layout.Partials`)
-    written. Each term is ``rho`` times a function of ``x`` and its target, so
-    a weight's partial is ``<grad_x (term / rho), u>`` and a target's ``-2 rho u_k`` (joints), ``-2
-    rho J u_k`` (positions), ``-H J u_k`` (obstacle centres, ``H`` the pair's Hessian in its sphere's
-    centre); the orientation's roll and pitch: ``-2 rho <grad roll, J_row u_k>`` (and pitch)."""
+def _joint_partials(x, table, tg, u, dt, dw):
+    """:func:`cross_vjp`'s joint terms: the smoothness weights' partials ``2 <D^k x, D^k u>`` and the
+    joint targets' (their weights' ``2 <x_k - y, u_k>``, their targets' ``-2 rho u_k``)."""
     T, d = x.shape
-    rev = chain.rev
     rx, ru = np.empty(T), np.empty(T)
     dw.rho_s[:] = 0.0
     for j in range(d):
@@ -296,6 +290,45 @@ def cross_vjp(x, chain, table, tg, u, dt, dw):
             acc += 2.0 * (x[t, j] - tg.a[a, j]) * u[t, j]
             dt.a[a, j] = -2.0 * table.a_rho[a] * u[t, j]
         dw.a_rho[a] = acc
+
+
+@kernel
+def _obstacle_partials(table, o_ctr, pos, axes, origins, rev, u_t, dt_o, dw_o, c, g, uv, v, jac, idx):
+    """:func:`cross_vjp`'s obstacle terms at one knot (its frames ``pos``, ``axes``, ``origins``;
+    ``u_t (d,)``): each acting pair adds ``<g / rho, J u_t>`` to its obstacle's weight partial
+    ``dw_o (K,)`` and ``-H J u_t`` to its centre's ``dt_o (K, 3)`` (``c``, ``g``, ``uv``, ``v (3,)``,
+    ``jac (d, 3)``, ``idx (S,)`` scratch)."""
+    d = axes.shape[0]
+    for kk in range(table.o_first.shape[0]):
+        rho = table.o_rho[kk]
+        for q in range(tm.spheres_in_reach(table, kk, pos, origins, o_ctr[kk], idx)):
+            last = tm.link_point(idx[q], table, pos, origins, c)
+            _, acting, alpha, beta = tm.obstacle_pair(c, o_ctr[kk], 1.0, table.o_reach[kk], g, uv)
+            if not acting:
+                continue
+            kin.point_columns(c, last, axes, origins, rev, jac)
+            for a in range(3):
+                v[a] = 0.0
+                for j in range(d):
+                    v[a] += jac[j, a] * u_t[j]
+            uvv = uv[0] * v[0] + uv[1] * v[1] + uv[2] * v[2]
+            for a in range(3):
+                dw_o[kk] += g[a] * v[a]
+                dt_o[kk, a] -= rho * (alpha * uv[a] * uvv - beta * v[a])
+
+
+@kernel
+def cross_vjp(x, chain, table, tg, u, dt, dw):
+    """``<d/d theta grad_x f(x), u>`` for every constant ``theta`` of the table at one trajectory
+    ``x (T, d)``, ``u (T, d)`` (the transpose of :func:`cross_jvp`, and the weights' partials): the
+    targets' ``dt`` (a :class:`~.layout.Targets`) and the weights' ``dw`` (a :class:`~.layout.Partials`)
+    written. Each term is ``rho`` times a function of ``x`` and its target, so
+    a weight's partial is ``<grad_x (term / rho), u>`` and a target's ``-2 rho u_k`` (joints), ``-2
+    rho J u_k`` (positions), ``-H J u_k`` (obstacle centres, ``H`` the pair's Hessian in its sphere's
+    centre); the orientation's roll and pitch: ``-2 rho <grad roll, J_row u_k>`` (and pitch)."""
+    T, d = x.shape
+    rev = chain.rev
+    _joint_partials(x, table, tg, u, dt, dw)
     dw.orient[:] = 0.0
     dt.p[:, :] = 0.0
     dw.p_rho[:] = 0.0
@@ -322,7 +355,7 @@ def cross_vjp(x, chain, table, tg, u, dt, dw):
             for j in range(d):
                 w_row[k] += ju[j, k] * u[t, j]
                 w_pos[k] += dpos[j, k] * u[t, j]
-        pa, rb, rc, er, ep = tm.orientation_parts(rot[2], table.orient)
+        pa, rb, rc, er, ep, _ = tm.orientation_parts(rot[2], table.orient)
         roll_w = rb * w_row[1] + rc * w_row[2]
         dw.orient[0] += 2.0 * (ep * pa * w_row[0] + er * roll_w)
         dw.orient[1] -= 2.0 * rho_o * roll_w
@@ -332,22 +365,8 @@ def cross_vjp(x, chain, table, tg, u, dt, dw):
                 for i in range(3):
                     dw.p_rho[m] += 2.0 * (pos[i] - tg.p[m, i]) * w_pos[i]
                     dt.p[m, i] = -2.0 * table.p_rho[m] * w_pos[i]
-        for kk in range(table.o_first.shape[0]):
-            rho = table.o_rho[kk]
-            for q in range(tm.spheres_in_reach(table, kk, pos, origins, tg.o[kk], idx)):
-                last = tm.link_point(idx[q], table, pos, origins, c)
-                _, acting, alpha, beta = tm.obstacle_pair(c, tg.o[kk], 1.0, table.o_reach[kk], g, uv)
-                if not acting:
-                    continue
-                kin.point_columns(c, last, axes, origins, rev, jac)
-                for a in range(3):
-                    v[a] = 0.0
-                    for j in range(d):
-                        v[a] += jac[j, a] * u[t, j]
-                uvv = uv[0] * v[0] + uv[1] * v[1] + uv[2] * v[2]
-                for a in range(3):
-                    dw.o_rho[kk] += g[a] * v[a]
-                    dt.o[kk, a] -= rho * (alpha * uv[a] * uvv - beta * v[a])
+        if table.o_first.shape[0] > 0:
+            _obstacle_partials(table, tg.o, pos, axes, origins, rev, u[t], dt.o, dw.o_rho, c, g, uv, v, jac, idx)
 
 
 @kernel

@@ -353,19 +353,20 @@ def free_solve(x, tg, pr, ignore_bounds, active_tol, lc, rhs, grad, blocks, gnb,
     return ok, damping
 
 
+@kernel
+def solve_scratch(T, d, W):
+    """:func:`free_solve`'s scratch for ``T`` knots, ``d`` joints, a band of ``W`` blocks: ``(grad,
+    blocks, gnb, free, ab, col)``."""
+    n = T * d
+    return (np.empty((T, d)), np.empty((T, d, d)), np.empty((T, d, d)), np.ones(n, dtype=np.bool_),
+            np.empty((n, W * d)), np.empty(n))
+
+
 @entry
 def hessian_solve_batch(x0, tg, pr, ignore_bounds, active_tol, lc, rhs, damping, ok):
     """:func:`free_solve` at every solution ``x0 (B, T, d)`` (targets ``tg``: a batch): ``rhs (B, n,
     K)`` overwritten with the solutions; ``damping``, ``ok (B,)`` written."""
-    b, T, d = x0.shape
-    n = T * d
-    W = pr.band.shape[1]
-    grad = np.empty((T, d))
-    blocks = np.empty((T, d, d))
-    gnb = np.empty((T, d, d))
-    free = np.ones(n, dtype=np.bool_)
-    ab = np.empty((n, W * d))
-    col = np.empty(n)
-    for i in range(b):
+    grad, blocks, gnb, free, ab, col = solve_scratch(x0.shape[1], x0.shape[2], pr.band.shape[1])
+    for i in range(x0.shape[0]):
         ok[i], damping[i] = free_solve(x0[i], row_targets(tg, i), pr, ignore_bounds, active_tol, lc, rhs[i], grad,
                                        blocks, gnb, free, ab, col)

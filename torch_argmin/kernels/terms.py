@@ -82,12 +82,13 @@ def _roll_error(roll, target, wrap):
     return e
 
 
-@kernel
-def orientation(row, orient, grad, hess, gn, want_gn):
-    """Value of the roll/pitch term at one knot from the rotation's last row ``(3,)``; its
-    gradient ``(3,)``, Hessian ``(3, 3)`` and (``want_gn``) Gauss-Newton part in the row (written).
-    The formulas of ``Orientation.derivatives``."""
-    rho, roll_d, pitch_d, wrap = orient[0], orient[1], orient[2], orient[3] > 0.5
+@step
+def orientation_parts(row, orient):
+    """What the roll/pitch term's derivatives are made of at one knot, from the rotation's last row
+    ``(3,)``: ``(pa, rb, rc, er, ep, inv)``, the pitch's derivative in the row's first entry, the
+    roll's in its second and third, the roll's and the pitch's errors and ``1 / (b^2 + c^2)`` (the
+    term's gradient in the row is ``2 rho (ep pa, er rb, er rc)``)."""
+    roll_d, pitch_d, wrap = orient[1], orient[2], orient[3] > 0.5
     a, b, c = row[0], row[1], row[2]
     s2 = b * b + c * c
     ok = s2 > 0
@@ -95,7 +96,17 @@ def orientation(row, orient, grad, hess, gn, want_gn):
     s = math.sqrt(s2)
     er = _roll_error(math.atan2(b, c) if ok else 0.0, roll_d, wrap)
     ep = -math.atan2(a, s) - pitch_d
-    p_a, r_b, r_c = -s * inv, c * inv, -b * inv
+    return -s * inv, c * inv, -b * inv, er, ep, inv
+
+
+@kernel
+def orientation(row, orient, grad, hess, gn, want_gn):
+    """Value of the roll/pitch term at one knot from the rotation's last row ``(3,)``; its
+    gradient ``(3,)``, Hessian ``(3, 3)`` and (``want_gn``) Gauss-Newton part in the row (written).
+    The formulas of ``Orientation.derivatives``."""
+    rho = orient[0]
+    a, b, c = row[0], row[1], row[2]
+    p_a, r_b, r_c, er, ep, inv = orientation_parts(row, orient)
     two = 2.0 * rho
     grad[0], grad[1], grad[2] = two * ep * p_a, two * er * r_b, two * er * r_c
     er_inv2 = er * inv * inv
@@ -113,23 +124,6 @@ def orientation(row, orient, grad, hess, gn, want_gn):
         gn[1, 2] = gn[2, 1] = two * r_b * r_c
         gn[2, 2] = two * r_c * r_c
     return rho * (er * er + ep * ep)
-
-
-@kernel
-def orientation_parts(row, orient):
-    """What the orientation's partials are made of at one knot, from the rotation's last row
-    ``(3,)``: ``(pa, rb, rc, er, ep)``, the pitch's derivative in the row's first entry, the roll's
-    in its second and third, the roll's and the pitch's errors (so that the term's gradient in the
-    row is ``2 rho (ep pa, er rb, er rc)``, as :func:`orientation` gives it)."""
-    roll_d, pitch_d, wrap = orient[1], orient[2], orient[3] > 0.5
-    a, b, c = row[0], row[1], row[2]
-    s2 = b * b + c * c
-    ok = s2 > 0
-    inv = 1.0 / s2 if ok else 0.0
-    s = math.sqrt(s2)
-    er = _roll_error(math.atan2(b, c) if ok else 0.0, roll_d, wrap)
-    ep = -math.atan2(a, s) - pitch_d
-    return -s * inv, c * inv, -b * inv, er, ep
 
 
 @kernel
