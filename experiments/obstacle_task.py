@@ -53,13 +53,11 @@ class ViaPointObstacle(ViaPoint):
         super()._assign(name, value)
 
 
-def beside(problem: ViaPointObstacle, xi: torch.Tensor, p_via: torch.Tensor, gen: torch.Generator | None = None,
-           clearance: float = CLEARANCE) -> torch.Tensor:
-    """Obstacle centres ``(B, 3)`` beside the trajectories ``xi (B, T, d)``: each starts off the
-    end-effector path at the knot halfway to the via point, perpendicular to the path there (a
-    direction drawn from ``gen``, or the path's tangent crossed with the vertical where None), then
-    is pushed along that direction until the trajectory's clearance (the smallest surface distance
-    of the link spheres) is ``MARGIN + clearance``."""
+def across(problem, xi: torch.Tensor, gen: torch.Generator | None = None) -> tuple:
+    """Where an obstacle is put beside the trajectories ``xi (B, T, d)``: the end-effector position at
+    the knot halfway to the via point ``(B, 3)`` and a unit direction perpendicular to the path there
+    ``(B, 3)``, drawn from ``gen`` or, where None, the path's tangent crossed with the vertical
+    (another horizontal direction where the path is vertical)."""
     robot = problem.robot
     k = max(1, problem.mid // 2)
     x = robot.fk(xi[:, k]).position
@@ -71,9 +69,20 @@ def beside(problem: ViaPointObstacle, xi: torch.Tensor, p_via: torch.Tensor, gen
     else:
         raw = torch.randn(xi.shape[0], 3, generator=gen, dtype=torch.float64).to(xi.dtype)
     side = raw - (raw * tangent).sum(1, keepdim=True) * tangent
-    side = side / side.norm(dim=1, keepdim=True).clamp_min(1e-12)
-    want = MARGIN + clearance
-    centre = x + (RADIUS + want + problem.terms["obstacle"].sphere_radius) * side
+    return x, side / side.norm(dim=1, keepdim=True).clamp_min(1e-12)
+
+
+def beside(problem: ViaPointObstacle, xi: torch.Tensor, p_via: torch.Tensor, gen: torch.Generator | None = None,
+           clearance: float = CLEARANCE) -> torch.Tensor:
+    """Obstacle centres ``(B, 3)`` beside the trajectories ``xi (B, T, d)``: each starts off the
+    end-effector path (:func:`across`), then is pushed along that direction until the trajectory's
+    clearance (the smallest surface distance of the link spheres) is the obstacle term's margin plus
+    ``clearance``."""
+    term = problem.terms["obstacle"]
+    radius, margin = float(term.radius.detach().reshape(-1)[0]), float(term.margin.detach())
+    x, side = across(problem, xi, gen)
+    want = margin + clearance
+    centre = x + (radius + want + term.sphere_radius) * side
     for _ in range(PLACE_ROUNDS):  # clearance is 1-Lipschitz in the centre: a push by the gap each round
         gap = want - problem.clearance(xi, torch.cat((centre, p_via), 1))
         if bool((gap.abs() < 1e-4).all()):

@@ -35,6 +35,7 @@ from torch_argmin import ipopt as ipopt_module
 from torch_argmin import tasks
 
 from . import _cli, registry
+from .obstacle_task import across
 from ._files import atomic_write
 from ._timing import median_time, table
 
@@ -96,22 +97,11 @@ def curve(p0: torch.Tensor, steps: int, step_m: float, radius: float, phase: tor
     return p0[None] + rot
 
 
-def _across(problem, xi: torch.Tensor) -> tuple:
-    """Where the moving obstacle crosses the end-effector path of ``xi (B, T, d)``: the point at the knot
-    halfway to the via point ``(B, 3)`` and the horizontal direction across the path there ``(B, 3)``."""
-    robot = problem.robot
-    k = max(1, problem.mid // 2)
-    x = robot.fk(xi[:, k]).position
-    tangent = robot.fk(xi[:, k + 1]).position - robot.fk(xi[:, k - 1]).position
-    side = torch.linalg.cross(tangent, torch.tensor([[0.0, 0.0, 1.0]], dtype=xi.dtype).expand_as(tangent))
-    return x, side / side.norm(dim=1, keepdim=True).clamp_min(1e-12)
-
-
 def obstacle_stream(problem, p0: torch.Tensor, xi: torch.Tensor, steps: int, step_m: float) -> torch.Tensor:
     """``(steps + 1, B, 6)``: the obstacle of ``p0 (B, 6)`` (its centre, then the via point) moved
-    ``step_m`` a step across the end-effector path of ``xi`` (:func:`_across`; it starts
+    ``step_m`` a step across the end-effector path of ``xi`` (``obstacle_task.across``; it starts
     :data:`OBSTACLE_START` beside the path, :func:`tasks_for`); the via point stays."""
-    _, side = _across(problem, xi)
+    _, side = across(problem, xi)
     travel = torch.arange(steps + 1, dtype=xi.dtype)[:, None, None] * step_m
     centre = p0[None, :, :3] - travel * side[None]
     return torch.cat((centre, p0[None, :, 3:].expand(steps + 1, -1, -1)), -1)
@@ -130,7 +120,7 @@ def tasks_for(robot, benchmark: str, b: int, seed: int = 0):
     if benchmark == "moving-obstacle":
         via, p_via, line, xi = tasks_for(robot, "via-point", b, seed)
         problem = registry.context_problem(OBSTACLE_BENCHMARK, robot, T, registry.bounds(robot), dict(via.context))
-        x, side = _across(problem, xi)
+        x, side = across(problem, xi)
         p = torch.cat((x + OBSTACLE_START * side, p_via), 1)
         prior = ta.solve(problem, p, xi, tol=1e-10)
         return problem, p, line, prior.xi

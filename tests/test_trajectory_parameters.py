@@ -240,3 +240,46 @@ def test_second_order_gradients_through_params_on_a_trajectory_module(panda, set
     w = torch.tensor(300.0, dtype=F64, requires_grad=True)
     assert torch.autograd.gradcheck(f, (pp, w), eps=1e-6, atol=1e-4, rtol=1e-3)
     assert torch.autograd.gradgradcheck(f, (pp, w), eps=1e-6, atol=1e-4, rtol=1e-3)
+
+
+def test_parameters_of_the_other_kinds_are_kept_or_refused_never_reshaped(panda, setup):
+    q0, x_goal, p = setup
+    with pytest.raises(ValueError, match="centers: an nn.Parameter would be reshaped"):
+        tr.SphereObstacles(centers=nn.Parameter(x_goal.clone()))
+    rot = panda.fk(q0).rotation[0]
+    with pytest.raises(ValueError, match="pose.rotation: an nn.Parameter is used as it is"):
+        tr.TrajectoryProblem(panda, T, terms={"smooth": tr.Smoothness(1.0, 1.0, 1.0),
+                                              "pose": tr.PoseTarget(2, 1.0, target=x_goal, rotation=nn.Parameter(rot))})
+    rotation = nn.Parameter(rot[None].clone())  # (1, 3, 3): the stored shape, kept as it is
+    problem = tr.TrajectoryProblem(panda, T, terms={"smooth": tr.Smoothness(1.0, 1.0, 1.0),
+                                                    "pose": tr.PoseTarget(2, 1.0, target=x_goal, rotation=rotation)})
+    assert [n for n, _ in problem.named_parameters()] == ["pose.rotation"] and problem.terms["pose"].rotation is rotation
+
+
+def test_load_state_dict_with_assign_is_refused_not_ignored(panda, setup):
+    q0, x_goal, p = setup
+    problem = ta.ViaPoint(panda, q0, x_goal, T=T, rho_o=weight(300.0))
+    state = {k: v.clone() * 2 for k, v in problem.state_dict().items()}
+    with pytest.raises(ValueError, match="assign=True is not supported"):
+        problem.load_state_dict(state, assign=True)
+    assert float(problem.weights["rho_o"].detach()) == 300.0
+
+
+def test_a_conversion_that_cannot_be_done_converts_nothing(panda, setup):
+    q0, x_goal, p = setup
+    rho_o = weight(300.0)
+    problem = ta.ViaPoint(panda, q0, x_goal, T=T, rho_o=rho_o)
+
+    class Rigid:  # a robot without to(dtype, device)
+        def __init__(self, robot):
+            self._r = robot
+
+        def __getattr__(self, name):
+            if name == "to":
+                raise AttributeError(name)
+            return getattr(self._r, name)
+
+    object.__setattr__(problem, "robot", Rigid(panda))
+    with pytest.raises(ValueError, match="has no to"):
+        problem.float()
+    assert rho_o.dtype == F64 and problem.dtype == F64

@@ -90,15 +90,28 @@ class ParameterModule(nn.Module):
         ``nn.Module`` converts its own), the rest (robot, bounds, other tensors) is converted as
         :meth:`to` converts it. (``problem.to(...)`` itself returns a converted copy.)"""
         probe = fn(torch.zeros((), dtype=self.dtype, device=self.device))
+        changes = probe.dtype != self.dtype or probe.device != self.device
+        if changes and not callable(getattr(self.robot, "to", None)):  # (before anything is converted)
+            raise ValueError(f"dtype/device: the robot {type(self.robot).__name__} has no to(dtype, device)")
         with torch.no_grad():
             for prm in {id(t): t for t in learnable(self).values()}.values():
                 prm.data = fn(prm.data)
                 if prm.grad is not None:
                     prm.grad.data = fn(prm.grad.data)
-        if probe.dtype == self.dtype and probe.device == self.device:
+        if not changes:
             return self
         self._become(self.to(dtype=probe.dtype, device=probe.device))
         return self
+
+    def load_state_dict(self, state_dict, strict: bool = True, assign: bool = False):
+        """``nn.Module.load_state_dict``, in place: the values are copied into the problem's own
+        parameters (the objects its terms and your optimizer hold). ``assign=True`` (which would
+        swap in the given tensors) is refused: the problem's parameters are derived from its terms."""
+        if assign:
+            raise ValueError(f"assign: {type(self).__name__}.load_state_dict copies into its parameters in place; "
+                             "assign=True is not supported (load with assign=False, or build the problem with the "
+                             "tensors you want it to hold)")
+        return super().load_state_dict(state_dict, strict=strict)
 
     def _become(self, other) -> None:
         """This problem takes ``other``'s state (``__setstate__`` re-binds its entries to it)."""

@@ -13,6 +13,7 @@ from __future__ import annotations
 import torch
 
 from ... import _checks
+from ..parameters import is_parameter, refuse_reshaped
 from .base import Term
 
 
@@ -43,6 +44,8 @@ class PoseTarget(Term):
             return self._scalar(name, value, nonnegative=True)
         label = f"{self.name}.rotation"
         r = _checks.tensor(label, value, last=(3, 3), dtype=self.dtype, device=self.device)
+        if r.ndim == 2 and is_parameter(r):
+            refuse_reshaped(label, r, "(1, 3, 3) or (B, 3, 3)")
         r = r.reshape(1, 3, 3) if r.ndim == 2 else _checks.tensor(label, r, ndim=3)
         if r.shape[0] == 0:
             raise ValueError(f"{label}: expected (3, 3) or a batch of at least one, (B, 3, 3), got an empty batch")

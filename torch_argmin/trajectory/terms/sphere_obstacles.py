@@ -33,6 +33,7 @@ import math
 import torch
 
 from ... import _checks
+from ..parameters import is_parameter, refuse_reshaped
 from .base import Term
 
 
@@ -81,6 +82,10 @@ class SphereObstacles(Term):
             c = torch.as_tensor(centers) if not isinstance(centers, torch.Tensor) else centers
             if c.ndim not in (2, 3) or c.shape[-1] != 3 or c.shape[-2] == 0:
                 raise ValueError(f"centers: expected (K, 3) or (B, K, 3) with K >= 1, got shape {tuple(c.shape)}")
+            if is_parameter(c):  # (it is stored as (1 | B, 3 K): a reshaped view would not be the optimizer's)
+                raise ValueError("centers: an nn.Parameter would be reshaped ((K, 3) -> (1, 3 K)) and so not be "
+                                 "the tensor your optimizer holds; give the centres as columns of p (p=slice(a, "
+                                 "b)), or as a plain tensor that requires grad")
             count = c.shape[-2]
             centers = c.reshape(*c.shape[:-2], 3 * count)
         elif isinstance(p, slice) and isinstance(p.start, int) and isinstance(p.stop, int):
@@ -113,6 +118,10 @@ class SphereObstacles(Term):
         return self._scalar(name, value, nonnegative=True)
 
     def _constant(self, value):
+        if is_parameter(value):  # used as it is: only in the shape the term stores
+            if value.ndim != 2 or value.shape[-1] != 3 * self.count:
+                refuse_reshaped(f"{self.name}.target", value, f"(1, {3 * self.count}) or (B, {3 * self.count})")
+            return super()._constant(value)
         if isinstance(value, torch.Tensor) and value.ndim >= 2 and value.shape[-1] == 3 and value.shape[-2] == self.count:
             value = value.reshape(*value.shape[:-2], 3 * self.count)  # (K, 3) or (B, K, 3) as given
         return super()._constant(value)
