@@ -72,27 +72,45 @@ def across(problem, xi: torch.Tensor, gen: torch.Generator | None = None) -> tup
     return x, side / side.norm(dim=1, keepdim=True).clamp_min(1e-12)
 
 
-def beside(problem: ViaPointObstacle, xi: torch.Tensor, p_via: torch.Tensor, gen: torch.Generator | None = None,
-           clearance: float = CLEARANCE) -> torch.Tensor:
-    """Obstacle centres ``(B, 3)`` beside the trajectories ``xi (B, T, d)``: each starts off the
-    end-effector path (:func:`across`), then is pushed along that direction until the trajectory's
-    clearance (the smallest surface distance of the link spheres) is the obstacle term's margin plus
-    ``clearance``."""
-    term = problem.terms["obstacle"]
-    radius, margin = float(term.radius.detach().reshape(-1)[0]), float(term.margin.detach())
-    x, side = across(problem, xi, gen)
-    want = margin + clearance
-    centre = x + (radius + want + term.sphere_radius) * side
+PLACE_TRIES = 4  # directions tried for a trajectory whose obstacle cannot be pushed to the clearance asked
+
+
+def _pushed(problem, xi, p_via, x, side, radius, want, sphere_radius):
+    """Centres pushed along ``side`` from ``x`` until the clearance is ``want``; and which rows got there."""
+    centre = x + (radius + want + sphere_radius) * side
     for _ in range(PLACE_ROUNDS):  # clearance is 1-Lipschitz in the centre: a push by the gap each round
         gap = want - problem.clearance(xi, torch.cat((centre, p_via), 1))
         if bool((gap.abs() < 1e-4).all()):
             break
         centre = centre + gap.clamp(-0.05, 0.05)[:, None] * side
-    else:
-        gap = want - problem.clearance(xi, torch.cat((centre, p_via), 1))
-        if not bool((gap.abs() < 1e-3).all()):
-            raise RuntimeError(f"via-point-obstacle: the obstacle could not be placed {1e3 * want:.0f} mm clear of "
-                               f"trajectories {torch.nonzero(gap.abs() >= 1e-3).flatten().tolist()}")
+    gap = want - problem.clearance(xi, torch.cat((centre, p_via), 1))
+    return centre, gap.abs() < 1e-3
+
+
+def beside(problem: ViaPointObstacle, xi: torch.Tensor, p_via: torch.Tensor, gen: torch.Generator | None = None,
+           clearance: float = CLEARANCE) -> torch.Tensor:
+    """Obstacle centres ``(B, 3)`` beside the trajectories ``xi (B, T, d)``: each starts off the
+    end-effector path (:func:`across`), then is pushed along that direction until the trajectory's
+    clearance (the smallest surface distance of the link spheres) is the obstacle term's margin plus
+    ``clearance``; where that cannot be reached, other (random) directions are tried, up to
+    :data:`PLACE_TRIES`, then a RuntimeError names the trajectories."""
+    term = problem.terms["obstacle"]
+    radius, margin = float(term.radius.detach().reshape(-1)[0]), float(term.margin.detach())
+    want = margin + clearance
+    x, side = across(problem, xi, gen)
+    centre, ok = _pushed(problem, xi, p_via, x, side, radius, want, term.sphere_radius)
+    retry = torch.Generator().manual_seed(0) if gen is None else gen
+    for _ in range(PLACE_TRIES - 1):
+        if bool(ok.all()):
+            break
+        rows = torch.nonzero(~ok).flatten()
+        sub = problem.take(rows)
+        _, side = across(sub, xi[rows], retry)
+        c, good = _pushed(sub, xi[rows], p_via[rows], x[rows], side, radius, want, term.sphere_radius)
+        centre[rows], ok[rows] = torch.where(good[:, None], c, centre[rows]), good
+    if not bool(ok.all()):
+        raise RuntimeError(f"via-point-obstacle: the obstacle could not be placed {1e3 * want:.0f} mm clear of "
+                           f"trajectories {torch.nonzero(~ok).flatten().tolist()} in {PLACE_TRIES} directions")
     return centre
 
 

@@ -101,3 +101,17 @@ def test_a_tiny_reproduction_reports_the_obstacle_section(tmp_path):
     exact = next(r for r in md.splitlines() if r.startswith(f"| {BENCH} | medium | alg1-exact |") and
                  r.count("|") == 8)
     assert exact.strip().endswith("100.0 % |")  # the exact adaptation at the re-solve's cost
+
+
+def test_an_obstacle_that_cannot_be_pushed_clear_tries_other_directions_then_says_so(panda, monkeypatch):
+    from experiments import obstacle_task
+    from experiments._problems import make_problem
+
+    problem, p, line = make_problem(BENCH, panda, 6, seed=4, T=T_SMALL)
+    monkeypatch.setattr(obstacle_task, "PLACE_ROUNDS", 4)  # too few pushes for some rows' first direction
+    centre = beside(problem, line, p[:, 3:], None, 0.05)
+    got = problem.clearance(line, torch.cat((centre, p[:, 3:]), 1))
+    torch.testing.assert_close(got, torch.full_like(got, MARGIN + 0.05), rtol=0, atol=1e-3)
+    monkeypatch.setattr(obstacle_task, "PLACE_ROUNDS", 0)  # no push at all: no direction gets there
+    with pytest.raises(RuntimeError, match=r"could not be placed 80 mm clear of trajectories \[.*\] in 4 directions"):
+        beside(problem, line, p[:, 3:], None, 0.05)
