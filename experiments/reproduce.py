@@ -1,4 +1,5 @@
-"""``python -m experiments reproduce``: the paper's three benchmarks and ours with an obstacle (``via-point-obstacle``), end to end (docs/design.md, section 4).
+"""``python -m experiments reproduce``: the paper's three benchmarks and ours with an obstacle
+(``via-point-obstacle``), end to end (docs/design.md, section 4).
 
 Data sets are generated from a seed and saved; every (benchmark, band) batch is run once and its
 results written atomically, so a rerun after a kill continues where it stopped. Results are keyed
