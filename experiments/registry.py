@@ -14,7 +14,7 @@ from torch_argmin import tasks
 from torch_argmin.adapt import VARIANTS
 from torch_argmin.trajectory import FinalConfiguration, FinalPosition, ViaPoint
 
-from .obstacle_task import ViaPointObstacle
+from .obstacle_task import ViaPointObstacle, beside
 
 # benchmark -> its problem class and the names of its context, each computed from a task's start
 # and goal configurations by _CONTEXT; (A) final-configuration, (B) via-point, (C) final-position,
@@ -130,8 +130,6 @@ def task_problem(benchmark: str, robot, q_start: torch.Tensor, q_goal: torch.Ten
     ends[:, 0], ends[:, -1] = q_start, q_goal
     p = problem.achieved(ends)
     if benchmark in OBSTACLES:  # the obstacle beside the straight line (the data sets place it from the prior)
-        from .obstacle_task import beside
-
         p[:, :3] = beside(problem, line, p[:, 3:])
     return problem, p, line, ctx
 

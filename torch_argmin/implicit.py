@@ -9,6 +9,7 @@ from __future__ import annotations
 import math
 import warnings
 
+import numpy as np
 import torch
 
 from . import _checks, modes
@@ -50,17 +51,17 @@ def _warn_damped(fac, warn: bool, stacklevel: int = 4) -> None:
                       RuntimeWarning, stacklevel=stacklevel)
 
 
-def _hessian_solve(problem, xi, p, rhs, bounds, hessian, engine, warn=True, offers=None):
+def _hessian_solve(problem, xi, p, rhs, bounds, hessian, engine, warn=True, offers=None, resolved=None):
     """``H_FF^{-1} rhs_F`` ``(B, n, K)`` (zero on the active variables) on the engine ``engine``
-    resolves to (:func:`torch_argmin.engine.resolve`; ``offers``: the problem's, where the caller
-    has them); warns about damped problems."""
+    resolves to (:func:`torch_argmin.engine.resolve`; ``offers``: the problem's, ``resolved`` its
+    ``(engine, form)``, where the caller has them); warns about damped problems."""
     if hessian == "matrix-free":  # CG with Hessian-vector products: no Hessian formed
         from ._newton_cg import free_solve
 
         free = free_mask(problem, xi, p, bounds)
         free = torch.ones(xi.shape[0], xi[0].numel(), dtype=torch.bool, device=xi.device) if free is None else free
         return free_solve(problem, xi, p, rhs, free)
-    which, form = _engine.resolve(problem, p, engine, hessian, offers)
+    which, form = _engine.resolve(problem, p, engine, hessian, offers) if resolved is None else resolved
     if which == "compiled":
         sol, damping, ok = _engine.hessian_solve(form, xi, rhs, bounds, D.ACTIVE_TOL)
         _warn_damped(D.Factor(damping, ok, None), warn, stacklevel=5)
@@ -118,8 +119,9 @@ def input_gradients(problem, xi: torch.Tensor, p: torch.Tensor, v: torch.Tensor,
     kernel call (:func:`torch_argmin.engine.vjp`); else ``u`` is solved for and the partials are
     torch autograd of the cost's gradient."""
     tensors = list(tensors)
+    resolved = None
     if hessian != "matrix-free" and xi.shape[0] > 0:
-        which, form = _engine.resolve(problem, p, engine, hessian)
+        resolved = which, form = _engine.resolve(problem, p, engine, hessian)
         if which == "compiled":
             owned = _owned(problem, form, tensors)
             if owned is not None:
@@ -127,7 +129,8 @@ def input_gradients(problem, xi: torch.Tensor, p: torch.Tensor, v: torch.Tensor,
                 _warn_damped(D.Factor(torch.from_numpy(out.damping), torch.from_numpy(out.ok), None), True,
                              stacklevel=5)
                 return _assembled(form, out, p, want_p, tensors, owned)
-    return autograd_partials(problem, xi, p, vjp(problem, xi, p, v, bounds, hessian, engine), want_p, tensors)
+    u = vjp(problem, xi, p, v, bounds, hessian, engine, resolved)  # (the engine resolved once)
+    return autograd_partials(problem, xi, p, u, want_p, tensors)
 
 
 def autograd_partials(problem, xi: torch.Tensor, p: torch.Tensor, u: torch.Tensor, want_p: bool, tensors) -> tuple:
@@ -169,8 +172,6 @@ def _assembled(form, out, p, want_p, tensors, owned) -> tuple:
     """The kernels' partials (:class:`~torch_argmin.kernels.layout.VjpOut`) as the gradients of ``p``
     (through the form's ``maps``) and of each tensor (the rows its term lowered, summed over the
     batch where the tensor broadcasts)."""
-    import numpy as np
-
     grad_p = None
     if want_p:
         g = sum(np.einsum("brw,rwm->bm", getattr(out, slot), getattr(form.maps, slot)) for slot in ("a", "p", "o"))
@@ -192,9 +193,10 @@ def _assembled(form, out, p, want_p, tensors, owned) -> tuple:
 
 
 def vjp(problem, xi: torch.Tensor, p: torch.Tensor, v: torch.Tensor, bounds: str = "active",
-        hessian: str = "auto", engine: str = "auto") -> torch.Tensor:
-    """``u = -H_FF^{-1} v_F`` (``u_A = 0``), so that ``v^T d xi*/d theta = d/d theta <grad_xi f, u>``."""
+        hessian: str = "auto", engine: str = "auto", resolved=None) -> torch.Tensor:
+    """``u = -H_FF^{-1} v_F`` (``u_A = 0``), so that ``v^T d xi*/d theta = d/d theta <grad_xi f, u>``
+    (``resolved``: the engine's ``(engine, form)`` where the caller has resolved it)."""
     if xi.shape[0] == 0:  # an empty batch
         return torch.zeros_like(v).reshape(xi.shape)
     rhs = v.reshape(xi.shape[0], -1, 1)
-    return -_hessian_solve(problem, xi, p, rhs, bounds, hessian, engine).reshape(xi.shape)
+    return -_hessian_solve(problem, xi, p, rhs, bounds, hessian, engine, resolved=resolved).reshape(xi.shape)
